@@ -1,0 +1,301 @@
+"""Configuration of the team simulation: flat, frozen dataclasses.
+
+Every number a user may want to change lives here, with a line saying what it is and
+why it has its default. Scenarios are instances built with ``dataclasses.replace``;
+the resolved config is written into every run folder (see ``scenarios/train.py``).
+
+Data flows one way through the package::
+
+    config (this file) -> robot / team / terrain builders -> sim.TeamSim (Newton)
+        -> bridge (zero-copy to JAX) -> env (observations, rewards) -> algos (policy)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+MIN_ROBOTS = 2
+MAX_ROBOTS = 6
+TERRAIN_TYPES = ("flat", "rough", "stairs_up", "stairs_down")
+TERRAIN_CHOICES = ("flat", "rough", "stairs", "mixed")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """One ANYmal C with a 4-DoF arm (geometry and masses: ``newtoncarry/robot.py``)."""
+
+    leg_kp: float = 80.0
+    """Leg PD stiffness [N m/rad]; legged_gym's ANYmal C value."""
+    leg_kd: float = 2.0
+    """Leg PD damping [N m s/rad]; legged_gym's ANYmal C value."""
+    leg_effort_limit: float = 80.0
+    """Leg torque limit [N m] (ANYmal C drives)."""
+    arm_kp: float = 300.0
+    """Arm PD stiffness [N m/rad]. Stiff, so that the arm carries its share of the
+    payload with millimetre-scale deflection in the holding pose."""
+    arm_kd: float = 8.0
+    """Arm PD damping [N m s/rad]."""
+    arm_effort_limit: float = 80.0
+    """Arm torque limit [N m]; the holding pose needs about 20 N m at the pitch joint."""
+    armature: float = 0.01
+    """Reflected rotor inertia added to every actuated joint [kg m^2]; keeps the
+    small arm links well conditioned at dt = 5 ms."""
+    joint_damping: float = 0.0
+    """Passive joint damping [N m s/rad] (the public model uses 1; the PD kd already
+    damps, so the default adds none)."""
+    foot_friction: float = 0.8
+    """Nominal friction of the feet (overridden per world by randomization)."""
+    stand_hfe: float = 0.4
+    """Default hip flexion [rad] (legged_gym ANYmal C: +0.4 front, -0.4 hind)."""
+    stand_kfe: float = -0.8
+    """Default knee flexion [rad] (legged_gym ANYmal C: -0.8 front, +0.8 hind)."""
+    self_collisions: bool = True
+    """Simulate collisions between non-adjacent links of one robot (arm against legs
+    and base, leg against leg). The paper accounts for self-collisions."""
+
+
+@dataclass(frozen=True)
+class TeamConfig:
+    """N robots hinged to one rectangular payload."""
+
+    num_robots: int = 4
+    """Team size N, 2..6."""
+    payload_mass: float = 15.0
+    """Nominal payload mass [kg] (paper: 15 kg, randomized by +-10 kg in training)."""
+    payload_size: tuple[float, float, float] | None = None
+    """Payload box extents (x, y, z) [m]. ``None`` derives it from the layout: the
+    anchors' bounding box plus ``payload_margin`` on each side, 5 cm thick."""
+    payload_margin: float = 0.3
+    """Overhang of the payload beyond the outermost anchors [m] when derived."""
+    row_spacing: float = 1.3
+    """Distance between rows of robots along the payload x axis [m]; ANYmal C is about
+    1.05 m long with its legs, which leaves 25 cm between rows."""
+    lateral_spacing: float = 1.0
+    """Distance between the two robots of a row along y [m]; ANYmal C is about 0.66 m
+    wide at the feet, which leaves 34 cm."""
+    hinge_axis: str = "y"
+    """Axis of each arm-to-payload hinge in the robot's frame ('x' or 'y')."""
+
+
+@dataclass(frozen=True)
+class TerrainConfig:
+    """Terrain grid in the style of Rudin et al.: rows are difficulty levels, columns
+    are terrain types. One grid is shared by all worlds; each world stands on one tile."""
+
+    kind: str = "flat"
+    """'flat', 'rough', 'stairs' (up and down columns) or 'mixed' (all types)."""
+    num_levels: int = 10
+    """Rows of the grid (difficulty levels 0..num_levels-1)."""
+    tile_size: float = 10.0
+    """Edge of one square tile [m]; the 4.4 m spawn pad leaves 2.8 m (9 steps) of stairs on each side."""
+    cell_size: float = 0.1
+    """Rough terrain cell [m] (paper: 10 cm discretization)."""
+    rough_max_height: float = 0.1
+    """Half-range h of the rough cells at the hardest level: heights ~ U[-h, h] [m]."""
+    stair_max_height: float = 0.07
+    """Step height at the hardest level [m] (paper: 7 cm)."""
+    stair_tread: float = 0.3
+    """Step depth [m]."""
+    samples_per_cell: int = 4
+    """Heightfield samples per 10 cm cell: cells become flat tops with 2.5 cm ramps,
+    which MuJoCo's heightfield collider handles without feet sinking."""
+    flat_border: float = 1.0
+    """Flat border around the whole grid [m]."""
+    seed: int = 0
+    """Seed of the terrain heights."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Solver settings of ``SolverMuJoCo`` (MuJoCo Warp)."""
+
+    dt: float = 0.005
+    """Physics timestep [s]."""
+    substeps: int = 4
+    """Physics steps per control step: 4 x 5 ms = 50 Hz control."""
+    iterations: int = 20
+    """Newton-solver iterations."""
+    ls_iterations: int = 10
+    """Line-search iterations."""
+    solver: str = "newton"
+    integrator: str = "implicitfast"
+    cone: str = "pyramidal"
+    njmax_per_robot: int = 60
+    """Constraint rows per robot (plus ``njmax_base``); the default njmax of
+    MuJoCo Warp (64 per world) overflows and the team collapses."""
+    njmax_base: int = 40
+    nconmax_per_robot: int = 16
+    """Contacts per robot (plus ``nconmax_base``)."""
+    nconmax_base: int = 16
+    contact_gap: float = 0.01
+    """Contact detection gap [m]. Newton's default of 0.1 lets bodies fall through
+    heightfields finer than twice their radius (see shared notes)."""
+    use_graph: bool = True
+    """Capture the control step (all substeps) in a Warp graph. On CPU this is 5-20x
+    faster than eager stepping and bit-identical to it."""
+    device: str | None = None
+    """Warp device ('cpu', 'cuda:0', ...); None picks Warp's default."""
+
+    def njmax(self, num_robots: int) -> int:
+        return self.njmax_per_robot * num_robots + self.njmax_base
+
+    def nconmax(self, num_robots: int) -> int:
+        return self.nconmax_per_robot * num_robots + self.nconmax_base
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything needed to build one batch of worlds."""
+
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    team: TeamConfig = field(default_factory=TeamConfig)
+    terrain: TerrainConfig = field(default_factory=TerrainConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    num_worlds: int = 16
+    """Number of parallel worlds W (one team each)."""
+
+
+def validate_model_config(cfg: ModelConfig) -> None:
+    """Raise one clear ``ValueError`` for a configuration the simulation cannot hold."""
+    n = cfg.team.num_robots
+    if not isinstance(n, int) or not MIN_ROBOTS <= n <= MAX_ROBOTS:
+        raise ValueError(f"num_robots must be an integer in {MIN_ROBOTS}..{MAX_ROBOTS}, got {n!r}")
+    if not cfg.team.payload_mass > 0.0:
+        raise ValueError(f"payload_mass must be > 0 kg, got {cfg.team.payload_mass!r}")
+    if cfg.team.payload_size is not None and (
+        len(cfg.team.payload_size) != 3 or min(cfg.team.payload_size) <= 0.0
+    ):
+        raise ValueError(f"payload_size must be three positive extents (x, y, z), got {cfg.team.payload_size!r}")
+    if cfg.team.hinge_axis not in ("x", "y"):
+        raise ValueError(f"hinge_axis must be 'x' or 'y', got {cfg.team.hinge_axis!r}")
+    if cfg.terrain.kind not in TERRAIN_CHOICES:
+        raise ValueError(f"unknown terrain {cfg.terrain.kind!r}; choose one of {TERRAIN_CHOICES}")
+    if cfg.terrain.num_levels < 1:
+        raise ValueError(f"terrain.num_levels must be >= 1, got {cfg.terrain.num_levels}")
+    if cfg.num_worlds < 1:
+        raise ValueError(f"num_worlds must be >= 1, got {cfg.num_worlds}")
+    if cfg.sim.substeps < 1 or cfg.sim.dt <= 0.0:
+        raise ValueError(f"need substeps >= 1 and dt > 0, got {cfg.sim.substeps}, {cfg.sim.dt}")
+    if cfg.sim.use_graph and cfg.sim.substeps % 2:
+        # Graph replay must end on the state buffer it started from (double buffering).
+        raise ValueError(f"use_graph needs an even number of substeps, got {cfg.sim.substeps}")
+
+
+def replace(cfg, **changes):
+    """``dataclasses.replace`` re-exported so scenarios read naturally."""
+    return dataclasses.replace(cfg, **changes)
+
+
+# ----------------------------------------------------------------------------------------
+# The MDP (``newtoncarry/env.py``): paper Section III.
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Table III weights. Each weight multiplies its term (``rewards.py``) and the
+    control dt (0.02 s), as legged_gym does; a zero weight skips the term."""
+
+    lin_vel_x: float = 1.0
+    lin_vel_y: float = 1.0
+    ang_vel_z: float = 1.0
+    lin_vel_z: float = -2.0
+    ang_vel_xy: float = -0.02
+    payload_orientation: float = -2.0
+    robot_orientation: float = -1.0
+    base_height: float = -1.0
+    torques: float = -0.00002
+    dof_acc: float = -2.5e-7
+    torque_limits: float = -0.5
+    action_rate: float = -0.01
+    collision: float = -1.0
+    termination: float = -1.0
+    feet_air_time: float = 1.0
+    """Rudin et al.'s term; the paper adds it without a scale, legged_gym uses 1.0."""
+    tracking_sigma: float = 1.0
+    """exp(-err^2 / sigma) for the tracking terms; Table III writes sigma = 1."""
+    vertical_motion_of: str = "payload"
+    """Whose vertical velocity and roll/pitch rates are penalized: 'payload' (the text
+    of Section III-C, default) or 'base' (Table III's V_bz, w_bx, w_by, summed over robots)."""
+    base_height_target: float = 0.50
+    """h_b* [m] above the terrain; the default stance settles at about 0.45-0.48 m under
+    load with kp = 80."""
+    soft_torque_limit: float = 0.9
+    """Torques above this fraction of the limit are penalized by ``torque_limits``."""
+    feet_air_time_target: float = 0.5
+    """Air time rewarded above this many seconds [s] (Rudin et al.)."""
+    only_positive_total: bool = False
+    """Clip the total reward at zero (legged_gym option; off by default)."""
+
+
+@dataclass(frozen=True)
+class CommandConfig:
+    """Payload velocity commands, sampled uniformly per world at reset and at 20 s."""
+
+    max_lin_vel_x: float = 1.0
+    max_lin_vel_y: float = 0.5
+    max_ang_vel_z: float = 0.5
+    num_levels: int = 5
+    """Command curriculum levels; level l samples from (l + 1) / num_levels of the max range."""
+    initial_level: int = 0
+    promote_threshold: float = 0.8
+    """Promote when the episode's mean tracking reward exceeds this fraction of its max (1)."""
+    demote_threshold: float = 0.4
+    resample_time: float = 20.0
+    """[s]"""
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+    terrain_promote: float = 0.8
+    """Promote to the next row when the distance travelled exceeds this fraction of the
+    commanded distance (|v*| x episode time)."""
+    terrain_demote: float = 0.5
+    min_command_distance: float = 0.5
+    """Episodes whose commanded distance is shorter than this [m] keep their level: the
+    rule says nothing about standing still."""
+    initial_max_level: int = 0
+    """Terrain levels at the start are drawn from 0..initial_max_level."""
+
+
+@dataclass(frozen=True)
+class RandomizationConfig:
+    friction_range: tuple[float, float] = (0.5, 1.25)
+    payload_mass_range: tuple[float, float] = (5.0, 25.0)
+    """15 +- 10 kg."""
+    push_time: float = 15.0
+    """[s] into the episode."""
+    push_speed_range: tuple[float, float] = (0.0, 1.0)
+    push_direction: str = "horizontal"
+    """'horizontal' (uniform azimuth) or 'sphere' (uniform on the unit sphere)."""
+    spawn_jitter: float = 0.5
+    """Spawn offset from the tile centre, uniform in [-j, j]^2 [m]."""
+    spawn_yaw: bool = True
+    """Random team heading at reset."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    rewards: RewardConfig = field(default_factory=RewardConfig)
+    commands: CommandConfig = field(default_factory=CommandConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    episode_length: float = 30.0
+    """[s]; reaching it truncates (not a failure: PPO bootstraps it)."""
+    action_scale: float = 0.5
+    """Joint target = default pose + action_scale x action (legged_gym: 0.5)."""
+    clip_actions: float = 10.0
+    hinge_break_distance: float = 0.05
+    """A hinge whose tip-anchor error exceeds this [m] is torn open: terminal."""
+    contact_threshold: float = 1.0
+    """Ground force [N] above which base, leg or payload count as touching."""
+    random_initial_time: bool = True
+    """Start the first episodes at random times so that the worlds do not all time out
+    together (rsl_rl's init_at_random_ep_len)."""
+    lin_vel_scale: float = 2.0
+    """Observation scales (legged_gym's): base linear velocity and commands."""
+    ang_vel_scale: float = 0.25
+    dof_vel_scale: float = 0.05
+    height_scan_clip: float = 2.0
+    """Height-scan values are clipped to [-clip, clip] [m]."""

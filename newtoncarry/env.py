@@ -1,0 +1,373 @@
+"""The paper's MDP over W worlds of one N-robot team, as pure JAX functions.
+
+``env.reset(key) -> (state, obs)`` and ``env.step(state, action) -> (state, obs, reward,
+terminated, truncated, info)`` are jittable; the physics runs inside them through
+``bridge.SimFunctions`` (a Warp graph), so a whole rollout is one ``lax.scan`` with no
+host round trip. Worlds that end an episode are reset inside ``step`` (auto-reset):
+``obs`` is then the new episode's first observation and ``info["final_obs"]`` the last
+one of the old episode (PPO bootstraps time-outs from it).
+
+Observations (Table II), a dict:
+
+- ``proprio`` ``[W, 6 + 58 N]``: command (V*lx, V*ly, w*lz) x ``lin_vel_scale``/``ang_vel_scale``,
+  payload-frame unit gravity, then per robot: base-frame unit gravity (3), base linear
+  velocity in the base frame x 2.0 (3), base angular velocity x 0.25 (3), base height
+  above the terrain (1), joint positions minus the default pose (16), joint velocities
+  x 0.05 (16), previous actions (16).
+- ``height_scan`` ``[W, N, 24, 12]``: terrain height minus base height [m], clipped.
+- decentralized views: ``payload`` ``[W, 6]`` (the shared part) and ``robots`` ``[W, N, 58]``.
+
+Episode logic, in order, within one ``step``: targets = default + scale x action; the
+push at 15 s; physics; terminations (base or payload on the ground, a hinge torn open,
+a non-finite state or a solver overflow); truncation at 30 s; Table III rewards;
+curricula for the worlds that are done; command resampling at 20 s; reset of the done
+worlds with freshly sampled tile, heading, friction, payload mass, command and push.
+A world whose state turns non-finite is reset and counted in ``info["nan_resets"]``;
+its values are zeroed before they reach any observation or reward.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import rewards as rw
+from .bridge import SimFunctions
+from .config import EnvConfig, validate_model_config
+from .robot import effort_limits
+from .sim import TeamSim
+
+PAYLOAD_OBS = 6
+ROBOT_OBS = 58
+
+
+def observation_size(num_robots: int) -> int:
+    """Table II without the height scans: 6 + 58 N (plus 288 N scan values)."""
+    return PAYLOAD_OBS + ROBOT_OBS * num_robots
+
+
+# ---------------------------------------------------------------------------- frames
+def quat_rotate_inverse(q, v):
+    """Rotate world vectors ``v`` [..., 3] into the frame of unit quaternions ``q`` [..., 4] (x, y, z, w)."""
+    xyz, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * jnp.cross(xyz, v)
+    return v - w * t + jnp.cross(xyz, t)
+
+
+def quat_yaw(q):
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class EnvState(NamedTuple):
+    key: jax.Array
+    t: jnp.ndarray  # [W] int32 control steps into the episode
+    command: jnp.ndarray  # [W, 3]
+    command_level: jnp.ndarray  # [W] int32
+    terrain_level: jnp.ndarray  # [W] int32
+    terrain_column: jnp.ndarray  # [W] int32
+    spawn_xy: jnp.ndarray  # [W, 2]
+    push_velocity: jnp.ndarray  # [W, 3] applied at push_time
+    actions: jnp.ndarray  # [W, N, 16] previous actions
+    joint_vel: jnp.ndarray  # [W, N, 16] previous joint velocities
+    air_time: jnp.ndarray  # [W, N, 4]
+    last_contact: jnp.ndarray  # [W, N, 4] bool
+    episode_sums: dict  # name -> [W] weighted reward sums
+    episode_tracking: jnp.ndarray  # [W] sum of tracking scores
+    command_distance: jnp.ndarray  # [W] integral of |v*_xy| dt [m]
+    nan_resets: jnp.ndarray  # [] int32 running count
+    overflow_resets: jnp.ndarray  # [] int32
+    episodes: jnp.ndarray  # [] int32
+
+
+class TeamCarryEnv:
+    """Batched collaborative-carrying environment for one team size."""
+
+    def __init__(self, cfg: EnvConfig, sim: TeamSim | None = None):
+        validate_env_config(cfg)
+        self.cfg = cfg
+        self.sim = sim if sim is not None else TeamSim(cfg.model, friction_floor=cfg.randomization.friction_range[0])
+        self.fns = SimFunctions(self.sim)
+        self.num_envs = W = self.sim.num_worlds
+        self.num_robots = N = self.sim.num_robots
+        self.action_dim = 16 * N
+        self.dt = self.sim.control_dt
+        self.max_steps = int(round(cfg.episode_length / self.dt))
+        self.push_step = int(round(cfg.randomization.push_time / self.dt))
+        self.resample_step = int(round(cfg.commands.resample_time / self.dt))
+        self.default_q = jnp.asarray(self.sim.default_q)
+        self.effort_limit = jnp.asarray(effort_limits(cfg.model.robot))
+        grid = self.sim.terrain
+        self.tile_centers = jnp.asarray(grid.tile_centers, dtype=jnp.float32)
+        self.num_levels, self.num_columns = grid.tile_centers.shape[:2]
+        self.terrain_column = jnp.arange(W, dtype=jnp.int32) % self.num_columns
+        self.reward_names = tuple(rw.active_terms(cfg.rewards))
+
+    # ------------------------------------------------------------------ sampling
+    def _command_ranges(self, level):
+        c = self.cfg.commands
+        frac = (level.astype(jnp.float32) + 1.0) / c.num_levels
+        return frac[:, None] * jnp.array([c.max_lin_vel_x, c.max_lin_vel_y, c.max_ang_vel_z])
+
+    def _sample_commands(self, key, level):
+        r = self._command_ranges(level)
+        return jax.random.uniform(key, r.shape, minval=-r, maxval=r)
+
+    def _sample_push(self, key):
+        rc = self.cfg.randomization
+        k1, k2 = jax.random.split(key)
+        speed = jax.random.uniform(k1, (self.num_envs,), minval=rc.push_speed_range[0], maxval=rc.push_speed_range[1])
+        if rc.push_direction == "sphere":
+            d = jax.random.normal(k2, (self.num_envs, 3))
+            d = d / jnp.maximum(jnp.linalg.norm(d, axis=1, keepdims=True), 1e-6)
+        else:
+            a = jax.random.uniform(k2, (self.num_envs,), minval=-jnp.pi, maxval=jnp.pi)
+            d = jnp.stack([jnp.cos(a), jnp.sin(a), jnp.zeros_like(a)], axis=1)
+        return speed[:, None] * d
+
+    def _sample_reset(self, key, terrain_level, column):
+        """Spawn [W, 4], friction [W], payload mass [W] for freshly reset worlds."""
+        rc = self.cfg.randomization
+        k1, k2, k3, k4 = jax.random.split(key, 4)
+        W = self.num_envs
+        center = self.tile_centers[terrain_level, column]
+        xy = center + jax.random.uniform(k1, (W, 2), minval=-rc.spawn_jitter, maxval=rc.spawn_jitter)
+        yaw = jax.random.uniform(k2, (W,), minval=-jnp.pi, maxval=jnp.pi) if rc.spawn_yaw else jnp.zeros(W)
+        spawn = jnp.concatenate([xy, jnp.zeros((W, 1)), yaw[:, None]], axis=1)  # spawn pads are at z = 0
+        friction = jax.random.uniform(k3, (W,), minval=rc.friction_range[0], maxval=rc.friction_range[1])
+        mass = jax.random.uniform(k4, (W,), minval=rc.payload_mass_range[0], maxval=rc.payload_mass_range[1])
+        return spawn.astype(jnp.float32), friction, mass
+
+    # ------------------------------------------------------------------ observations
+    def quantities(self, ro, state: EnvState, actions, terminated, first_contact, air_time) -> rw.TeamQuantities:
+        qp = ro["payload_pose"][:, 3:]
+        qb = ro["base_pose"][..., 3:]
+        g = jnp.array([0.0, 0.0, -1.0])
+        scan = ro["height_scan"]
+        return rw.TeamQuantities(
+            command=state.command,
+            payload_lin_vel=quat_rotate_inverse(qp, ro["payload_vel"][:, :3]),
+            payload_ang_vel=quat_rotate_inverse(qp, ro["payload_vel"][:, 3:]),
+            payload_gravity=quat_rotate_inverse(qp, jnp.broadcast_to(g, qp.shape[:-1] + (3,))),
+            base_lin_vel=quat_rotate_inverse(qb, ro["base_vel"][..., :3]),
+            base_ang_vel=quat_rotate_inverse(qb, ro["base_vel"][..., 3:]),
+            base_gravity=quat_rotate_inverse(qb, jnp.broadcast_to(g, qb.shape[:-1] + (3,))),
+            # scan = terrain - base; its four central points sit around the base origin
+            base_height=-jnp.mean(scan[..., 11:13, 5:7], axis=(-2, -1)),
+            joint_vel=ro["joint_qd"],
+            prev_joint_vel=state.joint_vel,
+            joint_tau=ro["joint_tau"],
+            effort_limit=self.effort_limit,
+            actions=actions,
+            prev_actions=state.actions,
+            leg_contact=ro["leg_contact"] > self.cfg.contact_threshold,
+            first_contact=first_contact,
+            air_time=air_time,
+            terminated=terminated,
+            dt=self.dt,
+        )
+
+    def observe(self, ro, command, actions) -> dict:
+        cfg = self.cfg
+        W, N = self.num_envs, self.num_robots
+        qp, qb = ro["payload_pose"][:, 3:], ro["base_pose"][..., 3:]
+        g = jnp.array([0.0, 0.0, -1.0])
+        scan = ro["height_scan"]
+        cmd_scale = jnp.array([cfg.lin_vel_scale, cfg.lin_vel_scale, cfg.ang_vel_scale])
+        payload = jnp.concatenate([command * cmd_scale, quat_rotate_inverse(qp, jnp.broadcast_to(g, (W, 3)))], axis=1)
+        robots = jnp.concatenate([
+            quat_rotate_inverse(qb, jnp.broadcast_to(g, (W, N, 3))),
+            quat_rotate_inverse(qb, ro["base_vel"][..., :3]) * cfg.lin_vel_scale,
+            quat_rotate_inverse(qb, ro["base_vel"][..., 3:]) * cfg.ang_vel_scale,
+            -jnp.mean(scan[..., 11:13, 5:7], axis=(-2, -1))[..., None],
+            ro["joint_q"] - self.default_q,
+            ro["joint_qd"] * cfg.dof_vel_scale,
+            actions,
+        ], axis=-1)
+        return {
+            "proprio": jnp.concatenate([payload, robots.reshape(W, N * ROBOT_OBS)], axis=1),
+            "height_scan": jnp.clip(scan, -cfg.height_scan_clip, cfg.height_scan_clip),
+            "payload": payload,
+            "robots": robots,
+        }
+
+    # ------------------------------------------------------------------ API
+    def reset(self, key) -> tuple[EnvState, dict]:
+        W, N, cc = self.num_envs, self.num_robots, self.cfg.curriculum
+        key, k_lvl, k_cmd, k_push, k_reset, k_t = jax.random.split(key, 6)
+        terrain_level = jax.random.randint(k_lvl, (W,), 0, min(cc.initial_max_level, self.num_levels - 1) + 1)
+        command_level = jnp.full((W,), self.cfg.commands.initial_level, dtype=jnp.int32)
+        spawn, friction, mass = self._sample_reset(k_reset, terrain_level, self.terrain_column)
+        ro = self.fns.reset(jnp.ones(W, jnp.int32), spawn, friction, mass)
+        t0 = (jax.random.randint(k_t, (W,), 0, self.max_steps) if self.cfg.random_initial_time
+              else jnp.zeros(W, jnp.int32))
+        zeros = jnp.zeros((W, N, 16))
+        state = EnvState(
+            key=key, t=t0.astype(jnp.int32), command=self._sample_commands(k_cmd, command_level),
+            command_level=command_level, terrain_level=terrain_level.astype(jnp.int32),
+            terrain_column=self.terrain_column, spawn_xy=spawn[:, :2], push_velocity=self._sample_push(k_push),
+            actions=zeros, joint_vel=ro["joint_qd"], air_time=jnp.zeros((W, N, 4)),
+            last_contact=jnp.zeros((W, N, 4), dtype=bool),
+            episode_sums={name: jnp.zeros(W) for name in self.reward_names}, episode_tracking=jnp.zeros(W),
+            command_distance=jnp.zeros(W), nan_resets=jnp.zeros((), jnp.int32),
+            overflow_resets=jnp.zeros((), jnp.int32), episodes=jnp.zeros((), jnp.int32),
+        )
+        return state, self.observe(ro, state.command, zeros)
+
+    def step(self, state: EnvState, action):
+        cfg, W, N = self.cfg, self.num_envs, self.num_robots
+        actions = jnp.clip(action.reshape(W, N, 16), -cfg.clip_actions, cfg.clip_actions)
+        targets = self.default_q + cfg.action_scale * actions
+        push = jnp.where((state.t == self.push_step)[:, None], state.push_velocity, 0.0)
+        ro = self.fns.step(targets.astype(jnp.float32), push.astype(jnp.float32))
+        t = state.t + 1
+
+        # Non-finite guard: flag the world, zero its values so nothing downstream sees a NaN.
+        finite = jnp.ones(W, dtype=bool)
+        for value in ro.values():
+            if jnp.issubdtype(value.dtype, jnp.floating):
+                finite &= jnp.all(jnp.isfinite(value.reshape(W, -1)), axis=1)
+        ro = {k: jnp.where(finite.reshape((W,) + (1,) * (v.ndim - 1)), v, 0) if jnp.issubdtype(v.dtype, jnp.floating)
+              else v for k, v in ro.items()}
+        overflow = ro["overflow"] != 0
+        thr = cfg.contact_threshold
+        fell = jnp.any(ro["base_contact"] > thr, axis=1) | (ro["payload_contact"] > thr)
+        torn = jnp.any(ro["hinge_error"] > cfg.hinge_break_distance, axis=1)
+        terminated = fell | torn | ~finite | overflow
+        truncated = (t >= self.max_steps) & ~terminated
+        done = terminated | truncated
+
+        # Feet air time (Rudin et al.): a contact counts if seen this step or the last.
+        contact = ro["foot_force"] > thr
+        contact_filt = contact | state.last_contact
+        air_time = state.air_time + self.dt
+        first_contact = (state.air_time > 0.0) & contact_filt
+        q = self.quantities(ro, state, actions, terminated, first_contact, air_time)
+        terms = rw.weighted_terms(q, cfg.rewards)
+        reward = sum(terms.values())
+        if cfg.rewards.only_positive_total:
+            reward = jnp.maximum(reward, 0.0)
+        air_time = air_time * ~contact_filt
+
+        episode_sums = {k: state.episode_sums[k] + terms[k] for k in self.reward_names}
+        tracking = state.episode_tracking + rw.tracking_score(q, cfg.rewards)
+        command_distance = state.command_distance + jnp.linalg.norm(state.command[:, :2], axis=1) * self.dt
+        travelled = jnp.linalg.norm(ro["payload_pose"][:, :2] - state.spawn_xy, axis=1)
+        mean_tracking = tracking / jnp.maximum(t, 1)
+        command_level = update_command_level(state.command_level, mean_tracking, done, cfg.commands)
+        terrain_level = update_terrain_level(state.terrain_level, travelled, command_distance, done, cfg.curriculum,
+                                             self.num_levels)
+
+        key, k_cmd, k_new_cmd, k_push, k_reset = jax.random.split(state.key, 5)
+        resample = (t == self.resample_step)[:, None]
+        command = jnp.where(resample, self._sample_commands(k_cmd, command_level), state.command)
+        final_obs = self.observe(ro, command, actions)
+
+        # Reset the done worlds.
+        spawn, friction, mass = self._sample_reset(k_reset, terrain_level, state.terrain_column)
+        ro_new = self.fns.reset(done.astype(jnp.int32), spawn, friction, mass)
+        d1, d3 = done[:, None], done[:, None, None]
+        new_command = jnp.where(d1, self._sample_commands(k_new_cmd, command_level), command)
+        actions_kept = jnp.where(d3, 0.0, actions)
+        ro_obs = {k: jnp.where(done.reshape((W,) + (1,) * (v.ndim - 1)), ro_new[k], v) for k, v in ro.items()}
+
+        n_done = jnp.sum(done)
+        info = {f"reward/{k}": v for k, v in terms.items()}
+        info.update({
+            "final_obs": final_obs,
+            "tracking": rw.tracking_score(q, cfg.rewards),
+            "curriculum/terrain_level": terrain_level.astype(jnp.float32),
+            "curriculum/command_level": command_level.astype(jnp.float32),
+            "episode/done": done.astype(jnp.float32),
+            "nan_resets": state.nan_resets + jnp.sum(~finite),
+            "overflow_resets": state.overflow_resets + jnp.sum(overflow),
+            "log": {
+                "episode/length_s": jnp.sum(t * done) * self.dt / jnp.maximum(n_done, 1),
+                "episode/mean_tracking": jnp.sum(mean_tracking * done) / jnp.maximum(n_done, 1),
+                "episode/count": n_done.astype(jnp.float32),
+                **{f"episode/{k}": jnp.sum(v * done) / jnp.maximum(n_done, 1) / cfg.episode_length
+                   for k, v in episode_sums.items()},
+            },
+        })
+        new_state = EnvState(
+            key=key, t=jnp.where(done, 0, t), command=new_command, command_level=command_level,
+            terrain_level=terrain_level, terrain_column=state.terrain_column,
+            spawn_xy=jnp.where(d1, spawn[:, :2], state.spawn_xy),
+            push_velocity=jnp.where(d1, self._sample_push(k_push), state.push_velocity),
+            actions=actions_kept, joint_vel=ro_obs["joint_qd"],
+            air_time=jnp.where(d3, 0.0, air_time), last_contact=jnp.where(d3, False, contact),
+            episode_sums={k: jnp.where(done, 0.0, v) for k, v in episode_sums.items()},
+            episode_tracking=jnp.where(done, 0.0, tracking),
+            command_distance=jnp.where(done, 0.0, command_distance),
+            nan_resets=info["nan_resets"], overflow_resets=info["overflow_resets"],
+            episodes=state.episodes + n_done.astype(jnp.int32),
+        )
+        obs = self.observe(ro_obs, new_command, actions_kept)
+        return new_state, obs, reward, terminated, truncated, info
+
+    # Exact resume: the JAX state plus a snapshot of the simulator's buffers.
+    def save_state(self, state: EnvState) -> dict:
+        return {"env": jax.tree_util.tree_map(np.asarray, state), "sim": self.sim.snapshot()}
+
+    def restore_state(self, saved: dict) -> EnvState:
+        self.sim.restore(saved["sim"])
+        return jax.tree_util.tree_map(jnp.asarray, EnvState(**saved["env"]) if isinstance(saved["env"], dict)
+                                      else saved["env"])
+
+
+# ---------------------------------------------------------------------------- curricula
+def update_command_level(level, mean_tracking, done, cfg):
+    """Promote above ``promote_threshold`` x max tracking reward (1), demote below
+    ``demote_threshold``; only for worlds whose episode just ended."""
+    up = done & (mean_tracking > cfg.promote_threshold)
+    down = done & (mean_tracking < cfg.demote_threshold)
+    return jnp.clip(level + up.astype(jnp.int32) - down.astype(jnp.int32), 0, cfg.num_levels - 1)
+
+
+def update_terrain_level(level, travelled, command_distance, done, cfg, num_levels):
+    """Next row when the payload travelled more than ``terrain_promote`` x the commanded
+    distance, previous row below ``terrain_demote``; short commanded distances keep the row."""
+    judged = done & (command_distance >= cfg.min_command_distance)
+    up = judged & (travelled > cfg.terrain_promote * command_distance)
+    down = judged & (travelled < cfg.terrain_demote * command_distance)
+    return jnp.clip(level + up.astype(jnp.int32) - down.astype(jnp.int32), 0, num_levels - 1)
+
+
+def validate_env_config(cfg: EnvConfig) -> None:
+    validate_model_config(cfg.model)
+    rc = cfg.randomization
+    lo, hi = rc.payload_mass_range
+    if not 0.0 < lo <= hi:
+        raise ValueError(f"payload_mass_range must satisfy 0 < low <= high, got {rc.payload_mass_range}")
+    if not 0.0 <= rc.friction_range[0] <= rc.friction_range[1]:
+        raise ValueError(f"friction_range must satisfy 0 <= low <= high, got {rc.friction_range}")
+    if rc.push_direction not in ("horizontal", "sphere"):
+        raise ValueError(f"push_direction must be 'horizontal' or 'sphere', got {rc.push_direction!r}")
+    if cfg.rewards.vertical_motion_of not in ("payload", "base"):
+        raise ValueError(f"vertical_motion_of must be 'payload' or 'base', got {cfg.rewards.vertical_motion_of!r}")
+    if cfg.episode_length <= 0:
+        raise ValueError(f"episode_length must be > 0, got {cfg.episode_length}")
+
+
+class MixedTeamEnv:
+    """Several team sizes in one batch: one model and solver per N (measured cheaper
+    than padding every world to the largest team; see ``eval/bench.py --mixed``).
+    Observations, actions, rewards and infos are dicts keyed by N."""
+
+    def __init__(self, cfgs: dict[int, EnvConfig]):
+        self.envs = {n: TeamCarryEnv(c) for n, c in sorted(cfgs.items())}
+        for n, env in self.envs.items():
+            if env.num_robots != n:
+                raise ValueError(f"config for key {n} builds teams of {env.num_robots} robots")
+
+    def reset(self, key):
+        keys = jax.random.split(key, len(self.envs))
+        out = {n: env.reset(k) for (n, env), k in zip(self.envs.items(), keys)}
+        return {n: s for n, (s, _) in out.items()}, {n: o for n, (_, o) in out.items()}
+
+    def step(self, state, action):
+        out = {n: env.step(state[n], action[n]) for n, env in self.envs.items()}
+        return tuple({n: o[i] for n, o in out.items()} for i in range(6))
