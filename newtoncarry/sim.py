@@ -494,13 +494,16 @@ class TeamSim:
                       outputs=[self.readout.overflow], device=self.device)
 
     def _step_body(self) -> None:
+        self._apply_inputs()
+        self._physics()
+        self._refresh_readout()
+
+    def _apply_inputs(self) -> None:
         W, N = self.num_worlds, self.num_robots
         wp.launch(write_targets_kernel, dim=(W, N, 16), inputs=[self.targets, self.coord_local, self.coords_per_world],
                   outputs=[self.control.joint_target_q], device=self.device)
         wp.launch(push_payload_kernel, dim=W, inputs=[self.push, self.payload_dof_local, self.dofs_per_world],
                   outputs=[self.state_0.joint_qd, self._prev_payload_vel], device=self.device)
-        self._physics()
-        self._refresh_readout()
 
     def _reset_body(self) -> None:
         W, N, dev = self.num_worlds, self.num_robots, self.device

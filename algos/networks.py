@@ -1,0 +1,280 @@
+"""Actor-critic networks for the centralized multi-robot policy (Flax **linen**).
+
+Linen was chosen over nnx because parameters then are a plain nested dict, which keeps the
+train state a simple pytree (jit / shard_map / msgpack serialization need nothing special)
+and ``nn.vmap`` gives per-robot parameter sets without any Python loop over robots.
+
+Observation contract (batch dims ``[...]``, usually ``[B]``):
+
+- ``obs["proprio"]``:     ``[..., 6 + 58*N]`` float32 (command, payload gravity, N robot blocks)
+- ``obs["height_scan"]``: ``[..., N, 24, 12]`` float32
+- any other key is ignored by the networks.
+
+N is read from ``height_scan.shape[-3]`` at init time; nothing assumes a particular N.
+
+Architecture (actor and critic are identical trunks with separate weights):
+
+Height-scan encoder, per robot, input ``24x12x1``:
+    1. ``Conv 3x3, 16 ch, stride 1, SAME``  -> ``24x12x16``, ReLU
+    2. ``Conv 3x3, 32 ch, stride 2, SAME``  -> ``12x6x32``,  ReLU
+    3. flatten (2304) -> ``Dense 64``       -> ``64``,       ReLU  (the latent)
+Encoder modes:
+    - ``"per_robot"`` (paper): N separate encoder parameter sets, implemented with ``nn.vmap``
+      over the robot axis (``variable_axes={"params": 0}``), so every CNN parameter has a
+      leading axis of size N.
+    - ``"shared"``: one encoder applied to every robot (robots folded into the batch).
+Trunk: ``concat(proprio, latent_1..latent_N)`` (``6 + 58N + 64N``) -> MLP ``[512, 256, 128]``, ELU.
+Heads:
+    - actor:  ``Dense(action_dim)`` means + a state-independent learned ``log_std[action_dim]``
+    - critic: ``Dense(1)`` value.
+
+The 3x3 convolutions are computed as im2col (shifted slices) @ kernel by default
+(``conv_impl="im2col"``), identical to ``nn.Conv`` but much faster to differentiate when the
+kernels are vmapped per robot; ``conv_impl="xla"`` uses ``lax.conv_general_dilated``.
+
+Channel / latent / hidden sizes are constructor arguments defaulting to the paper values so
+that tests can run small models; the layer structure is fixed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+#: Observation keys consumed by the networks (and normalized by the normalizer).
+OBS_KEYS: tuple[str, str] = ("proprio", "height_scan")
+
+ENCODER_MODES = ("per_robot", "shared")
+
+Params = Any  # nested dict of arrays: {"actor": {...}, "critic": {...}}
+Obs = Mapping[str, jax.Array]
+
+
+CONV_IMPLS = ("im2col", "xla")
+
+
+def _same_padding(size: int, stride: int, k: int = 3) -> tuple[tuple[int, int], int]:
+    """XLA/TF "SAME" padding: out = ceil(size / stride), extra padding goes to the high side."""
+    out = -(-size // stride)
+    total = max((out - 1) * stride + k - size, 0)
+    return (total // 2, total - total // 2), out
+
+
+def im2col_3x3(x: jax.Array, stride: int) -> jax.Array:
+    """3x3 "SAME" patches by shifted strided slices: ``[B, H, W, C] -> [B, H', W', 9*C]``,
+    features ordered ``(kh, kw, C)`` to match a ``[3, 3, C, F]`` (HWIO) kernel reshaped to ``[9C, F]``."""
+    (ph, oh), (pw, ow) = _same_padding(x.shape[1], stride), _same_padding(x.shape[2], stride)
+    xp = jnp.pad(x, ((0, 0), ph, pw, (0, 0)))
+    cols = [
+        xp[:, i : i + (oh - 1) * stride + 1 : stride, j : j + (ow - 1) * stride + 1 : stride, :]
+        for i in range(3)
+        for j in range(3)
+    ]
+    return jnp.concatenate(cols, axis=-1)
+
+
+class Conv3x3(nn.Module):
+    """3x3 "SAME" convolution, NHWC, with ``nn.Conv``'s parameters and init.
+
+    ``impl="im2col"`` computes it as patches @ kernel. Under ``nn.vmap`` with per-robot kernels
+    this stays a batched matmul, whereas ``impl="xla"`` (``lax.conv_general_dilated``) becomes a
+    grouped convolution whose kernel gradient XLA handles slowly (about 7-15x slower on CPU).
+    Both give the same result (tested).
+    """
+
+    features: int
+    strides: int = 1
+    impl: str = "im2col"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        cin = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, cin, self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        if self.impl == "im2col":
+            y = im2col_3x3(x, self.strides) @ kernel.reshape(9 * cin, self.features)
+        elif self.impl == "xla":
+            y = lax.conv_general_dilated(
+                x, kernel, (self.strides,) * 2, "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
+            )
+        else:
+            raise ValueError(f"conv impl must be one of {CONV_IMPLS}, got {self.impl!r}")
+        return y + bias
+
+
+class HeightScanEncoder(nn.Module):
+    """CNN for one robot's height scan: ``[B, H, W] -> [B, latent_dim]``."""
+
+    conv_channels: tuple[int, int] = (16, 32)
+    latent_dim: int = 64
+    conv_impl: str = "im2col"
+
+    @nn.compact
+    def __call__(self, scan: jax.Array) -> jax.Array:
+        x = scan[..., None]  # [B, 24, 12, 1]: single input channel
+        x = nn.relu(Conv3x3(self.conv_channels[0], 1, self.conv_impl)(x))  # [B, 24, 12, 16]
+        x = nn.relu(Conv3x3(self.conv_channels[1], 2, self.conv_impl)(x))  # [B, 12, 6, 32]
+        x = x.reshape(x.shape[0], -1)  # [B, 12*6*32]
+        return nn.relu(nn.Dense(self.latent_dim)(x))
+
+
+class ScanEncoders(nn.Module):
+    """Encode all robots' scans: ``[B, N, H, W] -> [B, N, latent_dim]``."""
+
+    mode: str = "per_robot"
+    conv_channels: tuple[int, int] = (16, 32)
+    latent_dim: int = 64
+    conv_impl: str = "im2col"
+
+    @nn.compact
+    def __call__(self, scans: jax.Array) -> jax.Array:
+        if self.mode == "per_robot":
+            # vmap over the robot axis with params split along a new leading axis: N distinct
+            # parameter sets, one fused batched computation (no Python loop over robots).
+            vmapped = nn.vmap(
+                HeightScanEncoder,
+                in_axes=1,
+                out_axes=1,
+                variable_axes={"params": 0},
+                split_rngs={"params": True},
+            )
+            return vmapped(self.conv_channels, self.latent_dim, self.conv_impl, name="per_robot")(scans)
+        if self.mode == "shared":
+            b, n = scans.shape[:2]
+            # Fold robots into the batch: one parameter set sees every robot's scan.
+            lat = HeightScanEncoder(self.conv_channels, self.latent_dim, self.conv_impl, name="shared")(
+                scans.reshape(b * n, *scans.shape[2:])
+            )
+            return lat.reshape(b, n, -1)
+        raise ValueError(f"encoder mode must be one of {ENCODER_MODES}, got {self.mode!r}")
+
+
+class Trunk(nn.Module):
+    """Encoders + MLP: obs with batch dims ``[...]`` -> features ``[..., hidden_sizes[-1]]``."""
+
+    encoder_mode: str = "per_robot"
+    conv_channels: tuple[int, int] = (16, 32)
+    latent_dim: int = 64
+    hidden_sizes: tuple[int, ...] = (512, 256, 128)
+    conv_impl: str = "im2col"
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> jax.Array:
+        proprio, scans = obs["proprio"], obs["height_scan"]
+        batch_shape = proprio.shape[:-1]
+        # Flatten arbitrary leading batch dims ([W] in rollouts, [T, W] in evaluation, ...).
+        proprio = proprio.reshape(-1, proprio.shape[-1])
+        scans = scans.reshape(-1, *scans.shape[-3:])
+        latents = ScanEncoders(
+            self.encoder_mode, self.conv_channels, self.latent_dim, self.conv_impl
+        )(scans)
+        x = jnp.concatenate([proprio, latents.reshape(latents.shape[0], -1)], axis=-1)
+        for size in self.hidden_sizes:
+            x = nn.elu(nn.Dense(size)(x))
+        return x.reshape(*batch_shape, x.shape[-1])
+
+
+class Actor(nn.Module):
+    """Gaussian policy head: obs -> (mean ``[..., A]``, log_std ``[A]``)."""
+
+    action_dim: int
+    init_log_std: float = 0.0
+    encoder_mode: str = "per_robot"
+    conv_channels: tuple[int, int] = (16, 32)
+    latent_dim: int = 64
+    hidden_sizes: tuple[int, ...] = (512, 256, 128)
+    conv_impl: str = "im2col"
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> tuple[jax.Array, jax.Array]:
+        x = Trunk(
+            self.encoder_mode, self.conv_channels, self.latent_dim, self.hidden_sizes, self.conv_impl
+        )(obs)
+        # Small output init so the initial policy mean is ~0 and exploration is set by log_std.
+        mean = nn.Dense(self.action_dim, kernel_init=nn.initializers.orthogonal(0.01))(x)
+        log_std = self.param(
+            "log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,)
+        )
+        return mean, log_std
+
+
+class Critic(nn.Module):
+    """Value head: obs -> value ``[...]``."""
+
+    encoder_mode: str = "per_robot"
+    conv_channels: tuple[int, int] = (16, 32)
+    latent_dim: int = 64
+    hidden_sizes: tuple[int, ...] = (512, 256, 128)
+    conv_impl: str = "im2col"
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> jax.Array:
+        x = Trunk(
+            self.encoder_mode, self.conv_channels, self.latent_dim, self.hidden_sizes, self.conv_impl
+        )(obs)
+        return nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(x)[..., 0]
+
+
+@dataclasses.dataclass(frozen=True)
+class Networks:
+    """Pure functions of the actor-critic. ``params = {"actor": ..., "critic": ...}``.
+
+    - ``init(key, obs) -> params``: ``obs`` is an example batch (any batch size >= 1).
+    - ``actor(params, obs) -> (mean [..., A], log_std [A])``
+    - ``critic(params, obs) -> value [...]``
+    """
+
+    init: Callable[[jax.Array, Obs], Params]
+    actor: Callable[[Params, Obs], tuple[jax.Array, jax.Array]]
+    critic: Callable[[Params, Obs], jax.Array]
+    action_dim: int
+    encoder_mode: str
+
+
+def make_networks(
+    action_dim: int,
+    encoder_mode: str = "per_robot",
+    init_log_std: float = 0.0,
+    hidden_sizes: Sequence[int] = (512, 256, 128),
+    latent_dim: int = 64,
+    conv_channels: Sequence[int] = (16, 32),
+    conv_impl: str = "im2col",
+) -> Networks:
+    """Build the actor-critic. ``action_dim`` is ``16*N`` for the real env."""
+    if encoder_mode not in ENCODER_MODES:
+        raise ValueError(f"encoder_mode must be one of {ENCODER_MODES}, got {encoder_mode!r}")
+    trunk_kw = dict(
+        encoder_mode=encoder_mode,
+        conv_channels=tuple(conv_channels),
+        latent_dim=latent_dim,
+        hidden_sizes=tuple(hidden_sizes),
+        conv_impl=conv_impl,
+    )
+    actor = Actor(action_dim=action_dim, init_log_std=init_log_std, **trunk_kw)
+    critic = Critic(**trunk_kw)
+
+    def init(key: jax.Array, obs: Obs) -> Params:
+        obs = {k: obs[k] for k in OBS_KEYS}
+        k_actor, k_critic = jax.random.split(key)
+        return {
+            "actor": actor.init(k_actor, obs)["params"],
+            "critic": critic.init(k_critic, obs)["params"],
+        }
+
+    def actor_apply(params: Params, obs: Obs) -> tuple[jax.Array, jax.Array]:
+        return actor.apply({"params": params["actor"]}, obs)
+
+    def critic_apply(params: Params, obs: Obs) -> jax.Array:
+        return critic.apply({"params": params["critic"]}, obs)
+
+    return Networks(init, actor_apply, critic_apply, action_dim, encoder_mode)
+
+
+def proprio_dim(num_robots: int) -> int:
+    """Expected proprio width: 3 command + 3 payload gravity + 58 per robot."""
+    return 6 + 58 * num_robots

@@ -1,0 +1,488 @@
+"""Centralized PPO (rsl_rl semantics, PureJaxRL structure).
+
+One iteration = ``rollout`` (``lax.scan`` over ``num_steps`` env steps, all envs batched) followed
+by ``update`` (``update_epochs`` x ``num_minibatches`` Adam steps, ``lax.scan`` over both). Both
+are pure functions of explicit state and are meant to be ``jax.jit``-ed once.
+
+Observation normalization timing: the rollout normalizes with the statistics in
+``train_state.normalizer``; the update computes its losses with the *same* statistics (so the
+stored log-probs / values belong to the policy being evaluated) and only at its end folds the
+rollout's raw observations into the statistics for the next iteration.
+
+Data-parallel mode (``make_update(..., axis_name="data")`` + ``shard_update``): the batch is
+sharded along the env axis, parameters/optimizer/normalizer/LR are replicated. Each device
+computes GAE and normalizer statistics for its envs, then all-gathers the flat batch so that
+every device can apply the *same* global permutation and take its 1/G slice of every minibatch.
+Gradients, KL and loss metrics are ``pmean``-ed, normalizer statistics ``psum``-combined, and
+advantages normalized with global moments, so G devices compute the same update as one device
+on the full batch (up to float reduction order).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping, Optional
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax import lax
+from jax.sharding import Mesh, PartitionSpec as P
+
+from algos import losses
+from algos.networks import OBS_KEYS, Networks, make_networks
+from algos.normalizer import NormalizerState, init_normalizer, normalize, update_normalizer
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (defaults: paper Table IV / rsl_rl)."""
+
+    num_envs: int = 2048
+    """Parallel environments W; must equal ``env.num_envs``."""
+    num_steps: int = 24
+    """Rollout length T per iteration (samples per iteration = T * W)."""
+    num_minibatches: int = 4
+    """Minibatches per epoch; T * W must be divisible by it (and by it * devices)."""
+    update_epochs: int = 5
+    """Passes over the rollout batch per iteration."""
+    gamma: float = 0.99
+    """Discount factor γ."""
+    gae_lambda: float = 0.95
+    """GAE λ."""
+    clip_eps: float = 0.2
+    """PPO ratio clip ε."""
+    clip_value_loss: bool = True
+    """Use the rsl_rl clipped value loss (else plain squared error)."""
+    value_clip_eps: float = 0.2
+    """Value clip range around the rollout-time value."""
+    vf_coef: float = 1.0
+    """Value loss coefficient."""
+    ent_coef: float = 0.01
+    """Entropy bonus coefficient."""
+    max_grad_norm: float = 1.0
+    """Global gradient-norm clip."""
+    learning_rate: float = 1e-3
+    """Initial Adam learning rate."""
+    desired_kl: Optional[float] = 0.01
+    """Target KL for the adaptive LR schedule; ``None`` keeps the LR fixed."""
+    lr_factor: float = 1.5
+    """Multiplicative LR step of the adaptive schedule."""
+    lr_min: float = 1e-5
+    """Lower LR bound of the adaptive schedule."""
+    lr_max: float = 1e-2
+    """Upper LR bound of the adaptive schedule."""
+    normalize_advantage: bool = True
+    """Normalize advantages per minibatch (global moments across devices)."""
+    init_log_std: float = 0.0
+    """Initial log std of the Gaussian policy (0.0 = std 1.0)."""
+    encoder_mode: str = "per_robot"
+    """Height-scan encoder: ``"per_robot"`` (N parameter sets, paper) or ``"shared"``."""
+    hidden_sizes: tuple[int, ...] = (512, 256, 128)
+    """ELU MLP widths of actor and critic trunks."""
+    latent_dim: int = 64
+    """Per-robot height-scan latent size."""
+    conv_channels: tuple[int, int] = (16, 32)
+    """Channels of the two height-scan conv layers."""
+    conv_impl: str = "im2col"
+    """Conv implementation: ``"im2col"`` (patches @ kernel, fast per-robot gradients) or ``"xla"``."""
+    normalize_obs: bool = True
+    """Running mean/std normalization of ``proprio`` and ``height_scan``."""
+    obs_clip: float = 5.0
+    """Clip normalized observations to ±obs_clip (in std units)."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "PPOConfig":
+        """Inverse of ``to_dict`` (JSON turns tuples into lists; unknown keys are an error)."""
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(d) - set(fields)
+        if unknown:
+            raise ValueError(f"unknown PPOConfig fields: {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything the learner carries between iterations (replicated across devices)."""
+
+    params: Any  # {"actor": ..., "critic": ...}
+    opt_state: Any  # optax state of make_optimizer(config)
+    normalizer: NormalizerState
+    lr: jax.Array  # [] float32, current (adaptive) learning rate
+    key: jax.Array  # [2] uint32 PRNG key (raw, so it serializes as a plain array)
+    iteration: jax.Array  # [] int32, completed updates
+
+
+@flax.struct.dataclass
+class Transition:
+    """One rollout, every field ``[T, W, ...]``."""
+
+    obs: dict  # raw (unnormalized) {"proprio": [T, W, P], "height_scan": [T, W, N, 24, 12]}
+    action: jax.Array  # [T, W, A]
+    log_prob: jax.Array  # [T, W]
+    value: jax.Array  # [T, W]
+    reward: jax.Array  # [T, W]
+    terminated: jax.Array  # [T, W] bool
+    truncated: jax.Array  # [T, W] bool
+    next_value: jax.Array  # [T, W] V(normalized final_obs): bootstrap of the reached state
+    action_mean: jax.Array  # [T, W, A] behaviour policy mean (for the KL)
+    action_log_std: jax.Array  # [T, W, A] behaviour policy log std
+
+
+@flax.struct.dataclass
+class _Samples:
+    """Flattened per-sample training data, every field ``[S, ...]``."""
+
+    obs: dict
+    action: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    action_mean: jax.Array
+    action_log_std: jax.Array
+    advantage: jax.Array
+    ret: jax.Array
+
+
+def make_networks_from_config(config: PPOConfig, action_dim: int) -> Networks:
+    return make_networks(
+        action_dim,
+        encoder_mode=config.encoder_mode,
+        init_log_std=config.init_log_std,
+        hidden_sizes=config.hidden_sizes,
+        latent_dim=config.latent_dim,
+        conv_channels=config.conv_channels,
+        conv_impl=config.conv_impl,
+    )
+
+
+def make_optimizer(config: PPOConfig) -> optax.GradientTransformation:
+    """Clip-by-global-norm then Adam with an injectable LR (changed every minibatch)."""
+    return optax.chain(
+        optax.clip_by_global_norm(config.max_grad_norm),
+        optax.inject_hyperparams(optax.adam)(learning_rate=config.learning_rate),
+    )
+
+
+def _set_learning_rate(opt_state, lr: jax.Array):
+    """Write ``lr`` into the inject_hyperparams state of ``make_optimizer``'s chain."""
+    clip_state, adam_state = opt_state
+    hp = dict(adam_state.hyperparams)
+    hp["learning_rate"] = jnp.asarray(lr, hp["learning_rate"].dtype)
+    return (clip_state, adam_state._replace(hyperparams=hp))
+
+
+def init_train_state(
+    key: jax.Array, config: PPOConfig, networks: Networks, example_obs: Mapping[str, jax.Array]
+) -> TrainState:
+    """Fresh parameters / optimizer / empty normalizer. ``example_obs`` leaves are ``[B, ...]``."""
+    key, init_key = jax.random.split(key)
+    params = networks.init(init_key, jax.tree.map(lambda x: x[:1], dict(example_obs)))
+    return TrainState(
+        params=params,
+        opt_state=make_optimizer(config).init(params),
+        normalizer=init_normalizer(example_obs),
+        lr=jnp.asarray(config.learning_rate, jnp.float32),
+        key=key,
+        iteration=jnp.zeros((), jnp.int32),
+    )
+
+
+def adapt_learning_rate(
+    lr: jax.Array,
+    kl: jax.Array,
+    desired_kl: Optional[float],
+    factor: float = 1.5,
+    lr_min: float = 1e-5,
+    lr_max: float = 1e-2,
+) -> jax.Array:
+    """rsl_rl adaptive schedule: kl > 2 d -> lr / f; 0 < kl < d / 2 -> lr * f; clip to bounds."""
+    if desired_kl is None:
+        return lr
+    lr = jnp.where(
+        kl > 2.0 * desired_kl,
+        lr / factor,
+        jnp.where((kl < 0.5 * desired_kl) & (kl > 0.0), lr * factor, lr),
+    )
+    return jnp.clip(lr, lr_min, lr_max)
+
+
+def _obs_for_net(config: PPOConfig, normalizer: NormalizerState, obs) -> dict:
+    obs = {k: obs[k] for k in OBS_KEYS}
+    return normalize(normalizer, obs, config.obs_clip) if config.normalize_obs else obs
+
+
+def make_policy(
+    config: PPOConfig, networks: Networks, deterministic: bool = True
+) -> Callable[..., jax.Array]:
+    """``policy(params, normalizer, obs, key=None) -> action [..., A]``.
+
+    Deterministic = the Gaussian mean (evaluation); otherwise a sample (needs ``key``).
+    """
+
+    def policy(params, normalizer, obs, key=None):
+        mean, log_std = networks.actor(params, _obs_for_net(config, normalizer, obs))
+        if deterministic:
+            return mean
+        return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+
+    return policy
+
+
+def _info_step_metrics(info: Mapping[str, Any], done: jax.Array, num_envs: int) -> dict:
+    """Per-step reductions of ``info``: mean of every ``[W]`` float entry (``final_obs`` aside),
+    a done-masked sum/count for ``episode/*`` entries (valid only where done), and ``info["log"]``
+    scalars as given."""
+    out = {}
+    done_f = done.astype(jnp.float32)
+    for k, v in info.items():
+        if k in ("final_obs", "log") or not isinstance(v, jax.Array):
+            continue
+        if v.shape == (num_envs,) and jnp.issubdtype(v.dtype, jnp.floating):
+            out[("mean", k)] = jnp.mean(v)
+            if k.startswith("episode/"):
+                out[("done_sum", k)] = jnp.sum(v * done_f)
+    for k, v in info.get("log", {}).items():
+        out[("mean", k)] = jnp.asarray(v, jnp.float32)
+    return out
+
+
+def _reduce_rollout_metrics(m: dict, done_count: jax.Array) -> dict:
+    """``m`` leaves are ``[T]`` per-step values; ``done_count`` ``[T]`` done envs per step."""
+    n_done = jnp.sum(done_count)
+    out = {}
+    for (kind, k), v in m.items():
+        if kind == "mean":
+            out[k] = jnp.mean(v)
+        else:  # done-masked mean over all finished episodes of the rollout
+            out[k + "@done"] = jnp.where(n_done > 0, jnp.sum(v) / jnp.maximum(n_done, 1.0), jnp.nan)
+    return out
+
+
+def make_rollout(env, config: PPOConfig, networks: Networks) -> Callable:
+    """Build ``rollout(train_state, env_state, obs) -> (train_state, env_state, obs, batch, metrics)``.
+
+    ``batch`` is a ``Transition`` ``[T, W, ...]``; ``metrics`` a dict of scalars. Only
+    ``train_state.key`` changes. ``env.step`` is called inside a single ``lax.scan`` (no vmap).
+    """
+    num_envs, num_steps = env.num_envs, config.num_steps
+
+    def rollout(ts: TrainState, env_state, obs):
+        def step(carry, _):
+            key, env_state, obs = carry
+            key, action_key = jax.random.split(key)
+            net_obs = _obs_for_net(config, ts.normalizer, obs)
+            mean, log_std = networks.actor(ts.params, net_obs)
+            value = networks.critic(ts.params, net_obs)
+            log_std = jnp.broadcast_to(log_std, mean.shape)
+            # a = μ + σ ε, ε ~ N(0, I); the env is responsible for clipping/scaling actions.
+            action = mean + jnp.exp(log_std) * jax.random.normal(action_key, mean.shape)
+            log_prob = losses.gaussian_log_prob(action, mean, log_std)
+            env_state, next_obs, reward, terminated, truncated, info = env.step(env_state, action)
+            # V of the pre-reset observation: exact bootstrap on time-outs (GAE uses it).
+            next_value = networks.critic(
+                ts.params, _obs_for_net(config, ts.normalizer, info["final_obs"])
+            )
+            transition = Transition(
+                obs={k: obs[k] for k in OBS_KEYS},
+                action=action,
+                log_prob=log_prob,
+                value=value,
+                reward=reward.astype(jnp.float32),
+                terminated=terminated,
+                truncated=truncated,
+                next_value=next_value,
+                action_mean=mean,
+                action_log_std=log_std,
+            )
+            done = jnp.logical_or(terminated, truncated)
+            step_metrics = _info_step_metrics(info, done, num_envs)
+            step_metrics[("mean", "rollout/reward_mean")] = jnp.mean(reward)
+            step_metrics[("mean", "rollout/terminated_frac")] = jnp.mean(terminated.astype(jnp.float32))
+            step_metrics[("mean", "rollout/truncated_frac")] = jnp.mean(truncated.astype(jnp.float32))
+            done_count = jnp.sum(done.astype(jnp.float32))
+            return (key, env_state, next_obs), (transition, step_metrics, done_count)
+
+        (key, env_state, obs), (batch, step_metrics, done_count) = lax.scan(
+            step, (ts.key, env_state, obs), None, length=num_steps
+        )
+        metrics = _reduce_rollout_metrics(step_metrics, done_count)
+        # Renewal estimate of the mean episode length: env-steps per finished episode.
+        n_done = jnp.sum(done_count)
+        metrics["rollout/episode_length_est"] = jnp.where(
+            n_done > 0, num_steps * num_envs / jnp.maximum(n_done, 1.0), jnp.nan
+        )
+        return ts.replace(key=key), env_state, obs, batch, metrics
+
+    return rollout
+
+
+def _flatten_env_major(x: jax.Array) -> jax.Array:
+    """``[T, W, ...] -> [W*T, ...]`` with sample index ``w*T + t``: contiguous env shards map to
+    contiguous sample ranges, so all-gathering device shards reproduces the 1-device order."""
+    return jnp.swapaxes(x, 0, 1).reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+
+
+def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] = None) -> Callable:
+    """Build ``update(train_state, batch) -> (train_state, metrics)`` for a ``Transition [T, W, ...]``.
+
+    With ``axis_name`` the function must run under ``shard_map`` with ``batch`` sharded along W
+    (see ``shard_update``); ``W`` is then the per-device env count.
+    """
+    tx = make_optimizer(config)
+    num_mb = config.num_minibatches
+
+    def loss_fn(params, normalizer, mb: _Samples, advantage):
+        net_obs = _obs_for_net(config, normalizer, mb.obs)
+        mean, log_std = networks.actor(params, net_obs)
+        value = networks.critic(params, net_obs)
+        log_std = jnp.broadcast_to(log_std, mean.shape)
+        log_prob = losses.gaussian_log_prob(mb.action, mean, log_std)
+        policy_loss, clip_frac = losses.clipped_policy_loss(
+            log_prob, mb.log_prob, advantage, config.clip_eps
+        )
+        if config.clip_value_loss:
+            value_loss = losses.clipped_value_loss(value, mb.value, mb.ret, config.value_clip_eps)
+        else:
+            value_loss = jnp.mean((value - mb.ret) ** 2)
+        entropy = jnp.mean(losses.gaussian_entropy(log_std))
+        # KL(behaviour || current) from the same forward pass, as rsl_rl; drives the LR only.
+        kl = jnp.mean(
+            losses.gaussian_kl(
+                mb.action_mean,
+                mb.action_log_std,
+                lax.stop_gradient(mean),
+                lax.stop_gradient(log_std),
+            )
+        )
+        # L = L_clip + c_v L_V - c_e H
+        loss = policy_loss + config.vf_coef * value_loss - config.ent_coef * entropy
+        aux = dict(
+            loss=loss,
+            policy_loss=policy_loss,
+            value_loss=value_loss,
+            entropy=entropy,
+            kl=kl,
+            clip_frac=clip_frac,
+        )
+        return loss, aux
+
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+
+    def update(ts: TrainState, batch: Transition):
+        advantages, returns = losses.compute_gae(
+            batch.reward,
+            batch.value,
+            batch.next_value,
+            batch.terminated,
+            batch.truncated,
+            config.gamma,
+            config.gae_lambda,
+        )
+        samples = _Samples(
+            obs=batch.obs,
+            action=batch.action,
+            log_prob=batch.log_prob,
+            value=batch.value,
+            action_mean=batch.action_mean,
+            action_log_std=batch.action_log_std,
+            advantage=advantages,
+            ret=returns,
+        )
+        samples = jax.tree.map(_flatten_env_major, samples)
+        if axis_name is None:
+            num_devices, device = 1, 0
+        else:
+            num_devices, device = lax.axis_size(axis_name), lax.axis_index(axis_name)
+            samples = jax.tree.map(
+                lambda x: lax.all_gather(x, axis_name, axis=0, tiled=True), samples
+            )
+        num_samples = samples.ret.shape[0]
+        if num_samples % num_mb or (num_samples // num_mb) % num_devices:
+            raise ValueError(
+                f"T*W={num_samples} must divide into {num_mb} minibatches of a multiple of "
+                f"{num_devices} devices"
+            )
+        mb_size = num_samples // num_mb
+
+        def minibatch_step(carry, idx):
+            params, opt_state, lr = carry
+            mb = jax.tree.map(lambda x: x[idx], samples)
+            adv = mb.advantage
+            if config.normalize_advantage:
+                adv = losses.normalize_advantages(adv, axis_name)
+            (_, aux), grads = grad_fn(params, ts.normalizer, mb, adv)
+            if axis_name is not None:
+                # Equal shard sizes: mean of per-device mean-loss gradients = full-minibatch gradient.
+                grads = lax.pmean(grads, axis_name)
+                aux = lax.pmean(aux, axis_name)
+            aux["grad_norm"] = optax.global_norm(grads)
+            # rsl_rl order: adapt the LR from this minibatch's KL, then step with the new LR.
+            lr = adapt_learning_rate(
+                lr, aux["kl"], config.desired_kl, config.lr_factor, config.lr_min, config.lr_max
+            )
+            opt_state = _set_learning_rate(opt_state, lr)
+            updates, opt_state = tx.update(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+            return (params, opt_state, lr), aux
+
+        def epoch(carry, epoch_key):
+            # Same key on every device -> same global permutation; device g takes slice g of
+            # each minibatch: perm[k*mb + g*mb/G : k*mb + (g+1)*mb/G].
+            perm = jax.random.permutation(epoch_key, num_samples)
+            perm = perm.reshape(num_mb, num_devices, mb_size // num_devices)
+            idx = lax.dynamic_index_in_dim(perm, device, axis=1, keepdims=False)
+            return lax.scan(minibatch_step, carry, idx)
+
+        key, perm_key = jax.random.split(ts.key)
+        (params, opt_state, lr), aux = lax.scan(
+            epoch, (ts.params, ts.opt_state, ts.lr), jax.random.split(perm_key, config.update_epochs)
+        )
+        metrics = {f"train/{k}": jnp.mean(v) for k, v in aux.items()}
+        metrics["train/learning_rate"] = lr
+        # Explained variance of the rollout values w.r.t. the GAE returns (global: samples are
+        # gathered on every device).
+        metrics["train/explained_variance"] = 1.0 - jnp.var(samples.ret - samples.value) / (
+            jnp.var(samples.ret) + 1e-8
+        )
+        metrics["train/advantage_mean"] = jnp.mean(samples.advantage)
+        metrics["train/advantage_std"] = jnp.std(samples.advantage)
+        # Fold this rollout's raw observations into the stats used by the next rollout.
+        normalizer = update_normalizer(ts.normalizer, batch.obs, axis_name)
+        new_ts = ts.replace(
+            params=params,
+            opt_state=opt_state,
+            normalizer=normalizer,
+            lr=lr,
+            key=key,
+            iteration=ts.iteration + 1,
+        )
+        return new_ts, metrics
+
+    return update
+
+
+def shard_update(update_fn: Callable, mesh: Mesh) -> Callable:
+    """Jit ``update_fn`` (from ``make_update(..., axis_name=mesh.axis_names[0])``) data-parallel.
+
+    ``train_state`` is replicated, every ``Transition`` leaf ``[T, W, ...]`` is sharded along W
+    over the mesh's single axis; outputs are replicated.
+    """
+    (axis,) = mesh.axis_names
+    sharded = jax.shard_map(
+        update_fn,
+        mesh=mesh,
+        in_specs=(P(), P(None, axis)),
+        out_specs=(P(), P()),
+    )
+    return jax.jit(sharded)
+
+
+def make_mesh(devices=None, axis_name: str = "data") -> Mesh:
+    """1-D device mesh over ``devices`` (default: all local devices)."""
+    devices = jax.devices() if devices is None else devices
+    return Mesh(np.asarray(devices), (axis_name,))

@@ -1,0 +1,78 @@
+"""Write one team as an MJCF file that plain MuJoCo loads.
+
+    python -m newtoncarry.export_mjcf --robots N --out team.xml
+
+The file is what ``SolverMuJoCo`` itself compiles from the Newton model (so the physics
+is the same): bodies and collision primitives, 16 N position actuators with the PD gains
+and force limits, the 2 N CONNECT equalities of the hinges and a ground plane; this
+module adds a ``stand`` keyframe (holding pose, actuator targets at the default pose) and
+the solver settings of ``SimConfig``. It feeds the benchmark (the same model in raw
+MuJoCo Warp and MJX) and the MuJoCo viewer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+
+import numpy as np
+
+from .config import RobotConfig, SimConfig, TeamConfig, validate_model_config, ModelConfig
+
+
+def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConfig | None = None,
+                     sim: SimConfig | None = None) -> str:
+    import mujoco
+    import warp as wp
+
+    import newton
+
+    from .team import build_team
+
+    robot, team, sim = robot or RobotConfig(), team or TeamConfig(), sim or SimConfig()
+    validate_model_config(ModelConfig(robot=robot, team=team, sim=sim, num_worlds=1))
+    builder, _ = build_team(robot, team, gap=sim.contact_gap)
+    builder.add_ground_plane(cfg=newton.ModelBuilder.ShapeConfig(mu=1.0, gap=sim.contact_gap))
+    model = builder.finalize(device="cpu")
+    with tempfile.TemporaryDirectory() as tmp:
+        raw = os.path.join(tmp, "team.xml")
+        solver = newton.solvers.SolverMuJoCo(
+            model, use_mujoco_cpu=True, save_to_mjcf=raw, solver=sim.solver, integrator=sim.integrator,
+            cone=sim.cone, iterations=sim.iterations, ls_iterations=sim.ls_iterations,
+            njmax=sim.njmax(team.num_robots), nconmax=sim.nconmax(team.num_robots),
+        )
+        # The solver's MjData starts at qpos0 (all joints zero); write the Newton
+        # reference state (stance legs, holding arms) into it to read the keyframe.
+        solver._update_mjc_data(solver.mj_data, model, model.state())
+        qpos = np.array(solver.mj_data.qpos)
+        spec = mujoco.MjSpec.from_file(raw)
+    spec.modelname = f"newtoncarry_team_{team.num_robots}"
+    spec.option.timestep = sim.dt
+    compiled = spec.compile()
+    # Position actuators: ctrl is the joint target; at the stand pose the targets equal
+    # the joint positions they act on.
+    ctrl = np.array([qpos[compiled.jnt_qposadr[compiled.actuator_trnid[a, 0]]] for a in range(compiled.nu)])
+    key = spec.add_key()
+    key.name = "stand"
+    key.qpos = qpos.tolist()
+    key.ctrl = ctrl.tolist()
+    xml = spec.to_xml()
+    with open(path, "w") as f:
+        f.write(xml)
+    wp.synchronize()
+    return path
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--robots", type=int, default=4, help="team size N (2..6)")
+    parser.add_argument("--out", default="team.xml", help="output MJCF path")
+    parser.add_argument("--payload-mass", type=float, default=TeamConfig.payload_mass)
+    args = parser.parse_args(argv)
+    path = export_team_mjcf(args.out, team=TeamConfig(num_robots=args.robots, payload_mass=args.payload_mass))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,239 @@
+"""Issue 2: the team model (robot, team, terrain, height scan, simulator, MJCF export)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+import newton
+from newtoncarry import robot as rb
+from newtoncarry.config import ModelConfig, RobotConfig, TeamConfig, TerrainConfig
+from newtoncarry.heightscan import HeightScanner, SCAN_X, SCAN_Y
+from newtoncarry.sim import TeamSim
+from newtoncarry.terrain import build_terrain, difficulty
+
+wp.config.quiet = True
+
+
+def tilt_degrees(quat_xyzw: np.ndarray) -> float:
+    """Angle between the payload's z axis and the world's z axis."""
+    x, y = quat_xyzw[..., 0], quat_xyzw[..., 1]
+    zz = 1.0 - 2.0 * (x * x + y * y)
+    return float(np.degrees(np.arccos(np.clip(zz, -1.0, 1.0))).max())
+
+
+def make_sim(n=2, worlds=1, **team):
+    return TeamSim(ModelConfig(team=TeamConfig(num_robots=n, **team), num_worlds=worlds))
+
+
+def test_robot_has_16_actuated_joints_and_anymal_mass():
+    b = newton.ModelBuilder()
+    h = rb.add_robot(b, RobotConfig(), wp.transform_identity(), "r", newton.ModelBuilder.ShapeConfig(density=0.0))
+    model = b.finalize(device="cpu")
+    assert len(h.joints) == 17  # free root + 16
+    assert model.joint_dof_count == 6 + 16
+    assert [lbl.split("/")[1] for lbl in model.joint_label[1:]] == list(rb.JOINT_NAMES)
+    masses = dict(zip(model.body_label, model.body_mass.numpy()))
+    anymal = sum(m for name, m in masses.items() if "arm" not in name)
+    assert anymal == pytest.approx(44.97, abs=0.01)
+    arm = sum(m for name, m in masses.items() if "arm" in name)
+    assert 10.0 <= arm <= 16.0 and arm == pytest.approx(rb.ARM_MASS)
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
+def test_team_holds_pose_for_two_seconds(n):
+    sim = make_sim(n)
+    assert sim.solver.mj_model.neq == 2 * n  # two CONNECT rows per hinge
+    for _ in range(100):  # 100 control steps x 20 ms
+        sim.step()
+        r = sim.numpy_readout()
+        assert r["hinge_error"].max() < 0.005
+        assert tilt_degrees(r["payload_pose"][:, 3:]) < 2.0
+        assert r["overflow"].max() == 0
+    # the team stands: feet carry the whole weight, no base or payload on the ground
+    weight = (n * rb.ROBOT_MASS + 15.0) * 9.81
+    assert r["foot_force"].sum() == pytest.approx(weight, rel=0.05)
+    assert r["base_contact"].max() == 0.0 and r["payload_contact"].max() == 0.0
+    assert r["base_pose"][0, :, 2].min() > 0.35
+
+
+def test_terrain_tiles_have_specified_statistics():
+    cfg = TerrainConfig(kind="mixed", num_levels=3, tile_size=6.0, seed=1)
+    grid = build_terrain(cfg)
+    assert grid.columns == ("flat", "rough", "stairs_up", "stairs_down")
+    k = cfg.samples_per_cell
+    for level in range(3):
+        d = difficulty(level, 3)
+        rows, cols = grid.tile_slice(level, 0)
+        assert np.all(grid.heights[rows, cols] == 0.0)
+        rows, cols = grid.tile_slice(level, 1)
+        rough = grid.heights[rows, cols]
+        h = d * cfg.rough_max_height
+        assert np.abs(rough).max() <= h + 1e-7
+        cells = rough[::k, ::k]
+        # every 10 cm cell is one flat block
+        assert np.array_equal(np.repeat(np.repeat(cells, k, 0), k, 1), rough)
+        outside = np.abs(cells) > 0  # the spawn pad is flat
+        if h > 0:
+            vals = cells[outside]
+            assert abs(vals.mean()) < 0.1 * h
+            assert vals.std() == pytest.approx(h / math.sqrt(3), rel=0.1)  # U[-h, h]
+        for col, sign in ((2, 1.0), (3, -1.0)):
+            rows, cols = grid.tile_slice(level, col)
+            steps = np.unique(np.round(grid.heights[rows, cols] * sign, 6))
+            rise = d * cfg.stair_max_height
+            if rise > 0:
+                assert np.allclose(np.diff(steps), rise, atol=1e-6)
+                assert steps[0] == 0.0 and len(steps) > 3
+    with pytest.raises(ValueError, match="unknown terrain"):
+        build_terrain(TerrainConfig(kind="lava"))
+
+
+def test_scanner_returns_exact_heights_on_a_staircase():
+    spacing = 0.05
+    x = np.arange(200) * spacing - 5.0
+    steps = np.floor((x + 5.0) / 0.5) * 0.07  # 0.5 m treads, 7 cm risers along x
+    heights = np.tile(steps.astype(np.float32), (200, 1))
+    scanner = HeightScanner(heights, origin=(-5.0, -5.0), spacing=spacing, device="cpu")
+    yaw = 0.3
+    base_z = 0.6
+    pose = np.array([[[0.26, 0.31, base_z, 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]]], dtype=np.float32)
+    out = wp.zeros((1, 1, SCAN_X, SCAN_Y), dtype=wp.float32, device="cpu")
+    scanner.scan(wp.array(pose, dtype=wp.float32, device="cpu"), out)
+    got = out.numpy()[0, 0]
+    ix, iy = np.meshgrid(np.arange(SCAN_X), np.arange(SCAN_Y), indexing="ij")
+    lx, ly = (ix - 11.5) * 0.1, (iy - 5.5) * 0.1
+    wx = 0.26 + math.cos(yaw) * lx - math.sin(yaw) * ly
+    expected = np.floor((wx + 5.0) / 0.5) * 0.07 - base_z
+    # away from the risers (where bilinear interpolation blends two steps) the scan is exact
+    frac = ((wx + 5.0) / 0.5) % 1.0
+    flat = (frac > 0.15) & (frac < 0.85)
+    assert flat.sum() > 150
+    np.testing.assert_allclose(got[flat], expected[flat], atol=1e-5)
+
+
+def test_resetting_some_worlds_leaves_the_others_untouched():
+    sims = [make_sim(2, worlds=3) for _ in range(2)]
+    rng = np.random.default_rng(0)
+    targets = np.tile(sims[0].default_q, (3, 2, 1)) + rng.uniform(-0.2, 0.2, (3, 2, 16))
+    for sim in sims:
+        sim.set_inputs(targets=targets)
+        for _ in range(5):
+            sim.step()
+    before = sims[0].state_0.joint_q.numpy().reshape(3, -1).copy()
+    spawn = np.zeros((3, 4), dtype=np.float32)
+    spawn[1] = (3.0, -2.0, 0.0, 0.5)
+    sims[0].reset_worlds([1], spawn=spawn)
+    after = sims[0].state_0.joint_q.numpy().reshape(3, -1)
+    np.testing.assert_array_equal(after[[0, 2]], before[[0, 2]])
+    assert np.abs(after[1] - before[1]).max() > 1.0
+    ro = sims[0].numpy_readout()
+    assert ro["payload_pose"][1, :2] == pytest.approx([3.0, -2.0], abs=1e-5)
+    assert ro["hinge_error"][1].max() < 1e-4
+    # the untouched worlds keep evolving exactly as in a simulation without any reset
+    for sim in sims:
+        for _ in range(5):
+            sim.step()
+    a, b = (s.state_0.joint_q.numpy().reshape(3, -1) for s in sims)
+    np.testing.assert_array_equal(a[[0, 2]], b[[0, 2]])
+
+
+def test_heavier_payload_raises_arm_torques_and_push_sets_velocity():
+    sim = make_sim(2, worlds=2)
+    sim.reset_worlds([0, 1], payload_mass=[5.0, 25.0])
+    for _ in range(50):
+        sim.step()
+    r = sim.numpy_readout()
+    assert r["payload_mass"].tolist() == [5.0, 25.0]
+    # The tip stands straight above the pitch joint, so the payload's weight loads the
+    # elbow (0.21 m lever): 10 kg more per arm is about 20 N m more.
+    elbow = np.abs(r["joint_tau"][:, :, rb.JOINT_NAMES.index("arm_elbow")]).mean(axis=1)
+    assert elbow[1] > elbow[0] + 10.0
+    # net arm force holds each payload's weight
+    assert r["payload_force"][:, 2] == pytest.approx([5.0 * 9.81, 25.0 * 9.81], rel=0.1)
+    # a push adds exactly the requested velocity to the payload before the physics runs
+    qd = sim.state_0.joint_qd.numpy().reshape(2, -1)[:, sim.payload_dof_local:sim.payload_dof_local + 3].copy()
+    sim.set_inputs(push=[[0.5, -0.25, 0.0], [0.0, 0.0, 0.0]])
+    sim._apply_inputs()
+    qd2 = sim.state_0.joint_qd.numpy().reshape(2, -1)[:, sim.payload_dof_local:sim.payload_dof_local + 3]
+    np.testing.assert_allclose(qd2 - qd, [[0.5, -0.25, 0.0], [0.0, 0.0, 0.0]], atol=1e-6)
+
+
+def test_per_world_friction_is_written_to_the_solver():
+    sim = make_sim(2, worlds=2)
+    sim.reset_worlds([0, 1], friction=[0.6, 1.2])
+    mu = sim.solver.mjw_model.geom_friction.numpy()[..., 0]
+    team = sim.geom_is_team.numpy().astype(bool)
+    assert np.allclose(mu[0, team], 0.6) and np.allclose(mu[1, team], 1.2)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(team=TeamConfig(num_robots=1)), "num_robots"),
+        (dict(team=TeamConfig(num_robots=7)), "num_robots"),
+        (dict(team=TeamConfig(payload_mass=0.0)), "payload_mass"),
+        (dict(team=TeamConfig(payload_mass=-3.0)), "payload_mass"),
+        (dict(terrain=TerrainConfig(kind="lava")), "unknown terrain"),
+    ],
+)
+def test_bad_configurations_raise_one_clear_value_error(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        TeamSim(ModelConfig(**kwargs))
+
+
+def test_feet_stand_on_rough_cells_without_sinking():
+    cfg = ModelConfig(team=TeamConfig(num_robots=2),
+                      terrain=TerrainConfig(kind="rough", num_levels=2, tile_size=6.0), num_worlds=1)
+    sim = TeamSim(cfg)
+    grid = sim.terrain
+    # spawn so that the team stands half on the pad and half on the hardest rough cells
+    spawn = np.array([[*(grid.tile_centers[1, 0] + [2.2, 0.0]), 0.05, 0.0]], dtype=np.float32)
+    sim.reset_worlds([0], spawn=spawn)
+    for _ in range(50):
+        sim.step()
+    body_q = sim.state_0.body_q.numpy()
+    shape_body, shape_xf = sim.model.shape_body.numpy(), sim.model.shape_transform.numpy()
+    gaps = []
+    r = sim.numpy_readout()
+    for robot in range(2):
+        for k, foot in enumerate(sim.team.robots[robot].feet):
+            X = body_q[shape_body[foot]]
+            p = np.array(wp.transform_point(wp.transform(wp.vec3(*X[:3]), wp.quat(*X[3:])), wp.vec3(*shape_xf[foot][:3])))
+            if r["foot_force"][0, robot, k] > 20.0:  # stance feet
+                gaps.append(p[2] - rb.FOOT_RADIUS - grid.height_at(p[0], p[1]))
+    assert len(gaps) >= 6
+    assert np.abs(gaps).max() < 0.01  # within 1 cm of the cell tops (ramps at cell edges)
+    assert r["hinge_error"].max() < 0.005
+
+
+def test_exported_mjcf_holds_its_stand_keyframe(tmp_path):
+    mujoco = pytest.importorskip("mujoco")
+    from newtoncarry.export_mjcf import export_team_mjcf
+
+    path = export_team_mjcf(str(tmp_path / "team.xml"), team=TeamConfig(num_robots=3))
+    m = mujoco.MjModel.from_xml_path(path)
+    d = mujoco.MjData(m)
+    assert m.nu == 16 * 3 and m.neq == 2 * 3
+    assert np.all(m.eq_type == mujoco.mjtEq.mjEQ_CONNECT)
+    assert np.all(m.jnt_actfrcrange[m.actuator_trnid[:, 0]][:, 1] == 80.0)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("stand").id)
+
+    def anchor_errors():
+        e = []
+        for i in range(m.neq):
+            b1, b2 = m.eq_obj1id[i], m.eq_obj2id[i]
+            p1 = d.xpos[b1] + d.xmat[b1].reshape(3, 3) @ m.eq_data[i, :3]
+            p2 = d.xpos[b2] + d.xmat[b2].reshape(3, 3) @ m.eq_data[i, 3:6]
+            e.append(np.linalg.norm(p1 - p2))
+        return np.array(e)
+
+    mujoco.mj_forward(m, d)
+    assert anchor_errors().max() < 1e-4
+    for _ in range(int(2.0 / m.opt.timestep)):
+        mujoco.mj_step(m, d)
+        assert anchor_errors().max() < 0.005
+    assert d.xpos[m.body("payload").id][2] > 0.9
