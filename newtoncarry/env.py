@@ -19,7 +19,7 @@ Observations (Table II), a dict:
 
 Episode logic, in order, within one ``step``: targets = default + scale x action; the
 push at 15 s; physics; terminations (base or payload on the ground, a hinge torn open,
-a non-finite state or a solver overflow); truncation at 30 s; Table III rewards;
+a non-finite state or a constraint-row overflow); truncation at 30 s; Table III rewards;
 curricula for the worlds that are done; command resampling at 20 s; reset of the done
 worlds with freshly sampled tile, heading, friction, payload mass, command and push.
 A world whose state turns non-finite is reset and counted in ``info["nan_resets"]``;
@@ -232,7 +232,11 @@ class TeamCarryEnv:
                 finite &= jnp.all(jnp.isfinite(value.reshape(W, -1)), axis=1)
         ro = {k: jnp.where(finite.reshape((W,) + (1,) * (v.ndim - 1)), v, 0) if jnp.issubdtype(v.dtype, jnp.floating)
               else v for k, v in ro.items()}
-        overflow = ro["overflow"] != 0
+        # MuJoCo Warp's overflow bits: NEFC (1) means this world lost constraint rows, so its
+        # physics is wrong: reset it. Contact and broadphase overflows (bits 2-5) are global
+        # buffers shared by all worlds: counted and reported, not attributable to one world.
+        overflow = (ro["overflow"] & 1) != 0
+        capacity_overflow = (ro["overflow"] & 0b111110) != 0
         thr = cfg.contact_threshold
         fell = jnp.any(ro["base_contact"] > thr, axis=1) | (ro["payload_contact"] > thr)
         torn = jnp.any(ro["hinge_error"] > cfg.hinge_break_distance, axis=1)
@@ -279,11 +283,16 @@ class TeamCarryEnv:
         info.update({
             "final_obs": final_obs,
             "tracking": rw.tracking_score(q, cfg.rewards),
+            "payload_lin_vel": q.payload_lin_vel,  # [W, 3] payload frame, before any reset
+            "payload_ang_vel": q.payload_ang_vel,
+            "payload_force": ro["payload_force"],  # [W, 3] world frame
+            "command": state.command,  # [W, 3] the command this step was rewarded against
             "curriculum/terrain_level": terrain_level.astype(jnp.float32),
             "curriculum/command_level": command_level.astype(jnp.float32),
             "episode/done": done.astype(jnp.float32),
             "nan_resets": state.nan_resets + jnp.sum(~finite),
             "overflow_resets": state.overflow_resets + jnp.sum(overflow),
+            "contact_overflow_steps": jnp.any(capacity_overflow).astype(jnp.int32),
             "log": {
                 "episode/length_s": jnp.sum(t * done) * self.dt / jnp.maximum(n_done, 1),
                 "episode/mean_tracking": jnp.sum(mean_tracking * done) / jnp.maximum(n_done, 1),

@@ -279,6 +279,12 @@ def add_robot(
     joints.append(revolute(upper, fore, (0.0, 0.0, UPPER_LENGTH), bend, (0.0, 1.0, 0.0), "arm_elbow", kp, kd, eff, (-2.0, 2.0)))
 
     b.add_articulation(joints, label=prefix)
+    arm_shapes = [sh for sh, (cat, _) in shapes.items() if cat == CAT_ARM]
+    for i, sa in enumerate(arm_shapes):
+        # The upper arm's root sits inside the turret (through the shoulder link):
+        # links of the arm chain never collide with each other.
+        for sb in arm_shapes[i + 1:]:
+            b.add_shape_collision_filter_pair(sa, sb)
     if not cfg.self_collisions:
         bodies = [base] + [b.joint_child[j] for j in joints[1:]]
         robot_shapes = [s for s in shapes if b.shape_body[s] in bodies]

@@ -316,6 +316,13 @@ def reset_worlds_kernel(
 
 
 @wp.kernel
+def scrub_nonfinite_kernel(mask: wp.array[wp.int32], values: wp.array2d[wp.float32]):
+    w, i = wp.tid()
+    if mask[w] != 0 and not wp.isfinite(values[w, i]):
+        values[w, i] = 0.0
+
+
+@wp.kernel
 def expand_mask_kernel(mask: wp.array[wp.int32], per_world: int, out: wp.array[wp.bool]):
     i = wp.tid()
     out[i] = mask[i / per_world] != 0
@@ -473,6 +480,28 @@ class TeamSim:
         inertia = s.mjw_model.body_inertia.numpy()
         self.nominal_payload_inertia = wp.vec3(*inertia.reshape(-1, inertia.shape[-2], 3)[0, self.payload_mj_body])
         self._check_batched_model_fields()
+        self._scrub_views = self._per_world_float_views(self.solver.mjw_data)
+
+    def _per_world_float_views(self, data) -> list[wp.array]:
+        """Flat ``[W, k]`` float32 views of every per-world float buffer of MuJoCo Warp's
+        data. A world that diverged leaves NaNs in solver scratch buffers (efc rows,
+        factorizations) that are read before they are rewritten; the reset scrubs them."""
+        import dataclasses
+
+        views, stack = [], [data]
+        while stack:
+            obj = stack.pop()
+            for f in dataclasses.fields(obj):
+                a = getattr(obj, f.name)
+                if dataclasses.is_dataclass(a):
+                    stack.append(a)
+                elif (isinstance(a, wp.array) and a.size > 0 and a.is_contiguous and a.ndim >= 2
+                      and a.shape[0] == self.num_worlds and getattr(a.dtype, "_wp_scalar_type_", a.dtype) == wp.float32):
+                    cols = a.size * wp.types.type_size(a.dtype) // self.num_worlds
+                    views.append(wp.array(ptr=a.ptr, dtype=wp.float32, shape=(self.num_worlds, cols),
+                                          device=a.device, copy=False))
+                    views[-1]._ref = a  # keep the owner alive
+        return views
 
     def _check_batched_model_fields(self) -> None:
         """Per-world randomization needs per-world copies of these MuJoCo Warp fields."""
@@ -521,6 +550,8 @@ class TeamSim:
         # flags=0: keep the joint state written above; clear MuJoCo's warm start, ctrl, act
         # and applied forces of the reset worlds.
         self.solver.reset(self.state_0, world_mask=self._world_mask, flags=0)
+        for view in self._scrub_views:
+            wp.launch(scrub_nonfinite_kernel, dim=view.shape, inputs=[self.reset_mask], outputs=[view], device=dev)
         per_world = self.model.articulation_count // W
         wp.launch(expand_mask_kernel, dim=self.model.articulation_count, inputs=[self.reset_mask, per_world],
                   outputs=[self._art_mask], device=dev)

@@ -1,0 +1,282 @@
+"""Throughput of the team simulation against raw MuJoCo Warp and MJX on the same model.
+
+    python -m eval.bench --robots 4 --worlds 2048 --json eval/results/bench_n4_w2048.json
+
+Sections (all in one process, on one device):
+
+(a) ``physics``: the project's simulator (Newton ``SolverMuJoCo``), one captured Warp
+    graph of ``substeps`` physics steps; world-steps/s counts physics steps x worlds.
+(b) ``mujoco_warp``: raw ``mujoco_warp`` on the team MJCF written by
+    ``newtoncarry.export_mjcf`` (same timestep, solver, iterations, njmax/nconmax),
+    graph-captured the same way.
+(c) ``mjx``: ``mujoco.mjx`` on the same MJCF, ``jit(vmap(step))`` under ``lax.scan``.
+(d) ``env``: the full environment step (observations, rewards, resets, curricula) with
+    a forward pass of the paper's policy, inside one jitted ``lax.scan``; env-steps/s.
+(e) ``ppo``: one PPO iteration (Table IV sizes scaled to W) split into rollout and update.
+(f) ``mixed`` (optional): a batch of half N=2 and half N=6 teams as one model per N,
+    against padding every world to N=6 (parked robots cost as much as live ones).
+
+Prints the ratios (a)/(b), (a)/(c) and (d)/(a) x substeps, and writes a JSON file with
+the device name, package versions, the exact command and every number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def _timed(fn, repeats: int, sync) -> float:
+    """Seconds per call of ``fn`` after one warm-up call."""
+    fn()
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    sync()
+    return (time.perf_counter() - t0) / repeats
+
+
+def bench_physics(sim, repeats):
+    import warp as wp
+
+    sim.warmup()
+    with wp.ScopedCapture(device=sim.device) as cap:
+        sim._physics()
+    graph = cap.graph
+    sec = _timed(lambda: wp.capture_launch(graph), repeats, wp.synchronize)
+    steps = sim.cfg.sim.substeps
+    r = sim.numpy_readout()
+    return {"sec_per_control_step": sec, "world_steps_per_s": sim.num_worlds * steps / sec,
+            "max_hinge_error_m": float(r["hinge_error"].max()), "overflow_worlds": int((r["overflow"] != 0).sum()),
+            "contacts": int(sim.solver.mjw_data.nacon.numpy()[0]),
+            "nefc_max": int(sim.solver.mjw_data.nefc.numpy().max()),
+            "njmax": int(sim.solver.mjw_data.njmax), "naconmax": int(sim.solver.mjw_data.naconmax)}
+
+
+def bench_mujoco_warp(xml_path, sim, repeats):
+    import mujoco
+    import mujoco_warp as mjw
+    import warp as wp
+
+    mjm = mujoco.MjModel.from_xml_path(xml_path)
+    mjd = mujoco.MjData(mjm)
+    mujoco.mj_resetDataKeyframe(mjm, mjd, mjm.key("stand").id)
+    mujoco.mj_forward(mjm, mjd)
+    with wp.ScopedDevice(sim.device):
+        m = mjw.put_model(mjm)
+        d = mjw.put_data(mjm, mjd, nworld=sim.num_worlds, njmax=int(sim.solver.mjw_data.njmax),
+                         naconmax=int(sim.solver.mjw_data.naconmax))
+        substeps = sim.cfg.sim.substeps
+
+        def run():
+            for _ in range(substeps):
+                mjw.step(m, d)
+
+        run()
+        wp.synchronize()
+        with wp.ScopedCapture() as cap:
+            run()
+        sec = _timed(lambda: wp.capture_launch(cap.graph), repeats, wp.synchronize)
+    return {"sec_per_control_step": sec, "world_steps_per_s": sim.num_worlds * substeps / sec,
+            "contacts": int(d.nacon.numpy()[0]), "nefc_max": int(d.nefc.numpy().max())}
+
+
+def bench_mjx(xml_path, worlds, substeps, repeats):
+    import jax
+    import mujoco
+    from mujoco import mjx
+
+    mjm = mujoco.MjModel.from_xml_path(xml_path)
+    mjd = mujoco.MjData(mjm)
+    mujoco.mj_resetDataKeyframe(mjm, mjd, mjm.key("stand").id)
+    m = mjx.put_model(mjm)
+    d0 = mjx.put_data(mjm, mjd)
+    batch = jax.vmap(lambda _: d0)(np.arange(worlds))
+
+    @jax.jit
+    def run(d):
+        return jax.lax.scan(lambda d, _: (jax.vmap(mjx.step, in_axes=(None, 0))(m, d), None), d, None, length=substeps)[0]
+
+    t0 = time.perf_counter()
+    state = {"d": run(batch)}
+    jax.block_until_ready(state["d"])
+    compile_s = time.perf_counter() - t0
+
+    def call():
+        state["d"] = run(state["d"])
+
+    sec = _timed(call, repeats, lambda: jax.block_until_ready(state["d"]))
+    return {"sec_per_control_step": sec, "world_steps_per_s": worlds * substeps / sec, "compile_s": compile_s}
+
+
+def bench_env(env, repeats, steps=24):
+    import jax
+    import jax.numpy as jnp
+
+    from algos.networks import make_networks
+
+    nets = make_networks(action_dim=env.action_dim)
+    key = jax.random.PRNGKey(0)
+    env_state, obs = jax.jit(env.reset)(key)
+    params = nets.init(key, obs)
+
+    @jax.jit
+    def rollout(env_state, obs):
+        def body(carry, _):
+            s, o = carry
+            mean, _ = nets.actor(params, o)
+            s, o, r, te, tr, info = env.step(s, mean)
+            return (s, o), r
+        (s, o), r = jax.lax.scan(body, (env_state, obs), None, length=steps)
+        return s, o, r
+
+    state = {"s": env_state, "o": obs}
+
+    def call():
+        state["s"], state["o"], _ = rollout(state["s"], state["o"])
+
+    sec = _timed(call, repeats, lambda: jax.block_until_ready(state["o"]))
+    return {"sec_per_env_step": sec / steps, "env_steps_per_s": env.num_envs * steps / sec}
+
+
+def bench_ppo(env, iterations=2):
+    from algos.ppo import PPOConfig
+    from algos.runner import time_iteration
+
+    cfg = PPOConfig(num_envs=env.num_envs)
+    return time_iteration(env, cfg, iterations=iterations)
+
+
+def bench_mixed(worlds, repeats, device):
+    from newtoncarry.config import ModelConfig, SimConfig, TeamConfig
+    from newtoncarry.sim import TeamSim
+
+    def sim(n, w):
+        return TeamSim(ModelConfig(team=TeamConfig(num_robots=n), num_worlds=w, sim=SimConfig(device=device)))
+
+    per_n = sum(bench_physics(sim(n, worlds // 2), repeats)["sec_per_control_step"] for n in (2, 6))
+    padded = bench_physics(sim(6, worlds), repeats)["sec_per_control_step"]
+    return {"per_team_size_models_sec": per_n, "padded_to_6_sec": padded, "padding_cost_ratio": padded / per_n}
+
+
+def versions() -> dict:
+    out = {"python": platform.python_version()}
+    for name in ("newton", "warp", "mujoco", "mujoco_warp", "jax", "jaxlib", "flax", "optax", "numpy"):
+        try:
+            mod = __import__(name)
+            out[name] = getattr(mod, "__version__", getattr(mod, "config", None) and getattr(mod.config, "version", "?"))
+        except Exception as exc:  # noqa: BLE001 - a missing optional package is reported, not fatal
+            out[name] = f"unavailable: {type(exc).__name__}"
+    return out
+
+
+def device_name(device) -> str:
+    import warp as wp
+
+    d = wp.get_device(device)
+    return d.name if d.is_cuda else f"cpu ({platform.processor() or platform.machine()})"
+
+
+def peak_memory() -> dict:
+    import jax
+    import warp as wp
+
+    out = {}
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+        out["jax_peak_bytes"] = int(stats.get("peak_bytes_in_use", 0))
+    except Exception:  # noqa: BLE001 - CPU backends may not report memory
+        pass
+    try:
+        dev = wp.get_cuda_device() if wp.is_cuda_available() else None
+        if dev is not None and wp.is_mempool_enabled(dev):
+            out["warp_peak_bytes"] = int(wp.get_mempool_used_mem_high(dev))
+    except Exception:  # noqa: BLE001
+        pass
+    return out
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description="Team physics and environment throughput.")
+    parser.add_argument("--robots", type=int, default=4)
+    parser.add_argument("--worlds", type=int, default=2048)
+    parser.add_argument("--device", default=None, help="cuda or cpu (default: Warp's default device)")
+    parser.add_argument("--json", default=None, help="write results here")
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--sections", default="physics,mujoco_warp,mjx,env,ppo",
+                        help="comma list of physics,mujoco_warp,mjx,env,ppo,mixed")
+    args = parser.parse_args(argv)
+    sections = set(args.sections.split(","))
+
+    import warp as wp
+
+    from newtoncarry.config import EnvConfig, ModelConfig, SimConfig, TeamConfig
+    from newtoncarry.env import TeamCarryEnv
+    from newtoncarry.export_mjcf import export_team_mjcf
+
+    device = {"cuda": "cuda:0", "cpu": "cpu", None: None}.get(args.device, args.device)
+    model_cfg = ModelConfig(team=TeamConfig(num_robots=args.robots), num_worlds=args.worlds, sim=SimConfig(device=device))
+    results = {"command": " ".join([os.path.basename(sys.executable), "-m", "eval.bench", *sys.argv[1:]]) if argv is None
+               else "python -m eval.bench " + " ".join(argv),
+               "robots": args.robots, "worlds": args.worlds, "device": device_name(device), "versions": versions(),
+               "substeps": model_cfg.sim.substeps, "dt": model_cfg.sim.dt}
+    t0 = time.perf_counter()
+    env = TeamCarryEnv(EnvConfig(model=model_cfg))
+    results["build_s"] = time.perf_counter() - t0
+    sim = env.sim
+
+    def log(name, value):
+        results[name] = value
+        print(f"[bench] {name}: {json.dumps(value)}", flush=True)
+
+    if "physics" in sections:
+        log("physics", bench_physics(sim, args.repeats))
+    if sections & {"mujoco_warp", "mjx"}:
+        with tempfile.TemporaryDirectory() as tmp:
+            xml = export_team_mjcf(os.path.join(tmp, "team.xml"), team=model_cfg.team, sim=model_cfg.sim)
+            if "mujoco_warp" in sections:
+                log("mujoco_warp", bench_mujoco_warp(xml, sim, args.repeats))
+            if "mjx" in sections:
+                try:
+                    log("mjx", bench_mjx(xml, args.worlds, model_cfg.sim.substeps, max(2, args.repeats // 4)))
+                except ImportError as exc:
+                    log("mjx", {"skipped": f"mujoco.mjx unavailable ({exc})"})
+    if "env" in sections:
+        log("env", bench_env(env, max(2, args.repeats // 4)))
+    if "ppo" in sections:
+        try:
+            log("ppo", bench_ppo(env))
+        except Exception as exc:  # noqa: BLE001 - report and keep the other sections
+            log("ppo", {"error": f"{type(exc).__name__}: {exc}"})
+    if "mixed" in sections:
+        log("mixed", bench_mixed(args.worlds, args.repeats, device))
+    results["memory"] = peak_memory()
+
+    phys = results.get("physics", {}).get("world_steps_per_s")
+    ratios = {}
+    if phys and "world_steps_per_s" in results.get("mujoco_warp", {}):
+        ratios["physics_over_mujoco_warp"] = phys / results["mujoco_warp"]["world_steps_per_s"]
+    if phys and "world_steps_per_s" in results.get("mjx", {}):
+        ratios["physics_over_mjx"] = phys / results["mjx"]["world_steps_per_s"]
+    if phys and "env_steps_per_s" in results.get("env", {}):
+        ratios["env_over_physics_x_substeps"] = results["env"]["env_steps_per_s"] * model_cfg.sim.substeps / phys
+    log("ratios", ratios)
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+        print(f"[bench] wrote {args.json}")
+    wp.synchronize()
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,101 @@
+"""Run logger: ``metrics.csv`` + TensorBoard scalars (tensorboardX).
+
+CSV policy: columns are the union of all keys logged so far, ``step`` first, then keys in
+order of first appearance. When a row brings new keys the file is rewritten once with the
+widened header (atomically: temp file + ``os.replace``); earlier rows get empty cells for
+columns they did not have. Rows are flushed as they are written.
+
+Resume: ``RunLogger(out_dir, resume_step=k)`` keeps the existing CSV rows with ``step <= k``
+(dropping rows a crashed run logged after its last checkpoint), appends after them without a
+second header, and opens TensorBoard with ``purge_step=k + 1`` so that stale events past the
+checkpoint are hidden. Steps are whatever the caller passes (the runner passes the completed
+iteration count, so a resumed run continues the numbering).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from typing import Mapping, Optional
+
+from tensorboardX import SummaryWriter
+
+
+class RunLogger:
+    def __init__(
+        self,
+        out_dir: str | os.PathLike,
+        resume_step: Optional[int] = None,
+        tensorboard: bool = True,
+        csv_name: str = "metrics.csv",
+    ):
+        self.out_dir = os.fspath(out_dir)
+        os.makedirs(self.out_dir, exist_ok=True)
+        self.csv_path = os.path.join(self.out_dir, csv_name)
+        self._fields: list[str] = ["step"]
+        rows: list[dict] = []
+        if resume_step is not None and os.path.exists(self.csv_path):
+            with open(self.csv_path, newline="") as f:
+                reader = csv.DictReader(f)
+                self._fields = list(reader.fieldnames or ["step"])
+                rows = [r for r in reader if r.get("step") and int(float(r["step"])) <= resume_step]
+        self._rewrite(rows)
+        self._writer = (
+            SummaryWriter(
+                logdir=os.path.join(self.out_dir, "tb"),
+                purge_step=None if resume_step is None else resume_step + 1,
+            )
+            if tensorboard
+            else None
+        )
+
+    def _rewrite(self, rows: list[dict]) -> None:
+        """(Re)write the CSV with the current header and ``rows``, then reopen for appending."""
+        if getattr(self, "_file", None) is not None:
+            self._file.close()
+        tmp = self.csv_path + ".tmp"
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self._fields, restval="")
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(tmp, self.csv_path)
+        self._file = open(self.csv_path, "a", newline="")
+        self._csv = csv.DictWriter(self._file, fieldnames=self._fields, restval="")
+
+    def log(self, metrics: Mapping[str, float], step: int) -> None:
+        """Log one row of scalars (anything ``float()`` accepts) at ``step``."""
+        values = {k: float(v) for k, v in metrics.items()}
+        new_keys = [k for k in values if k not in self._fields]
+        if new_keys:
+            self._file.close()
+            self._file = None
+            with open(self.csv_path, newline="") as f:
+                old_rows = list(csv.DictReader(f))
+            self._fields = self._fields + new_keys
+            self._rewrite(old_rows)
+        self._csv.writerow({"step": int(step), **{k: repr(v) for k, v in values.items()}})
+        self._file.flush()
+        if self._writer is not None:
+            for k, v in values.items():
+                if math.isfinite(v):
+                    self._writer.add_scalar(k, v, int(step))
+
+    def flush(self) -> None:
+        self._file.flush()
+        if self._writer is not None:
+            self._writer.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def __enter__(self) -> "RunLogger":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,139 @@
+"""Issue 3: the batched environment on the CPU (Warp's cpu device, small world counts)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from newtoncarry.config import (EnvConfig, ModelConfig, RandomizationConfig, CommandConfig, TeamConfig, replace)
+from newtoncarry.env import MixedTeamEnv, TeamCarryEnv, observation_size
+
+
+def env_config(n=2, worlds=2, **kw) -> EnvConfig:
+    return EnvConfig(model=ModelConfig(team=TeamConfig(num_robots=n), num_worlds=worlds), random_initial_time=False, **kw)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return TeamCarryEnv(env_config())
+
+
+@pytest.fixture(scope="module")
+def step(env):
+    return jax.jit(env.step)
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
+def test_observation_size_follows_table_two(n):
+    env = TeamCarryEnv(env_config(n, worlds=1))
+    _, obs = env.reset(jax.random.PRNGKey(0))
+    assert observation_size(n) == 6 + 58 * n
+    assert obs["proprio"].shape == (1, 6 + 58 * n)
+    assert obs["height_scan"].shape == (1, n, 24, 12)
+    assert obs["proprio"].size + obs["height_scan"].size == 6 + 58 * n + 288 * n
+    assert obs["robots"].shape == (1, n, 58) and obs["payload"].shape == (1, 6)
+    assert all(bool(jnp.all(jnp.isfinite(v))) for v in obs.values())
+    # the flat vector is the shared part followed by each robot's block
+    np.testing.assert_array_equal(obs["proprio"][:, 6:64], obs["robots"][:, 0])
+
+
+def test_commands_resample_and_push_changes_payload_velocity():
+    def run(push_speed):
+        cfg = env_config(commands=CommandConfig(resample_time=0.1, initial_level=4),
+                         randomization=RandomizationConfig(push_time=0.06, push_speed_range=(push_speed, push_speed)))
+        env = TeamCarryEnv(cfg)
+        assert (env.resample_step, env.push_step) == (5, 3)
+        state, _ = env.reset(jax.random.PRNGKey(1))
+        push = np.asarray(state.push_velocity)
+        step = jax.jit(env.step)
+        commands, vel = [np.asarray(state.command)], []
+        for _ in range(6):
+            state, *_ = step(state, jnp.zeros((2, 32)))
+            jax.block_until_ready(state)
+            commands.append(np.asarray(state.command))
+            vel.append(env.sim.readout.payload_vel.numpy()[:, :3].copy())  # world frame
+        return push, np.array(commands), np.array(vel)
+
+    assert EnvConfig().commands.resample_time == 20.0 and EnvConfig().randomization.push_time == 15.0
+    push, commands, vel = run(1.0)
+    _, commands_still, vel_still = run(0.0)
+    # commands hold for 5 steps, then change (t = 5 -> resampled); the push does not alter them
+    assert np.all(commands[1:5] == commands[0])
+    assert np.all(np.abs(commands[5] - commands[4]).max(axis=1) > 0)
+    np.testing.assert_array_equal(commands, commands_still)
+    # identical until the push at t = 3 (4th step), then the payload moves along the kick;
+    # the arms take up part of it within that 20 ms step
+    np.testing.assert_array_equal(vel[:3], vel_still[:3])
+    kick = vel[3] - vel_still[3]
+    for w in range(2):
+        assert np.linalg.norm(push[w]) == pytest.approx(1.0)
+        cos = np.dot(kick[w], push[w]) / np.linalg.norm(kick[w])
+        assert cos > 0.9
+        assert 0.2 < np.linalg.norm(kick[w]) <= 1.0
+
+
+def test_base_on_the_ground_terminates_that_world(env, step):
+    state, _ = env.reset(jax.random.PRNGKey(2))
+    spawn = jnp.array([[0.0, 0.0, -0.3, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    env.fns.reset(jnp.array([1, 0], jnp.int32), spawn, jnp.ones(2), jnp.full(2, 15.0))
+    state, obs, reward, terminated, truncated, info = step(state, jnp.zeros((2, 32)))
+    assert terminated.tolist() == [True, False] and not bool(truncated.any())
+    assert float(info["reward/termination"][0]) < 0.0
+    assert state.t.tolist() == [0, 1]  # world 0 starts a new episode
+
+
+def test_injected_nan_resets_only_that_world_and_is_counted(env, step):
+    state, _ = env.reset(jax.random.PRNGKey(3))
+    for _ in range(3):
+        state, *_ = step(state, jnp.zeros((2, 32)))
+    jax.block_until_ready(state)  # JAX dispatches asynchronously: finish before touching Warp buffers
+    qd = env.sim.state_0.joint_qd.numpy().reshape(2, -1)
+    qd[1, 10] = np.nan
+    env.sim.state_0.joint_qd.assign(qd.reshape(-1))
+    state, obs, reward, terminated, truncated, info = step(state, jnp.zeros((2, 32)))
+    assert terminated.tolist() == [False, True]
+    assert int(info["nan_resets"]) == 1 and int(state.nan_resets) == 1
+    assert state.t.tolist() == [4, 0]
+    assert all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree_util.tree_leaves((obs, reward, info)))
+    state, obs, reward, *_ = step(state, jnp.zeros((2, 32)))
+    assert bool(jnp.all(jnp.isfinite(reward))) and int(state.nan_resets) == 1
+
+
+def test_fixed_seed_reproduces_the_first_50_steps():
+    def run():
+        env = TeamCarryEnv(env_config())
+        step = jax.jit(env.step)
+        state, obs = env.reset(jax.random.PRNGKey(7))
+        key = jax.random.PRNGKey(11)
+        out = []
+        for _ in range(50):
+            key, k = jax.random.split(key)
+            state, obs, reward, *_ = step(state, 0.3 * jax.random.normal(k, (2, 32)))
+            out.append((np.asarray(reward), np.asarray(obs["proprio"])))
+        return out
+
+    a, b = run(), run()
+    for (ra, oa), (rb, ob) in zip(a, b):
+        np.testing.assert_array_equal(ra, rb)
+        np.testing.assert_array_equal(oa, ob)
+    assert np.std([r for r, _ in a]) > 0  # the actions really moved the team
+
+
+def test_mixed_team_sizes_in_one_environment():
+    cfg = env_config(worlds=1)
+    env = MixedTeamEnv({2: cfg, 3: replace(cfg, model=replace(cfg.model, team=TeamConfig(num_robots=3)))})
+    state, obs = env.reset(jax.random.PRNGKey(0))
+    assert obs[2]["proprio"].shape == (1, observation_size(2)) and obs[3]["proprio"].shape == (1, observation_size(3))
+    actions = {2: jnp.zeros((1, 32)), 3: jnp.zeros((1, 48))}
+    state, obs, reward, terminated, truncated, info = jax.jit(env.step)(state, actions)
+    assert obs[3]["height_scan"].shape == (1, 3, 24, 12)
+    assert set(reward) == {2, 3} and reward[3].shape == (1,)
+    with pytest.raises(ValueError, match="builds teams of 2"):
+        MixedTeamEnv({3: cfg})
+
+
+def test_bad_environment_configuration_raises_value_error():
+    with pytest.raises(ValueError, match="payload_mass_range"):
+        TeamCarryEnv(env_config(randomization=RandomizationConfig(payload_mass_range=(-5.0, 25.0))))

@@ -1,0 +1,121 @@
+"""Issue 3: every Table III term against a hand computation on a constructed state."""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from newtoncarry import rewards as rw
+from newtoncarry.config import CommandConfig, CurriculumConfig, RewardConfig
+from newtoncarry.env import quat_rotate_inverse, update_command_level, update_terrain_level
+
+W, N = 1, 2
+CFG = RewardConfig()
+G = np.array([0.0, 0.0, -1.0])
+
+
+def quantities(**overrides) -> rw.TeamQuantities:
+    """A team standing still, level, tracking a zero command, then the overrides."""
+    base = dict(
+        command=jnp.zeros((W, 3)), payload_lin_vel=jnp.zeros((W, 3)), payload_ang_vel=jnp.zeros((W, 3)),
+        payload_gravity=jnp.tile(G, (W, 1)), base_lin_vel=jnp.zeros((W, N, 3)), base_ang_vel=jnp.zeros((W, N, 3)),
+        base_gravity=jnp.tile(G, (W, N, 1)), base_height=jnp.full((W, N), CFG.base_height_target),
+        joint_vel=jnp.zeros((W, N, 16)), prev_joint_vel=jnp.zeros((W, N, 16)), joint_tau=jnp.zeros((W, N, 16)),
+        effort_limit=jnp.full(16, 80.0), actions=jnp.zeros((W, N, 16)), prev_actions=jnp.zeros((W, N, 16)),
+        leg_contact=jnp.zeros((W, N), bool), first_contact=jnp.zeros((W, N, 4), bool),
+        air_time=jnp.zeros((W, N, 4)), terminated=jnp.zeros(W, bool), dt=0.02,
+    )
+    base.update({k: jnp.asarray(v) for k, v in overrides.items()})
+    return rw.TeamQuantities(**base)
+
+
+def term(name, cfg=CFG, **overrides) -> float:
+    return float(rw.TERMS[name](quantities(**overrides), cfg)[0])
+
+
+def test_perfect_tracking_gives_one_for_each_exp_term():
+    cmd = [[0.7, -0.3, 0.4]]
+    q = dict(command=cmd, payload_lin_vel=[[0.7, -0.3, 0.0]], payload_ang_vel=[[0.0, 0.0, 0.4]])
+    for name in rw.TRACKING_TERMS:
+        assert term(name, **q) == pytest.approx(1.0)
+    assert term("lin_vel_x", command=[[1.0, 0, 0]], payload_lin_vel=[[0.5, 0, 0]]) == pytest.approx(math.exp(-0.25))
+    sigma = RewardConfig(tracking_sigma=0.25)
+    assert term("ang_vel_z", sigma, command=[[0, 0, 1.0]]) == pytest.approx(math.exp(-4.0))
+
+
+def test_tilted_payload_gives_the_exact_orientation_penalty():
+    angle = math.radians(10.0)
+    quat = jnp.array([[math.sin(angle / 2), 0.0, 0.0, math.cos(angle / 2)]])  # about x
+    gravity = quat_rotate_inverse(quat, jnp.array([G]))
+    assert term("payload_orientation", payload_gravity=gravity) == pytest.approx(2 * (1 - math.cos(angle)), rel=1e-5)
+    # two robots pitched by 5 deg each, summed
+    quat = jnp.tile(jnp.array([0.0, math.sin(math.radians(2.5)), 0.0, math.cos(math.radians(2.5))]), (1, 2, 1))
+    gravity = quat_rotate_inverse(quat, jnp.broadcast_to(jnp.array(G), (1, 2, 3)))
+    assert term("robot_orientation", base_gravity=gravity) == pytest.approx(4 * (1 - math.cos(math.radians(5))), rel=1e-4)
+    assert term("payload_orientation") == 0.0
+
+
+def test_motion_penalties_payload_and_base_versions():
+    assert term("lin_vel_z", payload_lin_vel=[[0.0, 0.0, 0.3]]) == pytest.approx(0.09)
+    assert term("ang_vel_xy", payload_ang_vel=[[0.1, 0.2, 0.5]]) == pytest.approx(0.05)
+    base = RewardConfig(vertical_motion_of="base")
+    v = np.zeros((1, 2, 3))
+    v[0, :, 2] = [0.1, 0.2]
+    assert term("lin_vel_z", base, base_lin_vel=v, payload_lin_vel=[[0, 0, 9.0]]) == pytest.approx(0.05)
+    w = np.zeros((1, 2, 3))
+    w[0, 0, :2] = [0.3, 0.4]
+    assert term("ang_vel_xy", base, base_ang_vel=w) == pytest.approx(0.25)
+
+
+def test_height_torque_acceleration_and_action_terms():
+    assert term("base_height", base_height=[[0.45, 0.56]]) == pytest.approx(0.05**2 + 0.06**2)
+    assert term("torques", joint_tau=np.full((1, 2, 16), 2.0)) == pytest.approx(4.0 * 32)
+    qd = np.full((1, 2, 16), 0.02)
+    assert term("dof_acc", joint_vel=qd) == pytest.approx(32.0)  # (0.02 / 0.02)^2 per joint
+    tau = np.zeros((1, 2, 16))
+    tau[0, 0, 3] = 80.0
+    tau[0, 1, 15] = -75.0
+    assert term("torque_limits", joint_tau=tau) == pytest.approx((80 - 72) + (75 - 72))
+    assert term("action_rate", actions=np.full((1, 2, 16), 0.1)) == pytest.approx(0.32, rel=1e-5)
+
+
+def test_contact_termination_and_air_time_terms():
+    assert term("collision", leg_contact=[[True, False]]) == 1.0
+    assert term("termination", terminated=[True]) == 1.0
+    first = np.zeros((1, 2, 4), bool)
+    first[0, 0, 0] = first[0, 1, 3] = True
+    air = np.full((1, 2, 4), 0.7)
+    moving = term("feet_air_time", first_contact=first, air_time=air, command=[[0.5, 0.0, 0.0]])
+    assert moving == pytest.approx(2 * (0.7 - 0.5))
+    assert term("feet_air_time", first_contact=first, air_time=air) == 0.0  # no command, no reward
+
+
+def test_weights_and_dt_are_applied_once():
+    q = quantities(payload_lin_vel=[[0.0, 0.0, 0.3]])
+    terms = rw.weighted_terms(q, CFG)
+    assert float(terms["lin_vel_z"][0]) == pytest.approx(0.09 * CFG.lin_vel_z * 0.02)
+    assert float(terms["lin_vel_x"][0]) == pytest.approx(1.0 * CFG.lin_vel_x * 0.02)
+    assert "torques" not in rw.weighted_terms(q, RewardConfig(torques=0.0))  # zero weight skips
+
+
+def test_command_curriculum_promotes_and_demotes():
+    cfg = CommandConfig(num_levels=5)
+    level = jnp.array([0, 2, 2, 4, 0, 3])
+    tracking = jnp.array([0.85, 0.85, 0.3, 0.9, 0.1, 0.6])
+    done = jnp.array([True, True, True, True, True, False])
+    new = update_command_level(level, tracking, done, cfg)
+    assert new.tolist() == [1, 3, 1, 4, 0, 3]  # clipped at both ends; not-done keeps its level
+
+
+def test_terrain_curriculum_promotes_and_demotes():
+    cfg = CurriculumConfig()
+    level = jnp.array([3, 3, 3, 0, 9, 3])
+    travelled = jnp.array([9.0, 6.0, 4.0, 1.0, 10.0, 0.0])
+    commanded = jnp.array([10.0, 10.0, 10.0, 10.0, 10.0, 0.1])
+    done = jnp.ones(6, bool)
+    new = update_terrain_level(level, travelled, commanded, done, cfg, num_levels=10)
+    # 90 % -> up, 60 % -> stays, 40 % -> down, floor at 0, ceiling at 9, too short a command keeps
+    assert new.tolist() == [4, 3, 2, 0, 9, 3]
