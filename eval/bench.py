@@ -147,12 +147,31 @@ def bench_env(env, repeats, steps=24):
     return {"sec_per_env_step": sec / steps, "env_steps_per_s": env.num_envs * steps / sec}
 
 
-def bench_ppo(env, iterations=2):
-    from algos.ppo import PPOConfig
-    from algos.runner import time_iteration
+def bench_ppo(env, iterations=3):
+    """One PPO iteration (24 steps x W teams, 5 epochs x 4 minibatches), split in two."""
+    import jax
 
-    cfg = PPOConfig(num_envs=env.num_envs)
-    return time_iteration(env, cfg, iterations=iterations)
+    from algos import ppo
+
+    cfg = ppo.PPOConfig(num_envs=env.num_envs)
+    nets = ppo.make_networks_from_config(cfg, env.action_dim)
+    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+    env_state, obs = jax.jit(env.reset)(k1)
+    ts = jax.jit(lambda k, o: ppo.init_train_state(k, cfg, nets, o))(k2, obs)
+    rollout, update = jax.jit(ppo.make_rollout(env, cfg, nets)), jax.jit(ppo.make_update(cfg, nets))
+    times = []
+    for _ in range(iterations + 1):  # the first iteration compiles
+        t0 = time.perf_counter()
+        ts, env_state, obs, batch, _ = rollout(ts, env_state, obs)
+        jax.block_until_ready(batch)
+        t1 = time.perf_counter()
+        ts, _ = update(ts, batch)
+        jax.block_until_ready(ts)
+        times.append((t1 - t0, time.perf_counter() - t1))
+    roll, upd = np.mean(times[1:], axis=0)
+    samples = cfg.num_steps * env.num_envs
+    return {"rollout_s": float(roll), "update_s": float(upd), "update_share": float(upd / (roll + upd)),
+            "samples_per_s": samples / float(roll + upd)}
 
 
 def bench_mixed(worlds, repeats, device):

@@ -1,0 +1,63 @@
+"""Train a team with PPO.
+
+    python -m scenarios.train --robots N --terrain {flat,rough,stairs,mixed} --envs W \
+        --iterations K --out DIR --seed S [--resume] [--encoder per_robot|shared]
+
+With no flags it trains two robots on flat ground with 8 parallel teams on the CPU for a
+few minutes: the README's main job. The run folder gets ``scenario.json`` (the
+environment's arguments), ``config.json`` (PPO), ``metrics.csv`` and TensorBoard event
+files, and ``checkpoints/``; ``--resume`` continues the run exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from newtoncarry.config import TERRAIN_CHOICES
+
+from .teams import save_scenario, scenario
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description="Train a carrying team with PPO (Table IV).")
+    p.add_argument("--robots", type=int, default=2, help="team size N (2..6)")
+    p.add_argument("--terrain", choices=TERRAIN_CHOICES, default="flat")
+    p.add_argument("--envs", type=int, default=8, help="parallel teams W (paper: 2048)")
+    p.add_argument("--iterations", type=int, default=40, help="PPO iterations to run in this call")
+    p.add_argument("--out", default="runs/default", help="run folder")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--encoder", choices=("per_robot", "shared"), default="per_robot")
+    p.add_argument("--checkpoint-every", type=int, default=20)
+    p.add_argument("--device", default=None, help="Warp device for the simulation (cpu, cuda:0)")
+    p.add_argument("--terrain-levels", type=int, default=None)
+    p.add_argument("--gpus", type=int, default=None,
+                   help="data-parallel update over this many JAX devices (default: all visible)")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    import jax
+
+    from algos import ppo, runner
+    from newtoncarry.env import TeamCarryEnv
+
+    env_kwargs = dict(robots=args.robots, terrain=args.terrain, envs=args.envs, device=args.device,
+                      terrain_levels=args.terrain_levels)
+    cfg = scenario(**env_kwargs)
+    env = TeamCarryEnv(cfg)
+    save_scenario(args.out, **env_kwargs)
+    devices = jax.devices()[: args.gpus] if args.gpus else jax.devices()
+    mesh = ppo.make_mesh(devices) if len(devices) > 1 else None
+    config = ppo.PPOConfig(num_envs=args.envs, encoder_mode=args.encoder)
+    state, history = runner.train(env, config, args.out, iterations=args.iterations, seed=args.seed,
+                                  resume=args.resume, checkpoint_every=args.checkpoint_every, mesh=mesh)
+    last = history[-1] if history else {}
+    print(f"done: {len(history)} iterations, mean tracking {last.get('tracking', float('nan')):.3f}, "
+          f"samples/s {last.get('perf/samples_per_s', float('nan')):.0f}; run folder {args.out}")
+    return state, history
+
+
+if __name__ == "__main__":
+    main()
