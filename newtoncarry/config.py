@@ -121,6 +121,10 @@ class SimConfig:
     solver: str = "newton"
     integrator: str = "implicitfast"
     cone: str = "pyramidal"
+    impratio: float = 10.0
+    """Ratio of frictional to normal constraint impedance (MuJoCo ``impratio``). With
+    MuJoCo's default of 1 the soft friction lets loaded feet creep: the team sank 5 cm
+    in 2 s standing still; 10 keeps it within 1 cm (measured, N = 2)."""
     njmax_per_robot: int = 60
     """Constraint rows per robot (plus ``njmax_base``); the default njmax of
     MuJoCo Warp (64 per world) overflows and the team collapses."""
@@ -131,6 +135,9 @@ class SimConfig:
     contact_gap: float = 0.01
     """Contact detection gap [m]. Newton's default of 0.1 lets bodies fall through
     heightfields finer than twice their radius (see shared notes)."""
+    settle_time: float = 1.0
+    """[s] At build, the team settles this long under the default targets; resets then
+    spawn in that equilibrium. 0 spawns in the nominal stance (which sags under load)."""
     use_graph: bool = True
     """Capture the control step (all substeps) in a Warp graph. On CPU this is 5-20x
     faster than eager stepping and bit-identical to it."""

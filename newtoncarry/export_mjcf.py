@@ -39,7 +39,7 @@ def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConf
         raw = os.path.join(tmp, "team.xml")
         solver = newton.solvers.SolverMuJoCo(
             model, use_mujoco_cpu=True, save_to_mjcf=raw, solver=sim.solver, integrator=sim.integrator,
-            cone=sim.cone, iterations=sim.iterations, ls_iterations=sim.ls_iterations,
+            cone=sim.cone, iterations=sim.iterations, ls_iterations=sim.ls_iterations, impratio=sim.impratio,
             njmax=sim.njmax(team.num_robots), nconmax=sim.nconmax(team.num_robots),
         )
         # The solver's MjData starts at qpos0 (all joints zero); write the Newton

@@ -265,14 +265,14 @@ def readout_kernel(
 @wp.kernel
 def reset_worlds_kernel(
     mask: wp.array[wp.int32],  # [W]
-    spawn: wp.array2d[wp.float32],  # [W, 4] x, y, z, yaw of the payload frame
-    layout: wp.array[wp.vec3],  # [N] base origin offsets from the spawn point (payload frame)
-    payload_offset: wp.vec3,
+    spawn: wp.array2d[wp.float32],  # [W, 4] x, y, z, yaw of the spawn frame
+    root_pose: wp.array[wp.transform],  # [N + 1] robot bases, then payload, in the spawn frame
+    spawn_q: wp.array2d[wp.float32],  # [N, 16] joint angles of the spawn template
     root_coord_local: wp.array[wp.int32],  # [N + 1] free joints (robots, then payload)
     root_dof_local: wp.array[wp.int32],
     coord_local: wp.array2d[wp.int32],
     dof_local: wp.array2d[wp.int32],
-    default_q: wp.array[wp.float32],  # [16]
+    default_q: wp.array[wp.float32],  # [16] joint targets after a reset
     coords_per_world: int,
     dofs_per_world: int,
     joint_q: wp.array[wp.float32],
@@ -282,32 +282,30 @@ def reset_worlds_kernel(
     prev_payload_vel: wp.array2d[wp.float32],
 ):
     w, r = wp.tid()  # r in 0..N (N = payload)
-    n = layout.shape[0]
+    n = spawn_q.shape[0]
     if r == 0:
         world_mask[w] = mask[w] != 0
         if w == 0:
             world_mask[mask.shape[0]] = False
     if mask[w] == 0:
         return
-    yaw = spawn[w, 3]
-    rot = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw)
-    origin = wp.vec3(spawn[w, 0], spawn[w, 1], spawn[w, 2])
-    offset = payload_offset
-    if r < n:
-        offset = layout[r]
-    p = origin + wp.quat_rotate(rot, offset)
+    frame = wp.transform(wp.vec3(spawn[w, 0], spawn[w, 1], spawn[w, 2]),
+                         wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), spawn[w, 3]))
+    x = wp.transform_multiply(frame, root_pose[r])
+    p = wp.transform_get_translation(x)
+    q = wp.transform_get_rotation(x)
     c = w * coords_per_world + root_coord_local[r]
     d = w * dofs_per_world + root_dof_local[r]
     for i in range(3):
         joint_q[c + i] = p[i]
     for i in range(4):
-        joint_q[c + 3 + i] = rot[i]
+        joint_q[c + 3 + i] = q[i]
     for i in range(6):
         joint_qd[d + i] = 0.0
     if r < n:
         for k in range(16):
             idx = w * coords_per_world + coord_local[r, k]
-            joint_q[idx] = default_q[k]
+            joint_q[idx] = spawn_q[r, k]
             target_q[idx] = default_q[k]
             joint_qd[w * dofs_per_world + dof_local[r, k]] = 0.0
     else:
@@ -374,7 +372,7 @@ class TeamSim:
         self.model = self._build_model(team_builder, friction_floor)
         self.solver = newton.solvers.SolverMuJoCo(
             self.model, solver=cfg.sim.solver, integrator=cfg.sim.integrator, cone=cfg.sim.cone,
-            iterations=cfg.sim.iterations, ls_iterations=cfg.sim.ls_iterations,
+            iterations=cfg.sim.iterations, ls_iterations=cfg.sim.ls_iterations, impratio=cfg.sim.impratio,
             njmax=cfg.sim.njmax(N), nconmax=cfg.sim.nconmax(N), kinematic_switchable_roots=False,
         )
         self.solver.mjw_model.opt.warn_overflow = 0  # reported per world through Readout.overflow
@@ -401,6 +399,32 @@ class TeamSim:
         self._step_graph = None
         self._reset_graph = None
         self._refresh_readout()
+        if cfg.sim.settle_time > 0.0:
+            self._settle_spawn(int(round(cfg.sim.settle_time / self.control_dt)))
+
+    def _settle_spawn(self, steps: int) -> None:
+        """Let the team settle under the default targets on the flat pad of the first
+        tile, then make that equilibrium the spawn template, so that episodes start at
+        rest instead of sagging (about 8 cm with kp = 80) in their first half second."""
+        W = self.num_worlds
+        pad = self.terrain.tile_centers[0, 0]
+        self.reset_worlds(range(W), spawn=np.tile([pad[0], pad[1], 0.0, 0.0], (W, 1)))
+        for _ in range(steps):
+            self.step()
+        body_q = self.state_0.body_q.numpy()[: self.bodies_per_world]
+        h = self.team
+        payload = wp.transform(wp.vec3(*body_q[h.payload][:3]), wp.quat(*body_q[h.payload][3:]))
+        fwd = wp.quat_rotate(wp.transform_get_rotation(payload), wp.vec3(1.0, 0.0, 0.0))
+        frame = wp.transform(wp.vec3(payload.p[0], payload.p[1], 0.0),
+                             wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), float(np.arctan2(fwd[1], fwd[0]))))
+        inv = wp.transform_inverse(frame)
+        bodies = [r.base for r in h.robots] + [h.payload]
+        poses = [wp.transform_multiply(inv, wp.transform(wp.vec3(*body_q[b][:3]), wp.quat(*body_q[b][3:]))) for b in bodies]
+        self.spawn_root_pose.assign(np.array([list(p.p) + list(p.q) for p in poses], dtype=np.float32))
+        q = self.state_0.joint_q.numpy()[: self.coords_per_world]
+        self.spawn_q.assign(q[self.coord_local.numpy()])
+        self.reset_worlds(range(W), spawn=np.tile([pad[0], pad[1], 0.0, 0.0], (W, 1)))
+        self.reset_mask.zero_()
 
     # ------------------------------------------------------------------ building
     def _build_model(self, team_builder: newton.ModelBuilder, friction_floor: float) -> newton.Model:
@@ -442,8 +466,11 @@ class TeamSim:
         self.base_local = wp.array([r.base for r in h.robots], dtype=wp.int32, device=dev)
         self.fore_local = wp.array([r.fore for r in h.robots], dtype=wp.int32, device=dev)
         self.anchors = wp.array(h.anchors, dtype=wp.vec3, device=dev)
-        self.layout = wp.array(np.column_stack([h.layout, np.full(N, h.base_height)]), dtype=wp.vec3, device=dev)
-        self.payload_offset = wp.vec3(0.0, 0.0, h.payload_height)
+        # Spawn template: the reference pose (bases at stand height, arms holding).
+        poses = [wp.transform(wp.vec3(x, y, h.base_height), wp.quat_identity()) for x, y in h.layout]
+        poses.append(wp.transform(wp.vec3(0.0, 0.0, h.payload_height), wp.quat_identity()))
+        self.spawn_root_pose = wp.array(poses, dtype=wp.transform, device=dev)
+        self.spawn_q = wp.array(np.tile(rb.default_joint_positions(self.cfg.robot), (N, 1)), dtype=wp.float32, device=dev)
         self.default_q = rb.default_joint_positions(self.cfg.robot)
         self.default_q_wp = wp.array(self.default_q, dtype=wp.float32, device=dev)
 
@@ -537,7 +564,7 @@ class TeamSim:
     def _reset_body(self) -> None:
         W, N, dev = self.num_worlds, self.num_robots, self.device
         wp.launch(reset_worlds_kernel, dim=(W, N + 1),
-                  inputs=[self.reset_mask, self.spawn, self.layout, self.payload_offset, self.root_coord_local,
+                  inputs=[self.reset_mask, self.spawn, self.spawn_root_pose, self.spawn_q, self.root_coord_local,
                           self.root_dof_local, self.coord_local, self.dof_local, self.default_q_wp, self.coords_per_world,
                           self.dofs_per_world],
                   outputs=[self.state_0.joint_q, self.state_0.joint_qd, self.control.joint_target_q, self._world_mask,
