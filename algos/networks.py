@@ -26,11 +26,16 @@ Encoder modes:
 Trunk: ``concat(proprio, latent_1..latent_N)`` (``6 + 58N + 64N``) -> MLP ``[512, 256, 128]``, ELU.
 Heads:
     - actor:  ``Dense(action_dim)`` means + a state-independent learned ``log_std[action_dim]``
-    - critic: ``Dense(1)`` value.
+      (initialized to ``init_log_std``); the mean layer uses orthogonal(0.01) init so the
+      initial policy mean is ~0,
+    - critic: ``Dense(1)`` value (orthogonal(1.0) init).
+Other layers use Flax defaults (LeCun-normal kernels, zero biases).
 
 The 3x3 convolutions are computed as im2col (shifted slices) @ kernel by default
-(``conv_impl="im2col"``), identical to ``nn.Conv`` but much faster to differentiate when the
-kernels are vmapped per robot; ``conv_impl="xla"`` uses ``lax.conv_general_dilated``.
+(``conv_impl="im2col"``): same result and parameters as ``nn.Conv``, but when the kernels are
+vmapped per robot it stays a batched matmul, whereas ``lax.conv_general_dilated`` becomes a
+grouped convolution whose kernel gradient XLA:CPU computes 7-15x slower (measured, N=2..6).
+``conv_impl="xla"`` selects ``lax.conv_general_dilated``.
 
 Channel / latent / hidden sizes are constructor arguments defaulting to the paper values so
 that tests can run small models; the layer structure is fixed.
@@ -50,12 +55,10 @@ from jax import lax
 OBS_KEYS: tuple[str, str] = ("proprio", "height_scan")
 
 ENCODER_MODES = ("per_robot", "shared")
+CONV_IMPLS = ("im2col", "xla")
 
 Params = Any  # nested dict of arrays: {"actor": {...}, "critic": {...}}
 Obs = Mapping[str, jax.Array]
-
-
-CONV_IMPLS = ("im2col", "xla")
 
 
 def _same_padding(size: int, stride: int, k: int = 3) -> tuple[tuple[int, int], int]:
@@ -81,10 +84,8 @@ def im2col_3x3(x: jax.Array, stride: int) -> jax.Array:
 class Conv3x3(nn.Module):
     """3x3 "SAME" convolution, NHWC, with ``nn.Conv``'s parameters and init.
 
-    ``impl="im2col"`` computes it as patches @ kernel. Under ``nn.vmap`` with per-robot kernels
-    this stays a batched matmul, whereas ``impl="xla"`` (``lax.conv_general_dilated``) becomes a
-    grouped convolution whose kernel gradient XLA handles slowly (about 7-15x slower on CPU).
-    Both give the same result (tested).
+    ``impl="im2col"``: patches @ kernel (see the module docstring for why);
+    ``impl="xla"``: ``lax.conv_general_dilated``. Both equal ``nn.Conv`` (tested).
     """
 
     features: int

@@ -15,7 +15,9 @@ computes GAE and normalizer statistics for its envs, then all-gathers the flat b
 every device can apply the *same* global permutation and take its 1/G slice of every minibatch.
 Gradients, KL and loss metrics are ``pmean``-ed, normalizer statistics ``psum``-combined, and
 advantages normalized with global moments, so G devices compute the same update as one device
-on the full batch (up to float reduction order).
+on the full batch (up to float reduction order). After the all-gather every device holds the
+whole rollout batch (as a single device would); the forward/backward work is split G ways.
+``shard_map`` runs with ``check_vma=False`` (see ``shard_update``).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax import lax
-from jax.sharding import Mesh, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from algos import losses
 from algos.networks import OBS_KEYS, Networks, make_networks
@@ -136,7 +138,7 @@ class Transition:
 
 @flax.struct.dataclass
 class _Samples:
-    """Flattened per-sample training data, every field ``[S, ...]``."""
+    """Per-sample training data, every field ``[T, W, ...]`` (a Transition plus GAE outputs)."""
 
     obs: dict
     action: jax.Array
@@ -234,32 +236,36 @@ def make_policy(
 
 
 def _info_step_metrics(info: Mapping[str, Any], done: jax.Array, num_envs: int) -> dict:
-    """Per-step reductions of ``info``: mean of every ``[W]`` float entry (``final_obs`` aside),
-    a done-masked sum/count for ``episode/*`` entries (valid only where done), and ``info["log"]``
-    scalars as given."""
-    out = {}
+    """Per-step reductions of ``info`` (all scalars):
+
+    - ``mean``: mean over envs of every ``[W]`` float entry (``final_obs`` excluded; entries of
+      other shapes are ignored), plus every ``info["log"]`` scalar as given;
+    - ``done_sum``: for ``episode/*`` ``[W]`` entries (per-episode values valid only where
+      done) the sum over the envs that are done at this step.
+    """
     done_f = done.astype(jnp.float32)
+    means, done_sums = {}, {}
     for k, v in info.items():
         if k in ("final_obs", "log") or not isinstance(v, jax.Array):
             continue
         if v.shape == (num_envs,) and jnp.issubdtype(v.dtype, jnp.floating):
-            out[("mean", k)] = jnp.mean(v)
+            means[k] = jnp.mean(v)
             if k.startswith("episode/"):
-                out[("done_sum", k)] = jnp.sum(v * done_f)
+                done_sums[k] = jnp.sum(v * done_f)
     for k, v in info.get("log", {}).items():
-        out[("mean", k)] = jnp.asarray(v, jnp.float32)
-    return out
+        means[k] = jnp.asarray(v, jnp.float32)
+    return {"mean": means, "done_sum": done_sums}
 
 
 def _reduce_rollout_metrics(m: dict, done_count: jax.Array) -> dict:
-    """``m`` leaves are ``[T]`` per-step values; ``done_count`` ``[T]`` done envs per step."""
+    """``m`` leaves are ``[T]`` per-step values; ``done_count`` ``[T]`` done envs per step.
+
+    Means are averaged over T; done sums become the mean over all episodes that finished in the
+    rollout, logged as ``<key>@done`` (NaN if none finished)."""
     n_done = jnp.sum(done_count)
-    out = {}
-    for (kind, k), v in m.items():
-        if kind == "mean":
-            out[k] = jnp.mean(v)
-        else:  # done-masked mean over all finished episodes of the rollout
-            out[k + "@done"] = jnp.where(n_done > 0, jnp.sum(v) / jnp.maximum(n_done, 1.0), jnp.nan)
+    out = {k: jnp.mean(v) for k, v in m["mean"].items()}
+    for k, v in m["done_sum"].items():
+        out[k + "@done"] = jnp.where(n_done > 0, jnp.sum(v) / jnp.maximum(n_done, 1.0), jnp.nan)
     return out
 
 
@@ -301,9 +307,13 @@ def make_rollout(env, config: PPOConfig, networks: Networks) -> Callable:
             )
             done = jnp.logical_or(terminated, truncated)
             step_metrics = _info_step_metrics(info, done, num_envs)
-            step_metrics[("mean", "rollout/reward_mean")] = jnp.mean(reward)
-            step_metrics[("mean", "rollout/terminated_frac")] = jnp.mean(terminated.astype(jnp.float32))
-            step_metrics[("mean", "rollout/truncated_frac")] = jnp.mean(truncated.astype(jnp.float32))
+            step_metrics["mean"].update(
+                {
+                    "rollout/reward_mean": jnp.mean(reward),
+                    "rollout/terminated_frac": jnp.mean(terminated.astype(jnp.float32)),
+                    "rollout/truncated_frac": jnp.mean(truncated.astype(jnp.float32)),
+                }
+            )
             done_count = jnp.sum(done.astype(jnp.float32))
             return (key, env_state, next_obs), (transition, step_metrics, done_count)
 
@@ -321,10 +331,26 @@ def make_rollout(env, config: PPOConfig, networks: Networks) -> Callable:
     return rollout
 
 
-def _flatten_env_major(x: jax.Array) -> jax.Array:
-    """``[T, W, ...] -> [W*T, ...]`` with sample index ``w*T + t``: contiguous env shards map to
-    contiguous sample ranges, so all-gathering device shards reproduces the 1-device order."""
-    return jnp.swapaxes(x, 0, 1).reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+def _global_norm(tree) -> jax.Array:
+    """sqrt(Σ g²) over all leaves (the norm ``clip_by_global_norm`` clips)."""
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
+
+
+def _rollout_value_stats(advantages, returns, values, axis_name) -> dict:
+    """Advantage moments and explained variance 1 - Var[R - V] / Var[R] over the (global) batch."""
+
+    def mean(x):
+        m = jnp.mean(x)
+        return m if axis_name is None else lax.pmean(m, axis_name)
+
+    def var(x):
+        return mean((x - mean(x)) ** 2)
+
+    return {
+        "train/advantage_mean": mean(advantages),
+        "train/advantage_std": jnp.sqrt(var(advantages)),
+        "train/explained_variance": 1.0 - var(returns - values) / (var(returns) + 1e-8),
+    }
 
 
 def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] = None) -> Callable:
@@ -393,25 +419,29 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
             advantage=advantages,
             ret=returns,
         )
-        samples = jax.tree.map(_flatten_env_major, samples)
         if axis_name is None:
             num_devices, device = 1, 0
         else:
             num_devices, device = lax.axis_size(axis_name), lax.axis_index(axis_name)
+            # [T, W/G, ...] -> [T, W, ...] in global env order on every device, so that all
+            # devices can index the same global permutation.
             samples = jax.tree.map(
-                lambda x: lax.all_gather(x, axis_name, axis=0, tiled=True), samples
+                lambda x: lax.all_gather(x, axis_name, axis=1, tiled=True), samples
             )
-        num_samples = samples.ret.shape[0]
+        num_steps, num_envs = samples.ret.shape
+        num_samples = num_steps * num_envs
         if num_samples % num_mb or (num_samples // num_mb) % num_devices:
             raise ValueError(
-                f"T*W={num_samples} must divide into {num_mb} minibatches of a multiple of "
-                f"{num_devices} devices"
+                f"T*W={num_samples} must split into {num_mb} minibatches whose size is a "
+                f"multiple of the {num_devices} devices"
             )
         mb_size = num_samples // num_mb
 
         def minibatch_step(carry, idx):
             params, opt_state, lr = carry
-            mb = jax.tree.map(lambda x: x[idx], samples)
+            # Sample i is (t, w) = (i % T, i // T); gather in place, no flattened copy.
+            t_idx, w_idx = idx % num_steps, idx // num_steps
+            mb = jax.tree.map(lambda x: x[t_idx, w_idx], samples)
             adv = mb.advantage
             if config.normalize_advantage:
                 adv = losses.normalize_advantages(adv, axis_name)
@@ -420,7 +450,7 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
                 # Equal shard sizes: mean of per-device mean-loss gradients = full-minibatch gradient.
                 grads = lax.pmean(grads, axis_name)
                 aux = lax.pmean(aux, axis_name)
-            aux["grad_norm"] = optax.global_norm(grads)
+            aux["grad_norm"] = _global_norm(grads)
             # rsl_rl order: adapt the LR from this minibatch's KL, then step with the new LR.
             lr = adapt_learning_rate(
                 lr, aux["kl"], config.desired_kl, config.lr_factor, config.lr_min, config.lr_max
@@ -431,8 +461,8 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
             return (params, opt_state, lr), aux
 
         def epoch(carry, epoch_key):
-            # Same key on every device -> same global permutation; device g takes slice g of
-            # each minibatch: perm[k*mb + g*mb/G : k*mb + (g+1)*mb/G].
+            # Same key on every device -> same global permutation of the T*W sample indices;
+            # device g takes slice g of each minibatch: perm[k*mb + g*mb/G : k*mb + (g+1)*mb/G].
             perm = jax.random.permutation(epoch_key, num_samples)
             perm = perm.reshape(num_mb, num_devices, mb_size // num_devices)
             idx = lax.dynamic_index_in_dim(perm, device, axis=1, keepdims=False)
@@ -444,13 +474,7 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
         )
         metrics = {f"train/{k}": jnp.mean(v) for k, v in aux.items()}
         metrics["train/learning_rate"] = lr
-        # Explained variance of the rollout values w.r.t. the GAE returns (global: samples are
-        # gathered on every device).
-        metrics["train/explained_variance"] = 1.0 - jnp.var(samples.ret - samples.value) / (
-            jnp.var(samples.ret) + 1e-8
-        )
-        metrics["train/advantage_mean"] = jnp.mean(samples.advantage)
-        metrics["train/advantage_std"] = jnp.std(samples.advantage)
+        metrics.update(_rollout_value_stats(advantages, returns, batch.value, axis_name))
         # Fold this rollout's raw observations into the stats used by the next rollout.
         normalizer = update_normalizer(ts.normalizer, batch.obs, axis_name)
         new_ts = ts.replace(
@@ -466,20 +490,36 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
     return update
 
 
-def shard_update(update_fn: Callable, mesh: Mesh) -> Callable:
-    """Jit ``update_fn`` (from ``make_update(..., axis_name=mesh.axis_names[0])``) data-parallel.
+def shard_update(update_fn: Callable, mesh: Mesh, compiler_options: Optional[dict] = None) -> Callable:
+    """Data-parallel ``update(train_state, batch)`` from ``make_update(..., axis_name=<mesh axis>)``.
 
     ``train_state`` is replicated, every ``Transition`` leaf ``[T, W, ...]`` is sharded along W
-    over the mesh's single axis; outputs are replicated.
+    over the mesh's single axis (W must be divisible by the device count); outputs are
+    replicated. Inputs are ``device_put`` to those shardings first, so a batch produced on one
+    device (a single simulator) is scattered here. ``compiler_options`` go to ``jax.jit``.
     """
     (axis,) = mesh.axis_names
-    sharded = jax.shard_map(
-        update_fn,
-        mesh=mesh,
-        in_specs=(P(), P(None, axis)),
-        out_specs=(P(), P()),
+    replicated, by_env = NamedSharding(mesh, P()), NamedSharding(mesh, P(None, axis))
+    # check_vma=False: with replication checking on, autodiff of a device-varying loss w.r.t.
+    # replicated params already psums the gradient (so our explicit pmean would see the *sum*
+    # over devices). Without it, gradients are per-device and the explicit pmean averages them
+    # (the classic pmap semantics, stable across JAX versions). Replication of the outputs is
+    # guaranteed by construction: they come from pmean/psum-ed or replicated inputs.
+    sharded = jax.jit(
+        jax.shard_map(
+            update_fn,
+            mesh=mesh,
+            in_specs=(P(), P(None, axis)),
+            out_specs=(P(), P()),
+            check_vma=False,
+        ),
+        compiler_options=compiler_options,
     )
-    return jax.jit(sharded)
+
+    def update(ts: TrainState, batch: Transition):
+        return sharded(jax.device_put(ts, replicated), jax.device_put(batch, by_env))
+
+    return update
 
 
 def make_mesh(devices=None, axis_name: str = "data") -> Mesh:

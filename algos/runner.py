@@ -1,0 +1,215 @@
+"""Host training loop (rsl_rl ``OnPolicyRunner`` style, JAX-jitted inside).
+
+Each iteration is exactly one jitted ``rollout`` call and one jitted ``update`` call; the host
+only times them, logs, and checkpoints. Outputs in ``out_dir``:
+
+- ``config.json``: resolved ``PPOConfig`` + env sizes + seed,
+- ``checkpoints/ckpt_<it>.msgpack``: train state, last obs, and (if the env supports it) the
+  env state, every ``checkpoint_every`` iterations and at the end,
+- ``metrics.csv`` and ``tb/`` via ``newtoncarry.logging.RunLogger``.
+
+Exact resume needs the env's state outside JAX: if the env has ``save_state(env_state) ->
+pytree of numpy`` and ``restore_state(pytree) -> env_state`` they are used; the restored pytree
+has the same structure as ``save_state`` returned for a freshly reset env. Without them the
+env is reset on resume (training continues, but not bit-identically).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import warnings
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+from flax import serialization
+from tqdm.auto import tqdm
+
+from algos import checkpoint as ckpt
+from algos import ppo
+from newtoncarry.logging import RunLogger
+
+
+def _env_info(env) -> dict:
+    return {"num_envs": env.num_envs, "num_robots": env.num_robots, "action_dim": env.action_dim}
+
+
+def _scalars(tree: dict) -> dict:
+    return {k: float(v) for k, v in jax.device_get(tree).items()}
+
+
+def _config_diff(saved: dict, current: dict) -> dict:
+    current = json.loads(json.dumps(current))  # tuples -> lists, as saved
+    return {k: (saved.get(k), v) for k, v in current.items() if saved.get(k) != v}
+
+
+def _restore(path: str, env, ts, env_state, obs):
+    """Rebuild (train_state, env_state, obs, metadata) from a checkpoint, using freshly
+    initialized objects as structure templates."""
+    raw, meta = ckpt.restore_checkpoint(path)
+    to_jax = lambda tree: jax.tree.map(jnp.asarray, tree)  # noqa: E731
+    ts = to_jax(serialization.from_state_dict(ts, raw["train_state"]))
+    obs = to_jax(serialization.from_state_dict(obs, raw["obs"]))
+    if "env_state" in raw and hasattr(env, "restore_state"):
+        saved = serialization.from_state_dict(env.save_state(env_state), raw["env_state"])
+        env_state = env.restore_state(saved)
+    else:
+        warnings.warn("checkpoint has no env state (or env cannot restore): env was reset")
+    return ts, env_state, obs, meta
+
+
+def train(
+    env,
+    config: ppo.PPOConfig,
+    out_dir: str | os.PathLike,
+    iterations: int,
+    seed: int = 0,
+    resume: bool = False,
+    checkpoint_every: int = 50,
+    log_every: int = 1,
+    progress: bool = True,
+    mesh: Optional[jax.sharding.Mesh] = None,
+    keep_checkpoints: Optional[int] = None,
+    compiler_options: Optional[dict] = None,
+) -> tuple[ppo.TrainState, list[dict]]:
+    """Run ``iterations`` PPO iterations (on top of the checkpoint when resuming).
+
+    Args:
+        env: protocol env (``num_envs``, ``num_robots``, ``action_dim``, ``reset``, ``step``).
+        config: ``PPOConfig``; ``config.num_envs`` must equal ``env.num_envs``.
+        out_dir: run directory.
+        iterations: number of iterations to run in this call (rsl_rl ``learn`` semantics);
+            0 only writes a checkpoint of the initial state.
+        seed: PRNG seed for parameters, env reset and sampling (ignored state-wise on resume,
+            where everything comes from the checkpoint).
+        resume: continue from ``latest_checkpoint(out_dir/checkpoints)`` if there is one.
+        checkpoint_every: save every M iterations (and always at the end).
+        log_every: write a logger row every k iterations (history keeps every iteration).
+        progress: show a tqdm bar.
+        mesh: optional 1-D ``Mesh``; the update then runs data-parallel over its devices
+            (the rollout stays on one device).
+        keep_checkpoints: keep only the newest k checkpoint files.
+        compiler_options: XLA options for every ``jax.jit`` here (e.g. the tests use
+            ``{"xla_backend_optimization_level": 0}`` to cut CPU compile time).
+    Returns:
+        final train state and the list of per-iteration metric dicts (``"iteration"`` = step).
+        The first iteration's timings include compilation.
+    """
+    if config.num_envs != env.num_envs:
+        raise ValueError(f"config.num_envs={config.num_envs} != env.num_envs={env.num_envs}")
+    out_dir = os.fspath(out_dir)
+    ckpt_dir = os.path.join(out_dir, "checkpoints")
+    os.makedirs(out_dir, exist_ok=True)
+
+    jit = lambda f: jax.jit(f, compiler_options=compiler_options)  # noqa: E731
+    networks = ppo.make_networks_from_config(config, env.action_dim)
+    init_key, env_key = jax.random.split(jax.random.PRNGKey(seed))
+    env_state, obs = jit(env.reset)(env_key)
+    ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs)
+
+    latest = ckpt.latest_checkpoint(ckpt_dir) if resume else None
+    if resume and latest is None:
+        warnings.warn(f"resume requested but no checkpoint in {ckpt_dir}: starting fresh")
+    if latest is not None:
+        ts, env_state, obs, meta = _restore(latest, env, ts, env_state, obs)
+        diff = _config_diff(meta.get("config", {}), config.to_dict())
+        if diff:
+            warnings.warn(f"resuming with a config that differs from the checkpoint: {diff}")
+    start = int(ts.iteration)
+
+    run_info = {"config": config.to_dict(), "env": _env_info(env), "seed": seed}
+    with open(os.path.join(out_dir, "config.json"), "w") as f:
+        json.dump(run_info, f, indent=2, sort_keys=True)
+
+    rollout = jit(ppo.make_rollout(env, config, networks))
+    if mesh is None:
+        update = jit(ppo.make_update(config, networks))
+        to_rollout_device = lambda ts: ts  # noqa: E731
+    else:
+        update = ppo.shard_update(
+            ppo.make_update(config, networks, mesh.axis_names[0]), mesh, compiler_options
+        )
+        # Replicated outputs of the sharded update would make the rollout run on every device
+        # (stepping the simulator G times); keep the rollout on the first device.
+        device0 = mesh.devices.flat[0]
+        to_rollout_device = lambda ts: jax.device_put(ts, device0)  # noqa: E731
+        # Commit the env carry to the same device so the rollout compiles once.
+        env_state, obs = jax.device_put((env_state, obs), device0)
+
+    def save(ts, env_state, obs):
+        tree = {"train_state": ts, "obs": obs}
+        if hasattr(env, "save_state"):
+            tree["env_state"] = env.save_state(env_state)
+        meta = dict(run_info, iteration=int(ts.iteration), has_env_state="env_state" in tree)
+        ckpt.save_checkpoint(ckpt_dir, int(ts.iteration), tree, meta, keep=keep_checkpoints)
+
+    samples_per_iter = config.num_steps * env.num_envs
+    history: list[dict] = []
+    logger = RunLogger(out_dir, resume_step=start if latest is not None else None)
+    bar = tqdm(range(start, start + iterations), disable=not progress, desc="ppo", unit="it")
+    try:
+        for _ in bar:
+            t0 = time.perf_counter()
+            ts, env_state, obs, batch, rollout_metrics = rollout(to_rollout_device(ts), env_state, obs)
+            jax.block_until_ready(batch)
+            t1 = time.perf_counter()
+            ts, update_metrics = update(ts, batch)
+            jax.block_until_ready(ts)
+            t2 = time.perf_counter()
+
+            it = int(ts.iteration)
+            metrics = {**_scalars(rollout_metrics), **_scalars(update_metrics)}
+            metrics.update(
+                {
+                    "perf/rollout_time_s": t1 - t0,
+                    "perf/update_time_s": t2 - t1,
+                    "perf/samples_per_s": samples_per_iter / (t2 - t0),
+                    "perf/total_samples": float(it * samples_per_iter),
+                }
+            )
+            history.append({"iteration": it, **metrics})
+            if (it - start) % log_every == 0:
+                logger.log(metrics, step=it)
+            bar.set_postfix(
+                reward=f"{metrics['rollout/reward_mean']:.3f}",
+                kl=f"{metrics['train/kl']:.4f}",
+                lr=f"{metrics['train/learning_rate']:.1e}",
+            )
+            if it % checkpoint_every == 0:
+                save(ts, env_state, obs)
+        if not history or history[-1]["iteration"] % checkpoint_every != 0:
+            save(ts, env_state, obs)
+    finally:
+        logger.close()
+        bar.close()
+    return ts, history
+
+
+def load_policy(
+    checkpoint_path: str,
+    example_obs: dict,
+    deterministic: bool = True,
+    compiler_options: Optional[dict] = None,
+):
+    """Rebuild a policy from a checkpoint for evaluation.
+
+    ``example_obs``: an observation batch with the run's shapes (e.g. from ``env.reset``).
+    Returns ``(act, train_state, metadata)`` where ``act(obs, key=None) -> action`` is jitted
+    (deterministic = Gaussian mean).
+    """
+    raw, meta = ckpt.restore_checkpoint(checkpoint_path)
+    config = ppo.PPOConfig.from_dict(meta["config"])
+    networks = ppo.make_networks_from_config(config, meta["env"]["action_dim"])
+    template = jax.eval_shape(
+        lambda o: ppo.init_train_state(jax.random.PRNGKey(0), config, networks, o), example_obs
+    )
+    ts = jax.tree.map(jnp.asarray, serialization.from_state_dict(template, raw["train_state"]))
+    # Parameters are arguments, not closure constants, so they are not baked into the program.
+    policy = jax.jit(ppo.make_policy(config, networks, deterministic), compiler_options=compiler_options)
+
+    def act(obs, key=None):
+        return policy(ts.params, ts.normalizer, obs, key)
+
+    return act, ts, meta

@@ -1,0 +1,117 @@
+import flax.linen as nn
+import jax
+import numpy as np
+import pytest
+
+from tests.toy_env import fast_jit
+from algos.networks import (
+    Conv3x3,
+    ScanEncoders,
+    make_networks,
+    proprio_dim,
+)
+
+
+def _obs(n, batch=3, seed=0):
+    # numpy data: eager jax.random would compile a PRNG kernel per shape.
+    rng = np.random.default_rng(seed)
+    return {
+        "proprio": rng.normal(size=(batch, proprio_dim(n))).astype(np.float32),
+        "height_scan": rng.normal(size=(batch, n, 24, 12)).astype(np.float32),
+    }
+
+
+def _encoder_params(params):
+    return params["actor"]["Trunk_0"]["ScanEncoders_0"]
+
+
+@pytest.mark.parametrize("mode", ["per_robot", "shared"])
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
+def test_output_shapes_full_size(n, mode):
+    # Paper sizes; eval_shape traces init/apply without running the convolutions.
+    nets = make_networks(16 * n, mode)
+    obs = _obs(n, batch=5)
+    params = jax.eval_shape(nets.init, jax.random.PRNGKey(0), obs)
+    mean, log_std = jax.eval_shape(nets.actor, params, obs)
+    value = jax.eval_shape(nets.critic, params, obs)
+    assert mean.shape == (5, 16 * n) and log_std.shape == (16 * n,) and value.shape == (5,)
+    enc = _encoder_params(params)
+    if mode == "per_robot":
+        p = enc["per_robot"]
+        assert p["Conv3x3_0"]["kernel"].shape == (n, 3, 3, 1, 16)
+        assert p["Conv3x3_1"]["kernel"].shape == (n, 3, 3, 16, 32)
+        assert p["Dense_0"]["kernel"].shape == (n, 12 * 6 * 32, 64)
+    else:
+        p = enc["shared"]
+        assert p["Conv3x3_0"]["kernel"].shape == (3, 3, 1, 16)
+        assert p["Dense_0"]["kernel"].shape == (12 * 6 * 32, 64)
+    # MLP input = proprio + N latents of 64.
+    mlp_in = params["critic"]["Trunk_0"]["Dense_0"]["kernel"].shape
+    assert mlp_in == (proprio_dim(n) + 64 * n, 512)
+
+
+def test_per_robot_distinct_vs_shared_single_param_set():
+    n = 3
+    obs = _obs(n)
+    per = make_networks(16 * n, "per_robot", hidden_sizes=(16,), latent_dim=8, conv_channels=(4, 8))
+    sh = make_networks(16 * n, "shared", hidden_sizes=(16,), latent_dim=8, conv_channels=(4, 8))
+    p_per = _encoder_params(fast_jit(per.init)(jax.random.PRNGKey(0), obs))["per_robot"]
+    p_sh = _encoder_params(fast_jit(sh.init)(jax.random.PRNGKey(0), obs))["shared"]
+    n_per = sum(x.size for x in jax.tree.leaves(p_per))
+    n_sh = sum(x.size for x in jax.tree.leaves(p_sh))
+    assert n_per == n * n_sh
+    k = np.asarray(p_per["Conv3x3_0"]["kernel"])
+    for i in range(n):
+        for j in range(i + 1, n):
+            assert not np.allclose(k[i], k[j])  # independently initialized per robot
+
+
+def test_encoder_modes_semantics():
+    # Same scan for every robot: shared encoder gives identical latents, per-robot ones differ.
+    n = 4
+    rng = np.random.default_rng(1)
+    scan = np.broadcast_to(rng.normal(size=(2, 1, 24, 12)), (2, n, 24, 12)).astype(np.float32)
+    for mode, expect_equal in [("shared", True), ("per_robot", False)]:
+        enc = ScanEncoders(mode, (4, 8), 8)
+        variables = fast_jit(enc.init)(jax.random.PRNGKey(0), scan)
+        lat = np.asarray(fast_jit(enc.apply)(variables, scan))
+        assert lat.shape == (2, n, 8)
+        assert np.allclose(lat[:, 0], lat[:, 1]) == expect_equal
+    # Shared mode is permutation-equivariant over robots.
+    scans = rng.normal(size=(2, n, 24, 12)).astype(np.float32)
+    enc = ScanEncoders("shared", (4, 8), 8)
+    apply = fast_jit(enc.apply)
+    v = fast_jit(enc.init)(jax.random.PRNGKey(0), scans)
+    perm = np.array([2, 0, 3, 1])
+    np.testing.assert_allclose(apply(v, scans[:, perm]), np.asarray(apply(v, scans))[:, perm], atol=1e-6)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_conv_impls_match_flax_conv(stride):
+    x = np.random.default_rng(0).normal(size=(2, 24, 12, 3)).astype(np.float32)
+    ref = nn.Conv(5, (3, 3), strides=stride, padding="SAME")
+    variables = fast_jit(ref.init)(jax.random.PRNGKey(1), x)
+    want = fast_jit(ref.apply)(variables, x)
+    assert want.shape == ((2, 24, 12, 5) if stride == 1 else (2, 12, 6, 5))
+    for impl in ["im2col", "xla"]:
+        got = fast_jit(Conv3x3(5, stride, impl).apply)(variables, x)
+        np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_uses_only_proprio_and_scan_and_log_std_init():
+    n = 2
+    nets = make_networks(32, "per_robot", init_log_std=np.log(0.5), hidden_sizes=(16,), latent_dim=8,
+                         conv_channels=(4, 8))
+    obs = _obs(n)
+    params = fast_jit(nets.init)(jax.random.PRNGKey(0), obs)
+    actor, critic = fast_jit(nets.actor), fast_jit(nets.critic)
+    mean, log_std = actor(params, obs)
+    np.testing.assert_allclose(log_std, np.full(32, np.log(0.5)), rtol=1e-6)
+    mean2, _ = actor(params, dict(obs, extra=np.ones((3, 7), np.float32)))
+    np.testing.assert_array_equal(mean, mean2)
+    v1 = critic(params, obs)
+    v2 = critic(params, dict(obs, height_scan=obs["height_scan"] + 1.0))
+    assert not np.allclose(v1, v2)  # the scan actually reaches the output
+    # Arbitrary leading batch dims ([T, W, ...]) are supported.
+    obs_tw = jax.tree.map(lambda x: np.stack([x, x]), obs)
+    assert critic(params, obs_tw).shape == (2, 3)

@@ -1,0 +1,134 @@
+import csv
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from algos import checkpoint as ckpt
+from algos import runner
+from newtoncarry.logging import RunLogger
+from tests.toy_env import FAST_COMPILE, ToyCarryEnv, fast_jit, persistent_compile_cache, tiny_config
+
+W, K = 32, 16  # envs, iterations of the straight run
+CONFIG = tiny_config(num_envs=W, num_steps=8, update_epochs=4)
+
+
+def _env():
+    return ToyCarryEnv(num_envs=W, num_robots=2)
+
+
+def _train(out_dir, iterations, resume=False, progress=False):
+    return runner.train(
+        _env(), CONFIG, out_dir, iterations, seed=3, resume=resume, checkpoint_every=K // 2,
+        progress=progress, compiler_options=FAST_COMPILE,
+    )
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compile_cache(tmp_path_factory):
+    with persistent_compile_cache(tmp_path_factory.mktemp("jax_cache")):
+        yield
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+    out = tmp_path_factory.mktemp("straight")
+    ts, history = _train(out, K)
+    return out, ts, history
+
+
+def _csv_rows(path):
+    with open(path, newline="") as f:
+        lines = f.read().splitlines()
+    assert sum(line.startswith("step,") for line in lines) == 1  # exactly one header
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _evaluate(checkpoint_path, steps=32):
+    """Mean reward of the deterministic policy from a fixed reset."""
+    env = _env()
+    env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(123))
+    act, _, _ = runner.load_policy(checkpoint_path, obs, compiler_options=FAST_COMPILE)
+    step = fast_jit(env.step)
+    total = 0.0
+    for _ in range(steps):
+        env_state, obs, reward, *_ = step(env_state, act(obs))
+        total += float(reward.mean())
+    return total / steps
+
+
+def test_training_improves_reward(straight, tmp_path):
+    out, _, history = straight
+    rewards = np.array([h["rollout/reward_mean"] for h in history])
+    assert rewards[-4:].mean() > rewards[:4].mean() + 0.05, rewards
+    # Deterministic policy: trained vs untrained (0 iterations, same seed -> same initial params).
+    runner.train(_env(), CONFIG, tmp_path, 0, seed=3, progress=False, compiler_options=FAST_COMPILE)
+    untrained = _evaluate(ckpt.latest_checkpoint(tmp_path / "checkpoints"))
+    trained = _evaluate(ckpt.latest_checkpoint(out / "checkpoints"))
+    assert trained > untrained + 0.1, (untrained, trained)
+
+
+def test_resume_matches_straight_run(straight, tmp_path):
+    out, ts_straight, hist_straight = straight
+    _, hist_a = _train(tmp_path, K // 2, progress=True)
+    ts_resumed, hist_b = _train(tmp_path, K // 2, resume=True)
+    assert [h["iteration"] for h in hist_a + hist_b] == list(range(1, K + 1))
+    assert int(ts_resumed.iteration) == K
+    np.testing.assert_array_equal(ts_resumed.key, ts_straight.key)
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7),
+        ts_resumed, ts_straight,
+    )
+    for a, b in zip(hist_b, hist_straight[K // 2:]):  # same rollouts after the resume
+        assert a["rollout/reward_mean"] == pytest.approx(b["rollout/reward_mean"], rel=1e-6)
+        assert a["train/learning_rate"] == pytest.approx(b["train/learning_rate"], rel=1e-6)
+    # One CSV, one header, steps 1..K continuing across the resume.
+    rows = _csv_rows(tmp_path / "metrics.csv")
+    assert [int(r["step"]) for r in rows] == list(range(1, K + 1))
+    assert [os.path.basename(p) for p in ckpt.list_checkpoints(tmp_path / "checkpoints")] == [
+        f"ckpt_{K // 2:09d}.msgpack", f"ckpt_{K:09d}.msgpack"]
+    with open(tmp_path / "config.json") as f:
+        saved = json.load(f)
+    assert saved["config"]["num_envs"] == W and saved["env"]["num_robots"] == 2
+
+
+def test_logged_metrics(straight):
+    out, _, history = straight
+    keys = set(history[-1])
+    expected = {
+        "rollout/reward_mean", "reward/tracking", "curriculum/level", "episode/length@done",
+        "episode/return@done", "rollout/episode_length_est", "train/kl", "train/learning_rate",
+        "train/policy_loss", "train/value_loss", "train/entropy", "train/grad_norm",
+        "perf/samples_per_s", "perf/rollout_time_s", "perf/update_time_s",
+    }
+    assert expected <= keys, expected - keys
+    assert "per_robot_thing" not in keys  # only [W] entries are averaged
+    assert history[-1]["curriculum/level"] == pytest.approx(0.5)
+    assert 1.0 <= history[-1]["episode/length@done"] <= 32.0
+    rows = _csv_rows(out / "metrics.csv")
+    assert float(rows[-1]["train/kl"]) == pytest.approx(history[-1]["train/kl"])
+    assert any(name.startswith("events.out.tfevents") for name in os.listdir(out / "tb"))
+
+
+def test_run_logger_new_keys_and_resume(tmp_path):
+    with RunLogger(tmp_path) as log:
+        log.log({"a": 1.0}, step=1)
+        log.log({"a": 2.0, "b": 5.0}, step=2)  # new column -> header widened
+        log.log({"a": 3.0, "b": 6.0}, step=3)
+    rows = _csv_rows(tmp_path / "metrics.csv")
+    assert list(rows[0]) == ["step", "a", "b"]
+    assert [(r["step"], r["a"], r["b"]) for r in rows] == [("1", "1.0", ""), ("2", "2.0", "5.0"),
+                                                           ("3", "3.0", "6.0")]
+    # Resume from a checkpoint at step 2: the stale row 3 goes, numbering continues, no 2nd header.
+    with RunLogger(tmp_path, resume_step=2) as log:
+        log.log({"a": 30.0, "b": 60.0}, step=3)
+        log.log({"a": 40.0, "b": 70.0}, step=4)
+    rows = _csv_rows(tmp_path / "metrics.csv")
+    assert [(r["step"], r["a"]) for r in rows] == [("1", "1.0"), ("2", "2.0"), ("3", "30.0"), ("4", "40.0")]
+    # A fresh (non-resume) logger starts a new file.
+    with RunLogger(tmp_path, tensorboard=False) as log:
+        log.log({"c": 1.0}, step=1)
+    assert [list(r) for r in _csv_rows(tmp_path / "metrics.csv")] == [["step", "c"]]
