@@ -289,18 +289,23 @@ class TeamCarryEnv:
             "command": state.command,  # [W, 3] the command this step was rewarded against
             "curriculum/terrain_level": terrain_level.astype(jnp.float32),
             "curriculum/command_level": command_level.astype(jnp.float32),
-            "episode/done": done.astype(jnp.float32),
+            "done": done.astype(jnp.float32),
             "nan_resets": state.nan_resets + jnp.sum(~finite),
             "overflow_resets": state.overflow_resets + jnp.sum(overflow),
             "contact_overflow_steps": jnp.any(capacity_overflow).astype(jnp.int32),
-            "log": {
-                "episode/length_s": jnp.sum(t * done) * self.dt / jnp.maximum(n_done, 1),
-                "episode/mean_tracking": jnp.sum(mean_tracking * done) / jnp.maximum(n_done, 1),
-                "episode/count": n_done.astype(jnp.float32),
-                **{f"episode/{k}": jnp.sum(v * done) / jnp.maximum(n_done, 1) / cfg.episode_length
-                   for k, v in episode_sums.items()},
-            },
+            # Per-episode values [W], meaningful where the episode ended (the runner
+            # logs their mean over finished episodes as "episode/<name>@done").
+            "episode/length_s": t.astype(jnp.float32) * self.dt,
+            "episode/mean_tracking": mean_tracking,
+            "episode/travelled_m": travelled,
+            **{f"episode/{k}": v / cfg.episode_length for k, v in episode_sums.items()},
         })
+        info["log"] = {  # scalars, logged as given
+            "counters/nan_resets": info["nan_resets"].astype(jnp.float32),
+            "counters/overflow_resets": info["overflow_resets"].astype(jnp.float32),
+            "counters/contact_overflow": info["contact_overflow_steps"].astype(jnp.float32),
+            "counters/episodes": (state.episodes + n_done).astype(jnp.float32),
+        }
         new_state = EnvState(
             key=key, t=jnp.where(done, 0, t), command=new_command, command_level=command_level,
             terrain_level=terrain_level, terrain_column=state.terrain_column,
