@@ -260,7 +260,8 @@ def main(argv=None) -> dict:
         log("physics", bench_physics(sim, args.repeats))
     if sections & {"mujoco_warp", "mjx"}:
         with tempfile.TemporaryDirectory() as tmp:
-            xml = export_team_mjcf(os.path.join(tmp, "team.xml"), team=model_cfg.team, sim=model_cfg.sim)
+            xml = export_team_mjcf(os.path.join(tmp, "team.xml"), team=model_cfg.team, sim=model_cfg.sim,
+                                   device=sim.device)
             if "mujoco_warp" in sections:
                 log("mujoco_warp", bench_mujoco_warp(xml, sim, args.repeats))
             if "mjx" in sections:

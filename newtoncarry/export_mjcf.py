@@ -22,7 +22,7 @@ from .config import RobotConfig, SimConfig, TeamConfig, validate_model_config, M
 
 
 def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConfig | None = None,
-                     sim: SimConfig | None = None) -> str:
+                     sim: SimConfig | None = None, device=None) -> str:
     import mujoco
     import warp as wp
 
@@ -32,9 +32,9 @@ def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConf
 
     robot, team, sim = robot or RobotConfig(), team or TeamConfig(), sim or SimConfig()
     validate_model_config(ModelConfig(robot=robot, team=team, sim=sim, num_worlds=1))
-    builder, _ = build_team(robot, team, gap=sim.contact_gap)
+    builder, _ = build_team(robot, team, gap=sim.contact_gap, device=device)
     builder.add_ground_plane(cfg=newton.ModelBuilder.ShapeConfig(mu=1.0, gap=sim.contact_gap))
-    model = builder.finalize(device="cpu")
+    model = builder.finalize(device=device)
     with tempfile.TemporaryDirectory() as tmp:
         raw = os.path.join(tmp, "team.xml")
         solver = newton.solvers.SolverMuJoCo(

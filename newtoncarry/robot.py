@@ -161,15 +161,17 @@ def effort_limits(cfg: RobotConfig) -> np.ndarray:
     return np.array([cfg.leg_effort_limit] * NUM_LEG_JOINTS + [cfg.arm_effort_limit] * 4, dtype=np.float32)
 
 
-def stand_height(cfg: RobotConfig) -> float:
-    """Base height [m] at which the feet of the default pose touch flat ground."""
+def stand_height(cfg: RobotConfig, device=None) -> float:
+    """Base height [m] at which the feet of the default pose touch flat ground.
+    ``device``: where to run the forward kinematics (the GPU machine's Warp cannot
+    compile CPU kernels, so this follows the simulation's device)."""
     b = newton.ModelBuilder()
     h = add_robot(b, cfg, wp.transform_identity(), "probe", newton.ModelBuilder.ShapeConfig())
     q = np.array(b.joint_q, dtype=np.float32)
     q[7:] = default_joint_positions(cfg)
-    model = b.finalize(device="cpu")
+    model = b.finalize(device=device)
     state = model.state()
-    newton.eval_fk(model, wp.array(q, dtype=float, device="cpu"), model.joint_qd, state)
+    newton.eval_fk(model, wp.array(q, dtype=float, device=model.device), model.joint_qd, state)
     body_q = state.body_q.numpy()
     shape_body = model.shape_body.numpy()
     shape_xf = model.shape_transform.numpy()

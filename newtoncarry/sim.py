@@ -367,7 +367,7 @@ class TeamSim:
         self.device = wp.get_device(cfg.sim.device)
         self.control_dt = cfg.sim.dt * cfg.sim.substeps
 
-        team_builder, self.team = build_team(cfg.robot, cfg.team, gap=cfg.sim.contact_gap)
+        team_builder, self.team = build_team(cfg.robot, cfg.team, gap=cfg.sim.contact_gap, device=self.device)
         self.terrain: TerrainGrid = build_terrain(cfg.terrain)
         self.model = self._build_model(team_builder, friction_floor)
         self.solver = newton.solvers.SolverMuJoCo(

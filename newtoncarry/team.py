@@ -92,14 +92,15 @@ def shape_config(gap: float) -> newton.ModelBuilder.ShapeConfig:
     return newton.ModelBuilder.ShapeConfig(density=0.0, mu=1.0, gap=gap)
 
 
-def build_team(robot_cfg: RobotConfig, team_cfg: TeamConfig, gap: float = 0.01) -> tuple[newton.ModelBuilder, TeamHandles]:
+def build_team(robot_cfg: RobotConfig, team_cfg: TeamConfig, gap: float = 0.01,
+               device=None) -> tuple[newton.ModelBuilder, TeamHandles]:
     """One world's builder with N robots, the payload and the N hinges."""
     layout = team_layout(team_cfg)
     extents = payload_extents(team_cfg)
     builder = newton.ModelBuilder()
     newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
     cfg = shape_config(gap)
-    base_z = rb.stand_height(robot_cfg)
+    base_z = rb.stand_height(robot_cfg, device)
     robots = [
         rb.add_robot(builder, robot_cfg, wp.transform(wp.vec3(x, y, base_z), wp.quat_identity()), f"robot{i}", cfg)
         for i, (x, y) in enumerate(layout)
