@@ -223,6 +223,14 @@ def peak_memory() -> dict:
     return out
 
 
+def write_json(path: str, results: dict) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(results, f, indent=2)
+    os.replace(tmp, path)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description="Team physics and environment throughput.")
     parser.add_argument("--robots", type=int, default=4)
@@ -255,6 +263,8 @@ def main(argv=None) -> dict:
     def log(name, value):
         results[name] = value
         print(f"[bench] {name}: {json.dumps(value)}", flush=True)
+        if args.json:  # after every section, so that a run cut off at its time limit keeps its numbers
+            write_json(args.json, results)
 
     if "physics" in sections:
         log("physics", bench_physics(sim, args.repeats))
@@ -290,9 +300,7 @@ def main(argv=None) -> dict:
         ratios["env_over_physics_x_substeps"] = results["env"]["env_steps_per_s"] * model_cfg.sim.substeps / phys
     log("ratios", ratios)
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
+        write_json(args.json, results)
         print(f"[bench] wrote {args.json}")
     wp.synchronize()
     return results

@@ -19,7 +19,10 @@ import math
 import os
 from typing import Mapping, Optional
 
-from tensorboardX import SummaryWriter
+try:
+    from tensorboardX import SummaryWriter
+except ImportError:  # e.g. the GPU machine's kit: CSV only, said once below
+    SummaryWriter = None
 
 
 class RunLogger:
@@ -46,7 +49,7 @@ class RunLogger:
                 logdir=os.path.join(self.out_dir, "tb"),
                 purge_step=None if resume_step is None else resume_step + 1,
             )
-            if tensorboard
+            if tensorboard and SummaryWriter is not None
             else None
         )
 
