@@ -683,13 +683,17 @@ class TeamSim:
             "joint_target_q": self.control.joint_target_q, "qacc_warmstart": d.qacc_warmstart,
             "geom_friction": mw.geom_friction, "body_mass": mw.body_mass, "body_inertia": mw.body_inertia,
             "prev_payload_vel": self._prev_payload_vel,
+            # MuJoCo Warp reads these two before recomputing them in the next step
+            # (found by restoring every buffer and removing them one at a time).
+            "cvel": d.cvel, "cdof_dot": d.cdof_dot,
         }
         arrays.update({f"readout/{k}": v for k, v in self.readout.items()})
         return arrays
 
     def snapshot(self) -> dict[str, np.ndarray]:
         """Host copy of the simulator's persistent buffers (for exact resume)."""
-        return {k: v.numpy() for k, v in self._persistent_arrays().items()}
+        # .copy(): on the CPU device numpy() is a view of the live buffer
+        return {k: v.numpy().copy() for k, v in self._persistent_arrays().items()}
 
     def restore(self, snap: dict[str, np.ndarray]) -> None:
         """Write a :meth:`snapshot` back in place (captured graphs stay valid)."""

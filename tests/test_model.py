@@ -243,3 +243,21 @@ def test_exported_mjcf_holds_its_stand_keyframe(tmp_path):
         mujoco.mj_step(m, d)
         assert anchor_errors().max() < 0.005
     assert d.xpos[m.body("payload").id][2] > 0.9
+
+
+def test_snapshot_restore_reproduces_the_simulation_exactly():
+    sim = make_sim(2, worlds=2)
+    rng = np.random.default_rng(0)
+    sim.set_inputs(targets=np.tile(sim.default_q, (2, 2, 1)) + rng.uniform(-0.3, 0.3, (2, 2, 16)))
+    for _ in range(5):
+        sim.step()
+    snap = sim.snapshot()
+    for _ in range(5):
+        sim.step()
+    reference = sim.state_0.joint_q.numpy().copy()
+    for _ in range(3):
+        sim.step()
+    sim.restore(snap)
+    for _ in range(5):
+        sim.step()
+    np.testing.assert_array_equal(sim.state_0.joint_q.numpy(), reference)

@@ -1,0 +1,33 @@
+"""Issue 4 on the real environment: the training CLI runs, and a resumed run equals a
+straight one (this exercises the simulator snapshot inside the checkpoint)."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from algos import checkpoint as ckpt
+from algos import runner
+from newtoncarry.env import TeamCarryEnv
+from scenarios.teams import scenario
+from tests.toy_env import FAST_COMPILE, tiny_config
+
+W, K = 2, 4
+
+
+def _train(out_dir, iterations, resume=False):
+    env = TeamCarryEnv(scenario(robots=2, envs=W))
+    return runner.train(env, tiny_config(num_envs=W, num_steps=6), out_dir, iterations, seed=5, resume=resume,
+                        checkpoint_every=K // 2, progress=False, compiler_options=FAST_COMPILE)
+
+
+def test_resume_on_the_team_environment_equals_a_straight_run(tmp_path):
+    straight, _ = _train(tmp_path / "straight", K)
+    _train(tmp_path / "split", K // 2)
+    resumed, history = _train(tmp_path / "split", K // 2, resume=True)
+    assert [h["iteration"] for h in history] == [K // 2 + 1, K]
+    a, b = jax.tree_util.tree_leaves(straight.params), jax.tree_util.tree_leaves(resumed.params)
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    assert any(float(np.abs(np.asarray(x)).sum()) > 0 for x in a)
+    assert ckpt.latest_checkpoint(tmp_path / "split" / "checkpoints")
