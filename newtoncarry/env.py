@@ -38,7 +38,7 @@ from . import rewards as rw
 from .bridge import SimFunctions
 from .config import EnvConfig, validate_model_config
 from .robot import effort_limits
-from .sim import TeamSim
+from .sim import MixedTeamSim, TeamSim
 
 PAYLOAD_OBS = 6
 ROBOT_OBS = 58
@@ -367,15 +367,15 @@ def validate_env_config(cfg: EnvConfig) -> None:
 
 
 class MixedTeamEnv:
-    """Several team sizes in one batch: one model and solver per N (measured cheaper
-    than padding every world to the largest team; see ``eval/bench.py --mixed``).
+    """Several team sizes in one batch, on a :class:`sim.MixedTeamSim` (one model and
+    solver per N, measured cheaper than padding; see ``eval/bench.py --sections mixed``).
     Observations, actions, rewards and infos are dicts keyed by N."""
 
     def __init__(self, cfgs: dict[int, EnvConfig]):
-        self.envs = {n: TeamCarryEnv(c) for n, c in sorted(cfgs.items())}
-        for n, env in self.envs.items():
-            if env.num_robots != n:
-                raise ValueError(f"config for key {n} builds teams of {env.num_robots} robots")
+        for n, c in cfgs.items():
+            validate_env_config(c)
+        self.sim = MixedTeamSim({n: c.model for n, c in cfgs.items()})
+        self.envs = {n: TeamCarryEnv(c, sim=self.sim.sims[n]) for n, c in sorted(cfgs.items())}
 
     def reset(self, key):
         keys = jax.random.split(key, len(self.envs))

@@ -703,3 +703,37 @@ class TeamSim:
 
     def numpy_readout(self) -> dict[str, np.ndarray]:
         return {k: v.numpy() for k, v in self.readout.items()}
+
+
+class MixedTeamSim:
+    """A batch that holds several team sizes: one :class:`TeamSim` (model and solver)
+    per N. ``SolverMuJoCo`` needs structurally identical worlds, so the other option
+    pads every world to the largest team and parks the unused robots; parked robots
+    still cost their full compute, and the measured padding cost (half N=2, half N=6,
+    ``eval/results/mixed_cpu_w16.json``) was 1.55x this layout's.
+
+    ``configs`` maps N to the ``ModelConfig`` of that group (its ``num_worlds`` worlds).
+    Inputs and read-outs are those of each group's simulation: ``sims[N].targets``,
+    ``sims[N].readout``, ...
+    """
+
+    def __init__(self, configs: dict[int, ModelConfig]):
+        for n, cfg in configs.items():
+            if cfg.team.num_robots != n:
+                raise ValueError(f"config for key {n} builds teams of {cfg.team.num_robots} robots")
+        self.sims = {n: TeamSim(cfg) for n, cfg in sorted(configs.items())}
+
+    @property
+    def num_worlds(self) -> dict[int, int]:
+        return {n: s.num_worlds for n, s in self.sims.items()}
+
+    def step(self) -> None:
+        for sim in self.sims.values():
+            sim.step()
+
+    def reset(self) -> None:
+        for sim in self.sims.values():
+            sim.reset()
+
+    def numpy_readout(self) -> dict[int, dict[str, np.ndarray]]:
+        return {n: s.numpy_readout() for n, s in self.sims.items()}

@@ -261,3 +261,21 @@ def test_snapshot_restore_reproduces_the_simulation_exactly():
     for _ in range(5):
         sim.step()
     np.testing.assert_array_equal(sim.state_0.joint_q.numpy(), reference)
+
+
+def test_mixed_team_sizes_step_and_reset_in_one_batch():
+    from newtoncarry.sim import MixedTeamSim
+
+    batch = MixedTeamSim({n: ModelConfig(team=TeamConfig(num_robots=n), num_worlds=2) for n in (2, 3)})
+    assert batch.num_worlds == {2: 2, 3: 2}
+    batch.sims[3].reset_mask.assign(np.array([0, 1], dtype=np.int32))
+    batch.sims[3].spawn.assign(np.array([[0, 0, 0, 0], [1.0, 2.0, 0, 0]], dtype=np.float32))
+    batch.reset()
+    for _ in range(5):
+        batch.step()
+    r = batch.numpy_readout()
+    assert r[2]["joint_q"].shape == (2, 2, 16) and r[3]["joint_q"].shape == (2, 3, 16)
+    assert r[3]["payload_pose"][1, :2] == pytest.approx([1.0, 2.0], abs=0.05)
+    assert max(r[n]["hinge_error"].max() for n in (2, 3)) < 0.005
+    with pytest.raises(ValueError, match="builds teams of 2"):
+        MixedTeamSim({3: ModelConfig(team=TeamConfig(num_robots=2))})
