@@ -185,34 +185,50 @@ def test_bad_configurations_raise_one_clear_value_error(kwargs, message):
         TeamSim(ModelConfig(**kwargs))
 
 
-def test_feet_stand_on_rough_cells_without_sinking():
+@pytest.mark.parametrize("kind, column", [("rough", 0), ("stairs", 0)])
+def test_feet_stand_on_cells_and_steps_without_sinking(kind, column):
     cfg = ModelConfig(team=TeamConfig(num_robots=2),
-                      terrain=TerrainConfig(kind="rough", num_levels=3, tile_size=6.0), num_worlds=1)
+                      terrain=TerrainConfig(kind=kind, num_levels=3, tile_size=6.0), num_worlds=1)
     sim = TeamSim(cfg)
     grid = sim.terrain
-    # the back robot on the spawn pad, the front one on cells of U[-5, 5] cm, dropped
-    # from just above the highest cell
-    spawn = np.array([[*(grid.tile_centers[1, 0] + [2.2, 0.0]), 0.055, 0.0]], dtype=np.float32)
+    # Level 1 of 3: cells of U[-5, 5] cm, or 3.5 cm steps climbing out of the pad. The back
+    # robot stands on the spawn pad, the front one on cells or the first steps; dropped
+    # from just above the highest point under the team.
+    center = grid.tile_centers[1, column]
+    spawn = np.array([[center[0] + 2.2, center[1], 0.055 if kind == "rough" else 0.075, 0.0]], dtype=np.float32)
     sim.reset_worlds([0], spawn=spawn)
     for _ in range(50):
         sim.step()
     body_q = sim.state_0.body_q.numpy()
     shape_body, shape_xf = sim.model.shape_body.numpy(), sim.model.shape_transform.numpy()
-    gaps = []
+    gaps, heights = [], []
     r = sim.numpy_readout()
     for robot in range(2):
         for k, foot in enumerate(sim.team.robots[robot].feet):
             X = body_q[shape_body[foot]]
             p = np.array(wp.transform_point(wp.transform(wp.vec3(*X[:3]), wp.quat(*X[3:])), wp.vec3(*shape_xf[foot][:3])))
             if r["foot_force"][0, robot, k] > 20.0:  # stance feet
-                # A sphere on blocky cells rests on the highest surface under its disc.
+                # A sphere on blocky cells or steps rests on the highest surface under its disc.
                 ang, rad = np.meshgrid(np.linspace(0, 2 * np.pi, 24), np.linspace(0, rb.FOOT_RADIUS, 6))
                 under = grid.height_at(p[0] + rad * np.cos(ang), p[1] + rad * np.sin(ang))
                 gaps.append((p[2] - rb.FOOT_RADIUS - grid.height_at(p[0], p[1]), p[2] - rb.FOOT_RADIUS - under.max()))
+                heights.append(under.max())
     gaps = np.array(gaps)
     assert len(gaps) >= 6
-    assert gaps[:, 0].min() > -0.002  # no foot sinks into the cell below it
-    assert gaps[:, 1].max() < 0.003  # and each rests on the surface it touches
+    assert np.ptp(heights) > 0.02  # the feet really stand at different heights
+    # no foot sinks below the surface under it (the bilinear height differs from MuJoCo's
+    # triangulated 2.5 cm ramps by a few millimetres) and each rests on what it touches
+    assert gaps[:, 0].min() > -0.006
+    assert gaps[:, 1].max() < 0.003
+    # MuJoCo's own measure: foot-terrain penetration stays at the contact-softness scale
+    d = sim.solver.mjw_data
+    n = int(d.nacon.numpy()[0])
+    geoms = d.contact.geom.numpy()[:n]
+    cat = sim.geom_category.numpy()
+    feet = (cat[geoms[:, 0]] == rb.CAT_FOOT) | (cat[geoms[:, 1]] == rb.CAT_FOOT)
+    terrain = (cat[geoms[:, 0]] == rb.CAT_TERRAIN) | (cat[geoms[:, 1]] == rb.CAT_TERRAIN)
+    assert np.any(feet & terrain)
+    assert -d.contact.dist.numpy()[:n][feet & terrain].min() < 0.004
     assert r["hinge_error"].max() < 0.005
 
 
