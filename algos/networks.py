@@ -180,22 +180,29 @@ class Trunk(nn.Module):
         return x.reshape(*batch_shape, x.shape[-1])
 
 
-class Actor(nn.Module):
-    """Gaussian policy head: obs -> (mean ``[..., A]``, log_std ``[A]``)."""
+class _Head(nn.Module):
+    """Trunk settings shared by the actor and the critic (each builds its own Trunk, so
+    the two networks have separate weights, as in the paper)."""
 
-    action_dim: int
-    init_log_std: float = 0.0
     encoder_mode: str = "per_robot"
     conv_channels: tuple[int, int] = (16, 32)
     latent_dim: int = 64
     hidden_sizes: tuple[int, ...] = (512, 256, 128)
     conv_impl: str = "im2col"
 
+    def features(self, obs: Obs) -> jax.Array:
+        return Trunk(self.encoder_mode, self.conv_channels, self.latent_dim, self.hidden_sizes, self.conv_impl)(obs)
+
+
+class Actor(_Head):
+    """Gaussian policy head: obs -> (mean ``[..., A]``, log_std ``[A]``)."""
+
+    action_dim: int = 0
+    init_log_std: float = 0.0
+
     @nn.compact
     def __call__(self, obs: Obs) -> tuple[jax.Array, jax.Array]:
-        x = Trunk(
-            self.encoder_mode, self.conv_channels, self.latent_dim, self.hidden_sizes, self.conv_impl
-        )(obs)
+        x = self.features(obs)
         # Small output init so the initial policy mean is ~0 and exploration is set by log_std.
         mean = nn.Dense(self.action_dim, kernel_init=nn.initializers.orthogonal(0.01))(x)
         log_std = self.param(
@@ -204,21 +211,12 @@ class Actor(nn.Module):
         return mean, log_std
 
 
-class Critic(nn.Module):
+class Critic(_Head):
     """Value head: obs -> value ``[...]``."""
-
-    encoder_mode: str = "per_robot"
-    conv_channels: tuple[int, int] = (16, 32)
-    latent_dim: int = 64
-    hidden_sizes: tuple[int, ...] = (512, 256, 128)
-    conv_impl: str = "im2col"
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
-        x = Trunk(
-            self.encoder_mode, self.conv_channels, self.latent_dim, self.hidden_sizes, self.conv_impl
-        )(obs)
-        return nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(x)[..., 0]
+        return nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(self.features(obs))[..., 0]
 
 
 @dataclasses.dataclass(frozen=True)
