@@ -187,13 +187,20 @@ def bench_mixed(worlds, repeats, device):
 
 
 def versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
     out = {"python": platform.python_version()}
-    for name in ("newton", "warp", "mujoco", "mujoco_warp", "jax", "jaxlib", "flax", "optax", "numpy"):
+    dists = {"newton": "newton", "warp": "warp-lang", "mujoco": "mujoco", "mujoco_warp": "mujoco-warp",
+             "mujoco_mjx": "mujoco-mjx", "jax": "jax", "jaxlib": "jaxlib", "flax": "flax", "optax": "optax",
+             "numpy": "numpy"}
+    for name, dist in dists.items():
         try:
-            mod = __import__(name)
-            out[name] = getattr(mod, "__version__", getattr(mod, "config", None) and getattr(mod.config, "version", "?"))
-        except Exception as exc:  # noqa: BLE001 - a missing optional package is reported, not fatal
-            out[name] = f"unavailable: {type(exc).__name__}"
+            out[name] = version(dist)
+        except PackageNotFoundError:  # e.g. unpacked onto PYTHONPATH without metadata
+            try:
+                out[name] = getattr(__import__(name), "__version__", "unknown")
+            except ImportError:
+                out[name] = "not installed"
     return out
 
 

@@ -123,8 +123,9 @@ class SimConfig:
     cone: str = "pyramidal"
     impratio: float = 10.0
     """Ratio of frictional to normal constraint impedance (MuJoCo ``impratio``). With
-    MuJoCo's default of 1 the soft friction lets loaded feet creep: the team sank 5 cm
-    in 2 s standing still; 10 keeps it within 1 cm (measured, N = 2)."""
+    MuJoCo's default of 1 the soft friction lets loaded feet creep: a standing N = 2
+    team sinks several centimetres in 2 s; 10 keeps it within about 1 cm
+    (``tests/test_model.py::test_default_impratio_stops_the_loaded_feet_from_creeping``)."""
     njmax_per_robot: int = 60
     """Constraint rows per robot (plus ``njmax_base``); the default njmax of
     MuJoCo Warp (64 per world) overflows and the team collapses."""

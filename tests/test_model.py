@@ -10,7 +10,7 @@ import warp as wp
 
 import newton
 from newtoncarry import robot as rb
-from newtoncarry.config import ModelConfig, RobotConfig, TeamConfig, TerrainConfig
+from newtoncarry.config import ModelConfig, RobotConfig, SimConfig, TeamConfig, TerrainConfig
 from newtoncarry.heightscan import HeightScanner, SCAN_X, SCAN_Y
 from newtoncarry.sim import TeamSim
 from newtoncarry.terrain import build_terrain, difficulty
@@ -47,6 +47,7 @@ def test_robot_has_16_actuated_joints_and_anymal_mass():
 def test_team_holds_pose_for_two_seconds(n):
     sim = make_sim(n)
     assert sim.solver.mj_model.neq == 2 * n  # two CONNECT rows per hinge
+    start_height = sim.numpy_readout()["base_pose"][0, :, 2].copy()
     for _ in range(100):  # 100 control steps x 20 ms
         sim.step()
         r = sim.numpy_readout()
@@ -57,7 +58,21 @@ def test_team_holds_pose_for_two_seconds(n):
     weight = (n * rb.ROBOT_MASS + 15.0) * 9.81
     assert r["foot_force"].sum() == pytest.approx(weight, rel=0.05)
     assert r["base_contact"].max() == 0.0 and r["payload_contact"].max() == 0.0
-    assert r["base_pose"][0, :, 2].min() > 0.35
+    # spawned in its settled stance, the team does not creep down (impratio 10)
+    assert np.abs(r["base_pose"][0, :, 2] - start_height).max() < 0.015
+
+
+def test_default_impratio_stops_the_loaded_feet_from_creeping():
+    def sink(impratio):
+        sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=1, sim=SimConfig(impratio=impratio)))
+        z0 = sim.numpy_readout()["base_pose"][0, :, 2].mean()
+        for _ in range(100):
+            sim.step()
+        return z0 - sim.numpy_readout()["base_pose"][0, :, 2].mean()
+
+    assert SimConfig().impratio == 10.0
+    soft, stiff = sink(1.0), sink(10.0)
+    assert soft > 0.03 and stiff < 0.015  # MuJoCo's default lets the team sink several cm in 2 s
 
 
 def test_terrain_tiles_have_specified_statistics():
