@@ -73,6 +73,7 @@ def train(
     mesh: Optional[jax.sharding.Mesh] = None,
     keep_checkpoints: Optional[int] = None,
     compiler_options: Optional[dict] = None,
+    time_budget_s: Optional[float] = None,
 ) -> tuple[ppo.TrainState, list[dict]]:
     """Run ``iterations`` PPO iterations (on top of the checkpoint when resuming).
 
@@ -93,6 +94,9 @@ def train(
         keep_checkpoints: keep only the newest k checkpoint files.
         compiler_options: XLA options for every ``jax.jit`` here (e.g. the tests use
             ``{"xla_backend_optimization_level": 0}`` to cut CPU compile time).
+        time_budget_s: stop after the iteration that passes this many seconds of training
+            (checkpointing as at the end), so that a job with a hard wall-clock limit ends
+            cleanly and the next one resumes; ``None`` runs all ``iterations``.
     Returns:
         final train state and the list of per-iteration metric dicts (``"iteration"`` = step).
         The first iteration's timings include compilation.
@@ -149,6 +153,7 @@ def train(
     history: list[dict] = []
     logger = RunLogger(out_dir, resume_step=start if latest is not None else None)
     bar = tqdm(range(start, start + iterations), disable=not progress, desc="ppo", unit="it")
+    t_start = time.perf_counter()
     try:
         for _ in bar:
             t0 = time.perf_counter()
@@ -179,6 +184,9 @@ def train(
             )
             if it % checkpoint_every == 0:
                 save(ts, env_state, obs)
+            if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
+                print(f"time budget of {time_budget_s:.0f} s reached after iteration {it}", flush=True)
+                break
         if not history or history[-1]["iteration"] % checkpoint_every != 0:
             save(ts, env_state, obs)
     finally:

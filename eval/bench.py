@@ -12,11 +12,16 @@ Sections (all in one process, on one device):
 (c) ``mjx``: ``mujoco.mjx`` on the same MJCF, ``jit(vmap(step))`` under ``lax.scan``.
 (d) ``env``: the full environment step (observations, rewards, resets, curricula) with
     a forward pass of the paper's policy, inside one jitted ``lax.scan``; env-steps/s.
+    ``env_bare`` is the same scan with the observation, reward, termination and reset
+    work taken out (policy forward + the physics callable and its read-out only), so
+    ``env / env_bare`` is what that work costs.
 (e) ``ppo``: one PPO iteration (Table IV sizes scaled to W) split into rollout and update.
+``profile`` (CUDA only): one control step launched eagerly under Warp's kernel timer:
+    the top kernels by GPU time, solver iterations, contacts and constraint rows.
 (f) ``mixed`` (optional): a batch of half N=2 and half N=6 teams as one model per N,
     against padding every world to N=6 (parked robots cost as much as live ones).
 
-Prints the ratios (a)/(b), (a)/(c) and (d)/(a) x substeps, and writes a JSON file with
+Prints the ratios (a)/(b), (a)/(c), (d)/(a) x substeps and env/env_bare, and writes a JSON file with
 the device name, package versions, the exact command and every number.
 """
 
@@ -147,6 +152,74 @@ def bench_env(env, repeats, steps=24):
     return {"sec_per_env_step": sec / steps, "env_steps_per_s": env.num_envs * steps / sec}
 
 
+def bench_env_bare(env, repeats, steps=24):
+    """The physics callable as the environment calls it, with a policy forward pass, but no
+    observations, rewards, terminations or resets."""
+    import jax
+    import jax.numpy as jnp
+
+    from algos.networks import make_networks
+
+    nets = make_networks(action_dim=env.action_dim)
+    key = jax.random.PRNGKey(0)
+    _, obs = jax.jit(env.reset)(key)
+    params = nets.init(key, obs)
+    W, N = env.num_envs, env.num_robots
+    push = jnp.zeros((W, 3), jnp.float32)
+
+    @jax.jit
+    def rollout(obs):
+        def body(obs, _):
+            mean, _ = nets.actor(params, obs)
+            targets = env.default_q + env.cfg.action_scale * mean.reshape(W, N, 16)
+            ro = env.fns.step(targets.astype(jnp.float32), push)
+            # feed the read-out back so that the policy cannot be hoisted out of the loop
+            proprio = obs["proprio"].at[:, 6:6 + 16].set(ro["joint_q"][:, 0])
+            return {**obs, "proprio": proprio}, None
+        return jax.lax.scan(body, obs, None, length=steps)[0]
+
+    state = {"o": obs}
+
+    def call():
+        state["o"] = rollout(state["o"])
+
+    sec = _timed(call, repeats, lambda: jax.block_until_ready(state["o"]))
+    return {"sec_per_env_step": sec / steps, "env_steps_per_s": env.num_envs * steps / sec}
+
+
+def bench_profile(sim, steps=3, top=15):
+    """Where one control step's GPU time goes, from Warp's per-kernel CUDA timing of
+    eager launches (MuJoCo Warp's solver loop then runs its iterations on the host side,
+    so the per-kernel times are exact but their sum exceeds the captured graph's time)."""
+    import warp as wp
+
+    if not sim.device.is_cuda:
+        return {"skipped": "kernel timing needs a CUDA device"}
+    sim._step_body()
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+    for _ in range(steps):
+        sim._step_body()
+    results = wp.timing_end()
+    per_kernel: dict[str, list[float]] = {}
+    for r in results:
+        per_kernel.setdefault(r.name, []).append(r.elapsed)
+    total_ms = sum(sum(v) for v in per_kernel.values()) / steps
+    ranked = sorted(per_kernel.items(), key=lambda kv: -sum(kv[1]))
+    d, m = sim.solver.mjw_data, sim.solver.mjw_model
+    niter, nefc = d.solver_niter.numpy(), d.nefc.numpy()
+    return {
+        "kernel_ms_per_control_step": total_ms,
+        "launches_per_control_step": len(results) / steps,
+        "top_kernels": [{"name": name, "ms_per_control_step": sum(t) / steps, "share": sum(t) / steps / total_ms,
+                         "launches_per_control_step": len(t) / steps} for name, t in ranked[:top]],
+        "solver_iterations_mean": float(niter.mean()), "solver_iterations_max": int(niter.max()),
+        "solver_iterations_limit": int(m.opt.iterations), "ls_iterations_limit": int(m.opt.ls_iterations),
+        "contacts_per_world": float(d.nacon.numpy()[0]) / sim.num_worlds,
+        "nefc_mean": float(nefc.mean()), "nefc_max": int(nefc.max()), "njmax": int(d.njmax),
+        "naconmax": int(d.naconmax), "nv": int(m.nv),
+    }
+
+
 def bench_ppo(env, iterations=3):
     """One PPO iteration (24 steps x W teams, 5 epochs x 4 minibatches), split in two."""
     import jax
@@ -245,8 +318,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--device", default=None, help="cuda or cpu (default: Warp's default device)")
     parser.add_argument("--json", default=None, help="write results here")
     parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--sections", default="physics,mujoco_warp,mjx,env,ppo",
-                        help="comma list of physics,mujoco_warp,mjx,env,ppo,mixed")
+    parser.add_argument("--sections", default="physics,mujoco_warp,env,env_bare,ppo,profile,mjx",
+                        help="comma list of physics,mujoco_warp,env,env_bare,ppo,profile,mjx,mixed "
+                             "(run in this order; MJX last because it compiles longest)")
     args = parser.parse_args(argv)
     sections = set(args.sections.split(","))
 
@@ -273,28 +347,31 @@ def main(argv=None) -> dict:
         if args.json:  # after every section, so that a run cut off at its time limit keeps its numbers
             write_json(args.json, results)
 
-    if "physics" in sections:
-        log("physics", bench_physics(sim, args.repeats))
-    if sections & {"mujoco_warp", "mjx"}:
-        with tempfile.TemporaryDirectory() as tmp:
+    def run(name, fn, *args_):
+        """One section; a failing section is reported in the JSON and the others still run."""
+        if name not in sections:
+            return
+        try:
+            log(name, fn(*args_))
+        except ImportError as exc:
+            log(name, {"skipped": f"{exc}"})
+        except Exception as exc:  # noqa: BLE001
+            log(name, {"error": f"{type(exc).__name__}: {exc}"})
+
+    few = max(2, args.repeats // 4)
+    run("physics", bench_physics, sim, args.repeats)
+    with tempfile.TemporaryDirectory() as tmp:
+        xml = None
+        if sections & {"mujoco_warp", "mjx"}:
             xml = export_team_mjcf(os.path.join(tmp, "team.xml"), team=model_cfg.team, sim=model_cfg.sim,
                                    device=sim.device)
-            if "mujoco_warp" in sections:
-                log("mujoco_warp", bench_mujoco_warp(xml, sim, args.repeats))
-            if "mjx" in sections:
-                try:
-                    log("mjx", bench_mjx(xml, args.worlds, model_cfg.sim.substeps, max(2, args.repeats // 4)))
-                except ImportError as exc:
-                    log("mjx", {"skipped": f"mujoco.mjx unavailable ({exc})"})
-    if "env" in sections:
-        log("env", bench_env(env, max(2, args.repeats // 4)))
-    if "ppo" in sections:
-        try:
-            log("ppo", bench_ppo(env))
-        except Exception as exc:  # noqa: BLE001 - report and keep the other sections
-            log("ppo", {"error": f"{type(exc).__name__}: {exc}"})
-    if "mixed" in sections:
-        log("mixed", bench_mixed(args.worlds, args.repeats, device))
+        run("mujoco_warp", bench_mujoco_warp, xml, sim, args.repeats)
+        run("env", bench_env, env, few)
+        run("env_bare", bench_env_bare, env, few)
+        run("ppo", bench_ppo, env)
+        run("profile", bench_profile, sim)
+        run("mixed", bench_mixed, args.worlds, args.repeats, device)
+        run("mjx", bench_mjx, xml, args.worlds, model_cfg.sim.substeps, few)
     results["memory"] = peak_memory()
 
     phys = results.get("physics", {}).get("world_steps_per_s")
@@ -305,6 +382,10 @@ def main(argv=None) -> dict:
         ratios["physics_over_mjx"] = phys / results["mjx"]["world_steps_per_s"]
     if phys and "env_steps_per_s" in results.get("env", {}):
         ratios["env_over_physics_x_substeps"] = results["env"]["env_steps_per_s"] * model_cfg.sim.substeps / phys
+    if phys and "env_steps_per_s" in results.get("env_bare", {}):
+        ratios["env_bare_over_physics_x_substeps"] = results["env_bare"]["env_steps_per_s"] * model_cfg.sim.substeps / phys
+        if "env_steps_per_s" in results.get("env", {}):
+            ratios["env_over_env_bare"] = results["env"]["env_steps_per_s"] / results["env_bare"]["env_steps_per_s"]
     log("ratios", ratios)
     if args.json:
         write_json(args.json, results)

@@ -12,6 +12,7 @@ files, and ``checkpoints/``; ``--resume`` continues the run exactly.
 from __future__ import annotations
 
 import argparse
+import time
 
 from newtoncarry.config import TERRAIN_CHOICES
 
@@ -31,12 +32,16 @@ def parse_args(argv=None):
     p.add_argument("--checkpoint-every", type=int, default=20)
     p.add_argument("--device", default=None, help="Warp device for the simulation (cpu, cuda:0)")
     p.add_argument("--terrain-levels", type=int, default=None)
+    p.add_argument("--time-budget", type=float, default=None,
+                   help="stop cleanly (with a checkpoint) once this many seconds have passed since the "
+                        "command started (build and compile included); --resume continues")
     p.add_argument("--gpus", type=int, default=None,
                    help="data-parallel update over this many JAX devices (default: all visible)")
     return p.parse_args(argv)
 
 
 def main(argv=None):
+    started = time.perf_counter()
     args = parse_args(argv)
     import jax
 
@@ -52,7 +57,9 @@ def main(argv=None):
     mesh = ppo.make_mesh(devices) if len(devices) > 1 else None
     config = ppo.PPOConfig(num_envs=args.envs, encoder_mode=args.encoder)
     state, history = runner.train(env, config, args.out, iterations=args.iterations, seed=args.seed,
-                                  resume=args.resume, checkpoint_every=args.checkpoint_every, mesh=mesh)
+                                  resume=args.resume, checkpoint_every=args.checkpoint_every, mesh=mesh,
+                                  time_budget_s=None if args.time_budget is None
+                                  else args.time_budget - (time.perf_counter() - started))
     last = history[-1] if history else {}
     print(f"done: {len(history)} iterations, mean tracking {last.get('tracking', float('nan')):.3f}, "
           f"samples/s {last.get('perf/samples_per_s', float('nan')):.0f}; run folder {args.out}")

@@ -10,7 +10,7 @@ from eval import bench
 def test_benchmark_json_has_every_field_positive(tmp_path):
     path = tmp_path / "bench.json"
     bench.main(["--robots", "2", "--worlds", "2", "--device", "cpu", "--repeats", "2",
-                "--sections", "physics,mujoco_warp,env,ppo", "--json", str(path)])
+                "--sections", "physics,mujoco_warp,env,env_bare,ppo,profile", "--json", str(path)])
     out = json.loads(path.read_text())
     for key in ("command", "device", "versions", "robots", "worlds"):
         assert out[key]
@@ -18,7 +18,9 @@ def test_benchmark_json_has_every_field_positive(tmp_path):
     assert out["physics"]["world_steps_per_s"] > 0 and out["physics"]["sec_per_control_step"] > 0
     assert out["physics"]["max_hinge_error_m"] < 0.005 and out["physics"]["overflow_worlds"] == 0
     assert out["mujoco_warp"]["world_steps_per_s"] > 0
-    assert out["env"]["env_steps_per_s"] > 0
+    assert out["env"]["env_steps_per_s"] > 0 and out["env_bare"]["env_steps_per_s"] > 0
+    assert "CUDA" in out["profile"]["skipped"]  # kernel timing is GPU-only
     assert out["ppo"]["rollout_s"] > 0 and out["ppo"]["update_s"] > 0 and 0 < out["ppo"]["update_share"] < 1
     ratios = out["ratios"]
     assert ratios["physics_over_mujoco_warp"] > 0 and ratios["env_over_physics_x_substeps"] > 0
+    assert ratios["env_over_env_bare"] > 0

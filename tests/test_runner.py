@@ -95,6 +95,18 @@ def test_resume_matches_straight_run(straight, tmp_path):
     assert saved["config"]["num_envs"] == W and saved["env"]["num_robots"] == 2
 
 
+def test_time_budget_stops_early_with_a_checkpoint(tmp_path):
+    # A zero budget is spent by the first iteration: the run stops there, checkpointed,
+    # and --resume continues from iteration 1.
+    _, history = runner.train(_env(), CONFIG, tmp_path, K, seed=3, checkpoint_every=K, progress=False,
+                              compiler_options=FAST_COMPILE, time_budget_s=0.0)
+    assert [h["iteration"] for h in history] == [1]
+    assert os.path.basename(ckpt.latest_checkpoint(tmp_path / "checkpoints")) == "ckpt_000000001.msgpack"
+    _, more = runner.train(_env(), CONFIG, tmp_path, 2, seed=3, resume=True, progress=False,
+                           compiler_options=FAST_COMPILE)
+    assert [h["iteration"] for h in more] == [2, 3]
+
+
 def test_logged_metrics(straight):
     out, _, history = straight
     keys = set(history[-1])
