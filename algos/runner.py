@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 
 from algos import checkpoint as ckpt
 from algos import ppo
+from algos.rollout_group import RolloutGroup
 from newtoncarry.logging import RunLogger
 
 
@@ -45,19 +46,31 @@ def _config_diff(saved: dict, current: dict) -> dict:
     return {k: (saved.get(k), v) for k, v in current.items() if saved.get(k) != v}
 
 
-def _restore(path: str, env, ts, env_state, obs):
-    """Rebuild (train_state, env_state, obs, metadata) from a checkpoint, using freshly
+def _carry_tree(envs, env_states, obs) -> dict:
+    """What a checkpoint stores of the environments: one entry per device (unwrapped for one)."""
+    tree = {"obs": obs if len(envs) > 1 else obs[0]}
+    if all(hasattr(e, "save_state") for e in envs):
+        saved = [e.save_state(s) for e, s in zip(envs, env_states)]
+        tree["env_state"] = saved if len(envs) > 1 else saved[0]
+    return tree
+
+
+def _restore(path: str, envs, ts, env_states, obs):
+    """Rebuild (train_state, env_states, obs, metadata) from a checkpoint, using freshly
     initialized objects as structure templates."""
     raw, meta = ckpt.restore_checkpoint(path)
     to_jax = lambda tree: jax.tree.map(jnp.asarray, tree)  # noqa: E731
+    one = len(envs) == 1
     ts = to_jax(serialization.from_state_dict(ts, raw["train_state"]))
-    obs = to_jax(serialization.from_state_dict(obs, raw["obs"]))
-    if "env_state" in raw and hasattr(env, "restore_state"):
-        saved = serialization.from_state_dict(env.save_state(env_state), raw["env_state"])
-        env_state = env.restore_state(saved)
+    obs = to_jax(serialization.from_state_dict(obs[0] if one else obs, raw["obs"]))
+    obs = [obs] if one else obs
+    template = _carry_tree(envs, env_states, obs).get("env_state")
+    if "env_state" in raw and template is not None:
+        saved = serialization.from_state_dict(template, raw["env_state"])
+        env_states = [e.restore_state(s) for e, s in zip(envs, [saved] if one else saved)]
     else:
         warnings.warn("checkpoint has no env state (or env cannot restore): env was reset")
-    return ts, env_state, obs, meta
+    return ts, env_states, obs, meta
 
 
 def train(
@@ -78,7 +91,9 @@ def train(
     """Run ``iterations`` PPO iterations (on top of the checkpoint when resuming).
 
     Args:
-        env: protocol env (``num_envs``, ``num_robots``, ``action_dim``, ``reset``, ``step``).
+        env: protocol env (``num_envs``, ``num_robots``, ``action_dim``, ``reset``, ``step``),
+            or a list of G such envs, one per device of ``mesh`` (each with its own simulator;
+            ``config.num_envs`` is then their total), see ``algos.rollout_group``.
         config: ``PPOConfig``; ``config.num_envs`` must equal ``env.num_envs``.
         out_dir: run directory.
         iterations: number of iterations to run in this call (rsl_rl ``learn`` semantics);
@@ -90,7 +105,8 @@ def train(
         log_every: write a logger row every k iterations (history keeps every iteration).
         progress: show a tqdm bar.
         mesh: optional 1-D ``Mesh``; the update then runs data-parallel over its devices
-            (the rollout stays on one device).
+            (with one env its rollout stays on the first device; with G envs each device
+            rolls out its own).
         keep_checkpoints: keep only the newest k checkpoint files.
         compiler_options: XLA options for every ``jax.jit`` here (e.g. the tests use
             ``{"xla_backend_optimization_level": 0}`` to cut CPU compile time).
@@ -101,55 +117,50 @@ def train(
         final train state and the list of per-iteration metric dicts (``"iteration"`` = step).
         The first iteration's timings include compilation.
     """
-    if config.num_envs != env.num_envs:
-        raise ValueError(f"config.num_envs={config.num_envs} != env.num_envs={env.num_envs}")
+    envs = list(env) if isinstance(env, (list, tuple)) else [env]
+    total_envs = sum(e.num_envs for e in envs)
+    if config.num_envs != total_envs:
+        raise ValueError(f"config.num_envs={config.num_envs} != env.num_envs={total_envs}")
     out_dir = os.fspath(out_dir)
     ckpt_dir = os.path.join(out_dir, "checkpoints")
     os.makedirs(out_dir, exist_ok=True)
 
     jit = lambda f: jax.jit(f, compiler_options=compiler_options)  # noqa: E731
-    networks = ppo.make_networks_from_config(config, env.action_dim)
+    networks = ppo.make_networks_from_config(config, envs[0].action_dim)
+    group = RolloutGroup(envs, config, networks, jit, mesh)
     init_key, env_key = jax.random.split(jax.random.PRNGKey(seed))
-    env_state, obs = jit(env.reset)(env_key)
-    ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs)
+    env_states, obs = group.reset(env_key)
+    ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs[0])
 
     latest = ckpt.latest_checkpoint(ckpt_dir) if resume else None
     if resume and latest is None:
         warnings.warn(f"resume requested but no checkpoint in {ckpt_dir}: starting fresh")
     if latest is not None:
-        ts, env_state, obs, meta = _restore(latest, env, ts, env_state, obs)
+        ts, env_states, obs, meta = _restore(latest, envs, ts, env_states, obs)
         diff = _config_diff(meta.get("config", {}), config.to_dict())
         if diff:
             warnings.warn(f"resuming with a config that differs from the checkpoint: {diff}")
+    env_states, obs = group.place(env_states, obs)
     start = int(ts.iteration)
 
-    run_info = {"config": config.to_dict(), "env": _env_info(env), "seed": seed}
+    run_info = {"config": config.to_dict(), "env": dict(_env_info(envs[0]), num_envs=total_envs,
+                                                        num_devices=len(envs)), "seed": seed}
     with open(os.path.join(out_dir, "config.json"), "w") as f:
         json.dump(run_info, f, indent=2, sort_keys=True)
 
-    rollout = jit(ppo.make_rollout(env, config, networks))
     if mesh is None:
         update = jit(ppo.make_update(config, networks))
-        to_rollout_device = lambda ts: ts  # noqa: E731
     else:
         update = ppo.shard_update(
             ppo.make_update(config, networks, mesh.axis_names[0]), mesh, compiler_options
         )
-        # Replicated outputs of the sharded update would make the rollout run on every device
-        # (stepping the simulator G times); keep the rollout on the first device.
-        device0 = mesh.devices.flat[0]
-        to_rollout_device = lambda ts: jax.device_put(ts, device0)  # noqa: E731
-        # Commit the env carry to the same device so the rollout compiles once.
-        env_state, obs = jax.device_put((env_state, obs), device0)
 
-    def save(ts, env_state, obs):
-        tree = {"train_state": ts, "obs": obs}
-        if hasattr(env, "save_state"):
-            tree["env_state"] = env.save_state(env_state)
+    def save(ts, env_states, obs):
+        tree = {"train_state": ts, **_carry_tree(envs, env_states, obs)}
         meta = dict(run_info, iteration=int(ts.iteration), has_env_state="env_state" in tree)
         ckpt.save_checkpoint(ckpt_dir, int(ts.iteration), tree, meta, keep=keep_checkpoints)
 
-    samples_per_iter = config.num_steps * env.num_envs
+    samples_per_iter = config.num_steps * total_envs
     history: list[dict] = []
     logger = RunLogger(out_dir, resume_step=start if latest is not None else None)
     bar = tqdm(range(start, start + iterations), disable=not progress, desc="ppo", unit="it")
@@ -157,7 +168,7 @@ def train(
     try:
         for _ in bar:
             t0 = time.perf_counter()
-            ts, env_state, obs, batch, rollout_metrics = rollout(to_rollout_device(ts), env_state, obs)
+            ts, env_states, obs, batch, rollout_metrics = group.rollout(ts, env_states, obs)
             jax.block_until_ready(batch)
             t1 = time.perf_counter()
             ts, update_metrics = update(ts, batch)
@@ -183,12 +194,12 @@ def train(
                 lr=f"{metrics['train/learning_rate']:.1e}",
             )
             if it % checkpoint_every == 0:
-                save(ts, env_state, obs)
+                save(ts, env_states, obs)
             if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
                 print(f"time budget of {time_budget_s:.0f} s reached after iteration {it}", flush=True)
                 break
         if not history or history[-1]["iteration"] % checkpoint_every != 0:
-            save(ts, env_state, obs)
+            save(ts, env_states, obs)
     finally:
         logger.close()
         bar.close()

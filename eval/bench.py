@@ -14,7 +14,10 @@ Sections (all in one process, on one device):
     a forward pass of the paper's policy, inside one jitted ``lax.scan``; env-steps/s.
     ``env_bare`` is the same scan with the observation, reward, termination and reset
     work taken out (policy forward + the physics callable and its read-out only), so
-    ``env / env_bare`` is what that work costs.
+    ``env / env_bare`` is what that work costs. ``physics_after_env`` re-times (a) on the
+    states the policy left (with ``physics`` and ``env`` both selected): an untrained policy
+    drives the teams into states that take the solver more iterations than a standing team,
+    so (d)/(a) mixes the environment's overhead with harder physics; (d) over this one does not.
 (e) ``ppo``: one PPO iteration (Table IV sizes scaled to W) split into rollout and update.
 ``profile`` (CUDA only): one control step launched eagerly under Warp's kernel timer:
     the top kernels by GPU time, solver iterations, contacts and constraint rows.
@@ -49,20 +52,29 @@ def _timed(fn, repeats: int, sync) -> float:
     return (time.perf_counter() - t0) / repeats
 
 
-def bench_physics(sim, repeats):
+def bench_physics(sim, repeats, warm=True):
     import warp as wp
 
-    sim.warmup()
+    if warm:
+        sim.warmup()
     with wp.ScopedCapture(device=sim.device) as cap:
         sim._physics()
     graph = cap.graph
     sec = _timed(lambda: wp.capture_launch(graph), repeats, wp.synchronize)
     steps = sim.cfg.sim.substeps
     r = sim.numpy_readout()
+    import mujoco_warp as mjw
+
+    limits = int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
     return {"sec_per_control_step": sec, "world_steps_per_s": sim.num_worlds * steps / sec,
-            "max_hinge_error_m": float(r["hinge_error"].max()), "overflow_worlds": int((r["overflow"] != 0).sum()),
+            "max_hinge_error_m": float(r["hinge_error"].max()),
+            "overflow_worlds": int(((r["overflow"] & ~limits) != 0).sum()),  # rows or buffers too small
+            "iteration_limit_worlds": int(((r["overflow"] & limits) != 0).sum()),
             "contacts": int(sim.solver.mjw_data.nacon.numpy()[0]),
             "nefc_max": int(sim.solver.mjw_data.nefc.numpy().max()),
+            # of the last substep; the graph's solver loop runs until the slowest world is done
+            "solver_iterations_mean": float(sim.solver.mjw_data.solver_niter.numpy().mean()),
+            "solver_iterations_max": int(sim.solver.mjw_data.solver_niter.numpy().max()),
             "njmax": int(sim.solver.mjw_data.njmax), "naconmax": int(sim.solver.mjw_data.naconmax)}
 
 
@@ -94,12 +106,36 @@ def bench_mujoco_warp(xml_path, sim, repeats):
             "contacts": int(d.nacon.numpy()[0]), "nefc_max": int(d.nefc.numpy().max())}
 
 
+def _import_mjx():
+    """``mujoco.mjx`` imports trimesh at module level but uses it only for mesh geoms; the
+    team model has none and the GPU kit ships no trimesh, so a stand-in that fails on use
+    is put in its place when it is missing."""
+    try:
+        import trimesh  # noqa: F401
+    except ImportError:
+        import types
+
+        class Trimesh:
+            def __init__(self, *args, **kwargs):
+                raise ImportError("trimesh is needed for mesh geoms in MJX")
+
+        sys.modules["trimesh"] = types.SimpleNamespace(Trimesh=Trimesh, __name__="trimesh")
+    from mujoco import mjx
+
+    return mjx
+
+
 def bench_mjx(xml_path, worlds, substeps, repeats):
     import jax
     import mujoco
-    from mujoco import mjx
+
+    mjx = _import_mjx()
 
     mjm = mujoco.MjModel.from_xml_path(xml_path)
+    # MJX has no cylinder-box collision: the shin cylinders become capsules of the same
+    # radius and half-length (one radius longer at each end), a slightly different model.
+    cylinders = mjm.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER
+    mjm.geom_type[cylinders] = mujoco.mjtGeom.mjGEOM_CAPSULE
     mjd = mujoco.MjData(mjm)
     mujoco.mj_resetDataKeyframe(mjm, mjd, mjm.key("stand").id)
     m = mjx.put_model(mjm)
@@ -119,7 +155,8 @@ def bench_mjx(xml_path, worlds, substeps, repeats):
         state["d"] = run(state["d"])
 
     sec = _timed(call, repeats, lambda: jax.block_until_ready(state["d"]))
-    return {"sec_per_control_step": sec, "world_steps_per_s": worlds * substeps / sec, "compile_s": compile_s}
+    return {"sec_per_control_step": sec, "world_steps_per_s": worlds * substeps / sec, "compile_s": compile_s,
+            "cylinders_as_capsules": int(cylinders.sum())}
 
 
 def bench_env(env, repeats, steps=24):
@@ -323,6 +360,8 @@ def main(argv=None) -> dict:
                              "(run in this order; MJX last because it compiles longest)")
     args = parser.parse_args(argv)
     sections = set(args.sections.split(","))
+    if "env" in sections and "physics" in sections:
+        sections.add("physics_after_env")
 
     import warp as wp
 
@@ -367,6 +406,8 @@ def main(argv=None) -> dict:
                                    device=sim.device)
         run("mujoco_warp", bench_mujoco_warp, xml, sim, args.repeats)
         run("env", bench_env, env, few)
+        # the same physics on the states the policy drove the teams into
+        run("physics_after_env", bench_physics, sim, args.repeats, False)
         run("env_bare", bench_env_bare, env, few)
         run("ppo", bench_ppo, env)
         run("profile", bench_profile, sim)
@@ -382,6 +423,9 @@ def main(argv=None) -> dict:
         ratios["physics_over_mjx"] = phys / results["mjx"]["world_steps_per_s"]
     if phys and "env_steps_per_s" in results.get("env", {}):
         ratios["env_over_physics_x_substeps"] = results["env"]["env_steps_per_s"] * model_cfg.sim.substeps / phys
+    moved = results.get("physics_after_env", {}).get("world_steps_per_s")
+    if moved and "env_steps_per_s" in results.get("env", {}):
+        ratios["env_over_physics_after_env_x_substeps"] = results["env"]["env_steps_per_s"] * model_cfg.sim.substeps / moved
     if phys and "env_steps_per_s" in results.get("env_bare", {}):
         ratios["env_bare_over_physics_x_substeps"] = results["env_bare"]["env_steps_per_s"] * model_cfg.sim.substeps / phys
         if "env_steps_per_s" in results.get("env", {}):

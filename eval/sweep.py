@@ -22,19 +22,39 @@ def plot(out_dir: str) -> str:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     runs = [json.load(open(p)) for p in sorted(glob.glob(os.path.join(out_dir, "bench_n*_w*.json")))]
     sections = [s for s in ("physics", "mujoco_warp", "mjx") if any("world_steps_per_s" in r.get(s, {}) for r in runs)]
-    fig, axes = plt.subplots(1, len(sections), figsize=(4.5 * len(sections), 3.5), squeeze=False)
-    for ax, section in zip(axes[0], sections):
+    has_ratio = any("physics_over_mujoco_warp" in r.get("ratios", {}) for r in runs)
+    panels = len(sections) + has_ratio
+    fig, axes = plt.subplots(1, panels, figsize=(4.5 * panels, 3.5), squeeze=False)
+    worlds = sorted({r["worlds"] for r in runs})
+
+    def series(n, value):
+        return sorted((r["worlds"], value(r)) for r in runs if r["robots"] == n and value(r) is not None)
+
+    def draw(ax, value, title, ylabel, log_y=True):
         for n in sorted({r["robots"] for r in runs}):
-            pts = sorted((r["worlds"], r[section]["world_steps_per_s"]) for r in runs
-                         if r["robots"] == n and "world_steps_per_s" in r.get(section, {}))
+            pts = series(n, value)
             if pts:
                 ax.plot(*zip(*pts), marker="o", label=f"N = {n}")
-        ax.set(xscale="log", yscale="log", xlabel="worlds W", ylabel="world-steps/s", title=section)
+        ax.set(xscale="log", xlabel="worlds W", ylabel=ylabel, title=title)
+        if log_y:
+            ax.set_yscale("log")
+        ax.set_xticks(worlds, [str(w) for w in worlds])
+        ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
         ax.grid(alpha=0.3, which="both")
         ax.legend()
+
+    for ax, section in zip(axes[0], sections):
+        draw(ax, lambda r, s=section: r.get(s, {}).get("world_steps_per_s"), section, "world-steps/s")
+    if has_ratio:
+        ax = axes[0][-1]
+        draw(ax, lambda r: r.get("ratios", {}).get("physics_over_mujoco_warp"), "newtoncarry / raw MuJoCo Warp",
+             "speed ratio", log_y=False)
+        ax.axhline(0.95, color="gray", ls="--", lw=1)
+        ax.text(worlds[0], 0.955, "target 0.95", fontsize=8, color="gray")
     if runs:
         fig.suptitle(runs[0].get("device", ""), fontsize=9)
     fig.tight_layout()

@@ -232,8 +232,12 @@ class RewardConfig:
     """Torques above this fraction of the limit are penalized by ``torque_limits``."""
     feet_air_time_target: float = 0.5
     """Air time rewarded above this many seconds [s] (Rudin et al.)."""
-    only_positive_total: bool = False
-    """Clip the total reward at zero (legged_gym option; off by default)."""
+    only_positive_total: bool = True
+    """Clip the sum of all terms but ``termination`` at zero, then add ``termination``
+    (legged_gym's ``only_positive_rewards``, on there by default). The paper does not say.
+    On by default because without it the first GPU run (N = 2, W = 2048) learned to end its
+    episodes within 0.2 s for ~350 iterations: while the per-step total is negative,
+    falling over early is the best policy."""
 
 
 @dataclass(frozen=True)
@@ -248,6 +252,12 @@ class CommandConfig:
     initial_level: int = 0
     promote_threshold: float = 0.8
     """Promote when the episode's mean tracking reward exceeds this fraction of its max (1)."""
+    mean_over_full_episode: bool = True
+    """The episode's mean tracking is its sum over the full episode length (30 s), as in
+    legged_gym, so that an episode that ends early counts its missing steps as zero. With
+    ``False`` the sum is divided by the steps actually run; the first GPU run showed that
+    this promotes teams that fall within 0.2 s (their first steps track well), and reached
+    the top level after 40 iterations, before the team could walk."""
     demote_threshold: float = 0.4
     resample_time: float = 20.0
     """[s]"""

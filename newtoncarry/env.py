@@ -251,9 +251,7 @@ class TeamCarryEnv:
         first_contact = (state.air_time > 0.0) & contact_filt
         q = self.quantities(ro, state, actions, terminated, first_contact, air_time)
         terms = rw.weighted_terms(q, cfg.rewards)
-        reward = sum(terms.values())
-        if cfg.rewards.only_positive_total:
-            reward = jnp.maximum(reward, 0.0)
+        reward = total_reward(terms, cfg.rewards.only_positive_total)
         air_time = air_time * ~contact_filt
 
         episode_sums = {k: state.episode_sums[k] + terms[k] for k in self.reward_names}
@@ -261,7 +259,8 @@ class TeamCarryEnv:
         command_distance = state.command_distance + jnp.linalg.norm(state.command[:, :2], axis=1) * self.dt
         travelled = jnp.linalg.norm(ro["payload_pose"][:, :2] - state.spawn_xy, axis=1)
         mean_tracking = tracking / jnp.maximum(t, 1)
-        command_level = update_command_level(state.command_level, mean_tracking, done, cfg.commands)
+        command_level = update_command_level(
+            state.command_level, curriculum_tracking(tracking, t, self.max_steps, cfg.commands), done, cfg.commands)
         terrain_level = update_terrain_level(state.terrain_level, travelled, command_distance, done, cfg.curriculum,
                                              self.num_levels)
 
@@ -286,6 +285,7 @@ class TeamCarryEnv:
             "payload_lin_vel": q.payload_lin_vel,  # [W, 3] payload frame, before any reset
             "payload_ang_vel": q.payload_ang_vel,
             "payload_force": ro["payload_force"],  # [W, 3] world frame
+            "hinge_error_m": jnp.max(ro["hinge_error"], axis=1),  # [W] worst tip-anchor gap of the team
             "command": state.command,  # [W, 3] the command this step was rewarded against
             "curriculum/terrain_level": terrain_level.astype(jnp.float32),
             "curriculum/command_level": command_level.astype(jnp.float32),
@@ -332,7 +332,23 @@ class TeamCarryEnv:
                                       else saved["env"])
 
 
+def total_reward(terms: dict, only_positive: bool):
+    """Sum of the weighted terms; with ``only_positive`` the sum without ``termination`` is
+    clipped at zero first and the termination penalty added after (legged_gym's order, so
+    that the clip cannot hide the penalty for falling)."""
+    if not only_positive:
+        return sum(terms.values())
+    rest = sum(v for k, v in terms.items() if k != "termination")
+    return jnp.maximum(rest, 0.0) + terms.get("termination", 0.0)
+
+
 # ---------------------------------------------------------------------------- curricula
+def curriculum_tracking(tracking_sum, steps, max_steps: int, cfg):
+    """The episode's mean tracking score as the command curriculum judges it: over the full
+    episode length (``cfg.mean_over_full_episode``, legged_gym) or over the steps run."""
+    return tracking_sum / (max_steps if cfg.mean_over_full_episode else jnp.maximum(steps, 1))
+
+
 def update_command_level(level, mean_tracking, done, cfg):
     """Promote above ``promote_threshold`` x max tracking reward (1), demote below
     ``demote_threshold``; only for worlds whose episode just ended."""
@@ -364,6 +380,25 @@ def validate_env_config(cfg: EnvConfig) -> None:
         raise ValueError(f"vertical_motion_of must be 'payload' or 'base', got {cfg.rewards.vertical_motion_of!r}")
     if cfg.episode_length <= 0:
         raise ValueError(f"episode_length must be > 0, got {cfg.episode_length}")
+
+
+def make_device_envs(cfg: EnvConfig, devices: list[str]) -> list[TeamCarryEnv]:
+    """One environment per device for data-parallel training: W = ``cfg.model.num_worlds``
+    is split evenly, and each share gets its own simulator built on its device (its own
+    Newton model, MuJoCo Warp solver and captured graph, allocated under that device)."""
+    from .config import replace
+
+    G, W = len(devices), cfg.model.num_worlds
+    if G < 1 or W % G:
+        raise ValueError(f"{W} worlds do not split evenly over {G} devices {devices}")
+    import warp as wp
+
+    envs = []
+    for device in devices:
+        model = replace(cfg.model, num_worlds=W // G, sim=replace(cfg.model.sim, device=device))
+        with wp.ScopedDevice(device):
+            envs.append(TeamCarryEnv(replace(cfg, model=model)))
+    return envs
 
 
 class MixedTeamEnv:

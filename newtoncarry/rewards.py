@@ -149,3 +149,19 @@ def weighted_terms(q: TeamQuantities, cfg: RewardConfig) -> dict[str, jnp.ndarra
 def tracking_score(q: TeamQuantities, cfg: RewardConfig) -> jnp.ndarray:
     """Mean of the three unweighted tracking terms, in [0, 1] (paper Fig. 4)."""
     return (lin_vel_x(q, cfg) + lin_vel_y(q, cfg) + ang_vel_z(q, cfg)) / 3.0
+
+
+def motionless_tracking(command_level, commands, sigma: float) -> float:
+    """Expected ``tracking_score`` of a team that does not move, for commands drawn
+    uniformly from the ranges of ``command_level`` (``CommandConfig`` semantics): the
+    baseline a learned policy has to beat. For u ~ U[-a, a],
+    E[exp(-u^2 / sigma)] = sqrt(pi sigma) erf(a / sqrt(sigma)) / (2 a)."""
+    import math
+
+    frac = (command_level + 1.0) / commands.num_levels
+    maxima = (commands.max_lin_vel_x, commands.max_lin_vel_y, commands.max_ang_vel_z)
+
+    def expected(a):
+        return 1.0 if a <= 0 else math.sqrt(math.pi * sigma) * math.erf(a / math.sqrt(sigma)) / (2.0 * a)
+
+    return sum(expected(frac * m) for m in maxima) / 3.0

@@ -1,15 +1,27 @@
 """Figs. 4 and 6 of the paper from a run's ``metrics.csv``: mean velocity-tracking reward
-(maximum 1) and mean total reward per PPO iteration.
+(maximum 1) against what a motionless team scores at the same command level, with the
+command-curriculum level, mean total reward, episode length and the
+share of steps that end in a termination, per PPO iteration.
 
-    python -m paper_figs.learning_curve RUN_DIR/metrics.csv --out paper_figs/learning_curve.png
+    python -m paper_figs.learning_curve paper_figs/n2_flat_w2048/metrics.csv \
+        --out paper_figs/n2_flat_w2048/learning_curve.png
 
-Reads only the metrics file (no simulation, no checkpoint).
+Reads only the metrics file (no simulation, no checkpoint), so it runs anywhere. The
+committed run: ``paper_figs/n2_flat_w2048/`` (N = 2, flat, W = 2048 on one H100, two
+resumed chunks; its ``config.json`` is the run's PPO configuration).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import math
+
+from newtoncarry.config import EnvConfig, RewardConfig
+from newtoncarry.rewards import motionless_tracking
+
+COLUMNS = ["step", "tracking", "rollout/reward_mean", "curriculum/command_level", "episode/length_s@done",
+           "rollout/terminated_frac", "perf/samples_per_s", "perf/rollout_time_s", "perf/update_time_s"]
 
 
 def read_columns(path: str, names: list[str]) -> dict[str, list[float]]:
@@ -22,28 +34,59 @@ def read_columns(path: str, names: list[str]) -> dict[str, list[float]]:
     return out
 
 
+def throughput(cols: dict[str, list[float]]) -> dict[str, float]:
+    """Median samples/s and update share over the iterations (the median leaves out the
+    first iteration of each chunk, which includes compilation)."""
+    def median(xs):
+        xs = sorted(x for x in xs if not math.isnan(x))
+        return xs[len(xs) // 2] if xs else float("nan")
+
+    roll, upd = median(cols["perf/rollout_time_s"]), median(cols["perf/update_time_s"])
+    return {"samples_per_s": median(cols["perf/samples_per_s"]), "update_share": upd / (roll + upd)}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("metrics", help="metrics.csv of a run")
     p.add_argument("--out", default="paper_figs/learning_curve.png")
+    p.add_argument("--title", default="")
     args = p.parse_args(argv)
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cols = read_columns(args.metrics, ["step", "tracking", "rollout/reward_mean"])
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
-    axes[0].plot(cols["step"], cols["tracking"])
-    axes[0].set(xlabel="PPO iteration", ylabel="mean velocity tracking (max 1)", ylim=(0, 1.02),
-                title="Fig. 4: velocity tracking")
-    axes[1].plot(cols["step"], cols["rollout/reward_mean"])
+    cols = read_columns(args.metrics, COLUMNS)
+    it = cols["step"]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
+    ax = axes[0]
+    ax.plot(it, cols["tracking"], label="tracking")
+    # What a team that never moves scores at the logged mean command level: with the
+    # paper's exp(-err^2) a motionless team already gets 0.86 on the widest range.
+    commands, sigma = EnvConfig().commands, RewardConfig().tracking_sigma
+    ax.plot(it, [motionless_tracking(lvl, commands, sigma) if not math.isnan(lvl) else float("nan")
+                 for lvl in cols["curriculum/command_level"]], "k--", lw=1, label="motionless team")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set(xlabel="PPO iteration", ylabel="mean velocity tracking (max 1)", ylim=(0, 1.02),
+           title="Fig. 4: velocity tracking")
+    level = ax.twinx()
+    level.plot(it, cols["curriculum/command_level"], color="tab:orange", lw=1, label="command level")
+    level.set_ylabel("mean command-curriculum level", color="tab:orange")
+    axes[1].plot(it, cols["rollout/reward_mean"])
     axes[1].set(xlabel="PPO iteration", ylabel="mean reward per step", title="Fig. 6: total reward")
-    for ax in axes:
-        ax.grid(alpha=0.3)
+    axes[2].plot(it, cols["episode/length_s@done"], label="episode length [s]")
+    axes[2].set(xlabel="PPO iteration", ylabel="length of finished episodes [s]", title="episodes")
+    term = axes[2].twinx()
+    term.plot(it, cols["rollout/terminated_frac"], color="tab:red", lw=1)
+    term.set_ylabel("terminated steps (share)", color="tab:red")
+    for a in axes:
+        a.grid(alpha=0.3)
+    perf = throughput(cols)
+    fig.suptitle(f"{args.title}  {perf['samples_per_s']:,.0f} samples/s, update share {perf['update_share']:.0%}",
+                 fontsize=9)
     fig.tight_layout()
-    fig.savefig(args.out, dpi=120)
-    print(f"wrote {args.out}")
+    fig.savefig(args.out, dpi=110)
+    print(f"wrote {args.out}; median samples/s {perf['samples_per_s']:.0f}, update share {perf['update_share']:.3f}")
 
 
 if __name__ == "__main__":

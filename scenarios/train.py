@@ -40,21 +40,30 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def warp_device_of(jax_device) -> str:
+    """The Warp device that shares memory with a JAX device (same CUDA ordinal)."""
+    return "cpu" if jax_device.platform == "cpu" else f"cuda:{jax_device.id}"
+
+
 def main(argv=None):
     started = time.perf_counter()
     args = parse_args(argv)
     import jax
 
     from algos import ppo, runner
-    from newtoncarry.env import TeamCarryEnv
+    from newtoncarry.env import TeamCarryEnv, make_device_envs
 
     env_kwargs = dict(robots=args.robots, terrain=args.terrain, envs=args.envs, device=args.device,
                       terrain_levels=args.terrain_levels)
     cfg = scenario(**env_kwargs)
-    env = TeamCarryEnv(cfg)
     save_scenario(args.out, **env_kwargs)
     devices = jax.devices()[: args.gpus] if args.gpus else jax.devices()
-    mesh = ppo.make_mesh(devices) if len(devices) > 1 else None
+    if len(devices) > 1:
+        # one simulator per device (Warp's device of the same ordinal), policy replicated
+        env = make_device_envs(cfg, [warp_device_of(d) for d in devices])
+        mesh = ppo.make_mesh(devices)
+    else:
+        env, mesh = TeamCarryEnv(cfg), None
     config = ppo.PPOConfig(num_envs=args.envs, encoder_mode=args.encoder)
     state, history = runner.train(env, config, args.out, iterations=args.iterations, seed=args.seed,
                                   resume=args.resume, checkpoint_every=args.checkpoint_every, mesh=mesh,

@@ -17,10 +17,12 @@ def test_benchmark_json_has_every_field_positive(tmp_path):
     assert out["versions"]["newton"] == "1.8.0" and out["versions"]["warp"] == "1.19.0"
     assert out["physics"]["world_steps_per_s"] > 0 and out["physics"]["sec_per_control_step"] > 0
     assert out["physics"]["max_hinge_error_m"] < 0.005 and out["physics"]["overflow_worlds"] == 0
+    assert out["physics"]["solver_iterations_max"] >= 1
+    assert out["physics_after_env"]["world_steps_per_s"] > 0  # re-timed on the policy's states
     assert out["mujoco_warp"]["world_steps_per_s"] > 0
     assert out["env"]["env_steps_per_s"] > 0 and out["env_bare"]["env_steps_per_s"] > 0
     assert "CUDA" in out["profile"]["skipped"]  # kernel timing is GPU-only
     assert out["ppo"]["rollout_s"] > 0 and out["ppo"]["update_s"] > 0 and 0 < out["ppo"]["update_share"] < 1
     ratios = out["ratios"]
     assert ratios["physics_over_mujoco_warp"] > 0 and ratios["env_over_physics_x_substeps"] > 0
-    assert ratios["env_over_env_bare"] > 0
+    assert ratios["env_over_env_bare"] > 0 and ratios["env_over_physics_after_env_x_substeps"] > 0

@@ -82,6 +82,8 @@ def test_base_on_the_ground_terminates_that_world(env, step):
     assert terminated.tolist() == [True, False] and not bool(truncated.any())
     assert float(info["reward/termination"][0]) < 0.0
     assert state.t.tolist() == [0, 1]  # world 0 starts a new episode
+    # the standing world's hinges hold (logged per world so that training shows them)
+    assert info["hinge_error_m"].shape == (2,) and 0.0 < float(info["hinge_error_m"][1]) < 0.005
 
 
 def test_injected_nan_resets_only_that_world_and_is_counted(env, step):

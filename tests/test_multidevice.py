@@ -4,13 +4,9 @@
 the check runs in a fresh subprocess that reports JSON back.
 """
 
-import json
-import os
-import subprocess
-import sys
 import textwrap
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from tests.host_devices import run_on_two_host_devices
 
 SCRIPT = textwrap.dedent(
     """
@@ -68,16 +64,7 @@ SCRIPT = textwrap.dedent(
 
 
 def test_two_device_update_equals_one_device():
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
-    env["JAX_PLATFORMS"] = "cpu"
-    env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.run(
-        [sys.executable, "-c", SCRIPT], cwd=REPO, env=env, capture_output=True, text=True, timeout=300
-    )
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    line = next(l for l in proc.stdout.splitlines() if l.startswith("RESULT"))
-    r = json.loads(line[len("RESULT"):])
+    r = run_on_two_host_devices(SCRIPT)
     assert r["device_count"] == 2 and r["replicated_on"] == 2
     assert r["param_change"] > 1e-4  # the update did something worth comparing
     assert r["params_err"] < 1e-5, r

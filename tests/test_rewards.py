@@ -10,7 +10,8 @@ import pytest
 
 from newtoncarry import rewards as rw
 from newtoncarry.config import CommandConfig, CurriculumConfig, RewardConfig
-from newtoncarry.env import quat_rotate_inverse, update_command_level, update_terrain_level
+from newtoncarry.env import (curriculum_tracking, quat_rotate_inverse, total_reward, update_command_level,
+                             update_terrain_level)
 
 W, N = 1, 2
 CFG = RewardConfig()
@@ -110,6 +111,23 @@ def test_command_curriculum_promotes_and_demotes():
     assert new.tolist() == [1, 3, 1, 4, 0, 3]  # clipped at both ends; not-done keeps its level
 
 
+def test_a_team_that_falls_early_is_not_promoted():
+    # 10 steps of perfect tracking, then a fall, in a 1500-step episode: the mean over the
+    # full episode is 10/1500 (demote), not 1.0 (promote) as a mean over the steps run.
+    full, run = CommandConfig(), CommandConfig(mean_over_full_episode=False)
+    score = curriculum_tracking(jnp.array([10.0, 1500.0]), jnp.array([10, 1500]), 1500, full)
+    np.testing.assert_allclose(np.asarray(score), [10 / 1500, 1.0])
+    assert update_command_level(jnp.array([2, 2]), score, jnp.array([True, True]), full).tolist() == [1, 3]
+    assert float(curriculum_tracking(jnp.array(10.0), jnp.array(10), 1500, run)) == pytest.approx(1.0)
+
+
+def test_only_positive_total_clips_the_terms_but_keeps_the_termination_penalty():
+    terms = {"lin_vel_x": jnp.array([0.02, 0.02]), "torques": jnp.array([-0.05, -0.01]),
+             "termination": jnp.array([-0.02, 0.0])}
+    np.testing.assert_allclose(np.asarray(total_reward(terms, True)), [-0.02, 0.01], atol=1e-7)
+    np.testing.assert_allclose(np.asarray(total_reward(terms, False)), [-0.05, 0.01], atol=1e-7)
+
+
 def test_terrain_curriculum_promotes_and_demotes():
     cfg = CurriculumConfig()
     level = jnp.array([3, 3, 3, 0, 9, 3])
@@ -119,3 +137,16 @@ def test_terrain_curriculum_promotes_and_demotes():
     new = update_terrain_level(level, travelled, commanded, done, cfg, num_levels=10)
     # 90 % -> up, 60 % -> stays, 40 % -> down, floor at 0, ceiling at 9, too short a command keeps
     assert new.tolist() == [4, 3, 2, 0, 9, 3]
+
+
+def test_motionless_tracking_baseline_matches_sampling():
+    # A team that stands still, scored on commands sampled as the env samples them.
+    cfg, sigma = CommandConfig(), 1.0
+    rng = np.random.default_rng(0)
+    for level in (0, 4):
+        frac = (level + 1) / cfg.num_levels
+        hi = frac * np.array([cfg.max_lin_vel_x, cfg.max_lin_vel_y, cfg.max_ang_vel_z])
+        cmd = rng.uniform(-hi, hi, size=(200_000, 3))
+        sampled = np.exp(-cmd ** 2 / sigma).mean()
+        assert rw.motionless_tracking(level, cfg, sigma) == pytest.approx(sampled, abs=2e-3)
+    assert rw.motionless_tracking(4, cfg, sigma) == pytest.approx(0.864, abs=1e-3)  # the widest range
