@@ -355,6 +355,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--device", default=None, help="cuda or cpu (default: Warp's default device)")
     parser.add_argument("--json", default=None, help="write results here")
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--solver-iterations", type=int, default=None,
+                        help="override SimConfig.iterations (the solver loop runs until the slowest world converges "
+                             "or this cap), for comparing solver settings in one command")
+    parser.add_argument("--ls-iterations", type=int, default=None, help="override SimConfig.ls_iterations")
     parser.add_argument("--sections", default="physics,mujoco_warp,env,env_bare,ppo,profile,mjx",
                         help="comma list of physics,mujoco_warp,env,env_bare,ppo,profile,mjx,mixed "
                              "(run in this order; MJX last because it compiles longest)")
@@ -370,11 +374,15 @@ def main(argv=None) -> dict:
     from newtoncarry.export_mjcf import export_team_mjcf
 
     device = {"cuda": "cuda:0", "cpu": "cpu", None: None}.get(args.device, args.device)
-    model_cfg = ModelConfig(team=TeamConfig(num_robots=args.robots), num_worlds=args.worlds, sim=SimConfig(device=device))
+    solver = {k: v for k, v in (("iterations", args.solver_iterations), ("ls_iterations", args.ls_iterations))
+              if v is not None}
+    model_cfg = ModelConfig(team=TeamConfig(num_robots=args.robots), num_worlds=args.worlds,
+                            sim=SimConfig(device=device, **solver))
     results = {"command": " ".join([os.path.basename(sys.executable), "-m", "eval.bench", *sys.argv[1:]]) if argv is None
                else "python -m eval.bench " + " ".join(argv),
                "robots": args.robots, "worlds": args.worlds, "device": device_name(device), "versions": versions(),
-               "substeps": model_cfg.sim.substeps, "dt": model_cfg.sim.dt}
+               "substeps": model_cfg.sim.substeps, "dt": model_cfg.sim.dt,
+               "solver_iterations": model_cfg.sim.iterations, "ls_iterations": model_cfg.sim.ls_iterations}
     t0 = time.perf_counter()
     env = TeamCarryEnv(EnvConfig(model=model_cfg))
     results["build_s"] = time.perf_counter() - t0
