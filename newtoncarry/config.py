@@ -195,6 +195,61 @@ def replace(cfg, **changes):
     return dataclasses.replace(cfg, **changes)
 
 
+def override(cfg, path: str, value):
+    """``cfg`` with the field at dotted ``path`` (``"rewards.tracking_sigma"``,
+    ``"model.sim.iterations"``) set to ``value``. Strings, as typed on a command line,
+    are converted to the type of the current value; unknown names raise ``ValueError``
+    listing the valid ones."""
+    head, _, rest = path.partition(".")
+    names = [f.name for f in dataclasses.fields(cfg)]
+    if head not in names:
+        raise ValueError(f"{type(cfg).__name__} has no field {head!r} (in {path!r}); fields: {', '.join(names)}")
+    current = getattr(cfg, head)
+    if rest:
+        if not dataclasses.is_dataclass(current):
+            raise ValueError(f"{head!r} is a value, not a section, in {path!r}")
+        return dataclasses.replace(cfg, **{head: override(current, rest, value)})
+    if dataclasses.is_dataclass(current):
+        fields = ", ".join(f.name for f in dataclasses.fields(current))
+        raise ValueError(f"{path!r} is a section; set one of its fields: {fields}")
+    return dataclasses.replace(cfg, **{head: _coerce(value, current, path)})
+
+
+def _coerce(value, current, path: str):
+    if not isinstance(value, str) or isinstance(current, str):
+        return value
+    try:
+        if isinstance(current, bool):
+            lowered = value.strip().lower()
+            if lowered not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+                raise ValueError(value)
+            return lowered in ("true", "1", "yes", "on")
+        if isinstance(current, int):
+            return int(value)
+        if isinstance(current, float):
+            return float(value)
+        if isinstance(current, tuple):
+            kind = type(current[0]) if current else float
+            return tuple(kind(v) for v in value.strip("()[] ").split(",") if v.strip())
+        if current is None:  # optional fields (e.g. the device): numbers stay numbers
+            for kind in (int, float):
+                try:
+                    return kind(value)
+                except ValueError:
+                    pass
+            return None if value.lower() == "none" else value
+    except ValueError:
+        raise ValueError(f"cannot set {path!r} to {value!r}: expected {type(current).__name__}") from None
+    raise ValueError(f"cannot set {path!r} from a string (its value is a {type(current).__name__})")
+
+
+def apply_overrides(cfg, overrides: dict):
+    """Apply ``{dotted path: value}`` in order (see :func:`override`)."""
+    for path, value in overrides.items():
+        cfg = override(cfg, path, value)
+    return cfg
+
+
 # ----------------------------------------------------------------------------------------
 # The MDP (``newtoncarry/env.py``): paper Section III.
 

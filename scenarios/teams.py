@@ -11,15 +11,17 @@ from __future__ import annotations
 import json
 import os
 
-from newtoncarry.config import EnvConfig, ModelConfig, SimConfig, TeamConfig, TerrainConfig, replace
+from newtoncarry.config import EnvConfig, ModelConfig, SimConfig, TeamConfig, TerrainConfig, apply_overrides, replace
 
 SCENARIO_FILE = "scenario.json"
 
 
 def scenario(robots: int = 2, terrain: str = "flat", envs: int = 8, device: str | None = None,
-             terrain_levels: int | None = None, payload_mass: float = 15.0) -> EnvConfig:
+             terrain_levels: int | None = None, payload_mass: float = 15.0,
+             overrides: dict | None = None) -> EnvConfig:
     """The environment config of one scenario. Non-flat terrains get 10 difficulty rows
-    (fewer for small CPU runs), flat ground a single row."""
+    (fewer for small CPU runs), flat ground a single row. ``overrides`` maps dotted
+    ``EnvConfig`` paths to values (``{"rewards.tracking_sigma": "0.25"}``), applied last."""
     levels = terrain_levels if terrain_levels is not None else (1 if terrain == "flat" else 10)
     model = ModelConfig(
         team=TeamConfig(num_robots=robots, payload_mass=payload_mass),
@@ -27,7 +29,7 @@ def scenario(robots: int = 2, terrain: str = "flat", envs: int = 8, device: str 
         sim=SimConfig(device=device),
         num_worlds=envs,
     )
-    return replace(EnvConfig(), model=model)
+    return apply_overrides(replace(EnvConfig(), model=model), overrides or {})
 
 
 def save_scenario(out_dir: str, **kwargs) -> None:

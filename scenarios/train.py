@@ -1,7 +1,8 @@
 """Train a team with PPO.
 
     python -m scenarios.train --robots N --terrain {flat,rough,stairs,mixed} --envs W \
-        --iterations K --out DIR --seed S [--resume] [--encoder per_robot|shared]
+        --iterations K --out DIR --seed S [--resume] [--encoder per_robot|shared] \
+        [--set rewards.tracking_sigma=0.25 ...] [--time-budget SECONDS] [--gpus G]
 
 With no flags it trains two robots on flat ground with 8 parallel teams on the CPU for a
 few minutes: the README's main job. The run folder gets ``scenario.json`` (the
@@ -12,11 +13,14 @@ files, and ``checkpoints/``; ``--resume`` continues the run exactly.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import time
+import warnings
 
 from newtoncarry.config import TERRAIN_CHOICES
 
-from .teams import save_scenario, scenario
+from .teams import SCENARIO_FILE, load_scenario, save_scenario, scenario
 
 
 def parse_args(argv=None):
@@ -32,12 +36,25 @@ def parse_args(argv=None):
     p.add_argument("--checkpoint-every", type=int, default=20)
     p.add_argument("--device", default=None, help="Warp device for the simulation (cpu, cuda:0)")
     p.add_argument("--terrain-levels", type=int, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
+                   help="override any EnvConfig field, e.g. --set rewards.tracking_sigma=0.25 "
+                        "--set model.sim.iterations=10 (repeatable; saved with the run)")
     p.add_argument("--time-budget", type=float, default=None,
                    help="stop cleanly (with a checkpoint) once this many seconds have passed since the "
                         "command started (build and compile included); --resume continues")
     p.add_argument("--gpus", type=int, default=None,
                    help="data-parallel update over this many JAX devices (default: all visible)")
     return p.parse_args(argv)
+
+
+def parse_overrides(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        path, sep, value = item.partition("=")
+        if not sep or not path.strip():
+            raise SystemExit(f"--set needs PATH=VALUE, got {item!r}")
+        out[path.strip()] = value.strip()
+    return out
 
 
 def warp_device_of(jax_device) -> str:
@@ -54,8 +71,13 @@ def main(argv=None):
     from newtoncarry.env import TeamCarryEnv, make_device_envs
 
     env_kwargs = dict(robots=args.robots, terrain=args.terrain, envs=args.envs, device=args.device,
-                      terrain_levels=args.terrain_levels)
+                      terrain_levels=args.terrain_levels, overrides=parse_overrides(args.overrides))
     cfg = scenario(**env_kwargs)
+    if args.resume and os.path.exists(os.path.join(args.out, SCENARIO_FILE)):
+        saved, _ = load_scenario(args.out)
+        changed = {k: (saved.get(k), v) for k, v in json.loads(json.dumps(env_kwargs)).items() if saved.get(k) != v}
+        if changed:
+            warnings.warn(f"resuming with scenario arguments that differ from the run's: {changed}")
     save_scenario(args.out, **env_kwargs)
     devices = jax.devices()[: args.gpus] if args.gpus else jax.devices()
     if len(devices) > 1:

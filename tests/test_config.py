@@ -1,0 +1,41 @@
+"""Config overrides from the command line: dotted paths, typed values, clear errors, and
+the overrides travel with the run (scenario.json) so that play rebuilds the same env."""
+
+import pytest
+
+from newtoncarry.config import EnvConfig, override
+from scenarios.teams import load_scenario, save_scenario, scenario
+from scenarios.train import parse_overrides
+
+
+def test_dotted_overrides_convert_to_the_field_type():
+    cfg = scenario(robots=3, overrides={"rewards.tracking_sigma": "0.25", "model.sim.iterations": "10",
+                                         "commands.mean_over_full_episode": "false",
+                                         "randomization.payload_mass_range": "10, 20"})
+    assert cfg.rewards.tracking_sigma == 0.25 and cfg.model.sim.iterations == 10
+    assert cfg.commands.mean_over_full_episode is False
+    assert cfg.randomization.payload_mass_range == (10.0, 20.0)
+    assert cfg.model.team.num_robots == 3  # the scenario's own arguments are kept
+    assert EnvConfig().rewards.tracking_sigma == 1.0  # frozen defaults untouched
+
+
+@pytest.mark.parametrize("path, value, message", [
+    ("rewards.tracking_sigmaa", "1", "has no field 'tracking_sigmaa'"),
+    ("rewards", "1", "is a section"),
+    ("episode_length.x", "1", "is a value, not a section"),
+    ("model.sim.iterations", "ten", "expected int"),
+    ("random_initial_time", "maybe", "expected bool"),
+])
+def test_bad_overrides_name_the_problem(path, value, message):
+    with pytest.raises(ValueError, match=message):
+        override(EnvConfig(), path, value)
+
+
+def test_overrides_are_saved_with_the_run(tmp_path):
+    kwargs = dict(robots=2, envs=4, overrides=parse_overrides(["rewards.tracking_sigma=0.25"]))
+    save_scenario(str(tmp_path), **kwargs)
+    loaded, cfg = load_scenario(str(tmp_path), envs=1)
+    assert loaded["overrides"] == {"rewards.tracking_sigma": "0.25"}
+    assert cfg.rewards.tracking_sigma == 0.25 and cfg.model.num_worlds == 1
+    with pytest.raises(SystemExit):
+        parse_overrides(["no_equals_sign"])
