@@ -89,6 +89,7 @@ def bench_mujoco_warp(xml_path, sim, repeats):
     mujoco.mj_forward(mjm, mjd)
     with wp.ScopedDevice(sim.device):
         m = mjw.put_model(mjm)
+        m.opt.warn_overflow = 0  # as the project's solver: overflows are read, not printed from kernels
         d = mjw.put_data(mjm, mjd, nworld=sim.num_worlds, njmax=int(sim.solver.mjw_data.njmax),
                          naconmax=int(sim.solver.mjw_data.naconmax))
         substeps = sim.cfg.sim.substeps
