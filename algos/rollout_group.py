@@ -23,6 +23,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from algos import ppo
 
 
+def _mean_of_defined(values) -> float:
+    """Mean over devices (equal env counts), skipping NaN: a device's "@done" means are NaN
+    when none of its episodes ended in the rollout."""
+    defined = [float(v) for v in values if not np.isnan(v)]
+    return sum(defined) / len(defined) if defined else float("nan")
+
+
 class RolloutGroup:
     def __init__(self, envs: Sequence, config: ppo.PPOConfig, networks, jit: Callable,
                  mesh: Optional[Mesh] = None):
@@ -37,7 +44,6 @@ class RolloutGroup:
             # a sharded update replicates the train state: keep the single rollout on one device
             self.devices = [mesh.devices.flat[0]] if mesh is not None else [None]
         self.mesh = mesh
-        self.num_envs = sum(e.num_envs for e in self.envs)
         self._rollouts = [jit(ppo.make_rollout(e, config, networks)) for e in self.envs]
         self._resets = [jit(e.reset) for e in self.envs]
 
@@ -70,9 +76,7 @@ class RolloutGroup:
                 for g, roll in enumerate(self._rollouts)]  # dispatched, not awaited
         batch = self._join([out[3] for out in outs])
         metrics = [jax.device_get(out[4]) for out in outs]
-        # mean over devices (equal env counts); nanmean: "@done" means are NaN where no episode ended
-        merged = {k: float(np.nanmean([m[k] for m in metrics])) if not all(np.isnan(m[k]) for m in metrics)
-                  else float("nan") for k in metrics[0]}
+        merged = {k: _mean_of_defined([m[k] for m in metrics]) for k in metrics[0]}
         return ts.replace(key=keys[0]), [out[1] for out in outs], [out[2] for out in outs], batch, merged
 
     def _join(self, parts):

@@ -36,7 +36,7 @@ import numpy as np
 
 from . import rewards as rw
 from .bridge import SimFunctions
-from .config import EnvConfig, validate_model_config
+from .config import EnvConfig, replace, validate_model_config
 from .robot import effort_limits
 from .sim import MixedTeamSim, TeamSim
 
@@ -386,8 +386,6 @@ def make_device_envs(cfg: EnvConfig, devices: list[str]) -> list[TeamCarryEnv]:
     """One environment per device for data-parallel training: W = ``cfg.model.num_worlds``
     is split evenly, and each share gets its own simulator built on its device (its own
     Newton model, MuJoCo Warp solver and captured graph, allocated under that device)."""
-    from .config import replace
-
     G, W = len(devices), cfg.model.num_worlds
     if G < 1 or W % G:
         raise ValueError(f"{W} worlds do not split evenly over {G} devices {devices}")

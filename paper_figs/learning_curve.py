@@ -61,8 +61,8 @@ def main(argv=None):
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
     ax = axes[0]
     ax.plot(it, cols["tracking"], label="tracking")
-    # What a team that never moves scores at the logged mean command level: with the
-    # paper's exp(-err^2) a motionless team already gets 0.86 on the widest range.
+    # What a team that never moves scores at the logged mean command level (exact while
+    # all worlds share one level): with the paper's exp(-err^2) it is 0.86 on the widest range.
     commands, sigma = EnvConfig().commands, RewardConfig().tracking_sigma
     ax.plot(it, [motionless_tracking(lvl, commands, sigma) if not math.isnan(lvl) else float("nan")
                  for lvl in cols["curriculum/command_level"]], "k--", lw=1, label="motionless team")

@@ -43,7 +43,8 @@ def parse_args(argv=None):
                    help="stop cleanly (with a checkpoint) once this many seconds have passed since the "
                         "command started (build and compile included); --resume continues")
     p.add_argument("--gpus", type=int, default=None,
-                   help="data-parallel update over this many JAX devices (default: all visible)")
+                   help="data-parallel training over this many devices, one simulator of W/G worlds "
+                        "each (default: all visible)")
     return p.parse_args(argv)
 
 

@@ -26,3 +26,16 @@ def test_benchmark_json_has_every_field_positive(tmp_path):
     ratios = out["ratios"]
     assert ratios["physics_over_mujoco_warp"] > 0 and ratios["env_over_physics_x_substeps"] > 0
     assert ratios["env_over_env_bare"] > 0 and ratios["env_over_physics_after_env_x_substeps"] > 0
+
+
+def test_solver_load_shows_moving_teams_need_more_solver_iterations(tmp_path):
+    from eval import solver_load
+
+    path = tmp_path / "load.json"
+    out = solver_load.main(["--robots", "2", "--worlds", "2", "--device", "cpu", "--caps", "6", "--steps", "4",
+                            "--json", str(path)])
+    (r,) = json.loads(path.read_text())["results"]
+    assert out["command"].startswith("python -m eval.solver_load --robots 2")
+    assert r["standing"]["max_hinge_error_mm"] < 5.0
+    assert r["random_targets"]["solver_iterations_mean"] > r["standing"]["solver_iterations_mean"]
+    assert r["random_targets"]["ms_per_control_step"] > 0

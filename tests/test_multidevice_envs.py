@@ -40,8 +40,9 @@ SCRIPT = textwrap.dedent(
     out["batch_shape"] = list(batch.reward.shape)
     out["batch_shard_devices"] = sorted(s.device.id for s in batch.reward.addressable_shards)
     out["batch_shard_shape"] = list(batch.reward.addressable_shards[0].data.shape)
-    # the two halves are different worlds, not copies of one simulation
-    out["halves_differ"] = bool(np.abs(np.asarray(batch.action[:, :2]) - np.asarray(batch.action[:, 2:])).max() > 0)
+    # each device draws its own action noise (the same key would give the same noise)
+    noise = np.asarray(batch.action) - np.asarray(batch.action_mean)
+    out["noise_differs"] = bool(np.abs(noise[:, :2] - noise[:, 2:]).max() > 1e-3)
     out["reward_finite"] = bool(np.isfinite(metrics["rollout/reward_mean"]))
 
     # Runner: straight K iterations == K/2 + resume + K/2 on the two-device run.
@@ -69,7 +70,7 @@ def test_one_simulator_per_device_trains_and_resumes_exactly():
     assert r["device_count"] == 2 and r["sims_distinct"]
     assert r["obs_devices"] == [[0], [1]]  # each env's carry stays on its own device
     assert r["batch_shape"] == [4, 4] and r["batch_shard_shape"] == [4, 2] and r["batch_shard_devices"] == [0, 1]
-    assert r["halves_differ"] and r["reward_finite"]
+    assert r["noise_differs"] and r["reward_finite"]
     assert r["iterations"] == [1, 2, 2] and r["replicated_on"] == 2 and r["saved_devices"] == 2
     assert r["samples_per_iter"] == 4 * 4  # T x W over both devices
     assert r["resume_params_err"] < 1e-5, r
