@@ -78,8 +78,11 @@ class PPOConfig:
     """Upper LR bound of the adaptive schedule."""
     normalize_advantage: bool = True
     """Normalize advantages per minibatch (global moments across devices)."""
-    init_log_std: float = 0.0
-    """Initial log std of the Gaussian policy (0.0 = std 1.0)."""
+    init_log_std: float = -1.3862944
+    """Initial log std of the Gaussian policy: log(0.25), std 0.25 (rsl_rl starts at 1.0).
+    Under std 1.0 the joint targets swing by 0.5 rad, the torques saturate, and with the
+    positive-total clip no step of an untrained team keeps a reward signal; at 0.25, 71 %
+    do (``python -m eval.reward_signal``, ``eval/results/reward_signal_cpu_n2_w16.json``)."""
     encoder_mode: str = "per_robot"
     """Height-scan encoder: ``"per_robot"`` (N parameter sets, paper) or ``"shared"``."""
     hidden_sizes: tuple[int, ...] = (512, 256, 128)

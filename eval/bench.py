@@ -9,7 +9,9 @@ Sections (all in one process, on one device):
 (b) ``mujoco_warp``: raw ``mujoco_warp`` on the team MJCF written by
     ``newtoncarry.export_mjcf`` (same timestep, solver, iterations, njmax/nconmax),
     graph-captured the same way.
-(c) ``mjx``: ``mujoco.mjx`` on the same MJCF, ``jit(vmap(step))`` under ``lax.scan``.
+(c) ``mjx``: ``mujoco.mjx`` on the same MJCF, ``jit(vmap(step))`` under ``lax.scan``, with
+    the same per-world contact budget as (a) and (b) (MJX's ``max_contact_points``; MJX
+    sizes its dense arrays for it) and capsule shins (MJX has no cylinder-box collision).
 (d) ``env``: the full environment step (observations, rewards, resets, curricula) with
     a forward pass of the paper's policy, inside one jitted ``lax.scan``; env-steps/s.
     ``env_bare`` is the same scan with the observation, reward, termination and reset
@@ -126,13 +128,21 @@ def _import_mjx():
     return mjx
 
 
-def bench_mjx(xml_path, worlds, substeps, repeats):
+def bench_mjx(xml_path, worlds, substeps, repeats, max_contacts=None):
+    """``max_contacts``: MJX's ``max_contact_points`` (kept per condim group, deepest first),
+    the counterpart of MuJoCo Warp's per-world contact budget. Without it MJX sizes its
+    dense constraint arrays for every contact the heightfield pairs could emit (98,760 rows
+    a world at N = 4: the Jacobian alone is 71 GiB at W = 2048)."""
     import jax
     import mujoco
 
     mjx = _import_mjx()
 
-    mjm = mujoco.MjModel.from_xml_path(xml_path)
+    spec = mujoco.MjSpec.from_file(xml_path)
+    if max_contacts is not None:
+        numeric = spec.add_numeric()
+        numeric.name, numeric.data = "max_contact_points", [float(max_contacts)]
+    mjm = spec.compile()
     # MJX has no cylinder-box collision: the shin cylinders become capsules of the same
     # radius and half-length (one radius longer at each end), a slightly different model.
     cylinders = mjm.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER
@@ -157,7 +167,8 @@ def bench_mjx(xml_path, worlds, substeps, repeats):
 
     sec = _timed(call, repeats, lambda: jax.block_until_ready(state["d"]))
     return {"sec_per_control_step": sec, "world_steps_per_s": worlds * substeps / sec, "compile_s": compile_s,
-            "cylinders_as_capsules": int(cylinders.sum())}
+            "cylinders_as_capsules": int(cylinders.sum()), "max_contact_points": max_contacts,
+            "nefc": int(d0._impl.efc_J.shape[0]) if hasattr(d0, "_impl") else int(d0.efc_J.shape[0])}
 
 
 def bench_env(env, repeats, steps=24):
@@ -359,6 +370,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--solver-iterations", type=int, default=None,
                         help="override SimConfig.iterations (the solver loop runs until the slowest world converges "
                              "or this cap), for comparing solver settings in one command")
+    parser.add_argument("--mjx-all-contacts", action="store_true",
+                        help="give MJX no contact budget (max_contact_points); it then sizes for every "
+                             "possible heightfield contact and does not fit at W = 2048, N = 4 on 80 GB")
     parser.add_argument("--ls-iterations", type=int, default=None, help="override SimConfig.ls_iterations")
     parser.add_argument("--sections", default="physics,mujoco_warp,env,env_bare,ppo,profile,mjx",
                         help="comma list of physics,mujoco_warp,env,env_bare,ppo,profile,mjx,mixed "
@@ -421,7 +435,8 @@ def main(argv=None) -> dict:
         run("ppo", bench_ppo, env)
         run("profile", bench_profile, sim)
         run("mixed", bench_mixed, args.worlds, args.repeats, device)
-        run("mjx", bench_mjx, xml, args.worlds, model_cfg.sim.substeps, few)
+        run("mjx", bench_mjx, xml, args.worlds, model_cfg.sim.substeps, few,
+            None if args.mjx_all_contacts else model_cfg.sim.nconmax(args.robots))
     results["memory"] = peak_memory()
 
     phys = results.get("physics", {}).get("world_steps_per_s")

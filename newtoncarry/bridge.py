@@ -7,9 +7,13 @@ and no copy is made beyond the read-out itself. Each returns the :class:`sim.Rea
 fields as a dict of JAX arrays.
 
 Graph capture: on CUDA the whole callable (input copies, all substeps, read-out) is
-captured by Warp against staging buffers (``WARP_STAGED``), because MuJoCo Warp uses
-conditional graph nodes that JAX's own capture cannot embed. On CPU the callable runs
-the simulation's pre-captured Warp CPU graph.
+captured by Warp against staging buffers (``WARP_STAGED``): one graph launch per control
+step inside the jitted program, no host sync. XLA's own capture (``JAX`` mode) would nest
+that work as a child graph, and CUDA takes no conditional nodes in a child graph and memory
+nodes only when their ownership moves to the parent: MuJoCo Warp's solver loop is a
+conditional node (unless ``opt.graph_conditional`` is off) and one control step allocates
+228 Warp arrays of scratch (N = 2; ``eval/graph_capture.py`` counts them and tries each
+mode on the GPU). On CPU the callable runs the simulation's pre-captured Warp CPU graph.
 
 Also here: ``to_jax``/``from_jax`` re-exports for zero-copy views of single arrays.
 """
@@ -45,17 +49,24 @@ def _with_signature(func, params: list[tuple[str, object]]):
 class SimFunctions:
     """JAX entry points of one :class:`TeamSim`. Create once per simulation."""
 
-    def __init__(self, sim: TeamSim):
+    def __init__(self, sim: TeamSim, graph_mode: wp.JaxCallableGraphMode | None = None):
+        """``graph_mode`` defaults to ``WARP_STAGED`` on CUDA (``NONE`` on CPU). ``JAX`` hands
+        the capture to XLA (see ``eval/graph_capture.py`` for what that does with MuJoCo Warp)."""
         self.sim = sim
         on_cuda = sim.device.is_cuda
+        if graph_mode is None:
+            graph_mode = wp.JaxCallableGraphMode.WARP_STAGED if on_cuda else wp.JaxCallableGraphMode.NONE
+        warp_captures = on_cuda and graph_mode != wp.JaxCallableGraphMode.NONE
         names = [name for name, _ in sim.readout.items()]
         outputs = [(name, _annotation(arr)) for name, arr in sim.readout.items()]
         self.readout_names = names
         self._output_dims = {name: arr.shape for name, arr in sim.readout.items()}
         # Compile every kernel eagerly: nothing may compile inside a graph capture.
         sim.warmup()
-        run_step = sim._step_body if on_cuda else sim.step
-        run_reset = sim._reset_body if on_cuda else sim.reset
+        # Inside a capture (Warp's or XLA's) run the plain bodies; otherwise replay the
+        # simulation's own pre-captured Warp graph.
+        run_step = sim._step_body if warp_captures else sim.step
+        run_reset = sim._reset_body if warp_captures else sim.reset
 
         def copy_out(outs):
             for dst, (_, src) in zip(outs, sim.readout.items()):
@@ -77,7 +88,7 @@ class SimFunctions:
 
         step_in = [(f"in_{n}", _annotation(getattr(sim, n))) for n in ("targets", "push")]
         reset_in = [(f"in_{n}", _annotation(getattr(sim, n))) for n in ("reset_mask", "spawn", "friction", "payload_mass")]
-        mode = wp.JaxCallableGraphMode.WARP_STAGED if on_cuda else wp.JaxCallableGraphMode.NONE
+        mode = graph_mode
         make = lambda f, ins: wp.jax_callable(  # noqa: E731
             _with_signature(f, ins + outputs), num_outputs=len(outputs), graph_mode=mode,
             output_dims=self._output_dims, has_side_effect=True, vmap_method=None,

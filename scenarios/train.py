@@ -18,7 +18,7 @@ import os
 import time
 import warnings
 
-from newtoncarry.config import TERRAIN_CHOICES
+from newtoncarry.config import TERRAIN_CHOICES, apply_overrides
 
 from .teams import SCENARIO_FILE, load_scenario, save_scenario, scenario
 
@@ -39,6 +39,9 @@ def parse_args(argv=None):
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
                    help="override any EnvConfig field, e.g. --set rewards.tracking_sigma=0.25 "
                         "--set model.sim.iterations=10 (repeatable; saved with the run)")
+    p.add_argument("--ppo-set", action="append", default=[], metavar="PATH=VALUE", dest="ppo_overrides",
+                   help="override any PPOConfig field, e.g. --ppo-set init_log_std=0 (std 1.0, rsl_rl's "
+                        "start) --ppo-set learning_rate=3e-4 (repeatable; written to config.json)")
     p.add_argument("--time-budget", type=float, default=None,
                    help="stop cleanly (with a checkpoint) once this many seconds have passed since the "
                         "command started (build and compile included); --resume continues")
@@ -56,6 +59,12 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
             raise SystemExit(f"--set needs PATH=VALUE, got {item!r}")
         out[path.strip()] = value.strip()
     return out
+
+
+def ppo_config(envs: int, encoder: str, overrides: dict[str, str]):
+    from algos.ppo import PPOConfig
+
+    return apply_overrides(PPOConfig(num_envs=envs, encoder_mode=encoder), overrides)
 
 
 def warp_device_of(jax_device) -> str:
@@ -87,7 +96,7 @@ def main(argv=None):
         mesh = ppo.make_mesh(devices)
     else:
         env, mesh = TeamCarryEnv(cfg), None
-    config = ppo.PPOConfig(num_envs=args.envs, encoder_mode=args.encoder)
+    config = ppo_config(args.envs, args.encoder, parse_overrides(args.ppo_overrides))
     state, history = runner.train(env, config, args.out, iterations=args.iterations, seed=args.seed,
                                   resume=args.resume, checkpoint_every=args.checkpoint_every, mesh=mesh,
                                   time_budget_s=None if args.time_budget is None

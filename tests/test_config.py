@@ -5,7 +5,7 @@ import pytest
 
 from newtoncarry.config import EnvConfig, override
 from scenarios.teams import load_scenario, save_scenario, scenario
-from scenarios.train import parse_overrides
+from scenarios.train import parse_overrides, ppo_config
 
 
 def test_dotted_overrides_convert_to_the_field_type():
@@ -39,3 +39,11 @@ def test_overrides_are_saved_with_the_run(tmp_path):
     assert cfg.rewards.tracking_sigma == 0.25 and cfg.model.num_worlds == 1
     with pytest.raises(SystemExit):
         parse_overrides(["no_equals_sign"])
+
+
+def test_ppo_overrides_reach_the_learner_config():
+    config = ppo_config(64, "shared", parse_overrides(["init_log_std=0", "learning_rate=3e-4"]))
+    assert config.init_log_std == 0.0 and config.learning_rate == 3e-4
+    assert config.num_envs == 64 and config.encoder_mode == "shared"
+    with pytest.raises(ValueError, match="has no field 'init_std'"):
+        ppo_config(64, "shared", {"init_std": "1"})

@@ -149,6 +149,9 @@ def tiny_config(num_envs=16, **overrides):
         hidden_sizes=(32, 32),
         latent_dim=8,
         conv_channels=(4, 8),
+        # std 1.0: the toy task needs wide exploration to learn in a few iterations, and the
+        # rollout tests need the noise to topple a real team within a few steps.
+        init_log_std=0.0,
     )
     kw.update(overrides)
     return PPOConfig(**kw)

@@ -1,0 +1,179 @@
+"""Can the team step live inside XLA's own CUDA graph? A probe of ``wp.jax_callable`` graph modes.
+
+    python -m eval.graph_capture --robots 2 --worlds 256 --json PATH
+
+Issue 3 asks for the whole environment step as one CUDA graph. The environment step is a
+jitted JAX program around one ``wp.jax_callable`` (``newtoncarry.bridge``). With
+``WARP_STAGED`` (the project's default) Warp captures the physics itself, so each control
+step is XLA's kernels plus one Warp graph launch, with no host sync. One graph for the
+whole step needs ``JaxCallableGraphMode.JAX``: XLA records the callable into its command
+buffer while it records its own kernels. MuJoCo Warp's solver loop uses conditional graph
+nodes unless ``opt.graph_conditional`` is off (then it runs a fixed ``iterations`` loop).
+
+Each variant runs in its own process (a failed capture can poison the CUDA context):
+
+``warp_staged``             the default: Warp's capture, conditional early exit;
+``jax``                     XLA's capture, fixed iteration loop, XLA's default flags;
+``jax_cmdbuf``              the same with command buffers forced on for custom calls and loops;
+``jax_cmdbuf_conditional``  the same with MuJoCo Warp's conditional nodes left on.
+
+For each: Warp arrays allocated per control step, whether it ran, the error if not, how often the Python body of the callable ran
+and how often XLA was capturing at the time (a replayed XLA graph runs no Python), the time
+per control step of a jitted ``lax.scan``, and the largest difference of the final joint
+state from ``warp_staged`` under the same random targets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+CMDBUF_FLAGS = ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL "
+                "--xla_gpu_graph_min_graph_size=1")
+VARIANTS = {  # name: (graph mode, MuJoCo Warp graph_conditional, extra XLA flags)
+    "warp_staged": ("WARP_STAGED", True, ""),
+    "jax": ("JAX", False, ""),
+    "jax_cmdbuf": ("JAX", False, CMDBUF_FLAGS),
+    "jax_cmdbuf_conditional": ("JAX", True, CMDBUF_FLAGS),
+}
+
+
+def count_allocations(fn) -> dict:
+    """Warp arrays allocated by one call of ``fn``. Inside a capture each one becomes a graph
+    memory node, and CUDA nests a graph with memory nodes (or conditional nodes) into another
+    graph only under conditions XLA's command buffers do not meet."""
+    from warp._src import types as wt
+
+    count = {"arrays": 0, "bytes": 0}
+    original = wt.array._init_new
+
+    def counted(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        count["arrays"] += 1
+        count["bytes"] += self.capacity
+
+    wt.array._init_new = counted
+    try:
+        fn()
+    finally:
+        wt.array._init_new = original
+    return count
+
+
+def run_variant(name: str, robots: int, worlds: int, steps: int, repeats: int, device: str, npz: str) -> dict:
+    """In this process: build the team, step it ``steps`` times under seeded random targets."""
+    import jax
+    import jax.numpy as jnp
+    import warp as wp
+
+    from newtoncarry.bridge import SimFunctions
+    from newtoncarry.config import ModelConfig, SimConfig, TeamConfig
+    from newtoncarry.sim import TeamSim
+
+    mode, conditional, _ = VARIANTS[name]
+    sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=robots), num_worlds=worlds, sim=SimConfig(device=device)))
+    sim.solver.mjw_model.opt.graph_conditional = conditional
+    allocations = count_allocations(sim._step_body)
+    calls = {"body": 0, "body_while_capturing": 0}
+    body = sim._step_body
+
+    def counted_body():
+        calls["body"] += 1
+        calls["body_while_capturing"] += int(wp.get_device().is_capturing)
+        body()
+
+    sim._step_body = counted_body
+    fns = SimFunctions(sim, graph_mode=getattr(wp.JaxCallableGraphMode, mode))
+    warmup_calls = dict(calls)
+    rng = np.random.default_rng(0)
+    targets = jnp.asarray(sim.default_q + 0.3 * rng.normal(size=(steps, worlds, robots, 16)), dtype=jnp.float32)
+    push = jnp.zeros((worlds, 3), jnp.float32)
+
+    @jax.jit
+    def rollout(targets):
+        def body_fn(_, t):
+            out = fns.step(t, push)
+            return None, (out["joint_q"][:, :, :4], out["payload_pose"])
+        return jax.lax.scan(body_fn, None, targets)[1]
+
+    joint_q, payload = jax.block_until_ready(rollout(targets))  # the reference trajectory
+    np.savez(npz, joint_q=np.asarray(joint_q), payload_pose=np.asarray(payload))
+    t0 = time.perf_counter()
+    for _ in range(repeats):  # the state keeps evolving; only the time is kept
+        jax.block_until_ready(rollout(targets))
+    seconds = (time.perf_counter() - t0) / (repeats * steps)
+    return {"ran": True, "ms_per_control_step": 1e3 * seconds, "warp_allocations_per_control_step": allocations,
+            "python_body_calls_in_warmup": warmup_calls["body"],
+            "python_body_calls_in_rollouts": calls["body"] - warmup_calls["body"],
+            "python_body_calls_while_capturing": calls["body_while_capturing"] - warmup_calls["body_while_capturing"],
+            "rollouts": repeats + 1, "steps_per_rollout": steps}
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--robots", type=int, default=2)
+    p.add_argument("--worlds", type=int, default=256)
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--device", default="cuda")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--timeout", type=float, default=180.0,
+                   help="seconds per variant (the first one also compiles every Warp kernel)")
+    p.add_argument("--json", default=None)
+    p.add_argument("--_child", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--_npz", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args._child:
+        res = run_variant(args._child, args.robots, args.worlds, args.steps, args.repeats, args.device, args._npz)
+        print("RESULT " + json.dumps(res), flush=True)
+        return res
+
+    from eval.bench import device_name, versions, write_json
+
+    out = {"command": "python -m eval.graph_capture " + " ".join(sys.argv[1:] if argv is None else argv),
+           "device": device_name(args.device), "versions": versions(), "robots": args.robots,
+           "worlds": args.worlds, "variants": {}}
+    tmp = tempfile.mkdtemp(prefix="graph_capture_")
+    for name in args.variants:
+        npz = os.path.join(tmp, f"{name}.npz")
+        env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + VARIANTS[name][2]).strip())
+        cmd = [sys.executable, "-m", "eval.graph_capture", "--_child", name, "--_npz", npz, "--robots", str(args.robots),
+               "--worlds", str(args.worlds), "--steps", str(args.steps), "--repeats", str(args.repeats),
+               "--device", args.device]
+        mode, conditional, flags = VARIANTS[name]
+        res = {"graph_mode": mode, "mujoco_warp_graph_conditional": conditional, "xla_flags": flags}
+        try:
+            proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
+            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+            if proc.returncode == 0 and lines:
+                res |= json.loads(lines[-1][len("RESULT "):])
+            else:
+                res |= {"ran": False, "returncode": proc.returncode, "error": (proc.stderr + proc.stdout)[-3000:]}
+        except subprocess.TimeoutExpired as e:
+            res |= {"ran": False, "error": f"timed out after {args.timeout} s", "stderr_tail": str(e.stderr)[-2000:]}
+        out["variants"][name] = res
+        print(name, json.dumps({k: v for k, v in res.items() if k != "error"}), flush=True)
+        if not res["ran"]:
+            print("  error:", res["error"][-1500:], flush=True)
+        if args.json:
+            write_json(args.json, out)
+    ref = os.path.join(tmp, "warp_staged.npz")
+    for name, res in out["variants"].items():
+        if res["ran"] and name != "warp_staged" and os.path.exists(ref):
+            a, b = np.load(ref), np.load(os.path.join(tmp, f"{name}.npz"))
+            res["max_abs_diff_vs_warp_staged"] = {k: float(np.abs(a[k] - b[k]).max()) for k in a.files}
+            print(name, "max |diff| vs warp_staged:", res["max_abs_diff_vs_warp_staged"], flush=True)
+    if args.json:
+        write_json(args.json, out)
+    return out
+
+
+if __name__ == "__main__":
+    main()
