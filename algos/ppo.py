@@ -334,11 +334,6 @@ def make_rollout(env, config: PPOConfig, networks: Networks) -> Callable:
     return rollout
 
 
-def _global_norm(tree) -> jax.Array:
-    """sqrt(Σ g²) over all leaves (the norm ``clip_by_global_norm`` clips)."""
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
-
-
 def _rollout_value_stats(advantages, returns, values, axis_name) -> dict:
     """Advantage moments and explained variance 1 - Var[R - V] / Var[R] over the (global) batch."""
 
@@ -453,7 +448,7 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
                 # Equal shard sizes: mean of per-device mean-loss gradients = full-minibatch gradient.
                 grads = lax.pmean(grads, axis_name)
                 aux = lax.pmean(aux, axis_name)
-            aux["grad_norm"] = _global_norm(grads)
+            aux["grad_norm"] = optax.tree.norm(grads)
             # rsl_rl order: adapt the LR from this minibatch's KL, then step with the new LR.
             lr = adapt_learning_rate(
                 lr, aux["kl"], config.desired_kl, config.lr_factor, config.lr_min, config.lr_max

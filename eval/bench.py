@@ -168,7 +168,7 @@ def bench_mjx(xml_path, worlds, substeps, repeats, max_contacts=None):
     sec = _timed(call, repeats, lambda: jax.block_until_ready(state["d"]))
     return {"sec_per_control_step": sec, "world_steps_per_s": worlds * substeps / sec, "compile_s": compile_s,
             "cylinders_as_capsules": int(cylinders.sum()), "max_contact_points": max_contacts,
-            "nefc": int(d0._impl.efc_J.shape[0]) if hasattr(d0, "_impl") else int(d0.efc_J.shape[0])}
+            "nefc": int(d0._impl.efc_J.shape[0])}
 
 
 def bench_env(env, repeats, steps=24):

@@ -212,6 +212,10 @@ def override(cfg, path: str, value):
     if dataclasses.is_dataclass(current):
         fields = ", ".join(f.name for f in dataclasses.fields(current))
         raise ValueError(f"{path!r} is a section; set one of its fields: {fields}")
+    field = next(f for f in dataclasses.fields(cfg) if f.name == head)
+    optional = any(word in str(field.type) for word in ("None", "Optional"))
+    if optional and isinstance(value, str) and value.strip().lower() == "none":
+        return dataclasses.replace(cfg, **{head: None})
     return dataclasses.replace(cfg, **{head: _coerce(value, current, path)})
 
 
@@ -237,7 +241,7 @@ def _coerce(value, current, path: str):
                     return kind(value)
                 except ValueError:
                     pass
-            return None if value.lower() == "none" else value
+            return value
     except ValueError:
         raise ValueError(f"cannot set {path!r} to {value!r}: expected {type(current).__name__}") from None
     raise ValueError(f"cannot set {path!r} from a string (its value is a {type(current).__name__})")

@@ -17,8 +17,20 @@ import argparse
 import csv
 import math
 
-from newtoncarry.config import EnvConfig, RewardConfig
+import os
+
+from newtoncarry.config import EnvConfig
 from newtoncarry.rewards import motionless_tracking
+from scenarios.teams import SCENARIO_FILE, load_scenario
+
+
+def run_env_config(metrics_path: str) -> EnvConfig:
+    """The run's environment config (its ``scenario.json`` beside the metrics, so that
+    ``--set`` overrides such as the tracking sigma count), else the defaults."""
+    run_dir = os.path.dirname(os.path.abspath(metrics_path))
+    if os.path.exists(os.path.join(run_dir, SCENARIO_FILE)):
+        return load_scenario(run_dir)[1]
+    return EnvConfig()
 
 COLUMNS = ["step", "tracking", "rollout/reward_mean", "curriculum/command_level", "episode/length_s@done",
            "rollout/terminated_frac", "perf/samples_per_s", "perf/rollout_time_s", "perf/update_time_s"]
@@ -63,7 +75,8 @@ def main(argv=None):
     ax.plot(it, cols["tracking"], label="tracking")
     # What a team that never moves scores at the logged mean command level (exact while
     # all worlds share one level): with the paper's exp(-err^2) it is 0.86 on the widest range.
-    commands, sigma = EnvConfig().commands, RewardConfig().tracking_sigma
+    env_cfg = run_env_config(args.metrics)
+    commands, sigma = env_cfg.commands, env_cfg.rewards.tracking_sigma
     ax.plot(it, [motionless_tracking(lvl, commands, sigma) if not math.isnan(lvl) else float("nan")
                  for lvl in cols["curriculum/command_level"]], "k--", lw=1, label="motionless team")
     ax.legend(loc="lower right", fontsize=8)

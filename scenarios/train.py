@@ -56,7 +56,7 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
     for item in items:
         path, sep, value = item.partition("=")
         if not sep or not path.strip():
-            raise SystemExit(f"--set needs PATH=VALUE, got {item!r}")
+            raise SystemExit(f"--set and --ppo-set take PATH=VALUE, got {item!r}")
         out[path.strip()] = value.strip()
     return out
 

@@ -45,5 +45,17 @@ def test_ppo_overrides_reach_the_learner_config():
     config = ppo_config(64, "shared", parse_overrides(["init_log_std=0", "learning_rate=3e-4"]))
     assert config.init_log_std == 0.0 and config.learning_rate == 3e-4
     assert config.num_envs == 64 and config.encoder_mode == "shared"
+    assert ppo_config(64, "shared", {"desired_kl": "none"}).desired_kl is None  # Optional: fixed LR
+    with pytest.raises(ValueError, match="expected float"):
+        ppo_config(64, "shared", {"learning_rate": "none"})  # not Optional
     with pytest.raises(ValueError, match="has no field 'init_std'"):
         ppo_config(64, "shared", {"init_std": "1"})
+
+
+def test_learning_curve_baseline_uses_the_runs_own_sigma(tmp_path):
+    from paper_figs.learning_curve import run_env_config
+
+    metrics = tmp_path / "metrics.csv"
+    assert run_env_config(str(metrics)).rewards.tracking_sigma == 1.0  # no scenario.json: defaults
+    save_scenario(str(tmp_path), robots=2, envs=4, overrides={"rewards.tracking_sigma": "0.25"})
+    assert run_env_config(str(metrics)).rewards.tracking_sigma == 0.25
