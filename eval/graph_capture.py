@@ -86,7 +86,8 @@ def run_variant(name: str, robots: int, worlds: int, steps: int, repeats: int, d
 
     def counted_body():
         calls["body"] += 1
-        calls["body_while_capturing"] += int(wp.get_device().is_capturing)
+        # Device.is_capturing may return the (truthy) dict of active captures.
+        calls["body_while_capturing"] += int(bool(wp.get_device(device).is_capturing))
         body()
 
     sim._step_body = counted_body
