@@ -156,7 +156,8 @@ def main(argv=None) -> dict:
             if proc.returncode == 0 and lines:
                 res |= json.loads(lines[-1][len("RESULT "):])
             else:
-                res |= {"ran": False, "returncode": proc.returncode, "error": (proc.stderr + proc.stdout)[-3000:]}
+                log = [ln for ln in (proc.stderr + proc.stdout).splitlines() if not ln.startswith("Module ")]
+                res |= {"ran": False, "returncode": proc.returncode, "error": "\n".join(log)[-3000:]}
         except subprocess.TimeoutExpired as e:
             res |= {"ran": False, "error": f"timed out after {args.timeout} s", "stderr_tail": str(e.stderr)[-2000:]}
         out["variants"][name] = res
