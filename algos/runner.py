@@ -41,7 +41,9 @@ def _scalars(tree: dict) -> dict:
     return {k: float(v) for k, v in jax.device_get(tree).items()}
 
 
-def _config_diff(saved: dict, current: dict) -> dict:
+def config_diff(saved: dict, current: dict) -> dict:
+    """``{key: (saved, current)}`` for the keys of ``current`` whose value differs from a
+    JSON-saved ``saved``."""
     current = json.loads(json.dumps(current))  # tuples -> lists, as saved
     return {k: (saved.get(k), v) for k, v in current.items() if saved.get(k) != v}
 
@@ -137,7 +139,7 @@ def train(
         warnings.warn(f"resume requested but no checkpoint in {ckpt_dir}: starting fresh")
     if latest is not None:
         ts, env_states, obs, meta = _restore(latest, envs, ts, env_states, obs)
-        diff = _config_diff(meta.get("config", {}), config.to_dict())
+        diff = config_diff(meta.get("config", {}), config.to_dict())
         if diff:
             warnings.warn(f"resuming with a config that differs from the checkpoint: {diff}")
     env_states, obs = group.place(env_states, obs)

@@ -32,11 +32,12 @@ def measure(env, std: float, steps: int, seed: int) -> dict:
         key, k = jax.random.split(key)
         state, _, _, term, _, info = step(state, std * jax.random.normal(k, (env.num_envs, env.action_dim)))
         rewards = {n[len("reward/"):]: info[n] for n in info if n.startswith("reward/")}
-        for name, value in rewards.items():
-            terms.setdefault(name, []).append(float(jnp.mean(value)))
+        for name, value in rewards.items():  # device scalars: read back once, after the loop
+            terms.setdefault(name, []).append(jnp.mean(value))
         rest = sum(v for n, v in rewards.items() if n != "termination")
-        positive.append(float(jnp.mean(rest > 0)))
-        terminated.append(float(jnp.mean(term)))
+        positive.append(jnp.mean(rest > 0))
+        terminated.append(jnp.mean(term))
+    terms, positive, terminated = jax.device_get((terms, positive, terminated))
     return {"action_std": std, "positive_total_share": float(np.mean(positive)),
             "terminated_per_step": float(np.mean(terminated)),
             "term_means": {n: float(np.mean(v)) for n, v in sorted(terms.items())}}

@@ -13,7 +13,8 @@ that work as a child graph, and CUDA takes no conditional nodes in a child graph
 nodes only when their ownership moves to the parent: MuJoCo Warp's solver loop is a
 conditional node (unless ``opt.graph_conditional`` is off) and one control step allocates
 228 Warp arrays of scratch (N = 2, ``eval/results/graph_capture_cpu_n2_w2.json``;
-``eval/graph_capture.py`` counts them and tries each mode on the GPU). On CPU the callable runs the simulation's pre-captured Warp CPU graph.
+``eval/graph_capture.py`` counts them and tries each mode on the GPU). On CPU the callable
+runs the simulation's pre-captured Warp CPU graph.
 
 Also here: ``to_jax``/``from_jax`` re-exports for zero-copy views of single arrays.
 """

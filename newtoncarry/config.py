@@ -321,6 +321,15 @@ class CommandConfig:
     resample_time: float = 20.0
     """[s]"""
 
+    @property
+    def maxima(self) -> tuple[float, float, float]:
+        """(V_lx, V_ly, omega_lz) half-widths of the top level's ranges."""
+        return (self.max_lin_vel_x, self.max_lin_vel_y, self.max_ang_vel_z)
+
+    def range_fraction(self, level):
+        """Share of :attr:`maxima` that ``level`` samples from (a number or an array)."""
+        return (level + 1.0) / self.num_levels
+
 
 @dataclass(frozen=True)
 class CurriculumConfig:

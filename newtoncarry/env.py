@@ -109,8 +109,7 @@ class TeamCarryEnv:
     # ------------------------------------------------------------------ sampling
     def _command_ranges(self, level):
         c = self.cfg.commands
-        frac = (level.astype(jnp.float32) + 1.0) / c.num_levels
-        return frac[:, None] * jnp.array([c.max_lin_vel_x, c.max_lin_vel_y, c.max_ang_vel_z])
+        return c.range_fraction(level.astype(jnp.float32))[:, None] * jnp.array(c.maxima)
 
     def _sample_commands(self, key, level):
         r = self._command_ranges(level)

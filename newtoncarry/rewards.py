@@ -20,6 +20,7 @@ Readings of the table that the paper leaves open (all documented in the README):
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -156,12 +157,9 @@ def motionless_tracking(command_level, commands, sigma: float) -> float:
     uniformly from the ranges of ``command_level`` (``CommandConfig`` semantics): the
     baseline a learned policy has to beat. For u ~ U[-a, a],
     E[exp(-u^2 / sigma)] = sqrt(pi sigma) erf(a / sqrt(sigma)) / (2 a)."""
-    import math
-
-    frac = (command_level + 1.0) / commands.num_levels
-    maxima = (commands.max_lin_vel_x, commands.max_lin_vel_y, commands.max_ang_vel_z)
+    frac = commands.range_fraction(command_level)
 
     def expected(a):
         return 1.0 if a <= 0 else math.sqrt(math.pi * sigma) * math.erf(a / math.sqrt(sigma)) / (2.0 * a)
 
-    return sum(expected(frac * m) for m in maxima) / 3.0
+    return sum(expected(frac * m) for m in commands.maxima) / 3.0

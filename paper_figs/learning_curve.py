@@ -16,8 +16,9 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-
 import os
+
+import numpy as np
 
 from newtoncarry.config import EnvConfig
 from newtoncarry.rewards import motionless_tracking
@@ -31,6 +32,7 @@ def run_env_config(metrics_path: str) -> EnvConfig:
     if os.path.exists(os.path.join(run_dir, SCENARIO_FILE)):
         return load_scenario(run_dir)[1]
     return EnvConfig()
+
 
 COLUMNS = ["step", "tracking", "rollout/reward_mean", "curriculum/command_level", "episode/length_s@done",
            "rollout/terminated_frac", "perf/samples_per_s", "perf/rollout_time_s", "perf/update_time_s"]
@@ -49,12 +51,8 @@ def read_columns(path: str, names: list[str]) -> dict[str, list[float]]:
 def throughput(cols: dict[str, list[float]]) -> dict[str, float]:
     """Median samples/s and update share over the iterations (the median leaves out the
     first iteration of each chunk, which includes compilation)."""
-    def median(xs):
-        xs = sorted(x for x in xs if not math.isnan(x))
-        return xs[len(xs) // 2] if xs else float("nan")
-
-    roll, upd = median(cols["perf/rollout_time_s"]), median(cols["perf/update_time_s"])
-    return {"samples_per_s": median(cols["perf/samples_per_s"]), "update_share": upd / (roll + upd)}
+    roll, upd = np.nanmedian(cols["perf/rollout_time_s"]), np.nanmedian(cols["perf/update_time_s"])
+    return {"samples_per_s": float(np.nanmedian(cols["perf/samples_per_s"])), "update_share": float(upd / (roll + upd))}
 
 
 def main(argv=None):

@@ -13,7 +13,6 @@ files, and ``checkpoints/``; ``--resume`` continues the run exactly.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 import warnings
@@ -85,7 +84,7 @@ def main(argv=None):
     cfg = scenario(**env_kwargs)
     if args.resume and os.path.exists(os.path.join(args.out, SCENARIO_FILE)):
         saved, _ = load_scenario(args.out)
-        changed = {k: (saved.get(k), v) for k, v in json.loads(json.dumps(env_kwargs)).items() if saved.get(k) != v}
+        changed = runner.config_diff(saved, env_kwargs)
         if changed:
             warnings.warn(f"resuming with scenario arguments that differ from the run's: {changed}")
     save_scenario(args.out, **env_kwargs)
