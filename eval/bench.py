@@ -33,6 +33,7 @@ the device name, package versions, the exact command and every number.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -197,8 +198,12 @@ def bench_env(env, repeats, steps=24):
     def call():
         state["s"], state["o"], _ = rollout(state["s"], state["o"])
 
+    calls = env.fns.python_calls
     sec = _timed(call, repeats, lambda: jax.block_until_ready(state["o"]))
-    return {"sec_per_env_step": sec / steps, "env_steps_per_s": env.num_envs * steps / sec}
+    return {"sec_per_env_step": sec / steps, "env_steps_per_s": env.num_envs * steps / sec,
+            "graph_mode": env.fns.graph_mode.name,
+            # 0 when a captured graph is replayed; about 1 when XLA records the step anew each time
+            "python_body_calls_per_env_step": (env.fns.python_calls - calls) / ((repeats + 1) * steps)}
 
 
 def bench_env_bare(env, repeats, steps=24):
@@ -232,8 +237,12 @@ def bench_env_bare(env, repeats, steps=24):
     def call():
         state["o"] = rollout(state["o"])
 
+    calls = env.fns.python_calls
     sec = _timed(call, repeats, lambda: jax.block_until_ready(state["o"]))
-    return {"sec_per_env_step": sec / steps, "env_steps_per_s": env.num_envs * steps / sec}
+    return {"sec_per_env_step": sec / steps, "env_steps_per_s": env.num_envs * steps / sec,
+            "graph_mode": env.fns.graph_mode.name,
+            # 0 when a captured graph is replayed; about 1 when XLA records the step anew each time
+            "python_body_calls_per_env_step": (env.fns.python_calls - calls) / ((repeats + 1) * steps)}
 
 
 def bench_profile(sim, steps=3, top=15):
@@ -375,7 +384,7 @@ def main(argv=None) -> dict:
                              "possible heightfield contact and does not fit at W = 2048, N = 4 on 80 GB")
     parser.add_argument("--ls-iterations", type=int, default=None, help="override SimConfig.ls_iterations")
     parser.add_argument("--sections", default="physics,mujoco_warp,env,env_bare,ppo,profile,mjx",
-                        help="comma list of physics,mujoco_warp,env,env_bare,ppo,profile,mjx,mixed "
+                        help="comma list of physics,mujoco_warp,env,env_bare,env_xla,env_bare_xla,ppo,profile,mjx,mixed "
                              "(run in this order; MJX last because it compiles longest)")
     args = parser.parse_args(argv)
     sections = set(args.sections.split(","))
@@ -384,7 +393,7 @@ def main(argv=None) -> dict:
 
     import warp as wp
 
-    from newtoncarry.config import EnvConfig, ModelConfig, SimConfig, TeamConfig
+    from newtoncarry.config import EnvConfig, ModelConfig, SimConfig, TeamConfig, override
     from newtoncarry.env import TeamCarryEnv
     from newtoncarry.export_mjcf import export_team_mjcf
 
@@ -432,6 +441,11 @@ def main(argv=None) -> dict:
         # the same physics on the states the policy drove the teams into
         run("physics_after_env", bench_physics, sim, args.repeats, False)
         run("env_bare", bench_env_bare, env, few)
+        # The same simulation stepped from inside XLA's graph (config sim.graph_mode="xla").
+        # Last of the env sections: that mode turns the solver's early exit off.
+        xla_env = functools.cache(lambda: TeamCarryEnv(override(env.cfg, "model.sim.graph_mode", "xla"), sim=sim))
+        run("env_xla", lambda: bench_env(xla_env(), few))
+        run("env_bare_xla", lambda: bench_env_bare(xla_env(), few))
         run("ppo", bench_ppo, env)
         run("profile", bench_profile, sim)
         run("mixed", bench_mixed, args.worlds, args.repeats, device)
@@ -454,6 +468,9 @@ def main(argv=None) -> dict:
         ratios["env_bare_over_physics_x_substeps"] = results["env_bare"]["env_steps_per_s"] * model_cfg.sim.substeps / phys
         if "env_steps_per_s" in results.get("env", {}):
             ratios["env_over_env_bare"] = results["env"]["env_steps_per_s"] / results["env_bare"]["env_steps_per_s"]
+    for name in ("env", "env_bare"):
+        if "env_steps_per_s" in results.get(name, {}) and "env_steps_per_s" in results.get(name + "_xla", {}):
+            ratios[name + "_xla_over_" + name] = results[name + "_xla"]["env_steps_per_s"] / results[name]["env_steps_per_s"]
     log("ratios", ratios)
     if args.json:
         write_json(args.json, results)

@@ -13,9 +13,14 @@ nodes unless ``opt.graph_conditional`` is off (then it runs a fixed ``iterations
 Each variant runs in its own process (a failed capture can poison the CUDA context):
 
 ``warp_staged``             the default: Warp's capture, conditional early exit;
-``jax``                     XLA's capture, fixed iteration loop, XLA's default flags;
-``jax_cmdbuf``              the same with command buffers forced on for custom calls and loops;
-``jax_cmdbuf_conditional``  the same with MuJoCo Warp's conditional nodes left on.
+``warp_staged_fixed``       the same running all solver iterations, as XLA's capture must;
+``jax``                     XLA's capture, fixed iteration loop, XLA's default flags, MuJoCo
+                            Warp allocating its scratch inside the capture;
+``jax_cmdbuf_conditional``  command buffers forced on for custom calls and loops, MuJoCo
+                            Warp's conditional nodes left on, no arena;
+``jax_arena``               ``jax`` with the scratch served from ``newtoncarry.scratch``
+                            (``SimFunctions``' own setting for ``JAX`` on CUDA);
+``jax_cmdbuf_arena``        the same with command buffers forced on for custom calls and loops.
 
 For each: Warp arrays allocated per control step, whether it ran, the error if not, how often the Python body of the callable ran
 and how often XLA was capturing at the time (a replayed XLA graph runs no Python), the time
@@ -37,11 +42,13 @@ import numpy as np
 
 CMDBUF_FLAGS = ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL "
                 "--xla_gpu_graph_min_graph_size=1")
-VARIANTS = {  # name: (graph mode, MuJoCo Warp graph_conditional, extra XLA flags)
-    "warp_staged": ("WARP_STAGED", True, ""),
-    "jax": ("JAX", False, ""),
-    "jax_cmdbuf": ("JAX", False, CMDBUF_FLAGS),
-    "jax_cmdbuf_conditional": ("JAX", True, CMDBUF_FLAGS),
+VARIANTS = {  # name: (graph mode, MuJoCo Warp graph_conditional, extra XLA flags, scratch arena)
+    "warp_staged": ("WARP_STAGED", True, "", False),
+    "warp_staged_fixed": ("WARP_STAGED", False, "", False),
+    "jax": ("JAX", False, "", False),
+    "jax_cmdbuf_conditional": ("JAX", True, CMDBUF_FLAGS, False),
+    "jax_arena": ("JAX", False, "", True),
+    "jax_cmdbuf_arena": ("JAX", False, CMDBUF_FLAGS, True),
 }
 
 
@@ -77,9 +84,8 @@ def run_variant(name: str, robots: int, worlds: int, steps: int, repeats: int, d
     from newtoncarry.config import ModelConfig, SimConfig, TeamConfig
     from newtoncarry.sim import TeamSim
 
-    mode, conditional, _ = VARIANTS[name]
+    mode, conditional, _, arena = VARIANTS[name]
     sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=robots), num_worlds=worlds, sim=SimConfig(device=device)))
-    sim.solver.mjw_model.opt.graph_conditional = conditional
     allocations = count_allocations(sim._step_body)
     calls = {"body": 0, "body_while_capturing": 0}
     body = sim._step_body
@@ -91,26 +97,36 @@ def run_variant(name: str, robots: int, worlds: int, steps: int, repeats: int, d
         body()
 
     sim._step_body = counted_body
-    fns = SimFunctions(sim, graph_mode=getattr(wp.JaxCallableGraphMode, mode))
+    fns = SimFunctions(sim, graph_mode=getattr(wp.JaxCallableGraphMode, mode), scratch_arena=arena)
+    sim.solver.mjw_model.opt.graph_conditional = conditional  # SimFunctions turns it off for JAX
     warmup_calls = dict(calls)
-    rng = np.random.default_rng(0)
-    targets = jnp.asarray(sim.default_q + 0.3 * rng.normal(size=(steps, worlds, robots, 16)), dtype=jnp.float32)
+    arena_blocks = fns.arena.base_allocations if fns.arena is not None else None
+    default_q = jnp.asarray(sim.default_q, jnp.float32)
     push = jnp.zeros((worlds, 3), jnp.float32)
+    key = jax.random.PRNGKey(0)
 
     @jax.jit
-    def rollout(targets):
-        def body_fn(_, t):
+    def rollout(key):
+        # Targets are drawn inside the loop: slices of a precomputed [steps, ...] array would
+        # hand the callable a new input address every step, and XLA re-records a callable
+        # whose buffers moved.
+        def body_fn(_, i):
+            t = default_q + 0.3 * jax.random.normal(jax.random.fold_in(key, i), (worlds, robots, 16))
             out = fns.step(t, push)
             return None, (out["joint_q"][:, :, :4], out["payload_pose"])
-        return jax.lax.scan(body_fn, None, targets)[1]
+        return jax.lax.scan(body_fn, None, jnp.arange(steps))[1]
 
-    joint_q, payload = jax.block_until_ready(rollout(targets))  # the reference trajectory
+    joint_q, payload = jax.block_until_ready(rollout(key))  # the reference trajectory
     np.savez(npz, joint_q=np.asarray(joint_q), payload_pose=np.asarray(payload))
     t0 = time.perf_counter()
     for _ in range(repeats):  # the state keeps evolving; only the time is kept
-        jax.block_until_ready(rollout(targets))
+        jax.block_until_ready(rollout(key))
     seconds = (time.perf_counter() - t0) / (repeats * steps)
-    return {"ran": True, "ms_per_control_step": 1e3 * seconds, "warp_allocations_per_control_step": allocations,
+    arena_res = {}
+    if fns.arena is not None:
+        arena_res = {"arena_blocks_from_warmup": arena_blocks, "arena_blocks_after_rollouts": fns.arena.base_allocations,
+                     "arena_requests": fns.arena.requests, "arena_kept_bytes": fns.arena.kept_bytes}
+    return arena_res | {"ran": True, "ms_per_control_step": 1e3 * seconds, "warp_allocations_per_control_step": allocations,
             "python_body_calls_in_warmup": warmup_calls["body"],
             "python_body_calls_in_rollouts": calls["body"] - warmup_calls["body"],
             "python_body_calls_while_capturing": calls["body_while_capturing"] - warmup_calls["body_while_capturing"],
@@ -148,8 +164,9 @@ def main(argv=None) -> dict:
         cmd = [sys.executable, "-m", "eval.graph_capture", "--_child", name, "--_npz", npz, "--robots", str(args.robots),
                "--worlds", str(args.worlds), "--steps", str(args.steps), "--repeats", str(args.repeats),
                "--device", args.device]
-        mode, conditional, flags = VARIANTS[name]
-        res = {"graph_mode": mode, "mujoco_warp_graph_conditional": conditional, "xla_flags": flags}
+        mode, conditional, flags, arena = VARIANTS[name]
+        res = {"graph_mode": mode, "mujoco_warp_graph_conditional": conditional, "xla_flags": flags,
+               "scratch_arena": arena}
         try:
             proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -166,12 +183,13 @@ def main(argv=None) -> dict:
             print("  error:", res["error"][-1500:], flush=True)
         if args.json:
             write_json(args.json, out)
-    ref = os.path.join(tmp, "warp_staged.npz")
-    for name, res in out["variants"].items():
-        if res["ran"] and name != "warp_staged" and os.path.exists(ref):
-            a, b = np.load(ref), np.load(os.path.join(tmp, f"{name}.npz"))
-            res["max_abs_diff_vs_warp_staged"] = {k: float(np.abs(a[k] - b[k]).max()) for k in a.files}
-            print(name, "max |diff| vs warp_staged:", res["max_abs_diff_vs_warp_staged"], flush=True)
+    for ref in ("warp_staged", "warp_staged_fixed"):  # the difference a capture mode makes
+        ref_npz = os.path.join(tmp, f"{ref}.npz")
+        for name, res in out["variants"].items():
+            if res["ran"] and name != ref and os.path.exists(ref_npz):
+                a, b = np.load(ref_npz), np.load(os.path.join(tmp, f"{name}.npz"))
+                res[f"max_abs_diff_vs_{ref}"] = {k: float(np.abs(a[k] - b[k]).max()) for k in a.files}
+                print(name, f"max |diff| vs {ref}:", res[f"max_abs_diff_vs_{ref}"], flush=True)
     if args.json:
         write_json(args.json, out)
     return out

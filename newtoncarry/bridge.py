@@ -6,27 +6,35 @@ are ordinary JAX functions (jit, ``lax.scan``) that run the Newton simulation th
 and no copy is made beyond the read-out itself. Each returns the :class:`sim.Readout`
 fields as a dict of JAX arrays.
 
-Graph capture: on CUDA the whole callable (input copies, all substeps, read-out) is
-captured by Warp against staging buffers (``WARP_STAGED``): one graph launch per control
-step inside the jitted program, no host sync. XLA's own capture (``JAX`` mode) would nest
-that work as a child graph, and CUDA takes no conditional nodes in a child graph and memory
-nodes only when their ownership moves to the parent: MuJoCo Warp's solver loop is a
-conditional node (unless ``opt.graph_conditional`` is off) and one control step allocates
-228 Warp arrays of scratch (N = 2, ``eval/results/graph_capture_cpu_n2_w2.json``;
-``eval/graph_capture.py`` counts them and tries each mode on the GPU). On CPU the callable
-runs the simulation's pre-captured Warp CPU graph.
+Graph capture on CUDA, two ways (``graph_mode``):
+
+- ``WARP_STAGED`` (default): Warp captures the whole callable (input copies, all substeps,
+  read-out) against staging buffers; each control step is XLA's own kernels around one Warp
+  graph launch, no host sync. MuJoCo Warp's solver loop stops early per step through a
+  conditional graph node.
+- ``JAX``: XLA records the callable into its own command buffer, so a jitted environment
+  step (or a ``lax.scan`` of them) is one CUDA graph. CUDA nests no conditional nodes and
+  no memory nodes in that child graph, so this mode turns MuJoCo Warp's conditional loop
+  off (``opt.graph_conditional``: the solver then runs its fixed ``iterations``) and serves
+  MuJoCo Warp's per-step scratch (228 arrays at N = 2) from a :class:`scratch.ScratchArena`
+  filled at warm-up. ``eval/graph_capture.py`` runs both on the GPU and compares them
+  (``eval/results/graph_capture_gpu_*.json``).
+
+On CPU the callable runs the simulation's pre-captured Warp CPU graph.
 
 Also here: ``to_jax``/``from_jax`` re-exports for zero-copy views of single arrays.
 """
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 
 import jax
 import numpy as np
 import warp as wp
 
+from .scratch import ScratchArena
 from .sim import Readout, TeamSim
 
 to_jax = wp.to_jax
@@ -50,24 +58,57 @@ def _with_signature(func, params: list[tuple[str, object]]):
 class SimFunctions:
     """JAX entry points of one :class:`TeamSim`. Create once per simulation."""
 
-    def __init__(self, sim: TeamSim, graph_mode: wp.JaxCallableGraphMode | None = None):
-        """``graph_mode`` defaults to ``WARP_STAGED`` on CUDA (``NONE`` on CPU). ``JAX`` hands
-        the capture to XLA (see ``eval/graph_capture.py`` for what that does with MuJoCo Warp)."""
+    def __init__(self, sim: TeamSim, graph_mode: str | wp.JaxCallableGraphMode | None = None,
+                 scratch_arena: bool | None = None):
+        """``graph_mode``: ``"warp"`` (``WARP_STAGED``) or ``"xla"`` (``JAX``) on CUDA, ``NONE``
+        on CPU; by default the one ``sim.cfg.sim.graph_mode`` names.
+        ``scratch_arena`` (default: on exactly for ``JAX`` on CUDA) keeps MuJoCo Warp's
+        scratch between steps so that no capture allocates."""
         self.sim = sim
         on_cuda = sim.device.is_cuda
         if graph_mode is None:
-            graph_mode = wp.JaxCallableGraphMode.WARP_STAGED if on_cuda else wp.JaxCallableGraphMode.NONE
+            graph_mode = sim.cfg.sim.graph_mode
+        if isinstance(graph_mode, str):
+            by_name = {"warp": wp.JaxCallableGraphMode.WARP_STAGED, "xla": wp.JaxCallableGraphMode.JAX}
+            if graph_mode not in by_name:
+                raise ValueError(f"graph_mode must be one of {tuple(by_name)}, got {graph_mode!r}")
+            graph_mode = by_name[graph_mode] if on_cuda else wp.JaxCallableGraphMode.NONE
+        self.graph_mode = graph_mode
+        self.python_calls = 0
+        """How often the callables' Python bodies ran: once per capture, or per call where
+        nothing is replayed (a diagnostic for XLA re-recording the step)."""
+        xla_captures = on_cuda and graph_mode == wp.JaxCallableGraphMode.JAX
+        if scratch_arena is None:
+            scratch_arena = xla_captures
+        if scratch_arena and not on_cuda:
+            raise ValueError("scratch_arena needs a CUDA device (Warp takes custom allocators only there)")
+        if xla_captures:
+            sim.solver.mjw_model.opt.graph_conditional = False
         warp_captures = on_cuda and graph_mode != wp.JaxCallableGraphMode.NONE
         names = [name for name, _ in sim.readout.items()]
         outputs = [(name, _annotation(arr)) for name, arr in sim.readout.items()]
         self.readout_names = names
         self._output_dims = {name: arr.shape for name, arr in sim.readout.items()}
-        # Compile every kernel eagerly: nothing may compile inside a graph capture.
-        sim.warmup()
+        self.arena = ScratchArena.for_device(sim.device) if scratch_arena else None
+        scratch = (lambda: self.arena.installed(sim.device)) if self.arena else contextlib.nullcontext
+        # Compile every kernel eagerly (nothing may compile inside a graph capture) and, with
+        # the arena, keep one step's and one reset's scratch for the captures to reuse.
+        with scratch():
+            sim.warmup()
         # Inside a capture (Warp's or XLA's) run the plain bodies; otherwise replay the
         # simulation's own pre-captured Warp graph.
-        run_step = sim._step_body if warp_captures else sim.step
-        run_reset = sim._reset_body if warp_captures else sim.reset
+        step_body = sim._step_body if warp_captures else sim.step
+        reset_body = sim._reset_body if warp_captures else sim.reset
+
+        def run_step():
+            self.python_calls += 1
+            with scratch():
+                step_body()
+
+        def run_reset():
+            self.python_calls += 1
+            with scratch():
+                reset_body()
 
         def copy_out(outs):
             for dst, (_, src) in zip(outs, sim.readout.items()):

@@ -19,6 +19,7 @@ MIN_ROBOTS = 2
 MAX_ROBOTS = 6
 TERRAIN_TYPES = ("flat", "rough", "stairs_up", "stairs_down")
 TERRAIN_CHOICES = ("flat", "rough", "stairs", "mixed")
+GRAPH_MODES = ("warp", "xla")
 
 
 @dataclass(frozen=True)
@@ -142,6 +143,12 @@ class SimConfig:
     use_graph: bool = True
     """Capture the control step (all substeps) in a Warp graph. On CPU this is 5-20x
     faster than eager stepping and bit-identical to it."""
+    graph_mode: str = "warp"
+    """Who captures the physics callable on CUDA (``newtoncarry.bridge``). ``"warp"``: Warp
+    captures it and the jitted step launches that graph (MuJoCo Warp's solver stops early
+    per step). ``"xla"``: XLA records it into its own command buffer, so the whole jitted
+    step is one CUDA graph; the solver then runs all ``iterations`` and MuJoCo Warp's scratch
+    stays allocated. Measured against each other in ``eval/results/``. Ignored on CPU."""
     device: str | None = None
     """Warp device ('cpu', 'cuda:0', ...); None picks Warp's default."""
 
@@ -185,6 +192,8 @@ def validate_model_config(cfg: ModelConfig) -> None:
         raise ValueError(f"num_worlds must be >= 1, got {cfg.num_worlds}")
     if cfg.sim.substeps < 1 or cfg.sim.dt <= 0.0:
         raise ValueError(f"need substeps >= 1 and dt > 0, got {cfg.sim.substeps}, {cfg.sim.dt}")
+    if cfg.sim.graph_mode not in GRAPH_MODES:
+        raise ValueError(f"sim.graph_mode must be one of {tuple(GRAPH_MODES)}, got {cfg.sim.graph_mode!r}")
     if cfg.sim.use_graph and cfg.sim.substeps % 2:
         # Graph replay must end on the state buffer it started from (double buffering).
         raise ValueError(f"use_graph needs an even number of substeps, got {cfg.sim.substeps}")

@@ -90,7 +90,7 @@ class TeamCarryEnv:
         validate_env_config(cfg)
         self.cfg = cfg
         self.sim = sim if sim is not None else TeamSim(cfg.model, friction_floor=cfg.randomization.friction_range[0])
-        self.fns = SimFunctions(self.sim)
+        self.fns = SimFunctions(self.sim, graph_mode=cfg.model.sim.graph_mode)
         self.num_envs = W = self.sim.num_worlds
         self.num_robots = N = self.sim.num_robots
         self.action_dim = 16 * N

@@ -193,6 +193,7 @@ def test_per_world_friction_is_written_to_the_solver():
         (dict(team=TeamConfig(payload_mass=0.0)), "payload_mass"),
         (dict(team=TeamConfig(payload_mass=-3.0)), "payload_mass"),
         (dict(terrain=TerrainConfig(kind="lava")), "unknown terrain"),
+        (dict(sim=SimConfig(graph_mode="jax")), "graph_mode must be one of"),
     ],
 )
 def test_bad_configurations_raise_one_clear_value_error(kwargs, message):
