@@ -107,9 +107,12 @@ def run_variant(name: str, robots: int, worlds: int, steps: int, repeats: int, d
 
     @jax.jit
     def rollout(key):
-        # Targets are drawn inside the loop: slices of a precomputed [steps, ...] array would
-        # hand the callable a new input address every step, and XLA re-records a callable
-        # whose buffers moved.
+        # Targets are drawn inside the loop: slices of one precomputed [steps, ...] array
+        # would hand the callable a new input address every step. XLA re-records a callable
+        # whose buffers moved, and it still does so here on every step (121 of 123 body calls
+        # while capturing, eval/results/graph_capture_gpu_h100_n2_w256_fixed.json), most
+        # likely because the scan stacks the read-out itself, so each step's output lands in
+        # a new slice. The environment's step is replayed instead (bench ``env_xla``).
         def body_fn(_, i):
             t = default_q + 0.3 * jax.random.normal(jax.random.fold_in(key, i), (worlds, robots, 16))
             out = fns.step(t, push)

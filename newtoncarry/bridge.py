@@ -6,19 +6,21 @@ are ordinary JAX functions (jit, ``lax.scan``) that run the Newton simulation th
 and no copy is made beyond the read-out itself. Each returns the :class:`sim.Readout`
 fields as a dict of JAX arrays.
 
-Graph capture on CUDA, two ways (``graph_mode``):
+Graph capture on CUDA, two ways (``graph_mode``, from ``SimConfig.graph_mode``):
 
-- ``WARP_STAGED`` (default): Warp captures the whole callable (input copies, all substeps,
-  read-out) against staging buffers; each control step is XLA's own kernels around one Warp
-  graph launch, no host sync. MuJoCo Warp's solver loop stops early per step through a
-  conditional graph node.
-- ``JAX``: XLA records the callable into its own command buffer, so a jitted environment
-  step (or a ``lax.scan`` of them) is one CUDA graph. CUDA nests no conditional nodes and
-  no memory nodes in that child graph, so this mode turns MuJoCo Warp's conditional loop
-  off (``opt.graph_conditional``: the solver then runs its fixed ``iterations``) and serves
-  MuJoCo Warp's per-step scratch (228 arrays at N = 2) from a :class:`scratch.ScratchArena`
-  filled at warm-up. ``eval/graph_capture.py`` runs both on the GPU and compares them
-  (``eval/results/graph_capture_gpu_*.json``).
+- ``"warp"`` -> ``WARP_STAGED`` (default): Warp captures the whole callable (input copies,
+  all substeps, read-out) against staging buffers; each control step is XLA's own kernels
+  around one Warp graph launch, no host sync. MuJoCo Warp's solver loop stops early per
+  step through a conditional graph node.
+- ``"xla"`` -> ``JAX``: XLA records the callable into its own command buffer together
+  with its kernels, so the jitted environment step is one CUDA graph. CUDA nests no
+  conditional nodes and no memory nodes in that child graph, so this mode turns MuJoCo
+  Warp's conditional loop off (``opt.graph_conditional``: the solver then runs its fixed
+  ``iterations``) and serves MuJoCo Warp's per-step scratch (228 arrays at N = 2) from a
+  :class:`scratch.ScratchArena` filled at warm-up. XLA records the callable again whenever
+  its buffers move (``python_calls`` counts how often that happened).
+  ``eval/results/gpu_h100_n4_w2048_graph_modes.json``: 0.97 of ``"warp"``'s env-steps/s;
+  ``eval/graph_capture.py`` probes every variant (``eval/results/graph_capture_gpu_*.json``).
 
 On CPU the callable runs the simulation's pre-captured Warp CPU graph.
 

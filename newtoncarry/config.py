@@ -148,7 +148,9 @@ class SimConfig:
     captures it and the jitted step launches that graph (MuJoCo Warp's solver stops early
     per step). ``"xla"``: XLA records it into its own command buffer, so the whole jitted
     step is one CUDA graph; the solver then runs all ``iterations`` and MuJoCo Warp's scratch
-    stays allocated. Measured against each other in ``eval/results/``. Ignored on CPU."""
+    stays allocated. On the H100 at N = 4, W = 2048 the environment runs at 0.97 of
+    ``"warp"``'s speed in ``"xla"`` mode (``eval/results/gpu_h100_n4_w2048_graph_modes.json``).
+    Ignored on CPU."""
     device: str | None = None
     """Warp device ('cpu', 'cuda:0', ...); None picks Warp's default."""
 

@@ -101,3 +101,20 @@ def test_arena_on_cpu_is_refused():
     sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=1))
     with pytest.raises(ValueError, match="CUDA"):
         SimFunctions(sim, scratch_arena=True)
+
+
+def test_python_calls_count_every_uncaptured_run_of_the_callables():
+    # On the CPU nothing captures the callables, so each JAX call runs their Python body:
+    # the count the bench reports as 0.03 (Warp's capture) and 0.11 (XLA's) per env step on the GPU.
+    import jax.numpy as jnp
+
+    sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=1))
+    fns = SimFunctions(sim)
+    assert fns.graph_mode == wp.JaxCallableGraphMode.NONE and fns.python_calls == 0
+    targets = jnp.asarray(sim.targets.numpy())
+    push = jnp.zeros((1, 3), jnp.float32)
+    for _ in range(3):
+        fns.step(targets, push)["joint_q"].block_until_ready()
+    fns.reset(jnp.zeros(1, jnp.int32), jnp.zeros((1, 4), jnp.float32), jnp.ones(1, jnp.float32),
+              jnp.full(1, 15.0, jnp.float32))["joint_q"].block_until_ready()
+    assert fns.python_calls == 4
