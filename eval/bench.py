@@ -384,7 +384,7 @@ def main(argv=None) -> dict:
                              "possible heightfield contact and does not fit at W = 2048, N = 4 on 80 GB")
     parser.add_argument("--ls-iterations", type=int, default=None, help="override SimConfig.ls_iterations")
     parser.add_argument("--sections", default="physics,mujoco_warp,env,env_bare,ppo,profile,mjx",
-                        help="comma list of physics,mujoco_warp,env,env_bare,env_xla,env_bare_xla,ppo,profile,mjx,mixed "
+                        help="comma list of physics,mujoco_warp,env,env_bare,ppo,profile,mixed,env_xla,env_bare_xla,mjx "
                              "(run in this order; MJX last because it compiles longest)")
     args = parser.parse_args(argv)
     sections = set(args.sections.split(","))
@@ -441,14 +441,15 @@ def main(argv=None) -> dict:
         # the same physics on the states the policy drove the teams into
         run("physics_after_env", bench_physics, sim, args.repeats, False)
         run("env_bare", bench_env_bare, env, few)
-        # The same simulation stepped from inside XLA's graph (config sim.graph_mode="xla").
-        # Last of the env sections: that mode turns the solver's early exit off.
-        xla_env = functools.cache(lambda: TeamCarryEnv(override(env.cfg, "model.sim.graph_mode", "xla"), sim=sim))
-        run("env_xla", lambda: bench_env(xla_env(), few))
-        run("env_bare_xla", lambda: bench_env_bare(xla_env(), few))
         run("ppo", bench_ppo, env)
         run("profile", bench_profile, sim)
         run("mixed", bench_mixed, args.worlds, args.repeats, device)
+        # The same simulation stepped from inside XLA's graph (config sim.graph_mode="xla").
+        # After every section that steps `sim` in Warp's mode: this one turns the shared
+        # solver's early exit off.
+        xla_env = functools.cache(lambda: TeamCarryEnv(override(env.cfg, "model.sim.graph_mode", "xla"), sim=sim))
+        run("env_xla", lambda: bench_env(xla_env(), few))
+        run("env_bare_xla", lambda: bench_env_bare(xla_env(), few))
         run("mjx", bench_mjx, xml, args.worlds, model_cfg.sim.substeps, few,
             None if args.mjx_all_contacts else model_cfg.sim.nconmax(args.robots))
     results["memory"] = peak_memory()

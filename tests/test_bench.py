@@ -10,7 +10,7 @@ from eval import bench
 def test_benchmark_json_has_every_field_positive(tmp_path):
     path = tmp_path / "bench.json"
     bench.main(["--robots", "2", "--worlds", "2", "--device", "cpu", "--repeats", "2",
-                "--sections", "physics,mujoco_warp,env,env_bare,ppo,profile", "--json", str(path)])
+                "--sections", "physics,mujoco_warp,env,env_bare,ppo,profile,env_xla", "--json", str(path)])
     out = json.loads(path.read_text())
     for key in ("command", "device", "versions", "robots", "worlds"):
         assert out[key]
@@ -23,7 +23,11 @@ def test_benchmark_json_has_every_field_positive(tmp_path):
     assert out["env"]["env_steps_per_s"] > 0 and out["env_bare"]["env_steps_per_s"] > 0
     assert "CUDA" in out["profile"]["skipped"]  # kernel timing is GPU-only
     assert out["ppo"]["rollout_s"] > 0 and out["ppo"]["update_s"] > 0 and 0 < out["ppo"]["update_share"] < 1
+    # On the CPU nothing captures: both callables (step, reset) run their Python body each env step.
+    assert out["env"]["graph_mode"] == out["env_xla"]["graph_mode"] == "NONE"
+    assert out["env"]["python_body_calls_per_env_step"] == out["env_xla"]["python_body_calls_per_env_step"] == 2.0
     ratios = out["ratios"]
+    assert ratios["env_xla_over_env"] > 0
     assert ratios["physics_over_mujoco_warp"] > 0 and ratios["env_over_physics_x_substeps"] > 0
     assert ratios["env_over_env_bare"] > 0 and ratios["env_over_physics_after_env_x_substeps"] > 0
 
