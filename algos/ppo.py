@@ -23,6 +23,7 @@ whole rollout batch (as a single device would); the forward/backward work is spl
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable, Mapping, Optional
 
 import flax.struct
@@ -78,7 +79,7 @@ class PPOConfig:
     """Upper LR bound of the adaptive schedule."""
     normalize_advantage: bool = True
     """Normalize advantages per minibatch (global moments across devices)."""
-    init_log_std: float = -1.3862944
+    init_log_std: float = math.log(0.25)
     """Initial log std of the Gaussian policy: log(0.25), std 0.25 (rsl_rl starts at 1.0).
     Under std 1.0 the joint targets swing by 0.5 rad, the torques saturate, and with the
     positive-total clip no step of an untrained team keeps a reward signal; at 0.25, 71 %

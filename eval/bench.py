@@ -172,6 +172,17 @@ def bench_mjx(xml_path, worlds, substeps, repeats, max_contacts=None):
             "nefc": int(d0._impl.efc_J.shape[0])}
 
 
+def _timed_env(env, call, repeats: int, steps: int, sync) -> dict:
+    """Env-steps/s of ``call`` (one jitted rollout of ``steps`` env steps), and how often the
+    physics callables ran their Python body meanwhile: 0 where a captured graph is replayed,
+    one per callable per step where XLA records the step anew each time."""
+    calls = env.fns.python_calls
+    sec = _timed(call, repeats, sync)
+    return {"sec_per_env_step": sec / steps, "env_steps_per_s": env.num_envs * steps / sec,
+            "graph_mode": env.fns.graph_mode.name,
+            "python_body_calls_per_env_step": (env.fns.python_calls - calls) / ((repeats + 1) * steps)}
+
+
 def bench_env(env, repeats, steps=24):
     import jax
     import jax.numpy as jnp
@@ -198,12 +209,7 @@ def bench_env(env, repeats, steps=24):
     def call():
         state["s"], state["o"], _ = rollout(state["s"], state["o"])
 
-    calls = env.fns.python_calls
-    sec = _timed(call, repeats, lambda: jax.block_until_ready(state["o"]))
-    return {"sec_per_env_step": sec / steps, "env_steps_per_s": env.num_envs * steps / sec,
-            "graph_mode": env.fns.graph_mode.name,
-            # 0 when a captured graph is replayed; about 1 when XLA records the step anew each time
-            "python_body_calls_per_env_step": (env.fns.python_calls - calls) / ((repeats + 1) * steps)}
+    return _timed_env(env, call, repeats, steps, lambda: jax.block_until_ready(state["o"]))
 
 
 def bench_env_bare(env, repeats, steps=24):
@@ -237,12 +243,7 @@ def bench_env_bare(env, repeats, steps=24):
     def call():
         state["o"] = rollout(state["o"])
 
-    calls = env.fns.python_calls
-    sec = _timed(call, repeats, lambda: jax.block_until_ready(state["o"]))
-    return {"sec_per_env_step": sec / steps, "env_steps_per_s": env.num_envs * steps / sec,
-            "graph_mode": env.fns.graph_mode.name,
-            # 0 when a captured graph is replayed; about 1 when XLA records the step anew each time
-            "python_body_calls_per_env_step": (env.fns.python_calls - calls) / ((repeats + 1) * steps)}
+    return _timed_env(env, call, repeats, steps, lambda: jax.block_until_ready(state["o"]))
 
 
 def bench_profile(sim, steps=3, top=15):
