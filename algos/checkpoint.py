@@ -29,7 +29,7 @@ def checkpoint_path(directory: str | os.PathLike, iteration: int) -> str:
     return os.path.join(os.fspath(directory), f"ckpt_{int(iteration):09d}.msgpack")
 
 
-def _atomic_write(path: str, data: bytes) -> None:
+def atomic_write(path: str, data: bytes) -> None:
     directory = os.path.dirname(path) or "."
     fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".msgpack", dir=directory)
     try:
@@ -37,6 +37,7 @@ def _atomic_write(path: str, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; these files are meant to be shared
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -65,7 +66,7 @@ def save_checkpoint(
     state = serialization.to_state_dict(jax.device_get(tree))
     payload = {"state": state, "metadata": json.dumps(metadata or {}, sort_keys=True)}
     path = checkpoint_path(directory, iteration)
-    _atomic_write(path, serialization.msgpack_serialize(payload))
+    atomic_write(path, serialization.msgpack_serialize(payload))
     if keep is not None:
         for old in list_checkpoints(directory)[:-keep]:
             os.remove(old)

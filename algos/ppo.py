@@ -79,11 +79,11 @@ class PPOConfig:
     """Upper LR bound of the adaptive schedule."""
     normalize_advantage: bool = True
     """Normalize advantages per minibatch (global moments across devices)."""
-    init_log_std: float = math.log(0.25)
-    """Initial log std of the Gaussian policy: log(0.25), std 0.25 (rsl_rl starts at 1.0).
-    Under std 1.0 the joint targets swing by 0.5 rad, the torques saturate, and with the
-    positive-total clip no step of an untrained team keeps a reward signal; at 0.25, 71 %
-    do (``python -m eval.reward_signal``, ``eval/results/reward_signal_cpu_n2_w16.json``)."""
+    init_log_std: float = math.log(0.5)
+    """Initial log std of the Gaussian policy: log(0.5), std 0.5 (rsl_rl starts at 1.0). With
+    the arm's smaller action scale the legs can explore at this std without saturating the arm
+    torques (``python -m eval.reward_signal``); at 0.25 the legs only jitter and no step appears
+    (``docs/design.md``)."""
     encoder_mode: str = "per_robot"
     """Height-scan encoder: ``"per_robot"`` (N parameter sets, paper) or ``"shared"``."""
     hidden_sizes: tuple[int, ...] = (512, 256, 128)
@@ -95,7 +95,10 @@ class PPOConfig:
     conv_impl: str = "im2col"
     """Conv implementation: ``"im2col"`` (patches @ kernel, fast per-robot gradients) or ``"xla"``."""
     normalize_obs: bool = True
-    """Running mean/std normalization of ``proprio`` and ``height_scan``."""
+    """Running mean/std normalization of the observations in ``normalize_keys``."""
+    normalize_keys: tuple[str, ...] = ("proprio",)
+    """Observations to normalize. Not the height scan: the env already scales it, and on flat
+    ground its running std is near zero, so normalizing it amplifies the base's bobbing."""
     obs_clip: float = 5.0
     """Clip normalized observations to ±obs_clip (in std units)."""
 
@@ -191,7 +194,7 @@ def init_train_state(
     return TrainState(
         params=params,
         opt_state=make_optimizer(config).init(params),
-        normalizer=init_normalizer(example_obs),
+        normalizer=init_normalizer(example_obs, keys=config.normalize_keys),
         lr=jnp.asarray(config.learning_rate, jnp.float32),
         key=key,
         iteration=jnp.zeros((), jnp.int32),

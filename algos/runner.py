@@ -20,7 +20,7 @@ import json
 import os
 import time
 import warnings
-from typing import Optional
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -29,11 +29,13 @@ from tqdm.auto import tqdm
 
 from algos import checkpoint as ckpt
 from algos import ppo
+from algos.policy_file import Policy, init_from
 from algos.rollout_group import RolloutGroup
 from newtoncarry.logging import RunLogger
+from newtoncarry.metrics import walking_metrics
 
 
-def _env_info(env) -> dict:
+def env_info(env) -> dict:
     return {"num_envs": env.num_envs, "num_robots": env.num_robots, "action_dim": env.action_dim}
 
 
@@ -89,6 +91,9 @@ def train(
     keep_checkpoints: Optional[int] = None,
     compiler_options: Optional[dict] = None,
     time_budget_s: Optional[float] = None,
+    init_policy: Optional[Policy] = None,
+    on_save: Optional[Callable[[ppo.TrainState], None]] = None,
+    report_every: Optional[int] = None,
 ) -> tuple[ppo.TrainState, list[dict]]:
     """Run ``iterations`` PPO iterations (on top of the checkpoint when resuming).
 
@@ -115,6 +120,12 @@ def train(
         time_budget_s: stop after the iteration that passes this many seconds of training
             (checkpointing as at the end), so that a job with a hard wall-clock limit ends
             cleanly and the next one resumes; ``None`` runs all ``iterations``.
+        init_policy: start a fresh run from this policy's parameters and normalizer (fresh
+            optimizer and episodes); ignored when resuming from a checkpoint.
+        on_save: called with the train state whenever a checkpoint is written (the training
+            CLI exports its compact policy file there).
+        report_every: print one plain progress line every k iterations (for logs that are
+            read later, where the progress bar's redraws are noise).
     Returns:
         final train state and the list of per-iteration metric dicts (``"iteration"`` = step).
         The first iteration's timings include compilation.
@@ -135,6 +146,8 @@ def train(
     ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs[0])
 
     latest = ckpt.latest_checkpoint(ckpt_dir) if resume else None
+    if init_policy is not None and latest is None:
+        ts = init_from(ts, init_policy, config)
     if resume and latest is None:
         warnings.warn(f"resume requested but no checkpoint in {ckpt_dir}: starting fresh")
     if latest is not None:
@@ -145,7 +158,7 @@ def train(
     env_states, obs = group.place(env_states, obs)
     start = int(ts.iteration)
 
-    run_info = {"config": config.to_dict(), "env": dict(_env_info(envs[0]), num_envs=total_envs,
+    run_info = {"config": config.to_dict(), "env": dict(env_info(envs[0]), num_envs=total_envs,
                                                         num_devices=len(envs)), "seed": seed}
     with open(os.path.join(out_dir, "config.json"), "w") as f:
         json.dump(run_info, f, indent=2, sort_keys=True)
@@ -161,6 +174,8 @@ def train(
         tree = {"train_state": ts, **_carry_tree(envs, env_states, obs)}
         meta = dict(run_info, iteration=int(ts.iteration), has_env_state="env_state" in tree)
         ckpt.save_checkpoint(ckpt_dir, int(ts.iteration), tree, meta, keep=keep_checkpoints)
+        if on_save is not None:
+            on_save(ts)
 
     samples_per_iter = config.num_steps * total_envs
     history: list[dict] = []
@@ -179,6 +194,7 @@ def train(
 
             it = int(ts.iteration)
             metrics = {**_scalars(rollout_metrics), **_scalars(update_metrics)}
+            metrics.update(walking_metrics(metrics))
             metrics.update(
                 {
                     "perf/rollout_time_s": t1 - t0,
@@ -195,6 +211,8 @@ def train(
                 kl=f"{metrics['train/kl']:.4f}",
                 lr=f"{metrics['train/learning_rate']:.1e}",
             )
+            if report_every and it % report_every == 0:
+                print(report_line(it, metrics), flush=True)
             if it % checkpoint_every == 0:
                 save(ts, env_states, obs)
             if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
@@ -206,6 +224,17 @@ def train(
         logger.close()
         bar.close()
     return ts, history
+
+
+def report_line(iteration: int, metrics: dict) -> str:
+    """One line of the walking metrics and throughput for a log file."""
+    get = lambda k: metrics.get(k, float("nan"))  # noqa: E731
+    return (f"it {iteration}: xy rmse {get('walk/xy_vel_rmse'):.3f} m/s (motionless "
+            f"{get('walk/xy_vel_rmse_motionless'):.3f}), yaw rmse {get('walk/yaw_rate_rmse'):.3f} rad/s "
+            f"({get('walk/yaw_rate_rmse_motionless'):.3f}), distance ratio {get('walk/distance_ratio'):.2f}, "
+            f"episode {get('episode/length_s@done'):.1f} s, reward {get('rollout/reward_mean'):.4f}, "
+            f"entropy {get('train/entropy'):.2f}, lr {get('train/learning_rate'):.1e}, "
+            f"{get('perf/samples_per_s'):.0f} samples/s")
 
 
 def load_policy(

@@ -219,6 +219,7 @@ def bench_env_bare(env, repeats, steps=24):
     import jax.numpy as jnp
 
     from algos.networks import make_networks
+    from newtoncarry.robot import NUM_JOINTS
 
     nets = make_networks(action_dim=env.action_dim)
     key = jax.random.PRNGKey(0)
@@ -231,10 +232,10 @@ def bench_env_bare(env, repeats, steps=24):
     def rollout(obs):
         def body(obs, _):
             mean, _ = nets.actor(params, obs)
-            targets = env.default_q + env.cfg.action_scale * mean.reshape(W, N, 16)
+            targets = env.joint_targets(mean.reshape(W, N, NUM_JOINTS))
             ro = env.fns.step(targets.astype(jnp.float32), push)
             # feed the read-out back so that the policy cannot be hoisted out of the loop
-            proprio = obs["proprio"].at[:, 6:6 + 16].set(ro["joint_q"][:, 0])
+            proprio = obs["proprio"].at[:, 6:6 + NUM_JOINTS].set(ro["joint_q"][:, 0])
             return {**obs, "proprio": proprio}, None
         return jax.lax.scan(body, obs, None, length=steps)[0]
 

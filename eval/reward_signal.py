@@ -69,7 +69,7 @@ def main(argv=None) -> dict:
         t = res["term_means"]
         print(f"std {std:g}: positive totals {res['positive_total_share']:.3f}, terminated/step "
               f"{res['terminated_per_step']:.4f}, torque_limits {t['torque_limits']:.4f}, "
-              f"lin_vel_x {t['lin_vel_x']:.4f}", flush=True)
+              f"lin_vel_xy {t.get('lin_vel_xy', float('nan')):.4f}", flush=True)
         if args.json:
             write_json(args.json, out)
     return out

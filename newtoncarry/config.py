@@ -274,9 +274,14 @@ class RewardConfig:
     """Table III weights. Each weight multiplies its term (``rewards.py``) and the
     control dt (0.02 s), as legged_gym does; a zero weight skips the term."""
 
-    lin_vel_x: float = 1.0
-    lin_vel_y: float = 1.0
-    ang_vel_z: float = 1.0
+    lin_vel_xy: float = 1.0
+    """exp(-|e_xy|^2 / sigma), x and y in one term (legged_gym, Isaac Lab, Playground). Table III
+    writes one term per axis (``lin_vel_x``, ``lin_vel_y`` at 1, 0 here): with them a motionless
+    team keeps most of the tracking reward (``docs/design.md``, recipe A/B)."""
+    lin_vel_x: float = 0.0
+    lin_vel_y: float = 0.0
+    ang_vel_z: float = 0.5
+    """Yaw-rate tracking at half the xy weight (legged_gym); Table III: 1."""
     lin_vel_z: float = -2.0
     ang_vel_xy: float = -0.02
     payload_orientation: float = -2.0
@@ -290,8 +295,9 @@ class RewardConfig:
     termination: float = -1.0
     feet_air_time: float = 1.0
     """Rudin et al.'s term; the paper adds it without a scale, legged_gym uses 1.0."""
-    tracking_sigma: float = 1.0
-    """exp(-err^2 / sigma) for the tracking terms; Table III writes sigma = 1."""
+    tracking_sigma: float = 0.25
+    """exp(-err^2 / sigma) for the tracking terms. Table III writes sigma = 1, under which perfect
+    tracking beats standing by only ~16 % of the per-step reward; 0.25 as in legged_gym."""
     vertical_motion_of: str = "payload"
     """Whose vertical velocity and roll/pitch rates are penalized: 'payload' (the text
     of Section III-C, default) or 'base' (Table III's V_bz, w_bx, w_by, summed over robots)."""
@@ -300,8 +306,12 @@ class RewardConfig:
     load with kp = 80."""
     soft_torque_limit: float = 0.9
     """Torques above this fraction of the limit are penalized by ``torque_limits``."""
-    feet_air_time_target: float = 0.5
-    """Air time rewarded above this many seconds [s] (Rudin et al.)."""
+    feet_air_time_target: float = 0.2
+    """Air time rewarded above this many seconds [s]. Rudin et al.'s 0.5 s charges every short
+    early step, while feet that never lift cost nothing."""
+    per_robot_reduction: str = "mean"
+    """How per-robot penalties combine over the team: 'mean' keeps the balance against the
+    team's tracking reward the same for every N; 'sum' is the table read literally."""
     only_positive_total: bool = True
     """Clip the sum of all terms but ``termination`` at zero, then add ``termination``
     (legged_gym's ``only_positive_rewards``, on there by default). The paper does not say.
@@ -319,7 +329,16 @@ class CommandConfig:
     max_ang_vel_z: float = 0.5
     num_levels: int = 5
     """Command curriculum levels; level l samples from (l + 1) / num_levels of the max range."""
+    curriculum: bool = False
+    """Promote / demote the command level per world. Off by default: a motionless team passes
+    the promotion threshold at the low levels, where walking is worth almost nothing, so the
+    policy settles into standing; off, every world samples the top level's ranges (legged_gym's
+    default)."""
+    min_lin_speed: float = 0.2
+    """xy commands slower than this [m/s] are set to zero (legged_gym), so about 6 % of the
+    episodes at the top level teach standing still."""
     initial_level: int = 0
+    """Start level with ``curriculum``; without it every world is at the top level."""
     promote_threshold: float = 0.8
     """Promote when the episode's mean tracking reward exceeds this fraction of its max (1)."""
     mean_over_full_episode: bool = True
@@ -381,7 +400,10 @@ class EnvConfig:
     episode_length: float = 30.0
     """[s]; reaching it truncates (not a failure: PPO bootstraps it)."""
     action_scale: float = 0.5
-    """Joint target = default pose + action_scale x action (legged_gym: 0.5)."""
+    """Leg joint target = default pose + action_scale x action (legged_gym: 0.5)."""
+    arm_action_scale: float = 0.1
+    """The same for the four arm joints. Smaller than the legs': with kp 300 one action unit at
+    0.5 is 150 N m against an 80 N m limit, so exploring legs would saturate the arms."""
     clip_actions: float = 10.0
     hinge_break_distance: float = 0.05
     """A hinge whose tip-anchor error exceeds this [m] is torn open: terminal."""
@@ -394,5 +416,9 @@ class EnvConfig:
     """Observation scales (legged_gym's): base linear velocity and commands."""
     ang_vel_scale: float = 0.25
     dof_vel_scale: float = 0.05
-    height_scan_clip: float = 2.0
-    """Height-scan values are clipped to [-clip, clip] [m]."""
+    height_scan_offset: float = 0.5
+    """Scan observation = clip(terrain - base + offset, +-clip) x scale (legged_gym's
+    measured heights): near zero on flat ground at the stance height."""
+    height_scan_clip: float = 1.0
+    """[m], before scaling."""
+    height_scan_scale: float = 5.0

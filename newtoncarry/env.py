@@ -14,10 +14,12 @@ Observations (Table II), a dict:
   velocity in the base frame x 2.0 (3), base angular velocity x 0.25 (3), base height
   above the terrain (1), joint positions minus the default pose (16), joint velocities
   x 0.05 (16), previous actions (16).
-- ``height_scan`` ``[W, N, 24, 12]``: terrain height minus base height [m], clipped.
+- ``height_scan`` ``[W, N, 24, 12]``: (terrain height - base height + ``height_scan_offset``)
+  clipped to +-``height_scan_clip`` [m], x ``height_scan_scale`` (legged_gym's measured heights).
 - decentralized views: ``payload`` ``[W, 6]`` (the shared part) and ``robots`` ``[W, N, 58]``.
 
-Episode logic, in order, within one ``step``: targets = default + scale x action; the
+Episode logic, in order, within one ``step``: targets = default + scale x action (legs and
+arm scaled separately); the
 push at 15 s; physics; terminations (base or payload on the ground, a hinge torn open,
 a non-finite state or a constraint-row overflow); truncation at 30 s; Table III rewards;
 curricula for the worlds that are done; command resampling at 20 s; reset of the done
@@ -37,7 +39,9 @@ import numpy as np
 from . import rewards as rw
 from .bridge import SimFunctions
 from .config import EnvConfig, replace, validate_model_config
-from .robot import effort_limits
+from .heightscan import SCAN_X, SCAN_Y
+from .metrics import WALK_SUMS
+from .robot import NUM_JOINTS, NUM_LEG_JOINTS, effort_limits
 from .sim import MixedTeamSim, TeamSim
 
 PAYLOAD_OBS = 6
@@ -78,6 +82,7 @@ class EnvState(NamedTuple):
     episode_sums: dict  # name -> [W] weighted reward sums
     episode_tracking: jnp.ndarray  # [W] sum of tracking scores
     command_distance: jnp.ndarray  # [W] integral of |v*_xy| dt [m]
+    walk_sums: dict  # name -> [W] per-episode sums of the walking metrics (metrics.WALK_SUMS)
     nan_resets: jnp.ndarray  # [] int32 running count
     overflow_resets: jnp.ndarray  # [] int32
     episodes: jnp.ndarray  # [] int32
@@ -93,18 +98,22 @@ class TeamCarryEnv:
         self.fns = SimFunctions(self.sim, graph_mode=cfg.model.sim.graph_mode)
         self.num_envs = W = self.sim.num_worlds
         self.num_robots = N = self.sim.num_robots
-        self.action_dim = 16 * N
+        self.action_dim = NUM_JOINTS * N
         self.dt = self.sim.control_dt
         self.max_steps = int(round(cfg.episode_length / self.dt))
         self.push_step = int(round(cfg.randomization.push_time / self.dt))
         self.resample_step = int(round(cfg.commands.resample_time / self.dt))
         self.default_q = jnp.asarray(self.sim.default_q)
+        self.action_scales = jnp.asarray([cfg.action_scale] * NUM_LEG_JOINTS
+                                         + [cfg.arm_action_scale] * (NUM_JOINTS - NUM_LEG_JOINTS))
         self.effort_limit = jnp.asarray(effort_limits(cfg.model.robot))
         grid = self.sim.terrain
         self.tile_centers = jnp.asarray(grid.tile_centers, dtype=jnp.float32)
         self.num_levels, self.num_columns = grid.tile_centers.shape[:2]
         self.terrain_column = jnp.arange(W, dtype=jnp.int32) % self.num_columns
         self.reward_names = tuple(rw.active_terms(cfg.rewards))
+        #: per-world shapes of the observations the networks read
+        self.observation_shapes = {"proprio": (observation_size(N),), "height_scan": (N, SCAN_X, SCAN_Y)}
 
     # ------------------------------------------------------------------ sampling
     def _command_ranges(self, level):
@@ -113,7 +122,13 @@ class TeamCarryEnv:
 
     def _sample_commands(self, key, level):
         r = self._command_ranges(level)
-        return jax.random.uniform(key, r.shape, minval=-r, maxval=r)
+        command = jax.random.uniform(key, r.shape, minval=-r, maxval=r)
+        slow = jnp.linalg.norm(command[:, :2], axis=1, keepdims=True) < self.cfg.commands.min_lin_speed
+        return command.at[:, :2].set(jnp.where(slow, 0.0, command[:, :2]))
+
+    def joint_targets(self, actions):
+        """PD targets ``[W, N, 16]`` for clipped actions ``[W, N, 16]``: default pose + scale x action."""
+        return self.default_q + self.action_scales * actions
 
     def _sample_push(self, key):
         rc = self.cfg.randomization
@@ -188,7 +203,8 @@ class TeamCarryEnv:
         ], axis=-1)
         return {
             "proprio": jnp.concatenate([payload, robots.reshape(W, N * ROBOT_OBS)], axis=1),
-            "height_scan": jnp.clip(scan, -cfg.height_scan_clip, cfg.height_scan_clip),
+            "height_scan": jnp.clip(scan + cfg.height_scan_offset, -cfg.height_scan_clip, cfg.height_scan_clip)
+            * cfg.height_scan_scale,
             "payload": payload,
             "robots": robots,
         }
@@ -198,12 +214,14 @@ class TeamCarryEnv:
         W, N, cc = self.num_envs, self.num_robots, self.cfg.curriculum
         key, k_lvl, k_cmd, k_push, k_reset, k_t = jax.random.split(key, 6)
         terrain_level = jax.random.randint(k_lvl, (W,), 0, min(cc.initial_max_level, self.num_levels - 1) + 1)
-        command_level = jnp.full((W,), self.cfg.commands.initial_level, dtype=jnp.int32)
+        cc_cmd = self.cfg.commands
+        start_level = cc_cmd.initial_level if cc_cmd.curriculum else cc_cmd.num_levels - 1
+        command_level = jnp.full((W,), start_level, dtype=jnp.int32)
         spawn, friction, mass = self._sample_reset(k_reset, terrain_level, self.terrain_column)
         ro = self.fns.reset(jnp.ones(W, jnp.int32), spawn, friction, mass)
         t0 = (jax.random.randint(k_t, (W,), 0, self.max_steps) if self.cfg.random_initial_time
               else jnp.zeros(W, jnp.int32))
-        zeros = jnp.zeros((W, N, 16))
+        zeros = jnp.zeros((W, N, NUM_JOINTS))
         state = EnvState(
             key=key, t=t0.astype(jnp.int32), command=self._sample_commands(k_cmd, command_level),
             command_level=command_level, terrain_level=terrain_level.astype(jnp.int32),
@@ -211,15 +229,16 @@ class TeamCarryEnv:
             actions=zeros, joint_vel=ro["joint_qd"], air_time=jnp.zeros((W, N, 4)),
             last_contact=jnp.zeros((W, N, 4), dtype=bool),
             episode_sums={name: jnp.zeros(W) for name in self.reward_names}, episode_tracking=jnp.zeros(W),
-            command_distance=jnp.zeros(W), nan_resets=jnp.zeros((), jnp.int32),
+            command_distance=jnp.zeros(W), walk_sums={name: jnp.zeros(W) for name in WALK_SUMS},
+            nan_resets=jnp.zeros((), jnp.int32),
             overflow_resets=jnp.zeros((), jnp.int32), episodes=jnp.zeros((), jnp.int32),
         )
         return state, self.observe(ro, state.command, zeros)
 
     def step(self, state: EnvState, action):
         cfg, W, N = self.cfg, self.num_envs, self.num_robots
-        actions = jnp.clip(action.reshape(W, N, 16), -cfg.clip_actions, cfg.clip_actions)
-        targets = self.default_q + cfg.action_scale * actions
+        actions = jnp.clip(action.reshape(W, N, NUM_JOINTS), -cfg.clip_actions, cfg.clip_actions)
+        targets = self.joint_targets(actions)
         push = jnp.where((state.t == self.push_step)[:, None], state.push_velocity, 0.0)
         ro = self.fns.step(targets.astype(jnp.float32), push.astype(jnp.float32))
         t = state.t + 1
@@ -256,10 +275,13 @@ class TeamCarryEnv:
         episode_sums = {k: state.episode_sums[k] + terms[k] for k in self.reward_names}
         tracking = state.episode_tracking + rw.tracking_score(q, cfg.rewards)
         command_distance = state.command_distance + jnp.linalg.norm(state.command[:, :2], axis=1) * self.dt
+        walk_sums = {k: state.walk_sums[k] + v for k, v in walking_increments(q.command, q.payload_lin_vel, q.payload_ang_vel, self.dt).items()}
         travelled = jnp.linalg.norm(ro["payload_pose"][:, :2] - state.spawn_xy, axis=1)
         mean_tracking = tracking / jnp.maximum(t, 1)
-        command_level = update_command_level(
-            state.command_level, curriculum_tracking(tracking, t, self.max_steps, cfg.commands), done, cfg.commands)
+        command_level = state.command_level
+        if cfg.commands.curriculum:
+            command_level = update_command_level(
+                command_level, curriculum_tracking(tracking, t, self.max_steps, cfg.commands), done, cfg.commands)
         terrain_level = update_terrain_level(state.terrain_level, travelled, command_distance, done, cfg.curriculum,
                                              self.num_levels)
 
@@ -297,6 +319,8 @@ class TeamCarryEnv:
             "episode/length_s": t.astype(jnp.float32) * self.dt,
             "episode/mean_tracking": mean_tracking,
             "episode/travelled_m": travelled,
+            "episode/command_distance_m": command_distance,
+            **walking_episode_values(walk_sums, t),
             **{f"episode/{k}": v / cfg.episode_length for k, v in episode_sums.items()},
         })
         info["log"] = {  # scalars, logged as given
@@ -315,11 +339,21 @@ class TeamCarryEnv:
             episode_sums={k: jnp.where(done, 0.0, v) for k, v in episode_sums.items()},
             episode_tracking=jnp.where(done, 0.0, tracking),
             command_distance=jnp.where(done, 0.0, command_distance),
+            walk_sums={k: jnp.where(done, 0.0, v) for k, v in walk_sums.items()},
             nan_resets=info["nan_resets"], overflow_resets=info["overflow_resets"],
             episodes=state.episodes + n_done.astype(jnp.int32),
         )
         obs = self.observe(ro_obs, new_command, actions_kept)
         return new_state, obs, reward, terminated, truncated, info
+
+    def with_command(self, state: EnvState, obs: dict, command) -> tuple[EnvState, dict]:
+        """``state`` and ``obs`` with every world's command set to ``command`` ([3] or [W, 3],
+        payload frame), for evaluations that drive the team with fixed commands."""
+        command = jnp.broadcast_to(jnp.asarray(command, jnp.float32), (self.num_envs, 3))
+        cfg = self.cfg
+        scaled = command * jnp.array([cfg.lin_vel_scale, cfg.lin_vel_scale, cfg.ang_vel_scale])
+        obs = dict(obs, proprio=obs["proprio"].at[:, :3].set(scaled), payload=obs["payload"].at[:, :3].set(scaled))
+        return state._replace(command=command), obs
 
     # Exact resume: the JAX state plus a snapshot of the simulator's buffers.
     def save_state(self, state: EnvState) -> dict:
@@ -339,6 +373,37 @@ def total_reward(terms: dict, only_positive: bool):
         return sum(terms.values())
     rest = sum(v for k, v in terms.items() if k != "termination")
     return jnp.maximum(rest, 0.0) + terms.get("termination", 0.0)
+
+
+# ---------------------------------------------------------------------------- walking metrics
+def walking_increments(command, payload_lin_vel, payload_ang_vel, dt: float) -> dict:
+    """This step's contribution to each of ``metrics.WALK_SUMS`` ([W] each) from the command and
+    the payload's velocity (payload frame): squared errors, the same for a motionless team (the
+    command itself), and the distance covered along the commanded direction [m] (in the payload
+    frame, so that turning does not shorten it)."""
+    cmd_xy, vel_xy = command[:, :2], payload_lin_vel[:, :2]
+    speed = jnp.linalg.norm(cmd_xy, axis=1)
+    along = jnp.sum(vel_xy * cmd_xy, axis=1) / jnp.maximum(speed, 1e-6)
+    return {
+        "xy_sq_err": jnp.sum(jnp.square(cmd_xy - vel_xy), axis=1),
+        "yaw_sq_err": jnp.square(command[:, 2] - payload_ang_vel[:, 2]),
+        "xy_sq_motionless": jnp.sum(jnp.square(cmd_xy), axis=1),
+        "yaw_sq_motionless": jnp.square(command[:, 2]),
+        "progress_m": jnp.where(speed > 0.0, along, 0.0) * dt,
+    }
+
+
+def walking_episode_values(walk_sums: dict, steps) -> dict:
+    """Per-episode walking values logged as ``episode/<name>`` (mean squared errors over the
+    steps run, and the distance covered along the command)."""
+    n = jnp.maximum(steps, 1).astype(jnp.float32)
+    return {
+        "episode/xy_vel_mse": walk_sums["xy_sq_err"] / n,
+        "episode/yaw_rate_mse": walk_sums["yaw_sq_err"] / n,
+        "episode/xy_vel_mse_motionless": walk_sums["xy_sq_motionless"] / n,
+        "episode/yaw_rate_mse_motionless": walk_sums["yaw_sq_motionless"] / n,
+        "episode/progress_m": walk_sums["progress_m"],
+    }
 
 
 # ---------------------------------------------------------------------------- curricula
@@ -379,6 +444,16 @@ def validate_env_config(cfg: EnvConfig) -> None:
         raise ValueError(f"vertical_motion_of must be 'payload' or 'base', got {cfg.rewards.vertical_motion_of!r}")
     if cfg.episode_length <= 0:
         raise ValueError(f"episode_length must be > 0, got {cfg.episode_length}")
+    if cfg.rewards.per_robot_reduction not in ("mean", "sum"):
+        raise ValueError(f"per_robot_reduction must be 'mean' or 'sum', got {cfg.rewards.per_robot_reduction!r}")
+    if cfg.commands.min_lin_speed < 0.0:
+        raise ValueError(f"commands.min_lin_speed must be >= 0 m/s, got {cfg.commands.min_lin_speed}")
+    if not 0 <= cfg.commands.initial_level < cfg.commands.num_levels:
+        raise ValueError(f"commands.initial_level must be in 0..{cfg.commands.num_levels - 1}, "
+                         f"got {cfg.commands.initial_level}")
+    if cfg.height_scan_clip <= 0.0 or cfg.height_scan_scale <= 0.0:
+        raise ValueError(f"height_scan_clip and height_scan_scale must be > 0, got "
+                         f"{cfg.height_scan_clip}, {cfg.height_scan_scale}")
 
 
 def make_device_envs(cfg: EnvConfig, devices: list[str]) -> list[TeamCarryEnv]:

@@ -6,8 +6,9 @@ Every term maps :class:`TeamQuantities` (everything already in the right frame) 
 
 Readings of the table that the paper leaves open (all documented in the README):
 
-- Tracking terms are exp(-err^2 / sigma) of the payload's velocity in its own frame,
-  sigma = 1 as written (configurable).
+- Tracking terms are exp(-err^2 / sigma) of the payload's velocity in its own frame. By
+  default x and y share one term (``lin_vel_xy``) and sigma is 0.25 (legged_gym); Table III's
+  per-axis terms with sigma = 1 stay available (``docs/design.md`` says why they are off).
 - ``lin_vel_z`` and ``ang_vel_xy`` penalize the *payload's* motion by default, as the
   text says ("vertical velocities and angular velocities along the payload's x and y
   axes incur penalties"); ``vertical_motion_of='base'`` gives Table III's base version,
@@ -15,7 +16,8 @@ Readings of the table that the paper leaves open (all documented in the README):
 - Orientation terms are |g - R^T g|^2 with unit gravity g = (0, 0, -1): 2 (1 - cos tilt).
 - ``torques`` is the sum of squared torques (legged_gym; the table's scale -2e-5 only
   makes sense for squares); ``torque_limits`` sums max(|tau| - soft x limit, 0).
-- Per-robot terms are summed over robots and joints.
+- Per-robot terms are summed over a robot's joints and averaged over robots
+  (``per_robot_reduction``; ``'sum'`` sums over robots too).
 """
 
 from __future__ import annotations
@@ -59,6 +61,16 @@ def _exp_tracking(err, cfg):
     return jnp.exp(-jnp.square(err) / cfg.tracking_sigma)
 
 
+def _over_robots(x, cfg):
+    """Combine a per-robot value ``[W, N]`` over the team (``cfg.per_robot_reduction``)."""
+    return jnp.mean(x, axis=1) if cfg.per_robot_reduction == "mean" else jnp.sum(x, axis=1)
+
+
+def lin_vel_xy(q: TeamQuantities, cfg: RewardConfig):
+    err = jnp.sum(jnp.square(q.command[:, :2] - q.payload_lin_vel[:, :2]), axis=1)
+    return jnp.exp(-err / cfg.tracking_sigma)
+
+
 def lin_vel_x(q: TeamQuantities, cfg: RewardConfig):
     return _exp_tracking(q.command[:, 0] - q.payload_lin_vel[:, 0], cfg)
 
@@ -73,13 +85,13 @@ def ang_vel_z(q: TeamQuantities, cfg: RewardConfig):
 
 def lin_vel_z(q: TeamQuantities, cfg: RewardConfig):
     if cfg.vertical_motion_of == "base":
-        return jnp.sum(jnp.square(q.base_lin_vel[..., 2]), axis=1)
+        return _over_robots(jnp.square(q.base_lin_vel[..., 2]), cfg)
     return jnp.square(q.payload_lin_vel[:, 2])
 
 
 def ang_vel_xy(q: TeamQuantities, cfg: RewardConfig):
     if cfg.vertical_motion_of == "base":
-        return jnp.sum(jnp.square(q.base_ang_vel[..., :2]), axis=(1, 2))
+        return _over_robots(jnp.sum(jnp.square(q.base_ang_vel[..., :2]), axis=2), cfg)
     return jnp.sum(jnp.square(q.payload_ang_vel[:, :2]), axis=1)
 
 
@@ -88,33 +100,33 @@ def payload_orientation(q: TeamQuantities, cfg: RewardConfig):
 
 
 def robot_orientation(q: TeamQuantities, cfg: RewardConfig):
-    return jnp.sum(jnp.square(GRAVITY_DIR - q.base_gravity), axis=(1, 2))
+    return _over_robots(jnp.sum(jnp.square(GRAVITY_DIR - q.base_gravity), axis=2), cfg)
 
 
 def base_height(q: TeamQuantities, cfg: RewardConfig):
-    return jnp.sum(jnp.square(cfg.base_height_target - q.base_height), axis=1)
+    return _over_robots(jnp.square(cfg.base_height_target - q.base_height), cfg)
 
 
 def torques(q: TeamQuantities, cfg: RewardConfig):
-    return jnp.sum(jnp.square(q.joint_tau), axis=(1, 2))
+    return _over_robots(jnp.sum(jnp.square(q.joint_tau), axis=2), cfg)
 
 
 def dof_acc(q: TeamQuantities, cfg: RewardConfig):
-    return jnp.sum(jnp.square((q.joint_vel - q.prev_joint_vel) / q.dt), axis=(1, 2))
+    return _over_robots(jnp.sum(jnp.square((q.joint_vel - q.prev_joint_vel) / q.dt), axis=2), cfg)
 
 
 def torque_limits(q: TeamQuantities, cfg: RewardConfig):
     excess = jnp.abs(q.joint_tau) - cfg.soft_torque_limit * q.effort_limit
-    return jnp.sum(jnp.maximum(excess, 0.0), axis=(1, 2))
+    return _over_robots(jnp.sum(jnp.maximum(excess, 0.0), axis=2), cfg)
 
 
 def action_rate(q: TeamQuantities, cfg: RewardConfig):
-    return jnp.sum(jnp.square(q.prev_actions - q.actions), axis=(1, 2))
+    return _over_robots(jnp.sum(jnp.square(q.prev_actions - q.actions), axis=2), cfg)
 
 
 def collision(q: TeamQuantities, cfg: RewardConfig):
-    """Number of robots whose thighs or shanks touch the ground."""
-    return jnp.sum(q.leg_contact.astype(jnp.float32), axis=1)
+    """Robots whose thighs or shanks touch the ground (a count, or a share with 'mean')."""
+    return _over_robots(q.leg_contact.astype(jnp.float32), cfg)
 
 
 def termination(q: TeamQuantities, cfg: RewardConfig):
@@ -124,17 +136,17 @@ def termination(q: TeamQuantities, cfg: RewardConfig):
 def feet_air_time(q: TeamQuantities, cfg: RewardConfig):
     """Rudin et al.: reward steps longer than the target air time, at touch-down, only
     while the team is commanded to move."""
-    steps = jnp.sum((q.air_time - cfg.feet_air_time_target) * q.first_contact, axis=(1, 2))
+    steps = _over_robots(jnp.sum((q.air_time - cfg.feet_air_time_target) * q.first_contact, axis=2), cfg)
     moving = jnp.linalg.norm(q.command[:, :2], axis=1) > 0.1
     return steps * moving
 
 
 TERMS = {
     f.__name__: f
-    for f in (lin_vel_x, lin_vel_y, ang_vel_z, lin_vel_z, ang_vel_xy, payload_orientation, robot_orientation,
+    for f in (lin_vel_xy, lin_vel_x, lin_vel_y, ang_vel_z, lin_vel_z, ang_vel_xy, payload_orientation, robot_orientation,
               base_height, torques, dof_acc, torque_limits, action_rate, collision, termination, feet_air_time)
 }
-TRACKING_TERMS = ("lin_vel_x", "lin_vel_y", "ang_vel_z")
+TRACKING_TERMS = ("lin_vel_xy", "lin_vel_x", "lin_vel_y", "ang_vel_z")
 
 
 def active_terms(cfg: RewardConfig) -> dict:

@@ -1,61 +1,116 @@
 """Roll a trained policy out deterministically and write its per-step record as CSV.
 
-    python -m scenarios.play --checkpoint RUN_DIR [--steps 1500] [--csv play.csv] [--envs 1]
+    python -m scenarios.play --policy policies/n2_flat [--command VX VY WZ] [--seconds 30]
+        [--envs 1] [--set PATH=VALUE ...] [--csv play.csv] [--seed 0] [--device cpu]
 
-Columns: step, time, world, commanded V*lx, V*ly, w*lz, payload Vlx, Vly, Vlz, wlx, wly,
-wlz (payload frame), net arm force on the payload Fx, Fy, Fz (world frame), tracking
-reward. The evaluation suite builds on this file.
+The environment is the one the policy was trained on (its ``policy.json``), with ``--set``
+overrides on top (payload mass, friction, terrain, pushes: any ``EnvConfig`` field). Without
+``--command`` the env samples commands as in training. Columns: step, time, world, commanded
+V*lx, V*ly, w*lz, payload Vlx, Vly, Vlz, wlx, wly, wlz (payload frame), net arm force on the
+payload Fx, Fy, Fz (world frame), tracking score, done. ``eval.walking`` builds on
+:func:`rollout`.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import os
+import sys
+from typing import Callable, Optional, Sequence
 
 COLUMNS = ["step", "time", "world", "cmd_vx", "cmd_vy", "cmd_wz", "vx", "vy", "vz", "wx", "wy", "wz",
-           "force_x", "force_y", "force_z", "tracking"]
+           "force_x", "force_y", "force_z", "tracking", "done"]
+
+
+def policy_env(policy, envs: int, device: Optional[str] = None, overrides: Optional[dict] = None,
+               **scenario_changes):
+    """The policy's training environment with ``envs`` worlds (``overrides``: dotted EnvConfig
+    paths, applied after the policy's own)."""
+    from newtoncarry.env import TeamCarryEnv
+
+    from .teams import scenario
+
+    kwargs = policy.scenario | scenario_changes | {"envs": envs, "device": device}
+    kwargs["overrides"] = dict(kwargs.get("overrides") or {}) | dict(overrides or {})
+    return TeamCarryEnv(scenario(**kwargs))
+
+
+def rollout(policy, env, steps: int, command_at: Optional[Callable[[int], Optional[Sequence[float]]]] = None,
+            seed: int = 0, on_step: Optional[Callable] = None):
+    """Run ``policy`` deterministically for ``steps`` control steps of ``env``.
+
+    ``command_at(t)`` gives the command for step t (``None``: the env's own). ``on_step(t,
+    info, terminated, truncated)`` sees every step's ``info`` (device arrays).
+    """
+    import jax
+
+    state, obs = jax.jit(env.reset)(jax.random.PRNGKey(seed))
+    policy.check_observations(obs)
+    act = policy.actor(deterministic=True)
+    step = jax.jit(env.step)
+    set_command = jax.jit(env.with_command)
+    for t in range(steps):
+        command = command_at(t) if command_at is not None else None
+        if command is not None:
+            state, obs = set_command(state, obs, command)
+        state, obs, _, terminated, truncated, info = step(state, act(obs))
+        if on_step is not None:
+            on_step(t, info, terminated, truncated)
+    return state
+
+
+def parse_set(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        path, sep, value = item.partition("=")
+        if not sep or not path.strip():
+            raise SystemExit(f"--set takes PATH=VALUE, got {item!r}")
+        out[path.strip()] = value.strip()
+    return out
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True, help="run folder (or a checkpoint file inside it)")
-    p.add_argument("--steps", type=int, default=1500, help="control steps (1500 = 30 s)")
+    p.add_argument("--policy", required=True, help="policy folder (policies/<name>, or a run's policy/)")
+    p.add_argument("--command", type=float, nargs=3, default=None, metavar=("VX", "VY", "WZ"),
+                   help="fixed payload command [m/s, m/s, rad/s] in the payload frame")
+    p.add_argument("--seconds", type=float, default=30.0)
     p.add_argument("--envs", type=int, default=1)
-    p.add_argument("--csv", default=None, help="output CSV (default: RUN_DIR/play.csv)")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
+                   help="override any EnvConfig field, e.g. --set model.team.payload_mass=30")
+    p.add_argument("--csv", default="play.csv")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default=None, help="Warp device (cpu, cuda:0)")
     args = p.parse_args(argv)
 
-    import jax
     import numpy as np
 
-    from algos import checkpoint as ckpt
-    from algos.runner import load_policy
-    from newtoncarry.env import TeamCarryEnv
+    from algos.policy_file import PolicyFileError, load_policy
 
-    from .teams import load_scenario
-
-    run_dir = args.checkpoint if os.path.isdir(args.checkpoint) else os.path.dirname(os.path.dirname(args.checkpoint))
-    path = args.checkpoint if os.path.isfile(args.checkpoint) else ckpt.latest_checkpoint(os.path.join(run_dir, "checkpoints"))
-    _, cfg = load_scenario(run_dir, envs=args.envs)
-    env = TeamCarryEnv(cfg)
-    state, obs = jax.jit(env.reset)(jax.random.PRNGKey(args.seed))
-    act, _, _ = load_policy(path, obs, deterministic=True)
-    step = jax.jit(env.step)
-    out = args.csv or os.path.join(run_dir, "play.csv")
-    with open(out, "w", newline="") as f:
+    try:
+        policy = load_policy(args.policy)
+        env = policy_env(policy, args.envs, args.device, parse_set(args.overrides))
+    except (PolicyFileError, ValueError) as e:
+        raise SystemExit(f"play: {e}") from None
+    steps = int(round(args.seconds / env.dt))
+    command = None if args.command is None else list(args.command)
+    with open(args.csv, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(COLUMNS)
-        for t in range(args.steps):
-            state, obs_next, reward, terminated, truncated, info = step(state, act(obs))
+
+        def write(t, info, terminated, truncated):
             rows = np.concatenate([np.asarray(info["command"]), np.asarray(info["payload_lin_vel"]),
                                    np.asarray(info["payload_ang_vel"]), np.asarray(info["payload_force"]),
-                                   np.asarray(info["tracking"])[:, None]], axis=1)
+                                   np.asarray(info["tracking"])[:, None], np.asarray(info["done"])[:, None]], axis=1)
             for w, row in enumerate(rows):
-                writer.writerow([t, f"{(t + 1) * env.dt:.3f}", w, *[f"{v:.5f}" for v in row]])
-            obs = obs_next
-    print(f"wrote {out}")
-    return out
+                writer.writerow([t, f"{(t + 1) * env.dt:.3f}", w, *[f"{v:.5f}" for v in row[:-1]], int(row[-1])])
+
+        try:
+            rollout(policy, env, steps, (lambda t: command) if command else None, args.seed, write)
+        except PolicyFileError as e:
+            raise SystemExit(f"play: {e}") from None
+    print(f"wrote {args.csv}: {steps} steps x {args.envs} worlds", file=sys.stderr)
+    return args.csv
 
 
 if __name__ == "__main__":

@@ -2,22 +2,26 @@
 
     python -m scenarios.train --robots N --terrain {flat,rough,stairs,mixed} --envs W \
         --iterations K --out DIR --seed S [--resume] [--encoder per_robot|shared] \
-        [--set rewards.tracking_sigma=0.25 ...] [--time-budget SECONDS] [--gpus G]
+        [--set rewards.tracking_sigma=0.25 ...] [--time-budget SECONDS] [--gpus G] \
+        [--init-from policies/NAME] [--policy-out DIR] [--report-every K]
 
 With no flags it trains two robots on flat ground with 8 parallel teams on the CPU for a
 few minutes: the README's main job. The run folder gets ``scenario.json`` (the
 environment's arguments), ``config.json`` (PPO), ``metrics.csv`` and TensorBoard event
-files, and ``checkpoints/``; ``--resume`` continues the run exactly.
+files, ``checkpoints/``, and ``policy/``, the compact policy file (``algos.policy_file``)
+rewritten at every checkpoint; ``--resume`` continues the run exactly, ``--init-from`` starts a
+new run from a policy folder (fresh optimizer and episodes, its PPO config unless overridden).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 import warnings
 
-from newtoncarry.config import TERRAIN_CHOICES, apply_overrides
+from newtoncarry.config import TERRAIN_CHOICES, apply_overrides, replace
 
 from .teams import SCENARIO_FILE, load_scenario, save_scenario, scenario
 
@@ -44,6 +48,12 @@ def parse_args(argv=None):
     p.add_argument("--time-budget", type=float, default=None,
                    help="stop cleanly (with a checkpoint) once this many seconds have passed since the "
                         "command started (build and compile included); --resume continues")
+    p.add_argument("--init-from", default=None, metavar="POLICY_DIR",
+                   help="start from a policy folder's parameters and normalizer (policies/<name>)")
+    p.add_argument("--policy-out", default=None, metavar="DIR",
+                   help="where the compact policy is written at every checkpoint (default: OUT/policy)")
+    p.add_argument("--report-every", type=int, default=None, metavar="K",
+                   help="print a plain line of walking metrics every K iterations")
     p.add_argument("--gpus", type=int, default=None,
                    help="data-parallel training over this many devices, one simulator of W/G worlds "
                         "each (default: all visible)")
@@ -60,10 +70,26 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
     return out
 
 
-def ppo_config(envs: int, encoder: str, overrides: dict[str, str]):
+def ppo_config(envs: int, encoder: str, overrides: dict[str, str], base=None):
+    """The run's PPO config: ``base`` (a policy's, when continuing from one) or the defaults
+    with this encoder, the env count of this run, then ``overrides``."""
     from algos.ppo import PPOConfig
 
-    return apply_overrides(PPOConfig(num_envs=envs, encoder_mode=encoder), overrides)
+    base = PPOConfig(encoder_mode=encoder) if base is None else base
+    return apply_overrides(replace(base, num_envs=envs), overrides)
+
+
+def training_progress(ts, config, started: float, init_policy, argv) -> dict:
+    """What a policy file records of how it was trained: samples and wall seconds of this run
+    and, through ``--init-from``, of the runs it continues."""
+    before = init_policy.meta.get("progress", {}) if init_policy is not None else {}
+    samples = int(ts.iteration) * config.num_steps * config.num_envs
+    seconds = time.perf_counter() - started
+    return {"iteration": int(ts.iteration), "samples": samples, "wall_s": round(seconds, 1),
+            "samples_total": samples + int(before.get("samples_total", 0)),
+            "wall_s_total": round(seconds + float(before.get("wall_s_total", 0.0)), 1),
+            "init_from": init_policy.directory if init_policy is not None else None,
+            "command": "python -m scenarios.train " + " ".join(sys.argv[1:] if argv is None else argv)}
 
 
 def warp_device_of(jax_device) -> str:
@@ -76,9 +102,18 @@ def main(argv=None):
     args = parse_args(argv)
     import jax
 
-    from algos import ppo, runner
+    from algos import policy_file, ppo, runner
     from newtoncarry.env import TeamCarryEnv, make_device_envs
 
+    init_policy = None
+    if args.init_from:
+        try:
+            init_policy = policy_file.load_policy(args.init_from)
+        except policy_file.PolicyFileError as e:
+            raise SystemExit(f"--init-from: {e}") from None
+        if init_policy.num_robots != args.robots:
+            raise SystemExit(f"--init-from: {args.init_from} is a policy for N = {init_policy.num_robots} robots, "
+                             f"this run has --robots {args.robots}")
     env_kwargs = dict(robots=args.robots, terrain=args.terrain, envs=args.envs, device=args.device,
                       terrain_levels=args.terrain_levels, overrides=parse_overrides(args.overrides))
     cfg = scenario(**env_kwargs)
@@ -95,11 +130,26 @@ def main(argv=None):
         mesh = ppo.make_mesh(devices)
     else:
         env, mesh = TeamCarryEnv(cfg), None
-    config = ppo_config(args.envs, args.encoder, parse_overrides(args.ppo_overrides))
-    state, history = runner.train(env, config, args.out, iterations=args.iterations, seed=args.seed,
-                                  resume=args.resume, checkpoint_every=args.checkpoint_every, mesh=mesh,
-                                  time_budget_s=None if args.time_budget is None
-                                  else args.time_budget - (time.perf_counter() - started))
+    config = ppo_config(args.envs, args.encoder, parse_overrides(args.ppo_overrides),
+                        base=None if init_policy is None else init_policy.config)
+    first_env = env[0] if isinstance(env, list) else env
+    policy_out = args.policy_out or os.path.join(args.out, "policy")
+
+    def export_policy(ts):
+        policy_file.save_policy(
+            policy_out, ts, config, runner.env_info(first_env), first_env.observation_shapes,
+            scenario={k: v for k, v in env_kwargs.items() if k not in ("envs", "device")},
+            progress=training_progress(ts, config, started, init_policy, argv))
+
+    try:
+        state, history = runner.train(env, config, args.out, iterations=args.iterations, seed=args.seed,
+                                      resume=args.resume, checkpoint_every=args.checkpoint_every, mesh=mesh,
+                                      time_budget_s=None if args.time_budget is None
+                                      else args.time_budget - (time.perf_counter() - started),
+                                      init_policy=init_policy, on_save=export_policy,
+                                      report_every=args.report_every)
+    except policy_file.PolicyFileError as e:
+        raise SystemExit(f"--init-from: {e}") from None
     last = history[-1] if history else {}
     print(f"done: {len(history)} iterations, mean tracking {last.get('tracking', float('nan')):.3f}, "
           f"samples/s {last.get('perf/samples_per_s', float('nan')):.0f}; run folder {args.out}")

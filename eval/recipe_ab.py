@@ -1,0 +1,184 @@
+"""Side-by-side training recipes on one card: the A/B runs behind the defaults.
+
+    python -m eval.recipe_ab --arms recipe table3 --robots 2 --envs 2048 --budget 420 \
+        --out runs/ab --export DIR [--eval-worlds 256] [--json eval/results/recipe/ab.json]
+
+Each arm is one ``scenarios.train`` process with its own ``--set`` / ``--ppo-set`` changes
+(:data:`ARMS`), all started together from the same seed on the same device, each stopping
+after ``--budget`` seconds. Every minute each arm's compact policy, metrics and log are packed
+into ``--export/<arm>.tgz`` (so a run cut off still returns them). The table gives each arm's
+walking metrics over its last ``--tail`` training iterations (stochastic policy, training
+commands) and, unless ``--eval-worlds 0``, the deterministic evaluation of ``eval.walking``
+(top-level commands, 30 s); it is written as JSON and markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tarfile
+import time
+
+#: name -> (EnvConfig overrides, PPOConfig overrides) relative to the defaults.
+ARMS: dict[str, tuple[dict, dict]] = {
+    "recipe": ({}, {}),
+    # Table III as written, with the choices main had before the recipe (curriculum from level 0,
+    # 0.5 s air time, sums over robots, one arm/leg action scale, std 0.25, raw scan, normalized).
+    "table3": ({"rewards.lin_vel_xy": 0, "rewards.lin_vel_x": 1, "rewards.lin_vel_y": 1, "rewards.ang_vel_z": 1,
+                "rewards.tracking_sigma": 1, "rewards.feet_air_time_target": 0.5,
+                "rewards.per_robot_reduction": "sum", "commands.curriculum": "true", "commands.min_lin_speed": 0,
+                "arm_action_scale": 0.5, "height_scan_offset": 0, "height_scan_scale": 1, "height_scan_clip": 2},
+               {"init_log_std": math.log(0.25), "normalize_keys": "proprio,height_scan"}),
+    "std0.25": ({}, {"init_log_std": math.log(0.25)}),
+    "std1": ({}, {"init_log_std": 0.0}),
+    "sigma1": ({"rewards.tracking_sigma": 1}, {}),
+    "curriculum": ({"commands.curriculum": "true"}, {}),
+    "iters10": ({"model.sim.iterations": 10}, {}),
+}
+
+
+def train_command(arm: str, args, out: str) -> list[str]:
+    env_set, ppo_set = ARMS[arm]
+    cmd = [sys.executable, "-m", "scenarios.train", "--robots", str(args.robots), "--terrain", args.terrain,
+           "--envs", str(args.envs), "--iterations", "1000000", "--time-budget", str(args.budget),
+           "--out", out, "--seed", str(args.seed), "--checkpoint-every", str(args.checkpoint_every),
+           "--report-every", "10"]
+    if args.device:
+        cmd += ["--device", args.device]
+    if args.init_from:
+        cmd += ["--init-from", args.init_from]
+    for k, v in env_set.items():
+        cmd += ["--set", f"{k}={v}"]
+    for k, v in ppo_set.items():
+        cmd += ["--ppo-set", f"{k}={v}"]
+    return cmd
+
+
+def pack(arm: str, run_dir: str, export: str) -> None:
+    """``export/<arm>.tgz`` with the arm's policy, metrics and log (written atomically)."""
+    tmp = os.path.join(export, f".{arm}.tgz.tmp")
+    with tarfile.open(tmp, "w:gz") as tar:
+        for name in ("policy", "metrics.csv", "train.log", "scenario.json", "config.json"):
+            path = os.path.join(run_dir, name)
+            if os.path.exists(path):
+                tar.add(path, arcname=os.path.join(arm, name))
+    os.replace(tmp, os.path.join(export, f"{arm}.tgz"))
+
+
+def training_tail(metrics_csv: str, tail: int) -> dict:
+    """Mean of the walking metrics (and samples, episode length) over the last ``tail`` rows."""
+    import csv
+
+    import numpy as np
+
+    from newtoncarry.metrics import WALKING_METRICS
+
+    with open(metrics_csv, newline="") as f:
+        rows = list(csv.DictReader(f))[-tail:]
+    if not rows:
+        return {}
+
+    def mean(key):
+        values = [float(r[key]) for r in rows if r.get(key) not in (None, "")]
+        return float(np.nanmean(values)) if values else float("nan")
+
+    keys = (*WALKING_METRICS, "episode/length_s@done", "train/entropy", "perf/samples_per_s")
+    return {"iterations": int(float(rows[-1]["step"])), "samples": float(rows[-1]["perf/total_samples"]),
+            **{k: mean(k) for k in keys}}
+
+
+def markdown_table(rows: list[dict]) -> str:
+    nan = float("nan")
+    head = ("| arm | iterations | samples | train xy RMSE [m/s] | motionless | train yaw RMSE [rad/s] | motionless "
+            "| distance ratio | episode [s] | eval xy RMSE | eval motionless | eval survival |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+    lines = []
+    for r in rows:
+        t, e = r.get("train", {}), r.get("eval", {})
+        lines.append(
+            f"| {r['arm']} | {t.get('iterations', 0)} | {t.get('samples', 0) / 1e6:.1f} M "
+            f"| {t.get('walk/xy_vel_rmse', nan):.3f} | {t.get('walk/xy_vel_rmse_motionless', nan):.3f} "
+            f"| {t.get('walk/yaw_rate_rmse', nan):.3f} | {t.get('walk/yaw_rate_rmse_motionless', nan):.3f} "
+            f"| {t.get('walk/distance_ratio', nan):.2f} | {t.get('episode/length_s@done', nan):.1f} "
+            f"| {e.get('xy_vel_rmse', nan):.3f} | {e.get('xy_vel_rmse_motionless', nan):.3f} "
+            f"| {e.get('survival', nan):.3f} |\n")
+    return head + "".join(lines)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--arms", nargs="+", default=["recipe", "table3"], choices=sorted(ARMS))
+    p.add_argument("--robots", type=int, default=2)
+    p.add_argument("--terrain", default="flat")
+    p.add_argument("--envs", type=int, default=2048)
+    p.add_argument("--budget", type=float, default=420.0, help="[s] training time of each arm")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=int, default=50)
+    p.add_argument("--init-from", default=None)
+    p.add_argument("--out", default="runs/ab")
+    p.add_argument("--export", default=None, help="folder for the packed arms and the table (e.g. $OUT)")
+    p.add_argument("--eval-worlds", type=int, default=256, help="0: no deterministic evaluation")
+    p.add_argument("--tail", type=int, default=20, help="training iterations averaged for the table")
+    p.add_argument("--device", default=None)
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    export = args.export or args.out
+    os.makedirs(export, exist_ok=True)
+
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
+    procs = {}
+    for arm in args.arms:
+        run_dir = os.path.join(args.out, arm)
+        os.makedirs(run_dir, exist_ok=True)
+        log = open(os.path.join(run_dir, "train.log"), "w")
+        procs[arm] = (subprocess.Popen(train_command(arm, args, run_dir), stdout=log, stderr=subprocess.STDOUT,
+                                       env=env), log, run_dir)
+    started = time.time()
+    while any(proc.poll() is None for proc, _, _ in procs.values()):
+        time.sleep(5)
+        if time.time() - started > 60:
+            started = time.time()
+            for arm, (_, _, run_dir) in procs.items():
+                pack(arm, run_dir, export)
+    for arm, (proc, log, run_dir) in procs.items():
+        log.close()
+        pack(arm, run_dir, export)
+
+    from algos.policy_file import PolicyFileError, load_policy
+    from eval.walking import eval_overrides, evaluate
+    from scenarios.play import policy_env
+
+    rows = []
+    for arm, (proc, _, run_dir) in procs.items():
+        row = {"arm": arm, "set": ARMS[arm][0], "ppo_set": ARMS[arm][1], "returncode": proc.returncode}
+        metrics_csv = os.path.join(run_dir, "metrics.csv")
+        row["train"] = training_tail(metrics_csv, args.tail) if os.path.exists(metrics_csv) else {}
+        try:
+            if args.eval_worlds > 0:
+                policy = load_policy(os.path.join(run_dir, "policy"))
+                eval_env = policy_env(policy, args.eval_worlds, args.device, eval_overrides({}))
+                row["eval"] = evaluate(policy, eval_env, 30.0)
+        except (PolicyFileError, ValueError) as e:
+            row["error"] = str(e)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    result = {"command": "python -m eval.recipe_ab " + " ".join(sys.argv[1:] if argv is None else argv),
+              "arms": rows}
+    from eval.bench import device_name, versions, write_json
+
+    result.update(device=device_name(args.device), versions=versions())
+    write_json(os.path.join(export, "ab.json"), result)
+    if args.json:
+        write_json(args.json, result)
+    with open(os.path.join(export, "ab.md"), "w") as f:
+        f.write(markdown_table(rows))
+    print(markdown_table(rows))
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,140 @@
+"""Does a policy walk? Payload velocity tracking in physical units, against a motionless team.
+
+    python -m eval.walking --policy policies/n2_flat [--worlds 256] [--seconds 30]
+        [--command VX VY WZ [--then-at S --then VX VY WZ]] [--set PATH=VALUE ...]
+        [--device cuda:0] [--json F]
+
+Every world starts an episode at t = 0 and runs the deterministic policy for ``--seconds``;
+a world's steps count until its episode first ends (a termination, or the time limit).
+Without ``--command`` the commands are drawn uniformly from the top level's ranges (no
+zeroing of slow commands) and resampled at 20 s as in training. Reported, pooled over the
+counted world-steps:
+
+- ``xy_vel_rmse`` [m/s] and ``yaw_rate_rmse`` [rad/s] of the payload against the command,
+  and the same for a motionless team (``*_motionless``: the RMS of the command itself);
+- ``distance_ratio``: distance covered along the commanded direction / commanded distance;
+- ``survival``: share of worlds whose episode ended without a termination.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from newtoncarry.metrics import WALK_SUMS
+
+
+def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progress: bool = False) -> dict:
+    """The walking metrics of ``policy`` on ``env`` (see the module docstring)."""
+    import jax
+    import jax.numpy as jnp
+
+    from newtoncarry.env import walking_increments
+    from scenarios.play import rollout
+
+    W, steps = env.num_envs, int(round(seconds / env.dt))
+    if env.cfg.random_initial_time:
+        raise ValueError("evaluate needs random_initial_time off, so that every episode starts at t = 0")
+
+    @jax.jit
+    def accumulate(sums, alive, info, terminated, truncated):
+        # the info's velocities and command are the step's, before any reset of the done worlds
+        inc = walking_increments(info["command"], info["payload_lin_vel"], info["payload_ang_vel"], env.dt)
+        live = alive.astype(jnp.float32)
+        sums = {k: sums[k] + inc[k] * live for k in WALK_SUMS} | {
+            "steps": sums["steps"] + live,
+            "command_distance_m": sums["command_distance_m"] + jnp.linalg.norm(info["command"][:, :2], axis=1)
+            * env.dt * live,
+            "terminated": sums["terminated"] + (terminated & alive).astype(jnp.float32)}
+        return sums, alive & ~(terminated | truncated)
+
+    sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, "steps", "command_distance_m", "terminated")}
+    carry = {"sums": sums, "alive": jnp.ones(W, dtype=bool)}
+    bar = _progress(steps, progress)
+
+    def on_step(t, info, terminated, truncated):
+        carry["sums"], carry["alive"] = accumulate(carry["sums"], carry["alive"], info, terminated, truncated)
+        bar.update(1)
+
+    started = time.perf_counter()
+    rollout(policy, env, steps, command_at, seed, on_step)
+    bar.close()
+    s = {k: np.asarray(v, dtype=np.float64) for k, v in jax.device_get(carry["sums"]).items()}
+    n = max(s["steps"].sum(), 1.0)
+    distance = s["command_distance_m"].sum()
+    return {
+        "worlds": W, "seconds": seconds, "robots": env.num_robots,
+        "xy_vel_rmse": float(np.sqrt(s["xy_sq_err"].sum() / n)),
+        "xy_vel_rmse_motionless": float(np.sqrt(s["xy_sq_motionless"].sum() / n)),
+        "yaw_rate_rmse": float(np.sqrt(s["yaw_sq_err"].sum() / n)),
+        "yaw_rate_rmse_motionless": float(np.sqrt(s["yaw_sq_motionless"].sum() / n)),
+        "distance_ratio": float(s["progress_m"].sum() / distance) if distance > 0 else float("nan"),
+        "travelled_along_command_m": float(s["progress_m"].mean()),
+        "commanded_distance_m": float(s["command_distance_m"].mean()),
+        "survival": float(1.0 - s["terminated"].mean()),
+        "mean_episode_s": float(s["steps"].mean() * env.dt),
+        "wall_s": round(time.perf_counter() - started, 1),
+    }
+
+
+def _progress(total: int, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, disable=not enabled, desc="eval", unit="step", leave=False)
+
+
+def schedule(first, then=None, then_at: float = 20.0, dt: float = 0.02):
+    """``command_at(t)`` for a fixed command ``first``, changed to ``then`` at ``then_at`` s."""
+    if first is None:
+        return None
+    switch = int(round(then_at / dt))
+    return lambda t: list(then) if then is not None and t >= switch else list(first)
+
+
+def eval_overrides(cfg_overrides: dict) -> dict:
+    """Evaluation settings on top of the user's: episodes start together at t = 0, commands
+    uniform over the top level's ranges (no curriculum, no zeroing of slow commands)."""
+    return {"random_initial_time": "false", "commands.curriculum": "false",
+            "commands.min_lin_speed": "0"} | dict(cfg_overrides)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--policy", required=True)
+    p.add_argument("--worlds", type=int, default=256)
+    p.add_argument("--seconds", type=float, default=30.0)
+    p.add_argument("--command", type=float, nargs=3, default=None, metavar=("VX", "VY", "WZ"))
+    p.add_argument("--then", type=float, nargs=3, default=None, metavar=("VX", "VY", "WZ"))
+    p.add_argument("--then-at", type=float, default=20.0, help="[s] when --then replaces --command")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default=None)
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+
+    from algos.policy_file import PolicyFileError, load_policy
+    from scenarios.play import parse_set, policy_env
+
+    try:
+        policy = load_policy(args.policy)
+        env = policy_env(policy, args.worlds, args.device, eval_overrides(parse_set(args.overrides)))
+        result = evaluate(policy, env, args.seconds, schedule(args.command, args.then, args.then_at, env.dt),
+                          args.seed, progress=True)
+    except (PolicyFileError, ValueError) as e:
+        raise SystemExit(f"eval.walking: {e}") from None
+    out = {"command": "python -m eval.walking " + " ".join(sys.argv[1:] if argv is None else argv),
+           "policy": args.policy, "progress": policy.meta.get("progress", {}), **result}
+    print(json.dumps({k: v for k, v in out.items() if k != "progress"}, indent=1))
+    if args.json:
+        from eval.bench import device_name, versions, write_json
+
+        write_json(args.json, out | {"device": device_name(args.device), "versions": versions()})
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,48 @@
+"""Walking metrics in physical units: how well a team tracks its payload command.
+
+A reward curve cannot tell walking from standing, so training logs and evaluations report the
+payload's velocity error against the command [m/s, rad/s] next to what a motionless team
+scores on the same commands, and the distance covered along the command against the
+commanded distance. The env accumulates the per-episode sums (``env.walking_increments``);
+this module names them and turns rollout means into the logged values.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+#: Per-episode sums the env accumulates (``EnvState.walk_sums``).
+WALK_SUMS = ("xy_sq_err", "yaw_sq_err", "xy_sq_motionless", "yaw_sq_motionless", "progress_m")
+
+XY_RMSE = "walk/xy_vel_rmse"
+"""Payload xy velocity RMSE against the command [m/s], over finished episodes."""
+XY_RMSE_MOTIONLESS = "walk/xy_vel_rmse_motionless"
+"""The same for a team that does not move, on the same commands (its error is the command)."""
+YAW_RMSE = "walk/yaw_rate_rmse"
+"""Payload yaw-rate RMSE against the command [rad/s]."""
+YAW_RMSE_MOTIONLESS = "walk/yaw_rate_rmse_motionless"
+DISTANCE_RATIO = "walk/distance_ratio"
+"""Distance covered along the commanded direction / commanded distance (1 = on command)."""
+
+WALKING_METRICS = (XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS, DISTANCE_RATIO)
+
+
+def _sqrt(x: float) -> float:
+    return math.sqrt(x) if x >= 0.0 else float("nan")
+
+
+def walking_metrics(metrics: Mapping[str, float]) -> dict[str, float]:
+    """The ``walk/*`` values from a rollout's ``episode/<name>@done`` means (NaN when no episode
+    finished); ``{}`` when the rollout did not log them (another env)."""
+    get = lambda name: float(metrics.get(f"episode/{name}@done", float("nan")))  # noqa: E731
+    if f"episode/xy_vel_mse@done" not in metrics:
+        return {}
+    distance = get("command_distance_m")
+    return {
+        XY_RMSE: _sqrt(get("xy_vel_mse")),
+        XY_RMSE_MOTIONLESS: _sqrt(get("xy_vel_mse_motionless")),
+        YAW_RMSE: _sqrt(get("yaw_rate_mse")),
+        YAW_RMSE_MOTIONLESS: _sqrt(get("yaw_rate_mse_motionless")),
+        DISTANCE_RATIO: get("progress_m") / distance if distance > 0.0 else float("nan"),
+    }
