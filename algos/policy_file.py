@@ -66,8 +66,8 @@ class Policy:
             got = list(np.shape(obs[key])[1:])
             if got != list(shape):
                 raise PolicyFileError(
-                    f"{self.directory}: policy for N = {self.num_robots} robots expects {key} of shape {tuple(shape)}, "
-                    f"the env gives {tuple(got)} (N = {np.shape(obs['height_scan'])[1]}?)")
+                    f"{self.directory}: policy for N = {self.num_robots} robots expects {key} of shape "
+                    f"{tuple(shape)}; this env gives {tuple(got)}")
 
     def actor(self, deterministic: bool = True) -> Callable:
         """Jitted ``act(obs, key=None) -> action [W, 16 N]`` (deterministic: the Gaussian mean)."""

@@ -6,9 +6,9 @@ Gaussian actions of several standard deviations (what PPO's initial ``log_std`` 
 With ``RewardConfig.only_positive_total`` the per-step total (all terms but termination)
 is clipped at zero, so a step whose penalties outweigh its tracking reward teaches nothing
 but "do not terminate". ``positive_total_share`` is the share of steps that keep a signal.
-At std 1.0 (rsl_rl's default) the joint targets swing by 0.5 rad, the PD torques saturate,
-and the torque-limit penalty (-0.5, Table III) zeroes every step on the CPU measurement
-committed under ``eval/results/``; that is why ``PPOConfig.init_log_std`` is log(0.25).
+At std 1.0 (rsl_rl's default) the leg targets swing by 0.5 rad, the PD torques saturate and
+the torque-limit penalty zeroes almost every step; the measurement behind the default std of
+0.5 is ``eval/results/recipe/reward_signal_cpu_n2_w16.json``.
 """
 
 from __future__ import annotations

@@ -81,6 +81,14 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
     }
 
 
+def walks(result: dict, min_distance_ratio: float = 0.7, max_rmse_share: float = 0.5) -> bool:
+    """The shipped policies' bar for a fixed-command run: the payload covers at least
+    ``min_distance_ratio`` of the commanded distance along the command, with an xy RMSE at most
+    ``max_rmse_share`` of a motionless team's, and no episode terminates."""
+    return (result["distance_ratio"] >= min_distance_ratio and result["survival"] == 1.0
+            and result["xy_vel_rmse"] <= max_rmse_share * result["xy_vel_rmse_motionless"])
+
+
 def _progress(total: int, enabled: bool):
     from tqdm.auto import tqdm
 

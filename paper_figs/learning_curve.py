@@ -1,7 +1,8 @@
-"""Figs. 4 and 6 of the paper from a run's ``metrics.csv``: mean velocity-tracking reward
-(maximum 1) against what a motionless team scores at the same command level, with the
-command-curriculum level, mean total reward, episode length and the
-share of steps that end in a termination, per PPO iteration.
+"""A run's learning curve from its ``metrics.csv``: the payload's velocity RMSE against the
+command [m/s, rad/s] next to what a motionless team scores on the same commands, the distance
+travelled along the command against the commanded one, and the paper's Figs. 4 (mean
+velocity-tracking reward against its motionless value) and 6 (mean total reward), with the
+command level and the episode length, per PPO iteration.
 
     python -m paper_figs.learning_curve paper_figs/n2_flat_w2048/metrics.csv \
         --out paper_figs/n2_flat_w2048/learning_curve.png
@@ -21,6 +22,8 @@ import os
 import numpy as np
 
 from newtoncarry.config import EnvConfig
+from newtoncarry.metrics import (DISTANCE_RATIO, WALKING_METRICS, XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE,
+                                 YAW_RMSE_MOTIONLESS)
 from newtoncarry.rewards import motionless_tracking
 from scenarios.teams import SCENARIO_FILE, load_scenario
 
@@ -48,6 +51,14 @@ def read_columns(path: str, names: list[str]) -> dict[str, list[float]]:
     return out
 
 
+def plot_defined(ax, x, y, *args, **kwargs):
+    """``ax.plot`` over the points where ``y`` is defined (episode metrics are NaN in
+    iterations where no episode finished, which would break the line)."""
+    x, y = np.asarray(x), np.asarray(y)
+    keep = ~np.isnan(y)
+    return ax.plot(x[keep], y[keep], *args, **kwargs)
+
+
 def throughput(cols: dict[str, list[float]]) -> dict[str, float]:
     """Median samples/s and update share over the iterations (the median leaves out the
     first iteration of each chunk, which includes compilation)."""
@@ -66,13 +77,27 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cols = read_columns(args.metrics, COLUMNS)
+    cols = read_columns(args.metrics, COLUMNS + list(WALKING_METRICS))
     it = cols["step"]
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
-    ax = axes[0]
+    fig, axes = plt.subplots(2, 2, figsize=(12, 7))
+    # Walking in physical units: a team that stands still scores the dashed lines.
+    ax = axes[0, 0]
+    plot_defined(ax, it, cols[XY_RMSE], color="tab:blue", label="payload xy velocity RMSE [m/s]")
+    plot_defined(ax, it, cols[XY_RMSE_MOTIONLESS], "--", color="tab:blue", lw=1, label="motionless team, xy")
+    plot_defined(ax, it, cols[YAW_RMSE], color="tab:green", label="yaw-rate RMSE [rad/s]")
+    plot_defined(ax, it, cols[YAW_RMSE_MOTIONLESS], "--", color="tab:green", lw=1, label="motionless team, yaw")
+    ax.set(xlabel="PPO iteration", ylabel="RMSE against the command", ylim=(0, None),
+           title="velocity tracking error (finished episodes)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax = axes[0, 1]
+    plot_defined(ax, it, cols[DISTANCE_RATIO], color="tab:purple")
+    ax.axhline(1.0, color="k", ls=":", lw=1)
+    ax.set(xlabel="PPO iteration", ylabel="distance along the command / commanded", ylim=(-0.1, 1.2),
+           title="distance travelled against commanded")
+    ax = axes[1, 0]
     ax.plot(it, cols["tracking"], label="tracking")
     # What a team that never moves scores at the logged mean command level (exact while
-    # all worlds share one level): with the paper's exp(-err^2) it is 0.86 on the widest range.
+    # all worlds share one level).
     env_cfg = run_env_config(args.metrics)
     commands, sigma = env_cfg.commands, env_cfg.rewards.tracking_sigma
     ax.plot(it, [motionless_tracking(lvl, commands, sigma) if not math.isnan(lvl) else float("nan")
@@ -82,15 +107,14 @@ def main(argv=None):
            title="Fig. 4: velocity tracking")
     level = ax.twinx()
     level.plot(it, cols["curriculum/command_level"], color="tab:orange", lw=1, label="command level")
-    level.set_ylabel("mean command-curriculum level", color="tab:orange")
-    axes[1].plot(it, cols["rollout/reward_mean"])
-    axes[1].set(xlabel="PPO iteration", ylabel="mean reward per step", title="Fig. 6: total reward")
-    axes[2].plot(it, cols["episode/length_s@done"], label="episode length [s]")
-    axes[2].set(xlabel="PPO iteration", ylabel="length of finished episodes [s]", title="episodes")
-    term = axes[2].twinx()
-    term.plot(it, cols["rollout/terminated_frac"], color="tab:red", lw=1)
-    term.set_ylabel("terminated steps (share)", color="tab:red")
-    for a in axes:
+    level.set_ylabel("mean command level", color="tab:orange")
+    ax = axes[1, 1]
+    ax.plot(it, cols["rollout/reward_mean"])
+    ax.set(xlabel="PPO iteration", ylabel="mean reward per step", title="Fig. 6: total reward")
+    length = ax.twinx()
+    plot_defined(length, it, cols["episode/length_s@done"], color="tab:red", lw=1)
+    length.set_ylabel("length of finished episodes [s]", color="tab:red")
+    for a in axes.flat:
         a.grid(alpha=0.3)
     perf = throughput(cols)
     fig.suptitle(f"{args.title}  {perf['samples_per_s']:,.0f} samples/s, update share {perf['update_share']:.0%}",

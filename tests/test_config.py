@@ -9,14 +9,14 @@ from scenarios.train import parse_overrides, ppo_config
 
 
 def test_dotted_overrides_convert_to_the_field_type():
-    cfg = scenario(robots=3, overrides={"rewards.tracking_sigma": "0.25", "model.sim.iterations": "10",
+    cfg = scenario(robots=3, overrides={"rewards.tracking_sigma": "0.5", "model.sim.iterations": "10",
                                          "commands.mean_over_full_episode": "false",
                                          "randomization.payload_mass_range": "10, 20"})
-    assert cfg.rewards.tracking_sigma == 0.25 and cfg.model.sim.iterations == 10
+    assert cfg.rewards.tracking_sigma == 0.5 and cfg.model.sim.iterations == 10
     assert cfg.commands.mean_over_full_episode is False
     assert cfg.randomization.payload_mass_range == (10.0, 20.0)
     assert cfg.model.team.num_robots == 3  # the scenario's own arguments are kept
-    assert EnvConfig().rewards.tracking_sigma == 1.0  # frozen defaults untouched
+    assert EnvConfig().rewards.tracking_sigma == 0.25  # frozen defaults untouched
 
 
 @pytest.mark.parametrize("path, value, message", [
@@ -56,6 +56,6 @@ def test_learning_curve_baseline_uses_the_runs_own_sigma(tmp_path):
     from paper_figs.learning_curve import run_env_config
 
     metrics = tmp_path / "metrics.csv"
-    assert run_env_config(str(metrics)).rewards.tracking_sigma == 1.0  # no scenario.json: defaults
-    save_scenario(str(tmp_path), robots=2, envs=4, overrides={"rewards.tracking_sigma": "0.25"})
-    assert run_env_config(str(metrics)).rewards.tracking_sigma == 0.25
+    assert run_env_config(str(metrics)).rewards.tracking_sigma == 0.25  # no scenario.json: defaults
+    save_scenario(str(tmp_path), robots=2, envs=4, overrides={"rewards.tracking_sigma": "1"})
+    assert run_env_config(str(metrics)).rewards.tracking_sigma == 1.0

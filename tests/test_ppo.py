@@ -98,7 +98,7 @@ def test_update(setup):
     x = np.asarray(batch.obs["proprio"]).reshape(T * W, -1)
     n0 = float(prev.count)
     np.testing.assert_allclose(new.mean, (n0 * np.asarray(prev.mean) + x.sum(0)) / (n0 + T * W), atol=1e-5)
-    assert ts1.normalizer["height_scan"].mean.shape == (2, 24, 12)
+    assert set(ts1.normalizer) == {"proprio"}  # the env scales the height scan itself (normalize_keys)
 
 
 def test_normalizer_matches_numpy():

@@ -15,6 +15,7 @@ from newtoncarry.env import (curriculum_tracking, quat_rotate_inverse, total_rew
 
 W, N = 1, 2
 CFG = RewardConfig()
+SUM = RewardConfig(per_robot_reduction="sum")  # the hand computations below sum over robots
 G = np.array([0.0, 0.0, -1.0])
 
 
@@ -42,9 +43,12 @@ def test_perfect_tracking_gives_one_for_each_exp_term():
     q = dict(command=cmd, payload_lin_vel=[[0.7, -0.3, 0.0]], payload_ang_vel=[[0.0, 0.0, 0.4]])
     for name in rw.TRACKING_TERMS:
         assert term(name, **q) == pytest.approx(1.0)
-    assert term("lin_vel_x", command=[[1.0, 0, 0]], payload_lin_vel=[[0.5, 0, 0]]) == pytest.approx(math.exp(-0.25))
+    table3 = RewardConfig(tracking_sigma=1.0)
+    assert term("lin_vel_x", table3, command=[[1.0, 0, 0]], payload_lin_vel=[[0.5, 0, 0]]) == pytest.approx(math.exp(-0.25))
     sigma = RewardConfig(tracking_sigma=0.25)
     assert term("ang_vel_z", sigma, command=[[0, 0, 1.0]]) == pytest.approx(math.exp(-4.0))
+    # x and y in one term: exp(-(ex^2 + ey^2) / sigma)
+    assert term("lin_vel_xy", sigma, command=[[0.3, 0.4, 0]]) == pytest.approx(math.exp(-0.25 / 0.25))
 
 
 def test_tilted_payload_gives_the_exact_orientation_penalty():
@@ -55,14 +59,15 @@ def test_tilted_payload_gives_the_exact_orientation_penalty():
     # two robots pitched by 5 deg each, summed
     quat = jnp.tile(jnp.array([0.0, math.sin(math.radians(2.5)), 0.0, math.cos(math.radians(2.5))]), (1, 2, 1))
     gravity = quat_rotate_inverse(quat, jnp.broadcast_to(jnp.array(G), (1, 2, 3)))
-    assert term("robot_orientation", base_gravity=gravity) == pytest.approx(4 * (1 - math.cos(math.radians(5))), rel=1e-4)
+    assert term("robot_orientation", SUM, base_gravity=gravity) == pytest.approx(4 * (1 - math.cos(math.radians(5))), rel=1e-4)
+    assert term("robot_orientation", base_gravity=gravity) == pytest.approx(2 * (1 - math.cos(math.radians(5))), rel=1e-4)
     assert term("payload_orientation") == 0.0
 
 
 def test_motion_penalties_payload_and_base_versions():
     assert term("lin_vel_z", payload_lin_vel=[[0.0, 0.0, 0.3]]) == pytest.approx(0.09)
     assert term("ang_vel_xy", payload_ang_vel=[[0.1, 0.2, 0.5]]) == pytest.approx(0.05)
-    base = RewardConfig(vertical_motion_of="base")
+    base = RewardConfig(vertical_motion_of="base", per_robot_reduction="sum")
     v = np.zeros((1, 2, 3))
     v[0, :, 2] = [0.1, 0.2]
     assert term("lin_vel_z", base, base_lin_vel=v, payload_lin_vel=[[0, 0, 9.0]]) == pytest.approx(0.05)
@@ -72,25 +77,34 @@ def test_motion_penalties_payload_and_base_versions():
 
 
 def test_height_torque_acceleration_and_action_terms():
-    assert term("base_height", base_height=[[0.45, 0.56]]) == pytest.approx(0.05**2 + 0.06**2)
-    assert term("torques", joint_tau=np.full((1, 2, 16), 2.0)) == pytest.approx(4.0 * 32)
+    assert term("base_height", SUM, base_height=[[0.45, 0.56]]) == pytest.approx(0.05**2 + 0.06**2)
+    assert term("torques", SUM, joint_tau=np.full((1, 2, 16), 2.0)) == pytest.approx(4.0 * 32)
     qd = np.full((1, 2, 16), 0.02)
-    assert term("dof_acc", joint_vel=qd) == pytest.approx(32.0)  # (0.02 / 0.02)^2 per joint
+    assert term("dof_acc", SUM, joint_vel=qd) == pytest.approx(32.0)  # (0.02 / 0.02)^2 per joint
     tau = np.zeros((1, 2, 16))
     tau[0, 0, 3] = 80.0
     tau[0, 1, 15] = -75.0
-    assert term("torque_limits", joint_tau=tau) == pytest.approx((80 - 72) + (75 - 72))
-    assert term("action_rate", actions=np.full((1, 2, 16), 0.1)) == pytest.approx(0.32, rel=1e-5)
+    assert term("torque_limits", SUM, joint_tau=tau) == pytest.approx((80 - 72) + (75 - 72))
+    assert term("action_rate", SUM, actions=np.full((1, 2, 16), 0.1)) == pytest.approx(0.32, rel=1e-5)
+
+
+@pytest.mark.parametrize("name, value", [
+    ("base_height", dict(base_height=[[0.45, 0.56]])), ("torques", dict(joint_tau=np.full((1, 2, 16), 2.0))),
+    ("action_rate", dict(actions=np.full((1, 2, 16), 0.1))), ("collision", dict(leg_contact=[[True, False]])),
+])
+def test_per_robot_terms_are_averaged_over_the_team_by_default(name, value):
+    # mean over robots keeps the penalties' balance against the (team) tracking reward for every N
+    assert term(name, **value) == pytest.approx(term(name, SUM, **value) / N)
 
 
 def test_contact_termination_and_air_time_terms():
-    assert term("collision", leg_contact=[[True, False]]) == 1.0
+    assert term("collision", SUM, leg_contact=[[True, False]]) == 1.0
     assert term("termination", terminated=[True]) == 1.0
     first = np.zeros((1, 2, 4), bool)
     first[0, 0, 0] = first[0, 1, 3] = True
     air = np.full((1, 2, 4), 0.7)
-    moving = term("feet_air_time", first_contact=first, air_time=air, command=[[0.5, 0.0, 0.0]])
-    assert moving == pytest.approx(2 * (0.7 - 0.5))
+    moving = term("feet_air_time", SUM, first_contact=first, air_time=air, command=[[0.5, 0.0, 0.0]])
+    assert moving == pytest.approx(2 * (0.7 - CFG.feet_air_time_target))
     assert term("feet_air_time", first_contact=first, air_time=air) == 0.0  # no command, no reward
 
 
@@ -98,7 +112,8 @@ def test_weights_and_dt_are_applied_once():
     q = quantities(payload_lin_vel=[[0.0, 0.0, 0.3]])
     terms = rw.weighted_terms(q, CFG)
     assert float(terms["lin_vel_z"][0]) == pytest.approx(0.09 * CFG.lin_vel_z * 0.02)
-    assert float(terms["lin_vel_x"][0]) == pytest.approx(1.0 * CFG.lin_vel_x * 0.02)
+    assert float(terms["lin_vel_xy"][0]) == pytest.approx(1.0 * CFG.lin_vel_xy * 0.02)
+    assert "lin_vel_x" not in terms  # Table III's per-axis terms are off by default
     assert "torques" not in rw.weighted_terms(q, RewardConfig(torques=0.0))  # zero weight skips
 
 

@@ -1,0 +1,47 @@
+"""The walking evaluation on the real environment (CPU): fixed commands drive the team, and an
+untrained policy fails the bar that the shipped policies must pass (``tests/test_shipped_policies.py``
+uses the same check)."""
+
+from __future__ import annotations
+
+import jax
+import pytest
+
+from algos import ppo
+from algos.policy_file import load_policy, save_policy
+from eval.walking import eval_overrides, evaluate, schedule, walks
+from scenarios.play import policy_env
+from tests.toy_env import tiny_config
+
+
+@pytest.fixture(scope="module")
+def untrained_policy(tmp_path_factory):
+    """A small, freshly initialized policy for N = 2 on flat ground, as a policy folder."""
+    from newtoncarry.env import TeamCarryEnv
+    from scenarios.teams import scenario
+
+    env = TeamCarryEnv(scenario(robots=2, envs=1))
+    _, obs = env.reset(jax.random.PRNGKey(0))
+    config = tiny_config(num_envs=1)
+    networks = ppo.make_networks_from_config(config, env.action_dim)
+    ts = ppo.init_train_state(jax.random.PRNGKey(1), config, networks, obs)
+    path = str(tmp_path_factory.mktemp("policy") / "untrained")
+    save_policy(path, ts, config, {"num_robots": 2, "action_dim": env.action_dim}, env.observation_shapes,
+                scenario={"robots": 2, "terrain": "flat"})
+    return load_policy(path)
+
+
+def test_an_untrained_team_does_not_walk_the_commanded_distance(untrained_policy):
+    env = policy_env(untrained_policy, 2, overrides=eval_overrides({}))
+    result = evaluate(untrained_policy, env, 2.0, schedule([0.5, 0.0, 0.0], [0.0, 0.3, 0.0], 1.0, env.dt))
+    # the motionless reference is the RMS of the commands: 0.5 m/s for 1 s, then 0.3 m/s for 1 s
+    assert result["xy_vel_rmse_motionless"] == pytest.approx(((0.25 + 0.09) / 2) ** 0.5, rel=0.02)
+    assert result["commanded_distance_m"] == pytest.approx(0.8, rel=0.03)
+    assert result["distance_ratio"] < 0.3 and result["survival"] == 1.0
+    assert not walks(result)
+
+
+def test_evaluation_refuses_staggered_episodes(untrained_policy):
+    env = policy_env(untrained_policy, 1, overrides={"random_initial_time": "true"})
+    with pytest.raises(ValueError, match="random_initial_time off"):
+        evaluate(untrained_policy, env, 0.1)
