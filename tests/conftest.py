@@ -1,0 +1,58 @@
+"""Shared fixtures: a tiny untrained policy file and its one-world environment on Warp's CPU."""
+
+from __future__ import annotations
+
+import pytest
+
+TINY_NETWORKS = dict(hidden_sizes=(32, 32), latent_dim=8, conv_channels=(4, 4))
+
+
+def write_tiny_policy(directory, robots: int = 2, action_gain: float = 100.0, seed: int = 0, **config) -> str:
+    """An untrained policy file with small networks (``config``: other PPOConfig fields). The
+    normalizer has seen random data (so the normalization is not the identity) and the mean
+    head is scaled by ``action_gain`` so that the team visibly moves."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from algos import ppo
+    from algos.networks import proprio_dim
+    from algos.normalizer import init_normalizer, update_normalizer
+    from algos.policy_file import save_policy
+    from tests.toy_env import FAST_COMPILE
+
+    config = ppo.PPOConfig(num_envs=1, **(TINY_NETWORKS | config))
+    networks = ppo.make_networks_from_config(config, 16 * robots)
+    shapes = {"proprio": (proprio_dim(robots),), "height_scan": (robots, 24, 12)}
+    rng = np.random.default_rng(seed)  # numpy: eager jax.random takes seconds to compile here
+    obs = {k: jnp.asarray(2.0 * rng.normal(size=(64, *s)) + 0.5, jnp.float32) for k, s in shapes.items()}
+    key = jax.random.PRNGKey(seed)
+    # jitted: eager Flax init takes ~10 s on this CPU
+    params = jax.jit(networks.init, compiler_options=FAST_COMPILE)(key, {k: v[:1] for k, v in obs.items()})
+    head = params["actor"]["Dense_0"]
+    params["actor"]["Dense_0"] = dict(head, kernel=head["kernel"] * action_gain)
+    normalizer = update_normalizer(init_normalizer(obs, keys=config.normalize_keys), obs)
+    state = ppo.TrainState(params=params, opt_state=None, normalizer=normalizer, lr=jnp.zeros(()),
+                           key=key, iteration=jnp.zeros((), jnp.int32))
+    return save_policy(str(directory), state, config, {"num_robots": robots, "action_dim": 16 * robots}, shapes,
+                       scenario={"robots": robots, "terrain": "flat"})
+
+
+@pytest.fixture(scope="session")
+def tiny_policy_dir(tmp_path_factory):
+    return write_tiny_policy(tmp_path_factory.mktemp("policy") / "tiny")
+
+
+@pytest.fixture(scope="session")
+def tiny_policy(tiny_policy_dir):
+    from algos.policy_file import load_policy
+
+    return load_policy(tiny_policy_dir)
+
+
+@pytest.fixture(scope="session")
+def tiny_env(tiny_policy):
+    """The tiny policy's environment with one world, as the replay tools build it."""
+    from eval.replay import replay_env
+
+    return replay_env(tiny_policy, "cpu")
