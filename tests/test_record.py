@@ -1,0 +1,59 @@
+"""eval.record: an MCAP file that Foxglove reads (channels, schemas, one message per step)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from mcap.reader import make_reader
+
+from eval import record
+
+STEPS = 12
+
+
+def test_mcap_holds_one_message_per_step_on_every_channel(tiny_policy, tiny_env, tmp_path):
+    path = record.record(tiny_policy, tiny_env, str(tmp_path / "rollout.mcap"), STEPS, command=[0.3, 0.0, 0.1],
+                         progress=False)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        channels = {c.topic: c for c in summary.channels.values()}
+        assert sorted(channels) == sorted(record.TOPICS)
+        counts = summary.statistics.channel_message_counts
+        assert {topic: counts[c.id] for topic, c in channels.items()} == {topic: STEPS for topic in record.TOPICS}
+        schemas = {topic: summary.schemas[c.schema_id] for topic, c in channels.items()}
+        assert schemas["/tf"].name == "foxglove.FrameTransforms"
+        assert all(s.encoding == "jsonschema" and c.message_encoding == "json"
+                   for s, c in zip(schemas.values(), channels.values()))
+        assert [chunk.compression for chunk in summary.chunk_indexes] == ["lz4"] * len(summary.chunk_indexes)
+        messages = {}
+        for _, channel, message in reader.iter_messages():
+            messages.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data)))
+
+    labels = [t["child_frame_id"] for t in messages["/tf"][0][1]["transforms"]]
+    assert len(labels) == tiny_env.sim.bodies_per_world and "payload" in labels and "robot1/base" in labels
+    times = [time for time, _ in messages["/tf"]]
+    assert times == [round((t + 1) * tiny_env.dt * 1e9) for t in range(STEPS)]
+    first, last = messages["/tf"][0][1]["transforms"], messages["/tf"][-1][1]["transforms"]
+    assert {t["parent_frame_id"] for t in first} == {"world"}
+    q = first[0]["rotation"]
+    assert q["x"] ** 2 + q["y"] ** 2 + q["z"] ** 2 + q["w"] ** 2 == pytest.approx(1.0, abs=1e-5)
+    moved = max(abs(a["translation"][k] - b["translation"][k]) for a, b in zip(first, last) for k in "xyz")
+    assert moved > 1e-3  # the bodies' poses are the simulated ones, step by step
+    assert messages["/command"][0][1] == pytest.approx({"vx": 0.3, "vy": 0.0, "wz": 0.1})
+    assert set(messages["/reward"][0][1]) == set(tiny_env.reward_names)
+    assert set(messages["/payload/velocity"][0][1]) == {"linear", "angular"}
+    assert messages["/payload/force"][0][1]["z"] > 0  # the arms hold the payload up
+
+
+def test_missing_policy_folder_is_one_line(tmp_path):
+    with pytest.raises(SystemExit, match=r"^eval.record: no policy folder"):
+        record.main(["--policy", str(tmp_path / "nope"), "--out", str(tmp_path / "x.mcap")])
+
+
+def test_bad_set_is_one_line(tiny_policy_dir):
+    with pytest.raises(SystemExit, match=r"^--set takes PATH=VALUE"):
+        record.main(["--policy", tiny_policy_dir, "--set", "rewards.tracking_sigma"])
+    with pytest.raises(SystemExit, match=r"^eval.record: RewardConfig has no field 'nope'"):
+        record.main(["--policy", tiny_policy_dir, "--set", "rewards.nope=1"])
