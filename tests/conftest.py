@@ -1,8 +1,15 @@
-"""Shared fixtures: a tiny untrained policy file and its one-world environment on Warp's CPU."""
+"""Shared fixtures: a tiny untrained policy file and its one-world environment on Warp's CPU.
+
+MuJoCo picks its OpenGL backend when it is first imported (``newtoncarry.sim`` imports it
+through MuJoCo Warp, before any test runs), so the headless one is chosen here."""
 
 from __future__ import annotations
 
-import pytest
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
 
 TINY_NETWORKS = dict(hidden_sizes=(32, 32), latent_dim=8, conv_channels=(4, 4))
 

@@ -1,0 +1,61 @@
+"""eval.video: headless MuJoCo frames of the simulated team (not blank, moving) and an mp4."""
+
+from __future__ import annotations
+
+import imageio_ffmpeg
+import mujoco
+import newton
+import numpy as np
+import pytest
+
+from eval import video
+
+WIDTH, HEIGHT = 160, 120
+
+
+@pytest.fixture(scope="module")
+def view(tiny_env):
+    try:
+        renderer = video.TeamRenderer(tiny_env, WIDTH, HEIGHT)
+    except video.HeadlessGLError as e:
+        pytest.skip(str(e))
+    yield renderer
+    renderer.close()
+
+
+def test_newton_body_poses_place_the_mjcf_geoms_where_mujoco_kinematics_does(tiny_env, view):
+    # Newton's reference pose of world 0 against the MJCF's "stand" keyframe (the same pose)
+    model = tiny_env.sim.model
+    state = model.state()
+    newton.eval_fk(model, model.joint_q, model.joint_qd, state)
+    view.set_poses(state.body_q.numpy()[: tiny_env.sim.bodies_per_world])
+    check = mujoco.MjData(view.model)
+    mujoco.mj_resetDataKeyframe(view.model, check, view.model.key("stand").id)
+    mujoco.mj_kinematics(view.model, check)
+    np.testing.assert_allclose(view.data.geom_xpos, check.geom_xpos, atol=1e-5)
+    np.testing.assert_allclose(view.data.geom_xmat, check.geom_xmat, atol=1e-5)
+
+
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # ffmpeg is exec'd right after the fork
+def test_frames_show_the_moving_team_and_the_mp4_holds_them(tiny_policy, tiny_env, view, tmp_path):
+    frames = []
+    count = video.render_rollout(tiny_policy, tiny_env, 9, view, frames.append, stride=3, progress=False)
+    assert count == len(frames) == 3
+    assert all(f.shape == (HEIGHT, WIDTH, 3) and f.dtype == np.uint8 for f in frames)
+    assert min(float(f.std()) for f in frames) > 10.0  # not blank: floor, sky and team
+    assert np.abs(frames[0].astype(int) - frames[-1].astype(int)).mean() > 0.5  # the team moved
+
+    path = str(tmp_path / "rollout.mp4")
+    writer = video.Mp4Writer(path, WIDTH, HEIGHT, fps=1.0 / (3 * tiny_env.dt))
+    for f in frames:
+        writer.send(f)
+    writer.close()
+    reader = imageio_ffmpeg.read_frames(path)
+    meta = next(reader)
+    assert tuple(meta["size"]) == (WIDTH, HEIGHT) and meta["fps"] == pytest.approx(50 / 3, rel=1e-3)
+    assert sum(1 for _ in reader) == 3
+
+
+def test_odd_size_is_one_line():
+    with pytest.raises(SystemExit, match=r"^eval.video: --width and --height must be even"):
+        video.main(["--policy", "unused", "--width", "161"])
