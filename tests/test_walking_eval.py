@@ -4,31 +4,18 @@ uses the same check)."""
 
 from __future__ import annotations
 
-import jax
 import pytest
 
-from algos import ppo
-from algos.policy_file import load_policy, save_policy
+from algos.policy_file import load_policy
 from eval.walking import eval_overrides, evaluate, schedule, walks
 from scenarios.play import policy_env
-from tests.toy_env import tiny_config
+from tests.conftest import write_tiny_policy
 
 
 @pytest.fixture(scope="module")
 def untrained_policy(tmp_path_factory):
-    """A small, freshly initialized policy for N = 2 on flat ground, as a policy folder."""
-    from newtoncarry.env import TeamCarryEnv
-    from scenarios.teams import scenario
-
-    env = TeamCarryEnv(scenario(robots=2, envs=1))
-    _, obs = env.reset(jax.random.PRNGKey(0))
-    config = tiny_config(num_envs=1)
-    networks = ppo.make_networks_from_config(config, env.action_dim)
-    ts = ppo.init_train_state(jax.random.PRNGKey(1), config, networks, obs)
-    path = str(tmp_path_factory.mktemp("policy") / "untrained")
-    save_policy(path, ts, config, {"num_robots": 2, "action_dim": env.action_dim}, env.observation_shapes,
-                scenario={"robots": 2, "terrain": "flat"})
-    return load_policy(path)
+    """A small, freshly initialized policy for N = 2 on flat ground (its actions stay near zero)."""
+    return load_policy(write_tiny_policy(tmp_path_factory.mktemp("policy") / "untrained", action_gain=1.0))
 
 
 def test_an_untrained_team_does_not_walk_the_commanded_distance(untrained_policy):
