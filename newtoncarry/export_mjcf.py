@@ -28,8 +28,10 @@ def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConf
 
     import newton
 
+    from . import warp_setup
     from .team import build_team
 
+    warp_setup.init()
     robot, team, sim = robot or RobotConfig(), team or TeamConfig(), sim or SimConfig()
     validate_model_config(ModelConfig(robot=robot, team=team, sim=sim, num_worlds=1))
     builder, _ = build_team(robot, team, gap=sim.contact_gap, device=device)

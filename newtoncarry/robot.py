@@ -124,11 +124,6 @@ def _cylinder_inertia(mass, radius, half_height) -> wp.mat33:
     return _diag((ixx, ixx, 0.5 * mass * radius**2))
 
 
-_ALONG_X = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), math.pi / 2)  # shape z -> body x
-_ALONG_Y = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi / 2)  # shape z -> body y
-_IDENTITY = wp.quat_identity()
-
-
 @dataclass
 class RobotHandles:
     """Indices of one robot inside its builder."""
@@ -196,6 +191,10 @@ def add_robot(
     """Add one robot as an articulation with a free base; returns its indices."""
     b = builder
     shapes: dict[int, tuple[int, int]] = {}
+    # Made here, not at import: calling a Warp builtin initialises Warp.
+    along_x = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), math.pi / 2)  # shape z -> body x
+    along_y = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi / 2)  # shape z -> body y
+    identity = wp.quat_identity()
 
     def shape(kind, body, category, foot=-1, **kw):
         cfg_ = shape_cfg
@@ -206,8 +205,8 @@ def add_robot(
         shapes[s] = (category, foot)
         return s
 
-    def xf(pos, quat=_IDENTITY):
-        return wp.transform(wp.vec3(*pos), quat)
+    def xf(pos, quat=None):
+        return wp.transform(wp.vec3(*pos), identity if quat is None else quat)
 
     def revolute(parent, child, pos, quat, axis, name, kp, kd, effort, limits=None):
         lo, hi = limits if limits is not None else (None, None)
@@ -225,8 +224,8 @@ def add_robot(
     for sx in (-1.0, 1.0):
         shape("box", base, CAT_BASE, xform=xf((sx * 0.4695, 0.0, 0.0)), hx=0.055, hy=0.07, hz=0.09)
         for sy in (-1.0, 1.0):
-            shape("cylinder", base, CAT_BASE, xform=xf((sx * 0.2175, sy * 0.07, 0.0), _ALONG_Y), radius=0.09, half_height=0.0725)
-            shape("cylinder", base, CAT_BASE, xform=xf((sx * 0.4695, sy * 0.07, 0.0), _ALONG_Y), radius=0.09, half_height=0.055)
+            shape("cylinder", base, CAT_BASE, xform=xf((sx * 0.2175, sy * 0.07, 0.0), along_y), radius=0.09, half_height=0.0725)
+            shape("cylinder", base, CAT_BASE, xform=xf((sx * 0.4695, sy * 0.07, 0.0), along_y), radius=0.09, half_height=0.055)
     shape("cylinder", base, CAT_BASE, xform=xf((-0.364, 0.0, 0.1335)), radius=0.07, half_height=0.06)
     joints = [b.add_joint_free(base, label=f"{prefix}/root")]
 
@@ -237,36 +236,36 @@ def add_robot(
         mirror = 1.0 if leg in ("RF", "LH") else -1.0  # facts: "the y sign flips for RF and LH"
         com, inertia = HIP_INERTIAL
         hip = b.add_link(mass=HIP_MASS, com=wp.vec3(*_flip_y(com, mirror)), inertia=_diag(inertia), label=f"{prefix}/{leg}_HIP")
-        shape("cylinder", hip, CAT_LEG, xform=xf(_flip_y((0.0599, -0.01196, -0.0069), mirror), _ALONG_X), radius=0.05, half_height=0.07)
+        shape("cylinder", hip, CAT_LEG, xform=xf(_flip_y((0.0599, -0.01196, -0.0069), mirror), along_x), radius=0.05, half_height=0.07)
         joints.append(revolute(base, hip, hip_pos, wxyz(hip_quat), (haa_sign, 0.0, 0.0), f"{leg}_HAA", kp, kd, eff, haa_range))
 
         com, inertia = THIGH_INERTIAL
         thigh = b.add_link(mass=THIGH_MASS, com=wp.vec3(*_flip_y(com, mirror)), inertia=_diag(inertia), label=f"{prefix}/{leg}_THIGH")
-        shape("cylinder", thigh, CAT_LEG, xform=xf((0.04, 0.0, 0.0), _ALONG_X), radius=0.065, half_height=0.04)
+        shape("cylinder", thigh, CAT_LEG, xform=xf((0.04, 0.0, 0.0), along_x), radius=0.065, half_height=0.04)
         shape("box", thigh, CAT_LEG, xform=xf((0.03, 0.0, -0.141314)), hx=0.0375, hy=0.03, hz=0.141314)
-        shape("cylinder", thigh, CAT_LEG, xform=xf((0.0303, 0.0, -0.285), _ALONG_X), radius=0.05, half_height=0.07)
+        shape("cylinder", thigh, CAT_LEG, xform=xf((0.0303, 0.0, -0.285), along_x), radius=0.05, half_height=0.07)
         thigh_pos = (THIGH_POS[0], THIGH_POS[1] * (1.0 if mirror > 0 else -1.0), THIGH_POS[2])
         joints.append(revolute(hip, thigh, thigh_pos, wxyz(thigh_quat), (fe_sign, 0.0, 0.0), f"{leg}_HFE", kp, kd, eff,
                                (-HFE_KFE_RANGE, HFE_KFE_RANGE)))
 
         com, inertia = SHANK_INERTIAL
         shank = b.add_link(mass=SHANK_MASS, com=wp.vec3(*_flip_y(com, mirror)), inertia=_diag(inertia), label=f"{prefix}/{leg}_SHANK")
-        shape("cylinder", shank, CAT_LEG, xform=xf((0.02, 0.0, 0.0), _ALONG_X), radius=0.06, half_height=0.02)
+        shape("cylinder", shank, CAT_LEG, xform=xf((0.02, 0.0, 0.0), along_x), radius=0.06, half_height=0.02)
         shape("box", shank, CAT_LEG, xform=xf(_flip_y((0.02, -0.0575, 0.0), mirror)), hx=0.0575, hy=0.03375, hz=0.019)
         shape("cylinder", shank, CAT_LEG, xform=xf(_flip_y((0.01305, -0.08795, -0.168985), mirror)), radius=0.0175, half_height=0.141252)
         feet.append(shape("sphere", shank, CAT_FOOT, foot=k, xform=xf(_flip_y(FOOT_POS, mirror)), radius=FOOT_RADIUS,
                           label=f"{prefix}/{leg}_foot"))
-        joints.append(revolute(thigh, shank, SHANK_POS, _IDENTITY, (fe_sign, 0.0, 0.0), f"{leg}_KFE", kp, kd, eff,
+        joints.append(revolute(thigh, shank, SHANK_POS, identity, (fe_sign, 0.0, 0.0), f"{leg}_KFE", kp, kd, eff,
                                (-HFE_KFE_RANGE, HFE_KFE_RANGE)))
 
     kp, kd, eff = cfg.arm_kp, cfg.arm_kd, cfg.arm_effort_limit
     turret = b.add_link(mass=TURRET_MASS, com=wp.vec3(0.0, 0.0, TURRET_HEIGHT / 2),
                         inertia=_cylinder_inertia(TURRET_MASS, 0.06, TURRET_HEIGHT / 2), label=f"{prefix}/arm_turret")
     shape("cylinder", turret, CAT_ARM, xform=xf((0.0, 0.0, TURRET_HEIGHT / 2)), radius=0.06, half_height=TURRET_HEIGHT / 2 - 0.005)
-    joints.append(revolute(base, turret, ARM_MOUNT, _IDENTITY, (0.0, 0.0, 1.0), "arm_yaw", kp, kd, eff, (-math.pi, math.pi)))
+    joints.append(revolute(base, turret, ARM_MOUNT, identity, (0.0, 0.0, 1.0), "arm_yaw", kp, kd, eff, (-math.pi, math.pi)))
 
     shoulder = b.add_link(mass=SHOULDER_MASS, inertia=_cylinder_inertia(SHOULDER_MASS, 0.05, 0.05), label=f"{prefix}/arm_shoulder")
-    joints.append(revolute(turret, shoulder, (0.0, 0.0, TURRET_HEIGHT), _IDENTITY, (0.0, 1.0, 0.0), "arm_pitch", kp, kd, eff, (-1.5, 1.5)))
+    joints.append(revolute(turret, shoulder, (0.0, 0.0, TURRET_HEIGHT), identity, (0.0, 1.0, 0.0), "arm_pitch", kp, kd, eff, (-1.5, 1.5)))
 
     tilt = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), HOLD_TILT)
     upper = b.add_link(mass=UPPER_MASS, com=wp.vec3(0.0, 0.0, UPPER_LENGTH / 2),

@@ -42,32 +42,13 @@ from mujoco_warp._src.support import contact_force_fn
 from mujoco_warp._src.types import vec5
 
 from . import robot as rb
+from . import warp_setup
 from .config import ModelConfig, validate_model_config
 from .heightscan import SCAN_X, SCAN_Y, HeightScanner
 from .team import TeamHandles, build_team, shape_config
 from .terrain import TerrainGrid, build_terrain
 
 GRAVITY = 9.81
-
-
-def _group_colors_numpy(node_colors, color_count, return_wp_array=False, device="cpu"):
-    """numpy twin of ``wp.utils.graph_coloring_get_groups`` (node ids of each colour, ascending)."""
-    colors = node_colors.numpy()
-    groups = tuple(np.flatnonzero(colors == k).astype(np.int32) for k in range(color_count))
-    if return_wp_array:
-        return tuple(wp.array(g, dtype=wp.int32, device=device) for g in groups)
-    return groups
-
-
-def _cpu_kernels_available() -> bool:
-    wp.init()
-    return wp._src.context.runtime.llvm is not None
-
-
-if not _cpu_kernels_available():
-    # The GPU machine's Warp build carries no CPU compiler, but SolverMuJoCo's collision
-    # colouring groups its colours with two tiny CPU kernels: do that step in numpy.
-    wp.utils.graph_coloring_get_groups = _group_colors_numpy
 
 
 @dataclass
@@ -380,6 +361,7 @@ class TeamSim:
     """W worlds of one N-robot team, stepped by ``SolverMuJoCo`` (MuJoCo Warp)."""
 
     def __init__(self, cfg: ModelConfig, friction_floor: float = 0.5):
+        warp_setup.init()
         validate_model_config(cfg)
         self.cfg = cfg
         self.num_worlds = W = cfg.num_worlds

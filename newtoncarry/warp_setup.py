@@ -1,0 +1,36 @@
+"""Warp set-up, done once by whoever builds a simulation (importing a module does nothing).
+
+:func:`init` initialises Warp quietly: Warp otherwise prints a line for every kernel
+module it loads (hundreds per simulation). ``NEWTONCARRY_VERBOSE=1`` keeps Warp's own
+log level. On a Warp build without a CPU compiler (the GPU machine's), it also gives
+Newton a numpy version of the one CPU kernel step it needs (graph colouring groups).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import numpy as np
+import warp as wp
+
+
+def group_colors_numpy(node_colors, color_count, return_wp_array=False, device="cpu"):
+    """numpy twin of ``wp.utils.graph_coloring_get_groups`` (node ids of each colour, ascending)."""
+    colors = node_colors.numpy()
+    groups = tuple(np.flatnonzero(colors == k).astype(np.int32) for k in range(color_count))
+    if return_wp_array:
+        return tuple(wp.array(g, dtype=wp.int32, device=device) for g in groups)
+    return groups
+
+
+@functools.cache
+def init() -> None:
+    """Initialise Warp for the project (idempotent): quiet unless ``NEWTONCARRY_VERBOSE=1``."""
+    if os.environ.get("NEWTONCARRY_VERBOSE") != "1":
+        # Warp 1.19 has no ``config.quiet``; its module-load lines are INFO messages.
+        wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+    if not wp.is_cpu_available():
+        # SolverMuJoCo's collision colouring groups its colours with two tiny CPU kernels.
+        wp.utils.graph_coloring_get_groups = group_colors_numpy
