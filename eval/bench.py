@@ -61,7 +61,7 @@ def bench_physics(sim, repeats, warm=True):
     if warm:
         sim.warmup()
     with wp.ScopedCapture(device=sim.device) as cap:
-        sim._physics()
+        sim.physics()
     graph = cap.graph
     sec = _timed(lambda: wp.capture_launch(graph), repeats, wp.synchronize)
     steps = sim.cfg.sim.substeps
@@ -255,10 +255,10 @@ def bench_profile(sim, steps=3, top=15):
 
     if not sim.device.is_cuda:
         return {"skipped": "kernel timing needs a CUDA device"}
-    sim._step_body()
+    sim.step_body()
     wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
     for _ in range(steps):
-        sim._step_body()
+        sim.step_body()
     results = wp.timing_end()
     per_kernel: dict[str, list[float]] = {}
     for r in results:

@@ -56,6 +56,8 @@ def count_allocations(fn) -> dict:
     """Warp arrays allocated by one call of ``fn``. Inside a capture each one becomes a graph
     memory node, and CUDA nests a graph with memory nodes (or conditional nodes) into another
     graph only under conditions XLA's command buffers do not meet."""
+    # Warp has no public hook per array (an allocator sees blocks, not arrays; the arena's
+    # block count is reported separately), so this wraps Warp's own array initialiser.
     from warp._src import types as wt
 
     count = {"arrays": 0, "bytes": 0}
@@ -84,22 +86,27 @@ def run_variant(name: str, robots: int, worlds: int, steps: int, repeats: int, d
     from newtoncarry.config import ModelConfig, SimConfig, TeamConfig
     from newtoncarry.sim import TeamSim
 
+    class CountingSim(TeamSim):
+        """Counts the runs of its step body, and the runs while a graph records (a replayed
+        graph runs no Python)."""
+
+        def __init__(self, cfg):
+            self.calls = {"body": 0, "body_while_capturing": 0}
+            super().__init__(cfg)
+
+        def step_body(self):
+            self.calls["body"] += 1
+            # Device.is_capturing may return the (truthy) dict of active captures.
+            self.calls["body_while_capturing"] += int(bool(self.device.is_capturing))
+            super().step_body()
+
     mode, conditional, _, arena = VARIANTS[name]
-    sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=robots), num_worlds=worlds, sim=SimConfig(device=device)))
-    allocations = count_allocations(sim._step_body)
-    calls = {"body": 0, "body_while_capturing": 0}
-    body = sim._step_body
-
-    def counted_body():
-        calls["body"] += 1
-        # Device.is_capturing may return the (truthy) dict of active captures.
-        calls["body_while_capturing"] += int(bool(wp.get_device(device).is_capturing))
-        body()
-
-    sim._step_body = counted_body
+    sim = CountingSim(ModelConfig(team=TeamConfig(num_robots=robots), num_worlds=worlds, sim=SimConfig(device=device)))
+    allocations = count_allocations(sim.step_body)
+    built_calls = dict(sim.calls)
     fns = SimFunctions(sim, graph_mode=getattr(wp.JaxCallableGraphMode, mode), scratch_arena=arena)
     sim.solver.mjw_model.opt.graph_conditional = conditional  # SimFunctions turns it off for JAX
-    warmup_calls = dict(calls)
+    warmup_calls = dict(sim.calls)
     arena_blocks = fns.arena.base_allocations if fns.arena is not None else None
     default_q = jnp.asarray(sim.default_q, jnp.float32)
     push = jnp.zeros((worlds, 3), jnp.float32)
@@ -130,9 +137,9 @@ def run_variant(name: str, robots: int, worlds: int, steps: int, repeats: int, d
         arena_res = {"arena_blocks_from_warmup": arena_blocks, "arena_blocks_after_rollouts": fns.arena.base_allocations,
                      "arena_requests": fns.arena.requests, "arena_kept_bytes": fns.arena.kept_bytes}
     return arena_res | {"ran": True, "ms_per_control_step": 1e3 * seconds, "warp_allocations_per_control_step": allocations,
-            "python_body_calls_in_warmup": warmup_calls["body"],
-            "python_body_calls_in_rollouts": calls["body"] - warmup_calls["body"],
-            "python_body_calls_while_capturing": calls["body_while_capturing"] - warmup_calls["body_while_capturing"],
+            "python_body_calls_in_warmup": warmup_calls["body"] - built_calls["body"],
+            "python_body_calls_in_rollouts": sim.calls["body"] - warmup_calls["body"],
+            "python_body_calls_while_capturing": sim.calls["body_while_capturing"] - warmup_calls["body_while_capturing"],
             "rollouts": repeats + 1, "steps_per_rollout": steps}
 
 
@@ -147,11 +154,11 @@ def main(argv=None) -> dict:
     p.add_argument("--timeout", type=float, default=180.0,
                    help="seconds per variant (the first one also compiles every Warp kernel)")
     p.add_argument("--json", default=None)
-    p.add_argument("--_child", default=None, help=argparse.SUPPRESS)
-    p.add_argument("--_npz", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)  # one variant, in this process
+    p.add_argument("--npz", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    if args._child:
-        res = run_variant(args._child, args.robots, args.worlds, args.steps, args.repeats, args.device, args._npz)
+    if args.child:
+        res = run_variant(args.child, args.robots, args.worlds, args.steps, args.repeats, args.device, args.npz)
         print("RESULT " + json.dumps(res), flush=True)
         return res
 
@@ -164,7 +171,7 @@ def main(argv=None) -> dict:
     for name in args.variants:
         npz = os.path.join(tmp, f"{name}.npz")
         env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + VARIANTS[name][2]).strip())
-        cmd = [sys.executable, "-m", "eval.graph_capture", "--_child", name, "--_npz", npz, "--robots", str(args.robots),
+        cmd = [sys.executable, "-m", "eval.graph_capture", "--child", name, "--npz", npz, "--robots", str(args.robots),
                "--worlds", str(args.worlds), "--steps", str(args.steps), "--repeats", str(args.repeats),
                "--device", args.device]
         mode, conditional, flags, arena = VARIANTS[name]

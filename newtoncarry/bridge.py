@@ -99,8 +99,8 @@ class SimFunctions:
             sim.warmup()
         # Inside a capture (Warp's or XLA's) run the plain bodies; otherwise replay the
         # simulation's own pre-captured Warp graph.
-        step_body = sim._step_body if warp_captures else sim.step
-        reset_body = sim._reset_body if warp_captures else sim.reset
+        step_body = sim.step_body if warp_captures else sim.step
+        reset_body = sim.reset_body if warp_captures else sim.reset
 
         def run_step():
             self.python_calls += 1

@@ -170,10 +170,11 @@ def test_heavier_payload_raises_arm_torques_and_push_sets_velocity():
     # net arm force holds each payload's weight
     assert r["payload_force"][:, 2] == pytest.approx([5.0 * 9.81, 25.0 * 9.81], rel=0.1)
     # a push adds exactly the requested velocity to the payload before the physics runs
-    qd = sim.state_0.joint_qd.numpy().reshape(2, -1)[:, sim.payload_dof_local:sim.payload_dof_local + 3].copy()
+    payload = slice(sim.layout.payload_dof_local, sim.layout.payload_dof_local + 3)
+    qd = sim.state_0.joint_qd.numpy().reshape(2, -1)[:, payload].copy()
     sim.set_inputs(push=[[0.5, -0.25, 0.0], [0.0, 0.0, 0.0]])
-    sim._apply_inputs()
-    qd2 = sim.state_0.joint_qd.numpy().reshape(2, -1)[:, sim.payload_dof_local:sim.payload_dof_local + 3]
+    sim.apply_inputs()
+    qd2 = sim.state_0.joint_qd.numpy().reshape(2, -1)[:, payload]
     np.testing.assert_allclose(qd2 - qd, [[0.5, -0.25, 0.0], [0.0, 0.0, 0.0]], atol=1e-6)
 
 
@@ -181,7 +182,7 @@ def test_per_world_friction_is_written_to_the_solver():
     sim = make_sim(2, worlds=2)
     sim.reset_worlds([0, 1], friction=[0.6, 1.2])
     mu = sim.solver.mjw_model.geom_friction.numpy()[..., 0]
-    team = sim.geom_is_team.numpy().astype(bool)
+    team = sim.layout.geom_is_team.numpy().astype(bool)
     assert np.allclose(mu[0, team], 0.6) and np.allclose(mu[1, team], 1.2)
 
 
@@ -240,7 +241,7 @@ def test_feet_stand_on_cells_and_steps_without_sinking(kind, column):
     d = sim.solver.mjw_data
     n = int(d.nacon.numpy()[0])
     geoms = d.contact.geom.numpy()[:n]
-    cat = sim.geom_category.numpy()
+    cat = sim.layout.geom_category.numpy()
     feet = (cat[geoms[:, 0]] == rb.CAT_FOOT) | (cat[geoms[:, 1]] == rb.CAT_FOOT)
     terrain = (cat[geoms[:, 0]] == rb.CAT_TERRAIN) | (cat[geoms[:, 1]] == rb.CAT_TERRAIN)
     assert np.any(feet & terrain)

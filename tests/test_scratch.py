@@ -73,7 +73,7 @@ def test_the_team_step_asks_for_the_same_blocks_every_time_and_steps_the_same(mo
         out = []
         for t in targets:
             sim.set_inputs(targets=t)
-            sim._step_body()
+            sim.step_body()
             out.append(sim.numpy_readout())
         return out
 
@@ -83,7 +83,7 @@ def test_the_team_step_asks_for_the_same_blocks_every_time_and_steps_the_same(mo
     arena = ScratchArena(cpu.default_allocator)
     monkeypatch.setattr(cpu, "get_allocator", lambda pinned=False: arena)
     sim.set_inputs(targets=targets[0])
-    sim._step_body()
+    sim.step_body()
     warm, per_step = arena.base_allocations, arena.requests
     assert per_step > 100  # MuJoCo Warp's per-step scratch (228 arrays at N = 2) went through it
     assert 0 < warm < per_step  # blocks freed within the step already serve later requests

@@ -1,0 +1,185 @@
+"""Builds W worlds of one N-robot team: the Newton model, its ``SolverMuJoCo`` and the
+frozen :class:`TeamLayout` that tells the simulator where everything sits.
+
+``config.ModelConfig`` -> :func:`build_scene` -> :class:`Scene` -> ``sim.TeamSim``.
+
+- Model: the one-world team of ``team.build_team`` replicated W times, then one terrain
+  shared by every world (a ground plane, or a heightfield; ``terrain.py``).
+- Solver rows: ``njmax``/``nconmax`` grow with N (``SimConfig``); MuJoCo Warp's default
+  overflows and the team collapses. Overflow is reported per world by the simulator, so
+  MuJoCo Warp's own warning is off.
+- Friction: MuJoCo takes the larger friction of a contact pair, so the terrain carries
+  the lowest value of the randomization range (``friction_floor``) and each robot and
+  payload geom of a world carries that world's sampled value.
+- Per-world randomization writes MuJoCo Warp's ``geom_friction``, ``body_mass`` and
+  ``body_inertia``, so those get one row per world here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+import newton
+
+from . import robot as rb
+from .config import ModelConfig, validate_model_config
+from .team import TeamHandles, build_team, shape_config
+from .terrain import TerrainGrid, build_terrain
+
+PER_WORLD_MODEL_FIELDS = ("geom_friction", "body_mass", "body_inertia")
+"""MuJoCo Warp model fields that resets randomize per world."""
+
+
+@dataclass(frozen=True)
+class TeamLayout:
+    """Indices, sizes and geom classes of the team in the batched arrays, and its spawn
+    template. All worlds are identical: world ``w``'s entry of a ``*_local`` index ``i``
+    is ``w * <count>_per_world + i``. Index maps are device arrays (the kernels' inputs);
+    the default pose and the nominal spawn template are host arrays."""
+
+    num_worlds: int
+    num_robots: int
+    bodies_per_world: int
+    coords_per_world: int
+    dofs_per_world: int
+    # Newton joints and bodies
+    coord_local: wp.array  # [N, 16] joint_q index of each robot joint
+    dof_local: wp.array  # [N, 16] joint_qd index of each robot joint
+    root_coord_local: wp.array  # [N + 1] joint_q start of the free joints: robot bases, then payload
+    root_dof_local: wp.array  # [N + 1] joint_qd start of the same
+    payload_dof_local: int  # joint_qd start of the payload's free joint
+    payload_body: int
+    base_local: wp.array  # [N] base body of each robot
+    fore_local: wp.array  # [N] forearm body of each robot
+    tip_local: wp.vec3  # arm tip in the forearm frame
+    anchors: wp.array  # [N] vec3, hinge anchors in the payload frame
+    # MuJoCo Warp
+    mj_dof: wp.array  # [N, 16] MuJoCo dof of each robot joint
+    geom_category: wp.array  # [ngeom] robot.CAT_* of each MuJoCo geom
+    geom_robot: wp.array  # [ngeom] robot of each geom, -1 for payload and terrain
+    geom_foot: wp.array  # [ngeom] foot 0..3 of each foot geom, -1 otherwise
+    geom_is_team: wp.array  # [ngeom] 1 for robot and payload geoms (friction randomized), 0 for terrain
+    payload_mj_body: int
+    nominal_payload_mass: float
+    nominal_payload_inertia: wp.vec3  # principal inertia at the nominal mass
+    # Poses (host)
+    default_q: np.ndarray  # [16] joint positions of the stance; joint targets after a reset
+    spawn_pose: np.ndarray  # [N + 1, 7] robot bases, then payload, in the spawn frame (x, y, z, qx, qy, qz, qw)
+    spawn_q: np.ndarray  # [N, 16] joint angles at spawn
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What :func:`build_scene` makes: everything the simulator steps, built once."""
+
+    model: newton.Model
+    solver: newton.solvers.SolverMuJoCo
+    terrain: TerrainGrid
+    team: TeamHandles
+    layout: TeamLayout
+
+
+def build_scene(cfg: ModelConfig, friction_floor: float = 0.5) -> Scene:
+    """Model, solver and layout of ``cfg.num_worlds`` worlds on ``cfg.sim.device``;
+    ``friction_floor`` is the terrain's friction."""
+    validate_model_config(cfg)
+    device = wp.get_device(cfg.sim.device)
+    team_builder, team = build_team(cfg.robot, cfg.team, gap=cfg.sim.contact_gap, device=device)
+    terrain = build_terrain(cfg.terrain)
+    model = _build_model(cfg, team_builder, terrain, friction_floor, device)
+    solver = _build_solver(cfg, model)
+    layout = _build_layout(cfg, team_builder, team, model, solver)
+    return Scene(model=model, solver=solver, terrain=terrain, team=team, layout=layout)
+
+
+def _build_model(cfg: ModelConfig, team_builder: newton.ModelBuilder, grid: TerrainGrid, friction_floor: float,
+                 device) -> newton.Model:
+    scene = newton.ModelBuilder()
+    newton.solvers.SolverMuJoCo.register_custom_attributes(scene)
+    scene.replicate(team_builder, cfg.num_worlds)
+    ground = shape_config(cfg.sim.contact_gap)
+    ground.mu = friction_floor
+    if grid.is_flat:
+        scene.add_ground_plane(cfg=ground)
+    else:
+        ny, nx = grid.heights.shape
+        hx, hy = (nx - 1) * grid.spacing / 2, (ny - 1) * grid.spacing / 2
+        lo, hi = float(grid.heights.min()), float(grid.heights.max())
+        hf = newton.Heightfield(data=grid.heights, nrow=ny, ncol=nx, hx=hx, hy=hy, min_z=lo, max_z=max(hi, lo + 1e-3))
+        center = wp.vec3(grid.origin[0] + hx, grid.origin[1] + hy, 0.0)
+        scene.add_shape_heightfield(xform=wp.transform(center, wp.quat_identity()), heightfield=hf, cfg=ground)
+    return scene.finalize(device=device)
+
+
+def _build_solver(cfg: ModelConfig, model: newton.Model) -> newton.solvers.SolverMuJoCo:
+    sim, n = cfg.sim, cfg.team.num_robots
+    solver = newton.solvers.SolverMuJoCo(
+        model, solver=sim.solver, integrator=sim.integrator, cone=sim.cone, iterations=sim.iterations,
+        ls_iterations=sim.ls_iterations, impratio=sim.impratio, njmax=sim.njmax(n), nconmax=sim.nconmax(n),
+        kinematic_switchable_roots=False,
+    )
+    mw = solver.mjw_model
+    mw.opt.warn_overflow = 0  # reported per world through Readout.overflow
+    if cfg.num_worlds > 1:
+        for name in PER_WORLD_MODEL_FIELDS:
+            arr = getattr(mw, name)
+            if arr.shape[0] != cfg.num_worlds:  # MuJoCo Warp keeps one row for fields no world changed
+                setattr(mw, name, wp.array(np.repeat(arr.numpy(), cfg.num_worlds, axis=0), dtype=arr.dtype,
+                                           device=model.device))
+    return solver
+
+
+def _build_layout(cfg: ModelConfig, tb: newton.ModelBuilder, h: TeamHandles, m: newton.Model,
+                  s: newton.solvers.SolverMuJoCo) -> TeamLayout:
+    W, N, dev = cfg.num_worlds, cfg.team.num_robots, m.device
+    assert m.body_count == W * tb.body_count and m.joint_coord_count == W * tb.joint_coord_count
+    i32 = lambda values: wp.array(values, dtype=wp.int32, device=dev)  # noqa: E731
+    qs, ds = tb.joint_q_start, tb.joint_qd_start
+    coord_local = np.array([[qs[j] for j in r.joints[1:]] for r in h.robots], dtype=np.int32)
+    dof_local = np.array([[ds[j] for j in r.joints[1:]] for r in h.robots], dtype=np.int32)
+    roots = [r.joints[0] for r in h.robots] + [h.payload_joint]
+
+    # MuJoCo-side maps (template world 0; all worlds are identical).
+    jnt_to_dof = s.mjc_jnt_to_newton_dof.numpy()[0]
+    mj_dof_of_newton = {int(d): int(s.mj_model.jnt_dofadr[j]) for j, d in enumerate(jnt_to_dof) if d >= 0}
+    geom_shape = s.mjc_geom_to_newton_shape.numpy()[0]
+    shape_world = m.shape_world.numpy()
+    cat = np.full(geom_shape.size, rb.CAT_NONE, dtype=np.int32)
+    robot_of = np.full(geom_shape.size, -1, dtype=np.int32)
+    foot_of = np.full(geom_shape.size, -1, dtype=np.int32)
+    for g, shape in enumerate(geom_shape):
+        if shape < 0:
+            continue
+        if shape_world[shape] < 0:
+            cat[g] = rb.CAT_TERRAIN
+            continue
+        local = shape - shape_world[shape] * tb.shape_count
+        cat[g], robot_of[g], foot_of[g] = h.shape_category[local], h.shape_robot[local], h.shape_foot[local]
+    payload_mj_body = int(np.nonzero(s.mjc_body_to_newton.numpy()[0] == h.payload)[0][0])
+    inertia = s.mjw_model.body_inertia.numpy()
+    inertia = inertia.reshape(-1, inertia.shape[-2], 3)[0, payload_mj_body]
+
+    # Spawn template: the reference pose (bases at stand height, arms holding).
+    poses = [wp.transform(wp.vec3(x, y, h.base_height), wp.quat_identity()) for x, y in h.layout]
+    poses.append(wp.transform(wp.vec3(0.0, 0.0, h.payload_height), wp.quat_identity()))
+    default_q = rb.default_joint_positions(cfg.robot)
+    return TeamLayout(
+        num_worlds=W, num_robots=N, bodies_per_world=tb.body_count, coords_per_world=tb.joint_coord_count,
+        dofs_per_world=tb.joint_dof_count,
+        coord_local=i32(coord_local), dof_local=i32(dof_local),
+        root_coord_local=i32([qs[j] for j in roots]), root_dof_local=i32([ds[j] for j in roots]),
+        payload_dof_local=ds[h.payload_joint], payload_body=h.payload,
+        base_local=i32([r.base for r in h.robots]), fore_local=i32([r.fore for r in h.robots]),
+        tip_local=wp.vec3(*h.robots[0].tip_local), anchors=wp.array(h.anchors, dtype=wp.vec3, device=dev),
+        mj_dof=i32(np.vectorize(mj_dof_of_newton.__getitem__)(dof_local).astype(np.int32)),
+        geom_category=i32(cat), geom_robot=i32(robot_of), geom_foot=i32(foot_of),
+        geom_is_team=i32(((cat != rb.CAT_TERRAIN) & (cat != rb.CAT_NONE)).astype(np.int32)),
+        payload_mj_body=payload_mj_body, nominal_payload_mass=float(cfg.team.payload_mass),
+        nominal_payload_inertia=wp.vec3(*inertia),
+        default_q=default_q,
+        spawn_pose=np.array([[*p.p, *p.q] for p in poses], dtype=np.float32),
+        spawn_q=np.tile(default_q, (N, 1)).astype(np.float32),
+    )
