@@ -10,8 +10,6 @@ and the read-out (poses, joints, hinge gaps, ground contact forces by body part)
 from __future__ import annotations
 
 import warp as wp
-from mujoco_warp._src.support import contact_force_fn
-from mujoco_warp._src.types import vec5
 
 from . import robot as rb
 
@@ -63,17 +61,10 @@ def clear_contacts_kernel(
 
 @wp.kernel
 def classify_contacts_kernel(
-    opt_cone: int,
-    contact_frame: wp.array[wp.mat33],
-    contact_friction: wp.array[vec5],
-    contact_dim: wp.array[int],
-    contact_efc_address: wp.array2d[int],
-    contact_adhesion: wp.array[float],
+    nacon: wp.array[int],
     contact_worldid: wp.array[int],
     contact_geom: wp.array[wp.vec2i],
-    efc_force: wp.array2d[float],
-    njmax: int,
-    nacon: wp.array[int],
+    contact_force: wp.array[wp.spatial_vector],  # [naconmax] contact frame, normal first (mujoco_warp.contact_force)
     geom_category: wp.array[wp.int32],  # [ngeom] category of each MuJoCo geom (template world)
     geom_robot: wp.array[wp.int32],
     geom_foot: wp.array[wp.int32],
@@ -96,9 +87,7 @@ def classify_contacts_kernel(
     if other < 0:
         return
     w = contact_worldid[c]
-    f = contact_force_fn(opt_cone, contact_frame, contact_friction, contact_dim, contact_efc_address,
-                         contact_adhesion, efc_force, njmax, nacon, w, c, False)
-    fn = wp.max(f[0], 0.0)
+    fn = wp.max(contact_force[c][0], 0.0)
     cat = geom_category[other]
     r = geom_robot[other]
     if cat == rb.CAT_FOOT:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, fields
 
+import mujoco_warp
 import numpy as np
 import warp as wp
 
@@ -121,6 +122,9 @@ class TeamSim:
         self._world_mask = wp.zeros(W + 1, dtype=wp.bool, device=dev)
         self._art_mask = wp.zeros(self.model.articulation_count, dtype=wp.bool, device=dev)
         self._prev_payload_vel = wp.zeros((W, 3), dtype=wp.float32, device=dev)
+        naconmax = self.solver.mjw_data.naconmax
+        self._contact_ids = wp.array(np.arange(naconmax, dtype=np.int32), dtype=int, device=dev)
+        self._contact_force = wp.zeros(naconmax, dtype=wp.spatial_vector, device=dev)
         self._scrub_views = _per_world_float_views(self.solver.mjw_data, W)
         self.readout = Readout.allocate(W, N, dev)
         self.readout.payload_mass.fill_(cfg.team.payload_mass)
@@ -217,10 +221,11 @@ class TeamSim:
             wp.launch(kernels.clear_contacts_kernel, dim=(W, N), inputs=[],
                       outputs=[ro.foot_force, ro.base_contact, ro.leg_contact, ro.payload_contact], device=dev)
             mw, d = self.solver.mjw_model, self.solver.mjw_data
-            c = d.contact
+            with wp.ScopedDevice(dev):  # mujoco_warp launches on the current device
+                mujoco_warp.contact_force(mw, d, self._contact_ids, False, self._contact_force)
             wp.launch(kernels.classify_contacts_kernel, dim=d.naconmax, inputs=[
-                mw.opt.cone, c.frame, c.friction, c.dim, c.efc_address, c.adhesion, c.worldid, c.geom, d.efc.force,
-                d.njmax, d.nacon, L.geom_category, L.geom_robot, L.geom_foot,
+                d.nacon, d.contact.worldid, d.contact.geom, self._contact_force,
+                L.geom_category, L.geom_robot, L.geom_foot,
             ], outputs=[ro.foot_force, ro.base_contact, ro.leg_contact, ro.payload_contact], device=dev)
 
     # ------------------------------------------------------------------ stepping
