@@ -446,9 +446,8 @@ def main(argv=None) -> dict:
         run("ppo", bench_ppo, env)
         run("profile", bench_profile, sim)
         run("mixed", bench_mixed, args.worlds, args.repeats, device)
-        # The same simulation stepped from inside XLA's graph (config sim.graph_mode="xla").
-        # After every section that steps `sim` in Warp's mode: this one turns the shared
-        # solver's early exit off.
+        # The same simulation stepped from inside XLA's graph (config sim.graph_mode="xla"). Its
+        # fixed solver loop holds for its own calls only, so no other section sees it.
         xla_env = functools.cache(lambda: TeamCarryEnv(override(env.cfg, "model.sim.graph_mode", "xla"), sim=sim))
         run("env_xla", lambda: bench_env(xla_env(), few))
         run("env_bare_xla", lambda: bench_env_bare(xla_env(), few))

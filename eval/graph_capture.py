@@ -104,8 +104,8 @@ def run_variant(name: str, robots: int, worlds: int, steps: int, repeats: int, d
     sim = CountingSim(ModelConfig(team=TeamConfig(num_robots=robots), num_worlds=worlds, sim=SimConfig(device=device)))
     allocations = count_allocations(sim.step_body)
     built_calls = dict(sim.calls)
-    fns = SimFunctions(sim, graph_mode=getattr(wp.JaxCallableGraphMode, mode), scratch_arena=arena)
-    sim.solver.mjw_model.opt.graph_conditional = conditional  # SimFunctions turns it off for JAX
+    fns = SimFunctions(sim, graph_mode=getattr(wp.JaxCallableGraphMode, mode), scratch_arena=arena,
+                       conditional_loop=conditional)
     warmup_calls = dict(sim.calls)
     arena_blocks = fns.arena.base_allocations if fns.arena is not None else None
     default_q = jnp.asarray(sim.default_q, jnp.float32)

@@ -15,8 +15,9 @@ Graph capture on CUDA, two ways (``graph_mode``, from ``SimConfig.graph_mode``):
 - ``"xla"`` -> ``JAX``: XLA records the callable into its own command buffer together
   with its kernels, so the jitted environment step is one CUDA graph. CUDA nests no
   conditional nodes and no memory nodes in that child graph, so this mode turns MuJoCo
-  Warp's conditional loop off (``opt.graph_conditional``: the solver then runs its fixed
-  ``iterations``) and serves MuJoCo Warp's per-step scratch (228 arrays at N = 2) from a
+  Warp's conditional loop off for its own calls (``TeamSim.solver_loop``: the solver then
+  runs its fixed ``iterations``; other users of the same simulation keep theirs) and
+  serves MuJoCo Warp's per-step scratch (228 arrays at N = 2) from a
   :class:`scratch.ScratchArena` filled at warm-up. XLA records the callable again whenever
   its buffers move (``python_calls`` counts how often that happened).
   ``eval/results/gpu_h100_n4_w2048_graph_modes.json``: 0.97 of ``"warp"``'s env-steps/s;
@@ -61,11 +62,13 @@ class SimFunctions:
     """JAX entry points of one :class:`TeamSim`. Create once per simulation."""
 
     def __init__(self, sim: TeamSim, graph_mode: str | wp.JaxCallableGraphMode | None = None,
-                 scratch_arena: bool | None = None):
+                 scratch_arena: bool | None = None, conditional_loop: bool | None = None):
         """``graph_mode``: ``"warp"`` (``WARP_STAGED``) or ``"xla"`` (``JAX``) on CUDA, ``NONE``
         on CPU; by default the one ``sim.cfg.sim.graph_mode`` names.
         ``scratch_arena`` (default: on exactly for ``JAX`` on CUDA) keeps MuJoCo Warp's
-        scratch between steps so that no capture allocates."""
+        scratch between steps so that no capture allocates.
+        ``conditional_loop`` (default: on, except for ``JAX`` on CUDA) is MuJoCo Warp's
+        early-exit solver loop for this object's calls only (``TeamSim.solver_loop``)."""
         self.sim = sim
         on_cuda = sim.device.is_cuda
         if graph_mode is None:
@@ -84,18 +87,26 @@ class SimFunctions:
             scratch_arena = xla_captures
         if scratch_arena and not on_cuda:
             raise ValueError("scratch_arena needs a CUDA device (Warp takes custom allocators only there)")
-        if xla_captures:
-            sim.solver.mjw_model.opt.graph_conditional = False
+        if conditional_loop is None:
+            conditional_loop = not xla_captures
+        self.conditional_loop = conditional_loop
         warp_captures = on_cuda and graph_mode != wp.JaxCallableGraphMode.NONE
         names = [name for name, _ in sim.readout.items()]
         outputs = [(name, _annotation(arr)) for name, arr in sim.readout.items()]
         self.readout_names = names
         self._output_dims = {name: arr.shape for name, arr in sim.readout.items()}
         self.arena = ScratchArena.for_device(sim.device) if scratch_arena else None
-        scratch = (lambda: self.arena.installed(sim.device)) if self.arena else contextlib.nullcontext
+        arena_scope = (lambda: self.arena.installed(sim.device)) if self.arena else contextlib.nullcontext
+
+        @contextlib.contextmanager
+        def scope():
+            """This object's settings, for exactly the simulation work it runs."""
+            with arena_scope(), sim.solver_loop(conditional=conditional_loop):
+                yield
+
         # Compile every kernel eagerly (nothing may compile inside a graph capture) and, with
         # the arena, keep one step's and one reset's scratch for the captures to reuse.
-        with scratch():
+        with scope():
             sim.warmup()
         # Inside a capture (Warp's or XLA's) run the plain bodies; otherwise replay the
         # simulation's own pre-captured Warp graph.
@@ -104,12 +115,12 @@ class SimFunctions:
 
         def run_step():
             self.python_calls += 1
-            with scratch():
+            with scope():
                 step_body()
 
         def run_reset():
             self.python_calls += 1
-            with scratch():
+            with scope():
                 reset_body()
 
         def copy_out(outs):

@@ -14,7 +14,8 @@ The interface is a handful of Warp arrays:
 Everything runs on the device with no host synchronisation, so one control step
 (``substeps`` physics steps plus the read-out) is captured once as a Warp graph and
 replayed. Whoever captures for themselves (``bridge.py``, ``eval/``) captures the public
-bodies :meth:`TeamSim.step_body`, :meth:`TeamSim.reset_body` or :meth:`TeamSim.physics`.
+bodies :meth:`TeamSim.step_body`, :meth:`TeamSim.reset_body` or :meth:`TeamSim.physics`,
+and picks MuJoCo Warp's solver loop for its own calls with :meth:`TeamSim.solver_loop`.
 
 Choices worth knowing:
 
@@ -32,6 +33,7 @@ Choices worth knowing:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from dataclasses import dataclass, fields
 
@@ -128,7 +130,7 @@ class TeamSim:
         self._scrub_views = _per_world_float_views(self.solver.mjw_data, W)
         self.readout = Readout.allocate(W, N, dev)
         self.readout.payload_mass.fill_(cfg.team.payload_mass)
-        self._graphs: dict[str, wp.Graph] = {}
+        self._graphs: dict[tuple[str, bool], wp.Graph] = {}
         self._refresh_readout()
         if cfg.sim.settle_time > 0.0:
             self._settle_spawn(int(round(cfg.sim.settle_time / self.control_dt)))
@@ -229,10 +231,26 @@ class TeamSim:
             ], outputs=[ro.foot_force, ro.base_contact, ro.leg_contact, ro.payload_contact], device=dev)
 
     # ------------------------------------------------------------------ stepping
+    @contextlib.contextmanager
+    def solver_loop(self, conditional: bool):
+        """MuJoCo Warp's solver loop for what runs inside the block: a conditional graph
+        node that stops once every world converged (``True``, MuJoCo Warp's default) or
+        all ``iterations`` (``False``; XLA's capture nests no conditional nodes)."""
+        # The flag is read while a body runs (and is recorded into a capture), so setting
+        # it only here keeps one capturer's choice out of every other user's steps.
+        opt = self.solver.mjw_model.opt
+        outside = opt.graph_conditional
+        opt.graph_conditional = conditional
+        try:
+            yield
+        finally:
+            opt.graph_conditional = outside
+
     def _run(self, name: str, body) -> None:
         """Run ``body`` eagerly the first time (Warp compiles its kernels), then capture it
-        in a graph and replay that graph."""
-        graph = self._graphs.get(name)
+        in a graph and replay that graph: one graph per body and solver loop."""
+        key = (name, self.solver.mjw_model.opt.graph_conditional)
+        graph = self._graphs.get(key)
         if graph is not None:
             wp.capture_launch(graph)
             return
@@ -240,7 +258,7 @@ class TeamSim:
         if self.cfg.sim.use_graph:
             with wp.ScopedCapture(device=self.device) as cap:
                 body()
-            self._graphs[name] = cap.graph
+            self._graphs[key] = cap.graph
 
     def warmup(self) -> None:
         """Compile every kernel of the step and the reset (no world is reset: the mask
