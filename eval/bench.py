@@ -61,7 +61,7 @@ def bench_physics(sim, repeats, warm=True):
     if warm:
         sim.warmup()
     with wp.ScopedCapture(device=sim.device) as cap:
-        sim._physics()
+        sim.physics()
     graph = cap.graph
     sec = _timed(lambda: wp.capture_launch(graph), repeats, wp.synchronize)
     steps = sim.cfg.sim.substeps
@@ -255,10 +255,10 @@ def bench_profile(sim, steps=3, top=15):
 
     if not sim.device.is_cuda:
         return {"skipped": "kernel timing needs a CUDA device"}
-    sim._step_body()
+    sim.step_body()
     wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
     for _ in range(steps):
-        sim._step_body()
+        sim.step_body()
     results = wp.timing_end()
     per_kernel: dict[str, list[float]] = {}
     for r in results:
@@ -446,9 +446,8 @@ def main(argv=None) -> dict:
         run("ppo", bench_ppo, env)
         run("profile", bench_profile, sim)
         run("mixed", bench_mixed, args.worlds, args.repeats, device)
-        # The same simulation stepped from inside XLA's graph (config sim.graph_mode="xla").
-        # After every section that steps `sim` in Warp's mode: this one turns the shared
-        # solver's early exit off.
+        # The same simulation stepped from inside XLA's graph (config sim.graph_mode="xla"). Its
+        # fixed solver loop holds for its own calls only, so no other section sees it.
         xla_env = functools.cache(lambda: TeamCarryEnv(override(env.cfg, "model.sim.graph_mode", "xla"), sim=sim))
         run("env_xla", lambda: bench_env(xla_env(), few))
         run("env_bare_xla", lambda: bench_env_bare(xla_env(), few))
