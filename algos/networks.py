@@ -4,7 +4,8 @@ Linen was chosen over nnx because parameters then are a plain nested dict, which
 train state a simple pytree (jit / shard_map / msgpack serialization need nothing special)
 and ``nn.vmap`` gives per-robot parameter sets without any Python loop over robots.
 
-Observation contract (batch dims ``[...]``, usually ``[B]``):
+Observation contract (batch dims ``[...]``, usually ``[B]``; the spec is
+``newtoncarry.observations``):
 
 - ``obs["proprio"]``:     ``[..., 6 + 58*N]`` float32 (command, payload gravity, N robot blocks)
 - ``obs["height_scan"]``: ``[..., N, 24, 12]`` float32
@@ -272,8 +273,3 @@ def make_networks(
         return critic.apply({"params": params["critic"]}, obs)
 
     return Networks(init, actor_apply, critic_apply, action_dim, encoder_mode)
-
-
-def proprio_dim(num_robots: int) -> int:
-    """Expected proprio width: 3 command + 3 payload gravity + 58 per robot."""
-    return 6 + 58 * num_robots

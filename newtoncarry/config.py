@@ -422,3 +422,31 @@ class EnvConfig:
     height_scan_clip: float = 1.0
     """[m], before scaling."""
     height_scan_scale: float = 5.0
+
+
+def validate_env_config(cfg: EnvConfig) -> None:
+    """Raise one clear ``ValueError`` for an environment configuration that cannot run (the
+    model's checks included); the only place where configs are validated."""
+    validate_model_config(cfg.model)
+    rc = cfg.randomization
+    lo, hi = rc.payload_mass_range
+    if not 0.0 < lo <= hi:
+        raise ValueError(f"payload_mass_range must satisfy 0 < low <= high, got {rc.payload_mass_range}")
+    if not 0.0 <= rc.friction_range[0] <= rc.friction_range[1]:
+        raise ValueError(f"friction_range must satisfy 0 <= low <= high, got {rc.friction_range}")
+    if rc.push_direction not in ("horizontal", "sphere"):
+        raise ValueError(f"push_direction must be 'horizontal' or 'sphere', got {rc.push_direction!r}")
+    if cfg.rewards.vertical_motion_of not in ("payload", "base"):
+        raise ValueError(f"vertical_motion_of must be 'payload' or 'base', got {cfg.rewards.vertical_motion_of!r}")
+    if cfg.episode_length <= 0:
+        raise ValueError(f"episode_length must be > 0, got {cfg.episode_length}")
+    if cfg.rewards.per_robot_reduction not in ("mean", "sum"):
+        raise ValueError(f"per_robot_reduction must be 'mean' or 'sum', got {cfg.rewards.per_robot_reduction!r}")
+    if cfg.commands.min_lin_speed < 0.0:
+        raise ValueError(f"commands.min_lin_speed must be >= 0 m/s, got {cfg.commands.min_lin_speed}")
+    if not 0 <= cfg.commands.initial_level < cfg.commands.num_levels:
+        raise ValueError(f"commands.initial_level must be in 0..{cfg.commands.num_levels - 1}, "
+                         f"got {cfg.commands.initial_level}")
+    if cfg.height_scan_clip <= 0.0 or cfg.height_scan_scale <= 0.0:
+        raise ValueError(f"height_scan_clip and height_scan_scale must be > 0, got "
+                         f"{cfg.height_scan_clip}, {cfg.height_scan_scale}")

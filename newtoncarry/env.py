@@ -7,25 +7,15 @@ host round trip. Worlds that end an episode are reset inside ``step`` (auto-rese
 ``obs`` is then the new episode's first observation and ``info["final_obs"]`` the last
 one of the old episode (PPO bootstraps time-outs from it).
 
-Observations (Table II), a dict:
-
-- ``proprio`` ``[W, 6 + 58 N]``: command (V*lx, V*ly, w*lz) x ``lin_vel_scale``/``ang_vel_scale``,
-  payload-frame unit gravity, then per robot: base-frame unit gravity (3), base linear
-  velocity in the base frame x 2.0 (3), base angular velocity x 0.25 (3), base height
-  above the terrain (1), joint positions minus the default pose (16), joint velocities
-  x 0.05 (16), previous actions (16).
-- ``height_scan`` ``[W, N, 24, 12]``: (terrain height - base height + ``height_scan_offset``)
-  clipped to +-``height_scan_clip`` [m], x ``height_scan_scale`` (legged_gym's measured heights).
-- decentralized views: ``payload`` ``[W, 6]`` (the shared part) and ``robots`` ``[W, N, 58]``.
-
-Episode logic, in order, within one ``step``: targets = default + scale x action (legs and
-arm scaled separately); the
-push at 15 s; physics; terminations (base or payload on the ground, a hinge torn open,
-a non-finite state or a constraint-row overflow); truncation at 30 s; Table III rewards;
-curricula for the worlds that are done; command resampling at 20 s; reset of the done
-worlds with freshly sampled tile, heading, friction, payload mass, command and push.
-A world whose state turns non-finite is reset and counted in ``info["nan_resets"]``;
-its values are zeroed before they reach any observation or reward.
+The pieces are declared as terms, like Isaac Lab's manager-based envs: observations in
+``newtoncarry.observations`` (Table II), rewards in ``newtoncarry.rewards`` (Table III),
+terminations in :data:`TERMINATIONS` here, curricula in ``update_command_level`` and
+``update_terrain_level``. ``step`` runs the stages in order: actions to joint targets (legs
+and arm scaled separately) and the push at 15 s; physics; the non-finite guard (a world whose
+state turns non-finite is zeroed, terminated and counted in ``info["nan_resets"]``);
+terminations and the 30 s truncation; feet air time; rewards; episode statistics; curricula;
+command resampling at 20 s; the reset of the done worlds with freshly sampled tile, heading,
+friction, payload mass, command and push.
 """
 
 from __future__ import annotations
@@ -36,34 +26,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import observations
 from . import rewards as rw
 from .bridge import SimFunctions
-from .config import EnvConfig, replace, validate_model_config
-from .heightscan import SCAN_X, SCAN_Y
+from .config import EnvConfig, replace, validate_env_config
+from .frames import GRAVITY, quat_rotate_inverse
 from .metrics import WALK_SUMS
 from .robot import NUM_JOINTS, NUM_LEG_JOINTS, effort_limits
 from .sim import MixedTeamSim, TeamSim
 
-PAYLOAD_OBS = 6
-ROBOT_OBS = 58
-
-
-def observation_size(num_robots: int) -> int:
-    """Table II without the height scans: 6 + 58 N (plus 288 N scan values)."""
-    return PAYLOAD_OBS + ROBOT_OBS * num_robots
-
-
-# ---------------------------------------------------------------------------- frames
-def quat_rotate_inverse(q, v):
-    """Rotate world vectors ``v`` [..., 3] into the frame of unit quaternions ``q`` [..., 4] (x, y, z, w)."""
-    xyz, w = q[..., :3], q[..., 3:4]
-    t = 2.0 * jnp.cross(xyz, v)
-    return v - w * t + jnp.cross(xyz, t)
-
-
-def quat_yaw(q):
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+observation_size = observations.proprio_size  # Table II without the scans: 6 + 58 N
 
 
 class EnvState(NamedTuple):
@@ -113,7 +85,7 @@ class TeamCarryEnv:
         self.terrain_column = jnp.arange(W, dtype=jnp.int32) % self.num_columns
         self.reward_names = tuple(rw.active_terms(cfg.rewards))
         #: per-world shapes of the observations the networks read
-        self.observation_shapes = {"proprio": (observation_size(N),), "height_scan": (N, SCAN_X, SCAN_Y)}
+        self.observation_shapes = observations.observation_shapes(N)
 
     # ------------------------------------------------------------------ sampling
     def _command_ranges(self, level):
@@ -157,20 +129,18 @@ class TeamCarryEnv:
 
     # ------------------------------------------------------------------ observations
     def quantities(self, ro, state: EnvState, actions, terminated, first_contact, air_time) -> rw.TeamQuantities:
+        """What the reward terms read, in the frames they need."""
         qp = ro["payload_pose"][:, 3:]
         qb = ro["base_pose"][..., 3:]
-        g = jnp.array([0.0, 0.0, -1.0])
-        scan = ro["height_scan"]
         return rw.TeamQuantities(
             command=state.command,
             payload_lin_vel=quat_rotate_inverse(qp, ro["payload_vel"][:, :3]),
             payload_ang_vel=quat_rotate_inverse(qp, ro["payload_vel"][:, 3:]),
-            payload_gravity=quat_rotate_inverse(qp, jnp.broadcast_to(g, qp.shape[:-1] + (3,))),
+            payload_gravity=quat_rotate_inverse(qp, jnp.broadcast_to(GRAVITY, qp.shape[:-1] + (3,))),
             base_lin_vel=quat_rotate_inverse(qb, ro["base_vel"][..., :3]),
             base_ang_vel=quat_rotate_inverse(qb, ro["base_vel"][..., 3:]),
-            base_gravity=quat_rotate_inverse(qb, jnp.broadcast_to(g, qb.shape[:-1] + (3,))),
-            # scan = terrain - base; its four central points sit around the base origin
-            base_height=-jnp.mean(scan[..., 11:13, 5:7], axis=(-2, -1)),
+            base_gravity=quat_rotate_inverse(qb, jnp.broadcast_to(GRAVITY, qb.shape[:-1] + (3,))),
+            base_height=observations.height_above_terrain(ro["height_scan"]),
             joint_vel=ro["joint_qd"],
             prev_joint_vel=state.joint_vel,
             joint_tau=ro["joint_tau"],
@@ -185,29 +155,8 @@ class TeamCarryEnv:
         )
 
     def observe(self, ro, command, actions) -> dict:
-        cfg = self.cfg
-        W, N = self.num_envs, self.num_robots
-        qp, qb = ro["payload_pose"][:, 3:], ro["base_pose"][..., 3:]
-        g = jnp.array([0.0, 0.0, -1.0])
-        scan = ro["height_scan"]
-        cmd_scale = jnp.array([cfg.lin_vel_scale, cfg.lin_vel_scale, cfg.ang_vel_scale])
-        payload = jnp.concatenate([command * cmd_scale, quat_rotate_inverse(qp, jnp.broadcast_to(g, (W, 3)))], axis=1)
-        robots = jnp.concatenate([
-            quat_rotate_inverse(qb, jnp.broadcast_to(g, (W, N, 3))),
-            quat_rotate_inverse(qb, ro["base_vel"][..., :3]) * cfg.lin_vel_scale,
-            quat_rotate_inverse(qb, ro["base_vel"][..., 3:]) * cfg.ang_vel_scale,
-            -jnp.mean(scan[..., 11:13, 5:7], axis=(-2, -1))[..., None],
-            ro["joint_q"] - self.default_q,
-            ro["joint_qd"] * cfg.dof_vel_scale,
-            actions,
-        ], axis=-1)
-        return {
-            "proprio": jnp.concatenate([payload, robots.reshape(W, N * ROBOT_OBS)], axis=1),
-            "height_scan": jnp.clip(scan + cfg.height_scan_offset, -cfg.height_scan_clip, cfg.height_scan_clip)
-            * cfg.height_scan_scale,
-            "payload": payload,
-            "robots": robots,
-        }
+        """Table II's observations (``newtoncarry.observations``) of the read-out ``ro``."""
+        return observations.observe(observations.ObsInputs(ro, command, actions, self.default_q, self.cfg))
 
     # ------------------------------------------------------------------ API
     def reset(self, key) -> tuple[EnvState, dict]:
@@ -236,61 +185,32 @@ class TeamCarryEnv:
         return state, self.observe(ro, state.command, zeros)
 
     def step(self, state: EnvState, action):
-        cfg, W, N = self.cfg, self.num_envs, self.num_robots
-        actions = jnp.clip(action.reshape(W, N, NUM_JOINTS), -cfg.clip_actions, cfg.clip_actions)
-        targets = self.joint_targets(actions)
-        push = jnp.where((state.t == self.push_step)[:, None], state.push_velocity, 0.0)
-        ro = self.fns.step(targets.astype(jnp.float32), push.astype(jnp.float32))
+        """One control step of every world, in the stages of the module docstring."""
+        cfg, W = self.cfg, self.num_envs
+        actions = self.clip_actions(action)
+        ro, finite = guard_non_finite(self.simulate(state, actions))
         t = state.t + 1
-
-        # Non-finite guard: flag the world, zero its values so nothing downstream sees a NaN.
-        finite = jnp.ones(W, dtype=bool)
-        for value in ro.values():
-            if jnp.issubdtype(value.dtype, jnp.floating):
-                finite &= jnp.all(jnp.isfinite(value.reshape(W, -1)), axis=1)
-        ro = {k: jnp.where(finite.reshape((W,) + (1,) * (v.ndim - 1)), v, 0) if jnp.issubdtype(v.dtype, jnp.floating)
-              else v for k, v in ro.items()}
-        # MuJoCo Warp's overflow bits: NEFC (1) means this world lost constraint rows, so its
-        # physics is wrong: reset it. Contact and broadphase overflows (bits 2-5) are global
-        # buffers shared by all worlds: counted and reported, not attributable to one world.
-        overflow = (ro["overflow"] & 1) != 0
-        capacity_overflow = (ro["overflow"] & 0b111110) != 0
-        thr = cfg.contact_threshold
-        fell = jnp.any(ro["base_contact"] > thr, axis=1) | (ro["payload_contact"] > thr)
-        torn = jnp.any(ro["hinge_error"] > cfg.hinge_break_distance, axis=1)
-        terminated = fell | torn | ~finite | overflow
+        ended = {name: f(ro, finite, cfg) for name, f in TERMINATIONS.items()}
+        terminated = jnp.any(jnp.stack(list(ended.values())), axis=0)
         truncated = (t >= self.max_steps) & ~terminated
         done = terminated | truncated
 
-        # Feet air time (Rudin et al.): a contact counts if seen this step or the last.
-        contact = ro["foot_force"] > thr
-        contact_filt = contact | state.last_contact
-        air_time = state.air_time + self.dt
-        first_contact = (state.air_time > 0.0) & contact_filt
+        contact, first_contact, air_time = feet_air_time(state.air_time, state.last_contact, ro["foot_force"],
+                                                         cfg.contact_threshold, self.dt)
         q = self.quantities(ro, state, actions, terminated, first_contact, air_time)
         terms = rw.weighted_terms(q, cfg.rewards)
         reward = total_reward(terms, cfg.rewards.only_positive_total)
-        air_time = air_time * ~contact_filt
+        air_time = air_time * ~(contact | state.last_contact)  # feet on the ground start a new swing
 
-        episode_sums = {k: state.episode_sums[k] + terms[k] for k in self.reward_names}
-        tracking = state.episode_tracking + rw.tracking_score(q, cfg.rewards)
-        command_distance = state.command_distance + jnp.linalg.norm(state.command[:, :2], axis=1) * self.dt
-        walk_sums = {k: state.walk_sums[k] + v for k, v in walking_increments(q.command, q.payload_lin_vel, q.payload_ang_vel, self.dt).items()}
-        travelled = jnp.linalg.norm(ro["payload_pose"][:, :2] - state.spawn_xy, axis=1)
-        mean_tracking = tracking / jnp.maximum(t, 1)
-        command_level = state.command_level
-        if cfg.commands.curriculum:
-            command_level = update_command_level(
-                command_level, curriculum_tracking(tracking, t, self.max_steps, cfg.commands), done, cfg.commands)
-        terrain_level = update_terrain_level(state.terrain_level, travelled, command_distance, done, cfg.curriculum,
-                                             self.num_levels)
+        episode = self.accumulate_episode(state, q, terms, ro)
+        command_level, terrain_level = self.update_curricula(state, episode, t, done)
 
         key, k_cmd, k_new_cmd, k_push, k_reset = jax.random.split(state.key, 5)
         resample = (t == self.resample_step)[:, None]
         command = jnp.where(resample, self._sample_commands(k_cmd, command_level), state.command)
         final_obs = self.observe(ro, command, actions)
 
-        # Reset the done worlds.
+        # Reset the done worlds: the simulator resets them in place; their state starts afresh.
         spawn, friction, mass = self._sample_reset(k_reset, terrain_level, state.terrain_column)
         ro_new = self.fns.reset(done.astype(jnp.int32), spawn, friction, mass)
         d1, d3 = done[:, None], done[:, None, None]
@@ -298,11 +218,68 @@ class TeamCarryEnv:
         actions_kept = jnp.where(d3, 0.0, actions)
         ro_obs = {k: jnp.where(done.reshape((W,) + (1,) * (v.ndim - 1)), ro_new[k], v) for k, v in ro.items()}
 
+        info = self.step_info(state, q, terms, ro, ended, finite, t, done, episode, command_level, terrain_level)
+        info["final_obs"] = final_obs
+        new_state = EnvState(
+            key=key, t=jnp.where(done, 0, t), command=new_command, command_level=command_level,
+            terrain_level=terrain_level, terrain_column=state.terrain_column,
+            spawn_xy=jnp.where(d1, spawn[:, :2], state.spawn_xy),
+            push_velocity=jnp.where(d1, self._sample_push(k_push), state.push_velocity),
+            actions=actions_kept, joint_vel=ro_obs["joint_qd"],
+            air_time=jnp.where(d3, 0.0, air_time), last_contact=jnp.where(d3, False, contact),
+            episode_sums={k: jnp.where(done, 0.0, v) for k, v in episode.reward_sums.items()},
+            episode_tracking=jnp.where(done, 0.0, episode.tracking),
+            command_distance=jnp.where(done, 0.0, episode.command_distance),
+            walk_sums={k: jnp.where(done, 0.0, v) for k, v in episode.walk_sums.items()},
+            nan_resets=info["nan_resets"], overflow_resets=info["overflow_resets"],
+            episodes=state.episodes + jnp.sum(done).astype(jnp.int32),
+        )
+        obs = self.observe(ro_obs, new_command, actions_kept)
+        return new_state, obs, reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------ stages of step
+    def clip_actions(self, action):
+        """Policy output ``[W, 16 N]`` -> clipped actions ``[W, N, 16]``."""
+        actions = action.reshape(self.num_envs, self.num_robots, NUM_JOINTS)
+        return jnp.clip(actions, -self.cfg.clip_actions, self.cfg.clip_actions)
+
+    def simulate(self, state: EnvState, actions) -> dict:
+        """Physics for one control step: PD targets from the actions, the push at its time."""
+        push = jnp.where((state.t == self.push_step)[:, None], state.push_velocity, 0.0)
+        return self.fns.step(self.joint_targets(actions).astype(jnp.float32), push.astype(jnp.float32))
+
+    def accumulate_episode(self, state: EnvState, q: rw.TeamQuantities, terms: dict, ro: dict) -> "EpisodeStats":
+        """The running per-episode sums, with this step added."""
+        walk = walking_increments(q.command, q.payload_lin_vel, q.payload_ang_vel, self.dt)
+        return EpisodeStats(
+            reward_sums={k: state.episode_sums[k] + terms[k] for k in self.reward_names},
+            tracking=state.episode_tracking + rw.tracking_score(q, self.cfg.rewards),
+            command_distance=state.command_distance + jnp.linalg.norm(state.command[:, :2], axis=1) * self.dt,
+            walk_sums={k: state.walk_sums[k] + v for k, v in walk.items()},
+            travelled=jnp.linalg.norm(ro["payload_pose"][:, :2] - state.spawn_xy, axis=1),
+        )
+
+    def update_curricula(self, state: EnvState, episode: "EpisodeStats", t, done):
+        """(command level, terrain level) after the episodes that end now were judged."""
+        cfg = self.cfg
+        command_level = state.command_level
+        if cfg.commands.curriculum:
+            command_level = update_command_level(
+                command_level, curriculum_tracking(episode.tracking, t, self.max_steps, cfg.commands), done,
+                cfg.commands)
+        terrain_level = update_terrain_level(state.terrain_level, episode.travelled, episode.command_distance, done,
+                                             cfg.curriculum, self.num_levels)
+        return command_level, terrain_level
+
+    def step_info(self, state, q, terms, ro, ended, finite, t, done, episode, command_level, terrain_level) -> dict:
+        """What a step reports besides its observations: per-world values ``[W]`` (the runner
+        logs their means), per-episode values ``episode/*`` (meaningful where the episode
+        ended; logged as ``episode/<name>@done``) and scalars under ``"log"``."""
         n_done = jnp.sum(done)
         info = {f"reward/{k}": v for k, v in terms.items()}
+        info.update({f"termination/{k}": v.astype(jnp.float32) for k, v in ended.items()})
         info.update({
-            "final_obs": final_obs,
-            "tracking": rw.tracking_score(q, cfg.rewards),
+            "tracking": rw.tracking_score(q, self.cfg.rewards),
             "payload_lin_vel": q.payload_lin_vel,  # [W, 3] payload frame, before any reset
             "payload_ang_vel": q.payload_ang_vel,
             "payload_force": ro["payload_force"],  # [W, 3] world frame
@@ -312,16 +289,14 @@ class TeamCarryEnv:
             "curriculum/command_level": command_level.astype(jnp.float32),
             "done": done.astype(jnp.float32),
             "nan_resets": state.nan_resets + jnp.sum(~finite),
-            "overflow_resets": state.overflow_resets + jnp.sum(overflow),
-            "contact_overflow_steps": jnp.any(capacity_overflow).astype(jnp.int32),
-            # Per-episode values [W], meaningful where the episode ended (the runner
-            # logs their mean over finished episodes as "episode/<name>@done").
+            "overflow_resets": state.overflow_resets + jnp.sum(ended["constraint_overflow"]),
+            "contact_overflow_steps": jnp.any(contact_capacity_overflow(ro)).astype(jnp.int32),
             "episode/length_s": t.astype(jnp.float32) * self.dt,
-            "episode/mean_tracking": mean_tracking,
-            "episode/travelled_m": travelled,
-            "episode/command_distance_m": command_distance,
-            **walking_episode_values(walk_sums, t),
-            **{f"episode/{k}": v / cfg.episode_length for k, v in episode_sums.items()},
+            "episode/mean_tracking": episode.tracking / jnp.maximum(t, 1),
+            "episode/travelled_m": episode.travelled,
+            "episode/command_distance_m": episode.command_distance,
+            **walking_episode_values(episode.walk_sums, t),
+            **{f"episode/{k}": v / self.cfg.episode_length for k, v in episode.reward_sums.items()},
         })
         info["log"] = {  # scalars, logged as given
             "counters/nan_resets": info["nan_resets"].astype(jnp.float32),
@@ -329,22 +304,7 @@ class TeamCarryEnv:
             "counters/contact_overflow": info["contact_overflow_steps"].astype(jnp.float32),
             "counters/episodes": (state.episodes + n_done).astype(jnp.float32),
         }
-        new_state = EnvState(
-            key=key, t=jnp.where(done, 0, t), command=new_command, command_level=command_level,
-            terrain_level=terrain_level, terrain_column=state.terrain_column,
-            spawn_xy=jnp.where(d1, spawn[:, :2], state.spawn_xy),
-            push_velocity=jnp.where(d1, self._sample_push(k_push), state.push_velocity),
-            actions=actions_kept, joint_vel=ro_obs["joint_qd"],
-            air_time=jnp.where(d3, 0.0, air_time), last_contact=jnp.where(d3, False, contact),
-            episode_sums={k: jnp.where(done, 0.0, v) for k, v in episode_sums.items()},
-            episode_tracking=jnp.where(done, 0.0, tracking),
-            command_distance=jnp.where(done, 0.0, command_distance),
-            walk_sums={k: jnp.where(done, 0.0, v) for k, v in walk_sums.items()},
-            nan_resets=info["nan_resets"], overflow_resets=info["overflow_resets"],
-            episodes=state.episodes + n_done.astype(jnp.int32),
-        )
-        obs = self.observe(ro_obs, new_command, actions_kept)
-        return new_state, obs, reward, terminated, truncated, info
+        return info
 
     def with_command(self, state: EnvState, obs: dict, command) -> tuple[EnvState, dict]:
         """``state`` and ``obs`` with every world's command set to ``command`` ([3] or [W, 3],
@@ -363,6 +323,73 @@ class TeamCarryEnv:
         self.sim.restore(saved["sim"])
         return jax.tree_util.tree_map(jnp.asarray, EnvState(**saved["env"]) if isinstance(saved["env"], dict)
                                       else saved["env"])
+
+
+class EpisodeStats(NamedTuple):
+    """Running per-episode sums of every world ([W] each), this step included."""
+
+    reward_sums: dict  # reward term -> weighted sum
+    tracking: jnp.ndarray  # sum of the tracking scores
+    command_distance: jnp.ndarray  # integral of |v*_xy| dt [m]
+    walk_sums: dict  # metrics.WALK_SUMS
+    travelled: jnp.ndarray  # payload xy displacement from the spawn point [m]
+
+
+# ---------------------------------------------------------------------------- step stages
+def guard_non_finite(ro: dict) -> tuple[dict, jnp.ndarray]:
+    """``(ro, finite)``: every float read-out of a world with a non-finite value is zeroed, so
+    nothing downstream sees a NaN; ``finite`` ``[W]`` flags the worlds that were clean."""
+    W = ro["payload_pose"].shape[0]
+    floats = [k for k, v in ro.items() if jnp.issubdtype(v.dtype, jnp.floating)]
+    finite = jnp.ones(W, dtype=bool)
+    for k in floats:
+        finite &= jnp.all(jnp.isfinite(ro[k].reshape(W, -1)), axis=1)
+    return {k: jnp.where(finite.reshape((W,) + (1,) * (v.ndim - 1)), v, 0) if k in floats else v
+            for k, v in ro.items()}, finite
+
+
+def feet_air_time(air_time, last_contact, foot_force, threshold: float, dt: float):
+    """Rudin et al.'s feet air time: ``(contact, first_contact, air_time)`` with the air time of
+    each foot including this step (what a touch-down is rewarded for). A contact counts if seen
+    this step or the last, which filters MuJoCo's contact flicker."""
+    contact = foot_force > threshold
+    first_contact = (air_time > 0.0) & (contact | last_contact)
+    return contact, first_contact, air_time + dt
+
+
+# Terminations, one small function each: (read-out, finite [W], cfg) -> [W] bool.
+def base_contact(ro, finite, cfg: EnvConfig):
+    """A robot's base touches the ground."""
+    return jnp.any(ro["base_contact"] > cfg.contact_threshold, axis=1)
+
+
+def payload_contact(ro, finite, cfg: EnvConfig):
+    """The payload touches the ground."""
+    return ro["payload_contact"] > cfg.contact_threshold
+
+
+def hinge_torn(ro, finite, cfg: EnvConfig):
+    """An arm's tip is farther than ``hinge_break_distance`` from its payload anchor."""
+    return jnp.any(ro["hinge_error"] > cfg.hinge_break_distance, axis=1)
+
+
+def non_finite(ro, finite, cfg: EnvConfig):
+    """The world's state turned non-finite (it is reset and counted)."""
+    return ~finite
+
+
+def constraint_overflow(ro, finite, cfg: EnvConfig):
+    """MuJoCo Warp's NEFC overflow bit: the world lost constraint rows, so its physics is wrong."""
+    return (ro["overflow"] & 1) != 0
+
+
+def contact_capacity_overflow(ro):
+    """Contact and broadphase overflow bits (2-5): global buffers shared by all worlds, so they
+    are counted and reported, not held against one world."""
+    return (ro["overflow"] & 0b111110) != 0
+
+
+TERMINATIONS = {f.__name__: f for f in (base_contact, payload_contact, hinge_torn, non_finite, constraint_overflow)}
 
 
 def total_reward(terms: dict, only_positive: bool):
@@ -428,32 +455,6 @@ def update_terrain_level(level, travelled, command_distance, done, cfg, num_leve
     up = judged & (travelled > cfg.terrain_promote * command_distance)
     down = judged & (travelled < cfg.terrain_demote * command_distance)
     return jnp.clip(level + up.astype(jnp.int32) - down.astype(jnp.int32), 0, num_levels - 1)
-
-
-def validate_env_config(cfg: EnvConfig) -> None:
-    validate_model_config(cfg.model)
-    rc = cfg.randomization
-    lo, hi = rc.payload_mass_range
-    if not 0.0 < lo <= hi:
-        raise ValueError(f"payload_mass_range must satisfy 0 < low <= high, got {rc.payload_mass_range}")
-    if not 0.0 <= rc.friction_range[0] <= rc.friction_range[1]:
-        raise ValueError(f"friction_range must satisfy 0 <= low <= high, got {rc.friction_range}")
-    if rc.push_direction not in ("horizontal", "sphere"):
-        raise ValueError(f"push_direction must be 'horizontal' or 'sphere', got {rc.push_direction!r}")
-    if cfg.rewards.vertical_motion_of not in ("payload", "base"):
-        raise ValueError(f"vertical_motion_of must be 'payload' or 'base', got {cfg.rewards.vertical_motion_of!r}")
-    if cfg.episode_length <= 0:
-        raise ValueError(f"episode_length must be > 0, got {cfg.episode_length}")
-    if cfg.rewards.per_robot_reduction not in ("mean", "sum"):
-        raise ValueError(f"per_robot_reduction must be 'mean' or 'sum', got {cfg.rewards.per_robot_reduction!r}")
-    if cfg.commands.min_lin_speed < 0.0:
-        raise ValueError(f"commands.min_lin_speed must be >= 0 m/s, got {cfg.commands.min_lin_speed}")
-    if not 0 <= cfg.commands.initial_level < cfg.commands.num_levels:
-        raise ValueError(f"commands.initial_level must be in 0..{cfg.commands.num_levels - 1}, "
-                         f"got {cfg.commands.initial_level}")
-    if cfg.height_scan_clip <= 0.0 or cfg.height_scan_scale <= 0.0:
-        raise ValueError(f"height_scan_clip and height_scan_scale must be > 0, got "
-                         f"{cfg.height_scan_clip}, {cfg.height_scan_scale}")
 
 
 def make_device_envs(cfg: EnvConfig, devices: list[str]) -> list[TeamCarryEnv]:

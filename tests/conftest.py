@@ -23,14 +23,14 @@ def write_tiny_policy(directory, robots: int = 2, action_gain: float = 100.0, se
     import numpy as np
 
     from algos import ppo
-    from algos.networks import proprio_dim
     from algos.normalizer import init_normalizer, update_normalizer
     from algos.policy_file import save_policy
+    from newtoncarry.observations import observation_shapes
     from tests.toy_env import FAST_COMPILE
 
     config = ppo.PPOConfig(num_envs=1, **(TINY_NETWORKS | config))
     networks = ppo.make_networks_from_config(config, 16 * robots)
-    shapes = {"proprio": (proprio_dim(robots),), "height_scan": (robots, 24, 12)}
+    shapes = observation_shapes(robots)
     rng = np.random.default_rng(seed)  # numpy: eager jax.random takes seconds to compile here
     obs = {k: jnp.asarray(2.0 * rng.normal(size=(64, *s)) + 0.5, jnp.float32) for k, s in shapes.items()}
     key = jax.random.PRNGKey(seed)

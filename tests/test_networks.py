@@ -3,12 +3,12 @@ import jax
 import numpy as np
 import pytest
 
+from newtoncarry.observations import proprio_size
 from tests.toy_env import fast_jit
 from algos.networks import (
     Conv3x3,
     ScanEncoders,
     make_networks,
-    proprio_dim,
 )
 
 
@@ -16,7 +16,7 @@ def _obs(n, batch=3, seed=0):
     # numpy data: eager jax.random would compile a PRNG kernel per shape.
     rng = np.random.default_rng(seed)
     return {
-        "proprio": rng.normal(size=(batch, proprio_dim(n))).astype(np.float32),
+        "proprio": rng.normal(size=(batch, proprio_size(n))).astype(np.float32),
         "height_scan": rng.normal(size=(batch, n, 24, 12)).astype(np.float32),
     }
 
@@ -47,7 +47,7 @@ def test_output_shapes_full_size(n, mode):
         assert p["Dense_0"]["kernel"].shape == (12 * 6 * 32, 64)
     # MLP input = proprio + N latents of 64.
     mlp_in = params["critic"]["Trunk_0"]["Dense_0"]["kernel"].shape
-    assert mlp_in == (proprio_dim(n) + 64 * n, 512)
+    assert mlp_in == (proprio_size(n) + 64 * n, 512)
 
 
 def test_per_robot_distinct_vs_shared_single_param_set():

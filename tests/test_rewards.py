@@ -10,7 +10,8 @@ import pytest
 
 from newtoncarry import rewards as rw
 from newtoncarry.config import CommandConfig, CurriculumConfig, RewardConfig
-from newtoncarry.env import (curriculum_tracking, quat_rotate_inverse, total_reward, update_command_level,
+from newtoncarry.frames import quat_rotate_inverse
+from newtoncarry.env import (curriculum_tracking, total_reward, update_command_level,
                              update_terrain_level)
 
 W, N = 1, 2
