@@ -62,17 +62,12 @@ def open_rollout(args: argparse.Namespace, tool: str):
 
 def body_labels(env) -> list[str]:
     """Newton's names of one world's bodies (``robot0/base``, ..., ``payload``)."""
-    return list(env.sim.model.body_label[: env.sim.bodies_per_world])
+    return env.sim.body_labels()
 
 
 def body_poses(env, world: int = 0) -> np.ndarray:
-    """Every body's world pose in ``world`` now, ``[bodies, 7]`` (x, y, z, qx, qy, qz, qw).
-
-    The one place that reads the simulator's state (``TeamSim.state_0``, the current state;
-    Newton lays the worlds' bodies out one world after the other)."""
-    sim = env.sim
-    b = sim.bodies_per_world
-    return sim.state_0.body_q.numpy()[world * b: (world + 1) * b].copy()
+    """Every body's world pose in ``world`` now, ``[bodies, 7]`` (x, y, z, qx, qy, qz, qw)."""
+    return env.sim.body_poses(world)
 
 
 def replay(policy, env, steps: int, on_step: Callable[[int, dict, np.ndarray], None],

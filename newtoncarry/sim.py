@@ -311,6 +311,16 @@ class TeamSim:
         arrays.update({f"readout/{k}": v for k, v in self.readout.items()})
         return arrays
 
+    def body_labels(self) -> list[str]:
+        """Newton's names of one world's bodies (``robot0/base``, ..., ``payload``)."""
+        return list(self.model.body_label[: self.layout.bodies_per_world])
+
+    def body_poses(self, world: int = 0) -> np.ndarray:
+        """Every body's current world pose in ``world``, ``[bodies, 7]`` (x, y, z, qx, qy, qz, qw);
+        Newton lays the worlds' bodies out one world after the other."""
+        b = self.layout.bodies_per_world
+        return self.state_0.body_q.numpy()[world * b:(world + 1) * b].copy()
+
     def snapshot(self) -> dict[str, np.ndarray]:
         """Host copy of the simulator's persistent buffers (for exact resume)."""
         # .copy(): on the CPU device numpy() is a view of the live buffer

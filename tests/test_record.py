@@ -32,7 +32,7 @@ def test_mcap_holds_one_message_per_step_on_every_channel(tiny_policy, tiny_env,
             messages.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data)))
 
     labels = [t["child_frame_id"] for t in messages["/tf"][0][1]["transforms"]]
-    assert len(labels) == tiny_env.sim.bodies_per_world and "payload" in labels and "robot1/base" in labels
+    assert len(labels) == tiny_env.sim.layout.bodies_per_world and "payload" in labels and "robot1/base" in labels
     times = [time for time, _ in messages["/tf"]]
     assert times == [round((t + 1) * tiny_env.dt * 1e9) for t in range(STEPS)]
     first, last = messages["/tf"][0][1]["transforms"], messages["/tf"][-1][1]["transforms"]

@@ -28,7 +28,7 @@ def test_newton_body_poses_place_the_mjcf_geoms_where_mujoco_kinematics_does(tin
     model = tiny_env.sim.model
     state = model.state()
     newton.eval_fk(model, model.joint_q, model.joint_qd, state)
-    view.set_poses(state.body_q.numpy()[: tiny_env.sim.bodies_per_world])
+    view.set_poses(state.body_q.numpy()[: tiny_env.sim.layout.bodies_per_world])
     check = mujoco.MjData(view.model)
     mujoco.mj_resetDataKeyframe(view.model, check, view.model.key("stand").id)
     mujoco.mj_kinematics(view.model, check)

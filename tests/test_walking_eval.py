@@ -32,3 +32,20 @@ def test_evaluation_refuses_staggered_episodes(untrained_policy):
     env = policy_env(untrained_policy, 1, overrides={"random_initial_time": "true"})
     with pytest.raises(ValueError, match="random_initial_time off"):
         evaluate(untrained_policy, env, 0.1)
+
+
+def test_play_writes_one_row_per_world_and_step_at_the_fixed_command(untrained_policy, tmp_path):
+    import csv
+
+    from scenarios import play
+
+    out = tmp_path / "play.csv"
+    play.main(["--policy", untrained_policy.directory, "--command", "0.4", "0", "0.1", "--seconds", "0.1",
+               "--envs", "2", "--set", "model.team.payload_mass=20", "--csv", str(out)])
+    rows = list(csv.DictReader(open(out)))
+    assert list(rows[0]) == play.COLUMNS and len(rows) == 5 * 2  # 5 control steps x 2 worlds
+    assert {(r["cmd_vx"], r["cmd_wz"]) for r in rows} == {("0.40000", "0.10000")}
+    with pytest.raises(SystemExit, match="play: .*expects .* this env gives"):  # a 3-robot env for a 2-robot policy
+        play.main(["--policy", untrained_policy.directory, "--set", "model.team.num_robots=3", "--csv", str(out)])
+    with pytest.raises(SystemExit, match="play: no policy folder"):
+        play.main(["--policy", str(tmp_path / "missing")])
