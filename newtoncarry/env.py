@@ -114,6 +114,8 @@ class TeamCarryEnv:
         self.reward_names = tuple(rw.active_terms(cfg.rewards))
         #: per-world shapes of the observations the networks read
         self.observation_shapes = {"proprio": (observation_size(N),), "height_scan": (N, SCAN_X, SCAN_Y)}
+        # and the per-robot views that the team-size-agnostic policies read (algos/set_networks.py)
+        self.observation_shapes.update(payload=(PAYLOAD_OBS,), robots=(N, ROBOT_OBS), robot_anchor=(N, 3))
 
     # ------------------------------------------------------------------ sampling
     def _command_ranges(self, level):
@@ -207,6 +209,8 @@ class TeamCarryEnv:
             * cfg.height_scan_scale,
             "payload": payload,
             "robots": robots,
+            # each robot's hinge anchor in the payload frame [m], constant: where it holds the payload
+            "robot_anchor": jnp.broadcast_to(jnp.asarray(self.sim.team.anchors, jnp.float32), (W, N, 3)),
         }
 
     # ------------------------------------------------------------------ API

@@ -9,6 +9,7 @@ import pytest
 
 from newtoncarry.config import (EnvConfig, ModelConfig, RandomizationConfig, CommandConfig, TeamConfig, replace)
 from newtoncarry.env import MixedTeamEnv, TeamCarryEnv, observation_size
+from newtoncarry.team import team_layout
 
 
 def env_config(n=2, worlds=2, **kw) -> EnvConfig:
@@ -37,6 +38,9 @@ def test_observation_size_follows_table_two(n):
     assert all(bool(jnp.all(jnp.isfinite(v))) for v in obs.values())
     # the flat vector is the shared part followed by each robot's block
     np.testing.assert_array_equal(obs["proprio"][:, 6:64], obs["robots"][:, 0])
+    # every robot's hinge anchor, under its base (the team layout), and the shapes the env advertises
+    np.testing.assert_allclose(obs["robot_anchor"][0, :, :2], team_layout(env.cfg.model.team))
+    assert {k: obs[k].shape[1:] for k in env.observation_shapes} == env.observation_shapes
 
 
 def test_commands_resample_and_push_changes_payload_velocity():
