@@ -233,6 +233,17 @@ class Networks:
     critic: Callable[[Params, Obs], jax.Array]
     action_dim: int
     encoder_mode: str
+    obs_keys: tuple[str, ...] = OBS_KEYS
+    """Observations the networks read (what a rollout stores)."""
+    optional_obs_keys: tuple[str, ...] = ()
+    """Observations read when the env gives them (a mask of absent robots)."""
+    per_robot_keys: tuple[str, ...] = ()
+    """Inputs ``[..., N, ...]`` whose robot count may differ from the training team's: the
+    parameters do not depend on N (empty here: this trunk's input width is ``6 + 122 N``)."""
+
+    def select_obs(self, obs: Obs) -> dict:
+        """The observations these networks read, out of everything the env gives."""
+        return {k: obs[k] for k in self.obs_keys + tuple(k for k in self.optional_obs_keys if k in obs)}
 
 
 def make_networks(
@@ -256,9 +267,15 @@ def make_networks(
     )
     actor = Actor(action_dim=action_dim, init_log_std=init_log_std, **trunk_kw)
     critic = Critic(**trunk_kw)
+    return Networks(*actor_critic_functions(actor, critic, OBS_KEYS), action_dim, encoder_mode)
+
+
+def actor_critic_functions(actor: nn.Module, critic: nn.Module, obs_keys: Sequence[str]):
+    """``(init, actor_apply, critic_apply)`` of :class:`Networks` for two linen modules that
+    each take the observation dict; ``init`` reads only ``obs_keys``."""
 
     def init(key: jax.Array, obs: Obs) -> Params:
-        obs = {k: obs[k] for k in OBS_KEYS}
+        obs = {k: obs[k] for k in obs_keys}
         k_actor, k_critic = jax.random.split(key)
         return {
             "actor": actor.init(k_actor, obs)["params"],
@@ -271,7 +288,7 @@ def make_networks(
     def critic_apply(params: Params, obs: Obs) -> jax.Array:
         return critic.apply({"params": params["critic"]}, obs)
 
-    return Networks(init, actor_apply, critic_apply, action_dim, encoder_mode)
+    return init, actor_apply, critic_apply
 
 
 def proprio_dim(num_robots: int) -> int:

@@ -2,7 +2,8 @@
 
 State is a pytree ``{key: RunningStats}`` for ``OBS_KEYS`` (``proprio``, ``height_scan``), with
 per-element statistics of shape ``obs[key].shape[batch_ndim:]`` (e.g. ``[6+58N]`` and
-``[N, 24, 12]``). Other observation keys pass through untouched.
+``[N, 24, 12]``). Per-robot keys of the team-size-agnostic networks can be pooled over the robot
+axis instead (``[58]`` for ``robots [N, 58]``). Other observation keys pass through untouched.
 
 Chan's pairwise combination of (n_a, μ_a, M2_a) and (n_b, μ_b, M2_b), δ = μ_b - μ_a, n = n_a + n_b:
     μ  = μ_a + δ n_b / n
@@ -40,13 +41,23 @@ class RunningStats:
 NormalizerState = dict  # {key: RunningStats}
 
 
-def init_normalizer(example_obs: Mapping[str, jax.Array], keys=OBS_KEYS) -> NormalizerState:
-    """Empty statistics; ``example_obs[key]`` is ``[B, *feature_shape]`` (one batch dim)."""
+def init_normalizer(
+    example_obs: Mapping[str, jax.Array], keys=OBS_KEYS, pooled_over_robots=()
+) -> NormalizerState:
+    """Empty statistics; ``example_obs[key]`` is ``[B, *feature_shape]`` (one batch dim).
+
+    Keys in ``pooled_over_robots`` are ``[B, N, *feature]``: one statistic of shape ``feature``
+    serves every robot (the robot axis counts as samples), so the state fits any team size.
+    """
+
+    def feature_shape(k):
+        return example_obs[k].shape[2:] if k in pooled_over_robots else example_obs[k].shape[1:]
+
     return {
         k: RunningStats(
             count=jnp.zeros((), jnp.float32),
-            mean=jnp.zeros(example_obs[k].shape[1:], jnp.float32),
-            m2=jnp.zeros(example_obs[k].shape[1:], jnp.float32),
+            mean=jnp.zeros(feature_shape(k), jnp.float32),
+            m2=jnp.zeros(feature_shape(k), jnp.float32),
         )
         for k in keys
     }
