@@ -26,7 +26,7 @@ from flax import serialization
 from algos import ppo
 from algos.checkpoint import atomic_write
 from algos.networks import Networks
-from algos.normalizer import init_normalizer
+from newtoncarry.config import MAX_ROBOTS, MIN_ROBOTS
 
 PARAMS_FILE = "policy.msgpack"
 META_FILE = "policy.json"
@@ -58,12 +58,16 @@ class Policy:
         return dict(self.meta.get("scenario", {}))
 
     def check_observations(self, obs: dict) -> None:
-        """Raise one clear :class:`PolicyFileError` when ``obs`` (``[W, ...]``) does not fit."""
+        """Raise one clear :class:`PolicyFileError` when ``obs`` (``[W, ...]``) does not fit. The
+        robot count of a team-size-agnostic policy's per-robot inputs may be any N in 2..6."""
         want = self.meta["env"]["obs_shapes"]
         for key, shape in want.items():
             if key not in obs:
                 raise PolicyFileError(f"{self.directory}: the policy reads observation {key!r}, the env gives none")
             got = list(np.shape(obs[key])[1:])
+            any_team = key in self.networks.per_robot_keys and len(got) == len(shape)  # [N, ...]
+            if any_team and got[1:] == list(shape[1:]) and MIN_ROBOTS <= got[0] <= MAX_ROBOTS:
+                continue
             if got != list(shape):
                 raise PolicyFileError(
                     f"{self.directory}: policy for N = {self.num_robots} robots expects {key} of shape "
@@ -124,7 +128,7 @@ def load_policy(directory: str) -> Policy:
     example = _obs_template(shapes)
     template = {
         "params": jax.eval_shape(lambda o: networks.init(jax.random.PRNGKey(0), o), example),
-        "normalizer": init_normalizer(example, keys=config.normalize_keys),
+        "normalizer": ppo.init_obs_normalizer(config, networks, example),
     }
     try:
         with open(os.path.join(directory, PARAMS_FILE), "rb") as f:

@@ -35,8 +35,11 @@ from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from algos import losses
-from algos.networks import OBS_KEYS, Networks, make_networks
+from algos import set_networks
+from algos.networks import Networks, make_networks
 from algos.normalizer import NormalizerState, init_normalizer, normalize, update_normalizer
+
+POLICY_ARCHS = ("per_robot",) + set_networks.SET_ARCHS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,8 +87,13 @@ class PPOConfig:
     the arm's smaller action scale the legs can explore at this std without saturating the arm
     torques (``python -m eval.reward_signal``); at 0.25 the legs only jitter and no step appears
     (``docs/design.md``)."""
+    policy_arch: str = "per_robot"
+    """``"per_robot"``: the paper's network (``algos.networks``), its input width fixed by N;
+    ``"set"`` or ``"decentralized"``: one token per robot, the same parameters for any N
+    (``algos.set_networks``)."""
     encoder_mode: str = "per_robot"
-    """Height-scan encoder: ``"per_robot"`` (N parameter sets, paper) or ``"shared"``."""
+    """Height-scan encoder of the per_robot arch: ``"per_robot"`` (N parameter sets, paper) or
+    ``"shared"``. The set archs always share one encoder."""
     hidden_sizes: tuple[int, ...] = (512, 256, 128)
     """ELU MLP widths of actor and critic trunks."""
     latent_dim: int = 64
@@ -94,11 +102,20 @@ class PPOConfig:
     """Channels of the two height-scan conv layers."""
     conv_impl: str = "im2col"
     """Conv implementation: ``"im2col"`` (patches @ kernel, fast per-robot gradients) or ``"xla"``."""
+    set_mixing: str = "attention"
+    """How the set arch's robots exchange information: ``"attention"`` (multi-head
+    self-attention) or ``"pool"`` (masked mean/max pooling); also the decentralized critic's."""
+    set_layers: int = 2
+    """Mixing blocks of the set arch (and of the decentralized critic)."""
+    set_heads: int = 4
+    """Attention heads; must divide ``hidden_sizes[-1]`` (the token width)."""
     normalize_obs: bool = True
     """Running mean/std normalization of the observations in ``normalize_keys``."""
     normalize_keys: tuple[str, ...] = ("proprio",)
     """Observations to normalize. Not the height scan: the env already scales it, and on flat
-    ground its running std is near zero, so normalizing it amplifies the base's bobbing."""
+    ground its running std is near zero, so normalizing it amplifies the base's bobbing. The set
+    archs read ``proprio``'s values as ``payload`` and ``robots``, so ``"proprio"`` stands for
+    those two there, and their per-robot statistics are pooled over the robots."""
     obs_clip: float = 5.0
     """Clip normalized observations to ±obs_clip (in std units)."""
 
@@ -131,7 +148,7 @@ class TrainState:
 class Transition:
     """One rollout, every field ``[T, W, ...]``."""
 
-    obs: dict  # raw (unnormalized) {"proprio": [T, W, P], "height_scan": [T, W, N, 24, 12]}
+    obs: dict  # raw (unnormalized) networks.obs_keys: {"proprio": [T, W, P], "height_scan": [T, W, N, 24, 12]}
     action: jax.Array  # [T, W, A]
     log_prob: jax.Array  # [T, W]
     value: jax.Array  # [T, W]
@@ -158,15 +175,14 @@ class _Samples:
 
 
 def make_networks_from_config(config: PPOConfig, action_dim: int) -> Networks:
-    return make_networks(
-        action_dim,
-        encoder_mode=config.encoder_mode,
-        init_log_std=config.init_log_std,
-        hidden_sizes=config.hidden_sizes,
-        latent_dim=config.latent_dim,
-        conv_channels=config.conv_channels,
-        conv_impl=config.conv_impl,
-    )
+    sizes = dict(init_log_std=config.init_log_std, hidden_sizes=config.hidden_sizes, latent_dim=config.latent_dim,
+                 conv_channels=config.conv_channels, conv_impl=config.conv_impl)
+    if config.policy_arch in set_networks.SET_ARCHS:
+        return set_networks.make_set_networks(action_dim, config.policy_arch, config.set_mixing, config.set_layers,
+                                              config.set_heads, **sizes)
+    if config.policy_arch != "per_robot":
+        raise ValueError(f"policy_arch must be one of {POLICY_ARCHS}, got {config.policy_arch!r}")
+    return make_networks(action_dim, encoder_mode=config.encoder_mode, **sizes)
 
 
 def make_optimizer(config: PPOConfig) -> optax.GradientTransformation:
@@ -194,11 +210,22 @@ def init_train_state(
     return TrainState(
         params=params,
         opt_state=make_optimizer(config).init(params),
-        normalizer=init_normalizer(example_obs, keys=config.normalize_keys),
+        normalizer=init_obs_normalizer(config, networks, example_obs),
         lr=jnp.asarray(config.learning_rate, jnp.float32),
         key=key,
         iteration=jnp.zeros((), jnp.int32),
     )
+
+
+def init_obs_normalizer(config: PPOConfig, networks: Networks, example_obs) -> NormalizerState:
+    """Empty statistics of ``config.normalize_keys`` for ``networks``: where they do not read
+    ``proprio``, it stands for its views ``payload`` and ``robots``; inputs whose robot count may
+    vary get one statistic for every robot, so the state fits any team size."""
+    keys = config.normalize_keys
+    if "proprio" not in networks.obs_keys:
+        keys = tuple(dict.fromkeys(v for k in keys for v in (set_networks.PROPRIO_VIEWS if k == "proprio" else (k,))))
+    pooled = tuple(k for k in keys if k in networks.per_robot_keys)
+    return init_normalizer(example_obs, keys=keys, pooled_over_robots=pooled)
 
 
 def adapt_learning_rate(
@@ -220,8 +247,8 @@ def adapt_learning_rate(
     return jnp.clip(lr, lr_min, lr_max)
 
 
-def _obs_for_net(config: PPOConfig, normalizer: NormalizerState, obs) -> dict:
-    obs = {k: obs[k] for k in OBS_KEYS}
+def _obs_for_net(config: PPOConfig, networks: Networks, normalizer: NormalizerState, obs) -> dict:
+    obs = networks.select_obs(obs)
     return normalize(normalizer, obs, config.obs_clip) if config.normalize_obs else obs
 
 
@@ -234,7 +261,7 @@ def make_policy(
     """
 
     def policy(params, normalizer, obs, key=None):
-        mean, log_std = networks.actor(params, _obs_for_net(config, normalizer, obs))
+        mean, log_std = networks.actor(params, _obs_for_net(config, networks, normalizer, obs))
         if deterministic:
             return mean
         return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
@@ -288,7 +315,7 @@ def make_rollout(env, config: PPOConfig, networks: Networks) -> Callable:
         def step(carry, _):
             key, env_state, obs = carry
             key, action_key = jax.random.split(key)
-            net_obs = _obs_for_net(config, ts.normalizer, obs)
+            net_obs = _obs_for_net(config, networks, ts.normalizer, obs)
             mean, log_std = networks.actor(ts.params, net_obs)
             value = networks.critic(ts.params, net_obs)
             log_std = jnp.broadcast_to(log_std, mean.shape)
@@ -298,10 +325,10 @@ def make_rollout(env, config: PPOConfig, networks: Networks) -> Callable:
             env_state, next_obs, reward, terminated, truncated, info = env.step(env_state, action)
             # V of the pre-reset observation: exact bootstrap on time-outs (GAE uses it).
             next_value = networks.critic(
-                ts.params, _obs_for_net(config, ts.normalizer, info["final_obs"])
+                ts.params, _obs_for_net(config, networks, ts.normalizer, info["final_obs"])
             )
             transition = Transition(
-                obs={k: obs[k] for k in OBS_KEYS},
+                obs=networks.select_obs(obs),
                 action=action,
                 log_prob=log_prob,
                 value=value,
@@ -365,7 +392,7 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
     num_mb = config.num_minibatches
 
     def loss_fn(params, normalizer, mb: _Samples, advantage):
-        net_obs = _obs_for_net(config, normalizer, mb.obs)
+        net_obs = _obs_for_net(config, networks, normalizer, mb.obs)
         mean, log_std = networks.actor(params, net_obs)
         value = networks.critic(params, net_obs)
         log_std = jnp.broadcast_to(log_std, mean.shape)

@@ -134,10 +134,13 @@ def main(argv=None):
                         base=None if init_policy is None else init_policy.config)
     first_env = env[0] if isinstance(env, list) else env
     policy_out = args.policy_out or os.path.join(args.out, "policy")
+    # the shapes of what the policy reads (the env gives more views than one arch reads)
+    reads = ppo.make_networks_from_config(config, first_env.action_dim).obs_keys
+    obs_shapes = {k: first_env.observation_shapes[k] for k in reads}
 
     def export_policy(ts):
         policy_file.save_policy(
-            policy_out, ts, config, runner.env_info(first_env), first_env.observation_shapes,
+            policy_out, ts, config, runner.env_info(first_env), obs_shapes,
             scenario={k: v for k, v in env_kwargs.items() if k not in ("envs", "device")},
             progress=training_progress(ts, config, started, init_policy, argv))
 
