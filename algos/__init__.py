@@ -4,6 +4,7 @@ Modules (functional JAX in the PureJaxRL / Brax style: explicit state pytrees,
 pure functions, everything hot runs under ``jax.jit``):
 
 - ``networks``:   actor-critic (per-robot height-scan CNN encoders + MLP), Flax linen.
+- ``set_networks``: team-size-agnostic set / decentralized actor-critics (a token per robot).
 - ``losses``:     GAE, PPO clipped surrogate / clipped value loss, Gaussian helpers.
 - ``normalizer``: running mean/variance observation normalizer (Chan/Welford), psum-exact.
 - ``ppo``:        ``PPOConfig``, ``TrainState``, rollout and update builders, adaptive LR,

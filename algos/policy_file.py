@@ -69,8 +69,10 @@ class Policy:
             if any_team and got[1:] == list(shape[1:]) and MIN_ROBOTS <= got[0] <= MAX_ROBOTS:
                 continue
             if got != list(shape):
+                team, shape = ((f"{MIN_ROBOTS}..{MAX_ROBOTS}", ["N", *shape[1:]]) if any_team
+                               else (self.num_robots, shape))
                 raise PolicyFileError(
-                    f"{self.directory}: policy for N = {self.num_robots} robots expects {key} of shape "
+                    f"{self.directory}: policy for N = {team} robots expects {key} of shape "
                     f"{tuple(shape)}; this env gives {tuple(got)}")
 
     def actor(self, deterministic: bool = True) -> Callable:

@@ -138,20 +138,19 @@ def test_one_ppo_update_with_each_arch(trained):
 @pytest.mark.parametrize("trained", ["set"], indirect=True)
 def test_a_set_policy_file_saved_for_two_robots_acts_for_three_and_six(trained, tmp_path):
     config, nets, ts = trained["config"], trained["nets"], trained["new_ts"]
-    shapes = {k: v.shape[1:] for k, v in ToyTeamEnv(num_envs=1, num_robots=2).reset(jax.random.PRNGKey(0))[1].items()
-              if k in nets.obs_keys}
+    shapes = {k: v.shape[1:] for k, v in _obs(2).items()}
     path = save_policy(str(tmp_path / "set"), ts, config, {"num_robots": 2, "action_dim": 32}, shapes)
     policy = load_policy(path)
     act = policy.actor()
     for n in (3, 6):
-        _, obs = ToyTeamEnv(num_envs=4, num_robots=n).reset(jax.random.PRNGKey(n))
+        obs = _obs(n, batch=4, seed=n)
         policy.check_observations(obs)
         got = np.asarray(act(obs))
         assert got.shape == (4, 16 * n) and np.isfinite(got).all()
     want = fast_jit(ppo.make_policy(config, nets))(ts.params, ts.normalizer, obs)
     np.testing.assert_allclose(got, np.asarray(want), atol=2e-3)  # the N = 6 actions, float16 parameters
-    seven = _obs(7)
-    with pytest.raises(PolicyFileError, match="expects height_scan of shape"):
-        policy.check_observations(seven)
+    seven_robots = r"N = 2..6 robots expects height_scan of shape \('N', 24, 12\); this env gives \(7, 24, 12\)"
+    with pytest.raises(PolicyFileError, match=seven_robots):
+        policy.check_observations(_obs(7))
     with pytest.raises(PolicyFileError, match="expects robot_anchor of shape"):
         policy.check_observations(dict(_obs(3), robot_anchor=np.zeros((2, 3, 2))))
