@@ -86,6 +86,7 @@ class TeamCarryEnv:
         self.reward_names = tuple(rw.active_terms(cfg.rewards))
         #: per-world shapes of the observations the networks read
         self.observation_shapes = observations.observation_shapes(N)
+        self.anchors = jnp.asarray(self.sim.team.anchors, jnp.float32)  # [N, 3] payload frame
 
     # ------------------------------------------------------------------ sampling
     def _command_ranges(self, level):
@@ -156,7 +157,8 @@ class TeamCarryEnv:
 
     def observe(self, ro, command, actions) -> dict:
         """Table II's observations (``newtoncarry.observations``) of the read-out ``ro``."""
-        return observations.observe(observations.ObsInputs(ro, command, actions, self.default_q, self.cfg))
+        return observations.observe(observations.ObsInputs(ro, command, actions, self.default_q, self.anchors,
+                                                           self.cfg))
 
     # ------------------------------------------------------------------ API
     def reset(self, key) -> tuple[EnvState, dict]:

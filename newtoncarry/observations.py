@@ -12,7 +12,9 @@ and the networks (which size their inputs from it). Every term is a small pure f
   x ``dof_vel_scale`` (16), previous actions (16);
 - ``proprio`` ``[W, 6 + 58 N]``: the payload block, then each robot's block;
 - ``height_scan`` ``[W, N, 24, 12]``: (terrain - base + ``height_scan_offset``) clipped to
-  +-``height_scan_clip`` [m], x ``height_scan_scale`` (legged_gym's measured heights).
+  +-``height_scan_clip`` [m], x ``height_scan_scale`` (legged_gym's measured heights);
+- ``robot_anchor`` ``[W, N, 3]``: each robot's hinge anchor in the payload frame [m] (constant),
+  for the team-size-agnostic policies.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ class ObsInputs(NamedTuple):
     command: jnp.ndarray  # [W, 3] payload frame
     actions: jnp.ndarray  # [W, N, 16] the actions just applied
     default_q: jnp.ndarray  # [16] default joint positions
+    anchors: jnp.ndarray  # [N, 3] each robot's hinge anchor in the payload frame [m]
     cfg: EnvConfig
 
 
@@ -93,8 +96,11 @@ def proprio_size(num_robots: int) -> int:
 
 
 def observation_shapes(num_robots: int) -> dict[str, tuple[int, ...]]:
-    """Per-world shapes of the observations the networks read."""
-    return {"proprio": (proprio_size(num_robots),), "height_scan": (num_robots, SCAN_X, SCAN_Y)}
+    """Per-world shapes of the observations a policy may read: the paper's network reads
+    ``proprio`` and ``height_scan``, the team-size-agnostic ones (``algos/set_networks.py``) the
+    per-robot views ``payload``, ``robots``, ``robot_anchor`` and ``height_scan``."""
+    return {"proprio": (proprio_size(num_robots),), "height_scan": (num_robots, SCAN_X, SCAN_Y),
+            "payload": (PAYLOAD_OBS,), "robots": (num_robots, ROBOT_OBS), "robot_anchor": (num_robots, 3)}
 
 
 def height_above_terrain(scan):
@@ -119,4 +125,5 @@ def observe(o: ObsInputs) -> dict:
         "height_scan": height_scan(o),
         "payload": payload,
         "robots": robots,
+        "robot_anchor": jnp.broadcast_to(o.anchors, (W, N, 3)),  # where each robot holds the payload
     }

@@ -30,7 +30,7 @@ def write_tiny_policy(directory, robots: int = 2, action_gain: float = 100.0, se
 
     config = ppo.PPOConfig(num_envs=1, **(TINY_NETWORKS | config))
     networks = ppo.make_networks_from_config(config, 16 * robots)
-    shapes = observation_shapes(robots)
+    shapes = {k: observation_shapes(robots)[k] for k in networks.obs_keys}
     rng = np.random.default_rng(seed)  # numpy: eager jax.random takes seconds to compile here
     obs = {k: jnp.asarray(2.0 * rng.normal(size=(64, *s)) + 0.5, jnp.float32) for k, s in shapes.items()}
     key = jax.random.PRNGKey(seed)
