@@ -314,10 +314,8 @@ class RewardConfig:
     team's tracking reward the same for every N; 'sum' is the table read literally."""
     only_positive_total: bool = True
     """Clip the sum of all terms but ``termination`` at zero, then add ``termination``
-    (legged_gym's ``only_positive_rewards``, on there by default). The paper does not say.
-    On by default because without it the first GPU run (N = 2, W = 2048) learned to end its
-    episodes within 0.2 s for ~350 iterations: while the per-step total is negative,
-    falling over early is the best policy."""
+    (legged_gym's ``only_positive_rewards``). While the per-step total is negative, falling
+    over early is the best policy (``docs/design.md``)."""
 
 
 @dataclass(frozen=True)
@@ -343,10 +341,8 @@ class CommandConfig:
     """Promote when the episode's mean tracking reward exceeds this fraction of its max (1)."""
     mean_over_full_episode: bool = True
     """The episode's mean tracking is its sum over the full episode length (30 s), as in
-    legged_gym, so that an episode that ends early counts its missing steps as zero. With
-    ``False`` the sum is divided by the steps actually run; the first GPU run showed that
-    this promotes teams that fall within 0.2 s (their first steps track well), and reached
-    the top level after 40 iterations, before the team could walk."""
+    legged_gym, so that an episode that ends early counts its missing steps as zero; divided by
+    the steps run (``False``) it promotes teams that fall early (``docs/design.md``)."""
     demote_threshold: float = 0.4
     resample_time: float = 20.0
     """[s]"""
