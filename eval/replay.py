@@ -46,9 +46,9 @@ def open_rollout(args: argparse.Namespace, tool: str):
     """``(policy, env, steps)`` from the shared flags: the policy, its :func:`replay_env` and
     the control steps of ``--seconds``. Bad input is one ``SystemExit`` line."""
     from algos.policy_file import PolicyFileError, load_policy
-    from scenarios.play import parse_set
+    from scenarios.teams import parse_overrides
 
-    overrides = parse_set(args.overrides)
+    overrides = parse_overrides(args.overrides)
     try:
         policy = load_policy(args.policy)
         env = replay_env(policy, args.device, overrides)

@@ -125,11 +125,12 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
 
     from algos.policy_file import PolicyFileError, load_policy
-    from scenarios.play import parse_set, policy_env
+    from scenarios.play import policy_env
+    from scenarios.teams import parse_overrides
 
     try:
         policy = load_policy(args.policy)
-        env = policy_env(policy, args.worlds, args.device, eval_overrides(parse_set(args.overrides)))
+        env = policy_env(policy, args.worlds, args.device, eval_overrides(parse_overrides(args.overrides)))
         result = evaluate(policy, env, args.seconds, schedule(args.command, args.then, args.then_at, env.dt),
                           args.seed, progress=True)
     except (PolicyFileError, ValueError) as e:

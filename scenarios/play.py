@@ -59,16 +59,6 @@ def rollout(policy, env, steps: int, command_at: Optional[Callable[[int], Option
     return state
 
 
-def parse_set(items: list[str]) -> dict[str, str]:
-    out = {}
-    for item in items:
-        path, sep, value = item.partition("=")
-        if not sep or not path.strip():
-            raise SystemExit(f"--set takes PATH=VALUE, got {item!r}")
-        out[path.strip()] = value.strip()
-    return out
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--policy", required=True, help="policy folder (policies/<name>, or a run's policy/)")
@@ -87,9 +77,11 @@ def main(argv=None):
 
     from algos.policy_file import PolicyFileError, load_policy
 
+    from .teams import parse_overrides
+
     try:
         policy = load_policy(args.policy)
-        env = policy_env(policy, args.envs, args.device, parse_set(args.overrides))
+        env = policy_env(policy, args.envs, args.device, parse_overrides(args.overrides))
     except (PolicyFileError, ValueError) as e:
         raise SystemExit(f"play: {e}") from None
     steps = int(round(args.seconds / env.dt))

@@ -42,3 +42,15 @@ def load_scenario(run_dir: str, **overrides) -> tuple[dict, EnvConfig]:
     with open(os.path.join(run_dir, SCENARIO_FILE)) as f:
         kwargs = json.load(f) | overrides
     return kwargs, scenario(**kwargs)
+
+
+def parse_overrides(items: list[str]) -> dict[str, str]:
+    """``["path=value", ...]`` from ``--set`` / ``--ppo-set`` as ``{path: value}``; a malformed
+    item is one ``SystemExit`` line."""
+    out = {}
+    for item in items:
+        path, sep, value = item.partition("=")
+        if not sep or not path.strip():
+            raise SystemExit(f"--set and --ppo-set take PATH=VALUE, got {item!r}")
+        out[path.strip()] = value.strip()
+    return out

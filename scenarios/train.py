@@ -23,7 +23,7 @@ import warnings
 
 from newtoncarry.config import TERRAIN_CHOICES, apply_overrides, replace
 
-from .teams import SCENARIO_FILE, load_scenario, save_scenario, scenario
+from .teams import SCENARIO_FILE, load_scenario, parse_overrides, save_scenario, scenario
 
 
 def parse_args(argv=None):
@@ -58,16 +58,6 @@ def parse_args(argv=None):
                    help="data-parallel training over this many devices, one simulator of W/G worlds "
                         "each (default: all visible)")
     return p.parse_args(argv)
-
-
-def parse_overrides(items: list[str]) -> dict[str, str]:
-    out = {}
-    for item in items:
-        path, sep, value = item.partition("=")
-        if not sep or not path.strip():
-            raise SystemExit(f"--set and --ppo-set take PATH=VALUE, got {item!r}")
-        out[path.strip()] = value.strip()
-    return out
 
 
 def ppo_config(envs: int, encoder: str, overrides: dict[str, str], base=None):
