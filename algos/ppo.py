@@ -38,6 +38,7 @@ from algos import losses
 from algos import set_networks
 from algos.networks import Networks, make_networks
 from algos.normalizer import NormalizerState, init_normalizer, normalize, update_normalizer
+from newtoncarry import metrics as metric_names
 
 POLICY_ARCHS = ("per_robot",) + set_networks.SET_ARCHS
 
@@ -280,13 +281,13 @@ def _info_step_metrics(info: Mapping[str, Any], done: jax.Array, num_envs: int) 
     done_f = done.astype(jnp.float32)
     means, done_sums = {}, {}
     for k, v in info.items():
-        if k in ("final_obs", "log") or not isinstance(v, jax.Array):
+        if k in (metric_names.FINAL_OBS, metric_names.LOG) or not isinstance(v, jax.Array):
             continue
         if v.shape == (num_envs,) and jnp.issubdtype(v.dtype, jnp.floating):
             means[k] = jnp.mean(v)
-            if k.startswith("episode/"):
+            if k.startswith(metric_names.EPISODE):
                 done_sums[k] = jnp.sum(v * done_f)
-    for k, v in info.get("log", {}).items():
+    for k, v in info.get(metric_names.LOG, {}).items():
         means[k] = jnp.asarray(v, jnp.float32)
     return {"mean": means, "done_sum": done_sums}
 
@@ -299,7 +300,7 @@ def _reduce_rollout_metrics(m: dict, done_count: jax.Array) -> dict:
     n_done = jnp.sum(done_count)
     out = {k: jnp.mean(v) for k, v in m["mean"].items()}
     for k, v in m["done_sum"].items():
-        out[k + "@done"] = jnp.where(n_done > 0, jnp.sum(v) / jnp.maximum(n_done, 1.0), jnp.nan)
+        out[k + metric_names.DONE] = jnp.where(n_done > 0, jnp.sum(v) / jnp.maximum(n_done, 1.0), jnp.nan)
     return out
 
 
@@ -325,7 +326,7 @@ def make_rollout(env, config: PPOConfig, networks: Networks) -> Callable:
             env_state, next_obs, reward, terminated, truncated, info = env.step(env_state, action)
             # V of the pre-reset observation: exact bootstrap on time-outs (GAE uses it).
             next_value = networks.critic(
-                ts.params, _obs_for_net(config, networks, ts.normalizer, info["final_obs"])
+                ts.params, _obs_for_net(config, networks, ts.normalizer, info[metric_names.FINAL_OBS])
             )
             transition = Transition(
                 obs=networks.select_obs(obs),

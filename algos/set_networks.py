@@ -40,10 +40,11 @@ import jax
 import jax.numpy as jnp
 
 from algos.networks import Networks, Obs, ScanEncoders, actor_critic_functions
+from newtoncarry.robot import NUM_JOINTS
 
 SET_ARCHS = ("set", "decentralized")
 SET_MIXINGS = ("attention", "pool")
-ROBOT_ACTIONS = 16
+ROBOT_ACTIONS = NUM_JOINTS
 """Joint targets per robot (12 legs + 4 arm)."""
 OBS_KEYS = ("payload", "robots", "robot_anchor", "height_scan")
 MASK_KEY = "robot_mask"

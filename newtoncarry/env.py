@@ -31,6 +31,7 @@ from . import rewards as rw
 from .bridge import SimFunctions
 from .config import EnvConfig, replace, validate_env_config
 from .frames import GRAVITY, quat_rotate_inverse
+from . import metrics
 from .metrics import WALK_SUMS
 from .robot import NUM_JOINTS, NUM_LEG_JOINTS, effort_limits
 from .sim import MixedTeamSim, TeamSim
@@ -221,7 +222,7 @@ class TeamCarryEnv:
         ro_obs = {k: jnp.where(done.reshape((W,) + (1,) * (v.ndim - 1)), ro_new[k], v) for k, v in ro.items()}
 
         info = self.step_info(state, q, terms, ro, ended, finite, t, done, episode, command_level, terrain_level)
-        info["final_obs"] = final_obs
+        info[metrics.FINAL_OBS] = final_obs
         new_state = EnvState(
             key=key, t=jnp.where(done, 0, t), command=new_command, command_level=command_level,
             terrain_level=terrain_level, terrain_column=state.terrain_column,
@@ -278,8 +279,8 @@ class TeamCarryEnv:
         logs their means), per-episode values ``episode/*`` (meaningful where the episode
         ended; logged as ``episode/<name>@done``) and scalars under ``"log"``."""
         n_done = jnp.sum(done)
-        info = {f"reward/{k}": v for k, v in terms.items()}
-        info.update({f"termination/{k}": v.astype(jnp.float32) for k, v in ended.items()})
+        info = {metrics.REWARD + k: v for k, v in terms.items()}
+        info.update({metrics.TERMINATION + k: v.astype(jnp.float32) for k, v in ended.items()})
         info.update({
             "tracking": rw.tracking_score(q, self.cfg.rewards),
             "payload_lin_vel": q.payload_lin_vel,  # [W, 3] payload frame, before any reset
@@ -293,14 +294,14 @@ class TeamCarryEnv:
             "nan_resets": state.nan_resets + jnp.sum(~finite),
             "overflow_resets": state.overflow_resets + jnp.sum(ended["constraint_overflow"]),
             "contact_overflow_steps": jnp.any(contact_capacity_overflow(ro)).astype(jnp.int32),
-            "episode/length_s": t.astype(jnp.float32) * self.dt,
-            "episode/mean_tracking": episode.tracking / jnp.maximum(t, 1),
-            "episode/travelled_m": episode.travelled,
-            "episode/command_distance_m": episode.command_distance,
+            metrics.EPISODE + "length_s": t.astype(jnp.float32) * self.dt,
+            metrics.EPISODE + "mean_tracking": episode.tracking / jnp.maximum(t, 1),
+            metrics.EPISODE + "travelled_m": episode.travelled,
+            metrics.EPISODE + "command_distance_m": episode.command_distance,
             **walking_episode_values(episode.walk_sums, t),
-            **{f"episode/{k}": v / self.cfg.episode_length for k, v in episode.reward_sums.items()},
+            **{metrics.EPISODE + k: v / self.cfg.episode_length for k, v in episode.reward_sums.items()},
         })
-        info["log"] = {  # scalars, logged as given
+        info[metrics.LOG] = {  # scalars, logged as given
             "counters/nan_resets": info["nan_resets"].astype(jnp.float32),
             "counters/overflow_resets": info["overflow_resets"].astype(jnp.float32),
             "counters/contact_overflow": info["contact_overflow_steps"].astype(jnp.float32),
@@ -427,11 +428,11 @@ def walking_episode_values(walk_sums: dict, steps) -> dict:
     steps run, and the distance covered along the command)."""
     n = jnp.maximum(steps, 1).astype(jnp.float32)
     return {
-        "episode/xy_vel_mse": walk_sums["xy_sq_err"] / n,
-        "episode/yaw_rate_mse": walk_sums["yaw_sq_err"] / n,
-        "episode/xy_vel_mse_motionless": walk_sums["xy_sq_motionless"] / n,
-        "episode/yaw_rate_mse_motionless": walk_sums["yaw_sq_motionless"] / n,
-        "episode/progress_m": walk_sums["progress_m"],
+        metrics.EPISODE + "xy_vel_mse": walk_sums["xy_sq_err"] / n,
+        metrics.EPISODE + "yaw_rate_mse": walk_sums["yaw_sq_err"] / n,
+        metrics.EPISODE + "xy_vel_mse_motionless": walk_sums["xy_sq_motionless"] / n,
+        metrics.EPISODE + "yaw_rate_mse_motionless": walk_sums["yaw_sq_motionless"] / n,
+        metrics.EPISODE + "progress_m": walk_sums["progress_m"],
     }
 
 

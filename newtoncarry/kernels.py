@@ -13,6 +13,8 @@ import warp as wp
 
 from . import robot as rb
 
+NUM_JOINTS = wp.constant(rb.NUM_JOINTS)  # actuated joints per robot, as a kernel constant
+
 @wp.kernel
 def write_targets_kernel(
     targets: wp.array3d[wp.float32],  # [W, N, 16]
@@ -149,7 +151,7 @@ def readout_kernel(
     vb = body_qd[b0 + base_local[r]]
     for i in range(6):
         base_vel[w, r, i] = vb[i]
-    for k in range(16):
+    for k in range(NUM_JOINTS):
         q_out[w, r, k] = joint_q[w * coords_per_world + coord_local[r, k]]
         qd_out[w, r, k] = joint_qd[w * dofs_per_world + dof_local[r, k]]
         tau_out[w, r, k] = qfrc_actuator[w, mj_dof[r, k]]
@@ -214,7 +216,7 @@ def reset_worlds_kernel(
     for i in range(6):
         joint_qd[d + i] = 0.0
     if r < n:
-        for k in range(16):
+        for k in range(NUM_JOINTS):
             idx = w * coords_per_world + coord_local[r, k]
             joint_q[idx] = spawn_q[r, k]
             target_q[idx] = default_q[k]

@@ -12,6 +12,26 @@ from __future__ import annotations
 import math
 from typing import Mapping
 
+# How the env's ``info`` names what it reports, and how the learner logs it.
+REWARD = "reward/"
+"""Prefix of each weighted reward term [W]."""
+TERMINATION = "termination/"
+"""Prefix of each termination term [W] (1 where it ended the episode)."""
+EPISODE = "episode/"
+"""Prefix of per-episode values [W], meaningful where the episode ended this step."""
+DONE = "@done"
+"""Suffix of an ``episode/`` value's mean over the episodes that finished in a rollout."""
+LOG = "log"
+"""``info`` entry of scalars that are logged as given."""
+FINAL_OBS = "final_obs"
+"""``info`` entry of the observation before an auto-reset (for the time-out bootstrap)."""
+
+
+def episode_mean(name: str) -> str:
+    """The logged name of ``episode/<name>``'s mean over finished episodes."""
+    return f"{EPISODE}{name}{DONE}"
+
+
 #: Per-episode sums the env accumulates (``EnvState.walk_sums``).
 WALK_SUMS = ("xy_sq_err", "yaw_sq_err", "xy_sq_motionless", "yaw_sq_motionless", "progress_m")
 
@@ -35,8 +55,8 @@ def _sqrt(x: float) -> float:
 def walking_metrics(metrics: Mapping[str, float]) -> dict[str, float]:
     """The ``walk/*`` values from a rollout's ``episode/<name>@done`` means (NaN when no episode
     finished); ``{}`` when the rollout did not log them (another env)."""
-    get = lambda name: float(metrics.get(f"episode/{name}@done", float("nan")))  # noqa: E731
-    if f"episode/xy_vel_mse@done" not in metrics:
+    get = lambda name: float(metrics.get(episode_mean(name), float("nan")))  # noqa: E731
+    if episode_mean("xy_vel_mse") not in metrics:
         return {}
     distance = get("command_distance_m")
     return {

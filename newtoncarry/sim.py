@@ -48,6 +48,7 @@ from . import warp_setup
 from .builder import build_scene
 from .config import ModelConfig
 from .heightscan import SCAN_X, SCAN_Y, HeightScanner
+from .robot import NUM_JOINTS
 from .terrain import TerrainGrid
 
 
@@ -80,8 +81,8 @@ class Readout:
         z = lambda *shape: wp.zeros(shape, dtype=f32, device=device)  # noqa: E731
         return Readout(
             payload_pose=z(W, 7), payload_vel=z(W, 6), payload_force=z(W, 3), payload_mass=z(W),
-            base_pose=z(W, N, 7), base_vel=z(W, N, 6), joint_q=z(W, N, 16), joint_qd=z(W, N, 16),
-            joint_tau=z(W, N, 16), foot_force=z(W, N, 4), base_contact=z(W, N), leg_contact=z(W, N),
+            base_pose=z(W, N, 7), base_vel=z(W, N, 6), joint_q=z(W, N, NUM_JOINTS), joint_qd=z(W, N, NUM_JOINTS),
+            joint_tau=z(W, N, NUM_JOINTS), foot_force=z(W, N, 4), base_contact=z(W, N), leg_contact=z(W, N),
             payload_contact=z(W), hinge_error=z(W, N), height_scan=z(W, N, SCAN_X, SCAN_Y),
             overflow=wp.zeros(W, dtype=wp.int32, device=device),
         )
@@ -173,7 +174,7 @@ class TeamSim:
     def apply_inputs(self) -> None:
         """Write ``targets`` into the joint targets and add ``push`` to the payload velocity."""
         W, N, L = self.num_worlds, self.num_robots, self.layout
-        wp.launch(kernels.write_targets_kernel, dim=(W, N, 16), inputs=[self.targets, L.coord_local, L.coords_per_world],
+        wp.launch(kernels.write_targets_kernel, dim=(W, N, NUM_JOINTS), inputs=[self.targets, L.coord_local, L.coords_per_world],
                   outputs=[self.control.joint_target_q], device=self.device)
         wp.launch(kernels.push_payload_kernel, dim=W, inputs=[self.push, L.payload_dof_local, L.dofs_per_world],
                   outputs=[self.state_0.joint_qd, self._prev_payload_vel], device=self.device)
