@@ -59,6 +59,13 @@ def _carry_tree(envs, env_states, obs) -> dict:
     return tree
 
 
+def _restore_obs(fresh: dict, saved: dict) -> dict:
+    """The checkpoint's observations; an observation the checkpoint predates (a view added to
+    the env since) keeps its value from the fresh reset."""
+    kept = {k: fresh[k] for k in fresh if k in saved}
+    return {**fresh, **serialization.from_state_dict(kept, {k: saved[k] for k in kept})}
+
+
 def _restore(path: str, envs, ts, env_states, obs):
     """Rebuild (train_state, env_states, obs, metadata) from a checkpoint, using freshly
     initialized objects as structure templates."""
@@ -66,8 +73,8 @@ def _restore(path: str, envs, ts, env_states, obs):
     to_jax = lambda tree: jax.tree.map(jnp.asarray, tree)  # noqa: E731
     one = len(envs) == 1
     ts = to_jax(serialization.from_state_dict(ts, raw["train_state"]))
-    obs = to_jax(serialization.from_state_dict(obs[0] if one else obs, raw["obs"]))
-    obs = [obs] if one else obs
+    saved_obs = [raw["obs"]] if one else [raw["obs"][str(g)] for g in range(len(envs))]
+    obs = [to_jax(_restore_obs(fresh, saved)) for fresh, saved in zip(obs, saved_obs)]
     template = _carry_tree(envs, env_states, obs).get("env_state")
     if "env_state" in raw and template is not None:
         saved = serialization.from_state_dict(template, raw["env_state"])

@@ -144,3 +144,12 @@ def test_run_logger_new_keys_and_resume(tmp_path):
     with RunLogger(tmp_path, tensorboard=False) as log:
         log.log({"c": 1.0}, step=1)
     assert [list(r) for r in _csv_rows(tmp_path / "metrics.csv")] == [["step", "c"]]
+
+
+def test_an_observation_added_after_the_checkpoint_keeps_its_fresh_value():
+    # a run checkpointed before the env gained an observation view still resumes
+    fresh = {"proprio": np.zeros((2, 3), np.float32), "robot_anchor": np.ones((2, 2, 3), np.float32)}
+    saved = {"proprio": np.full((2, 3), 7.0, np.float32)}
+    restored = runner._restore_obs(fresh, saved)
+    np.testing.assert_array_equal(restored["proprio"], saved["proprio"])
+    np.testing.assert_array_equal(restored["robot_anchor"], fresh["robot_anchor"])
