@@ -144,7 +144,7 @@ class Transition:
 
 
 @flax.struct.dataclass
-class _Samples:
+class Samples:
     """Per-sample training data, every field ``[T, W, ...]`` (a Transition plus GAE outputs)."""
 
     obs: dict
@@ -220,7 +220,8 @@ def adapt_learning_rate(
     return jnp.clip(lr, lr_min, lr_max)
 
 
-def _obs_for_net(config: PPOConfig, normalizer: NormalizerState, obs) -> dict:
+def network_inputs(config: PPOConfig, normalizer: NormalizerState, obs) -> dict:
+    """The observations as actor and critic read them: the network keys, normalized."""
     obs = {k: obs[k] for k in OBS_KEYS}
     return normalize(normalizer, obs, config.obs_clip) if config.normalize_obs else obs
 
@@ -234,12 +235,19 @@ def make_policy(
     """
 
     def policy(params, normalizer, obs, key=None):
-        mean, log_std = networks.actor(params, _obs_for_net(config, normalizer, obs))
+        mean, log_std = networks.actor(params, network_inputs(config, normalizer, obs))
         if deterministic:
             return mean
         return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
 
     return policy
+
+
+def sample_action(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(action, log_prob)`` of one draw from the diagonal Gaussian; ``log_std`` as ``mean``'s shape."""
+    # a = μ + σ ε, ε ~ N(0, I); the env is responsible for clipping/scaling actions.
+    action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    return action, losses.gaussian_log_prob(action, mean, log_std)
 
 
 def _info_step_metrics(info: Mapping[str, Any], done: jax.Array, num_envs: int) -> dict:
@@ -288,17 +296,15 @@ def make_rollout(env, config: PPOConfig, networks: Networks) -> Callable:
         def step(carry, _):
             key, env_state, obs = carry
             key, action_key = jax.random.split(key)
-            net_obs = _obs_for_net(config, ts.normalizer, obs)
+            net_obs = network_inputs(config, ts.normalizer, obs)
             mean, log_std = networks.actor(ts.params, net_obs)
             value = networks.critic(ts.params, net_obs)
             log_std = jnp.broadcast_to(log_std, mean.shape)
-            # a = μ + σ ε, ε ~ N(0, I); the env is responsible for clipping/scaling actions.
-            action = mean + jnp.exp(log_std) * jax.random.normal(action_key, mean.shape)
-            log_prob = losses.gaussian_log_prob(action, mean, log_std)
+            action, log_prob = sample_action(action_key, mean, log_std)
             env_state, next_obs, reward, terminated, truncated, info = env.step(env_state, action)
             # V of the pre-reset observation: exact bootstrap on time-outs (GAE uses it).
             next_value = networks.critic(
-                ts.params, _obs_for_net(config, ts.normalizer, info["final_obs"])
+                ts.params, network_inputs(config, ts.normalizer, info["final_obs"])
             )
             transition = Transition(
                 obs={k: obs[k] for k in OBS_KEYS},
@@ -355,17 +361,12 @@ def _rollout_value_stats(advantages, returns, values, axis_name) -> dict:
     }
 
 
-def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] = None) -> Callable:
-    """Build ``update(train_state, batch) -> (train_state, metrics)`` for a ``Transition [T, W, ...]``.
+def make_loss(config: PPOConfig, networks: Networks) -> Callable:
+    """Build ``loss(params, normalizer, minibatch: Samples, advantage) -> (loss, aux)``: the
+    PPO objective of one minibatch (``advantage`` as the update feeds it, normalized or not)."""
 
-    With ``axis_name`` the function must run under ``shard_map`` with ``batch`` sharded along W
-    (see ``shard_update``); ``W`` is then the per-device env count.
-    """
-    tx = make_optimizer(config)
-    num_mb = config.num_minibatches
-
-    def loss_fn(params, normalizer, mb: _Samples, advantage):
-        net_obs = _obs_for_net(config, normalizer, mb.obs)
+    def loss_fn(params, normalizer, mb: Samples, advantage):
+        net_obs = network_inputs(config, normalizer, mb.obs)
         mean, log_std = networks.actor(params, net_obs)
         value = networks.critic(params, net_obs)
         log_std = jnp.broadcast_to(log_std, mean.shape)
@@ -399,28 +400,45 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
         )
         return loss, aux
 
-    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    return loss_fn
+
+
+def gae_samples(config: PPOConfig, batch: Transition) -> Samples:
+    """The rollout with its GAE advantages and returns, every field ``[T, W, ...]``."""
+    advantages, returns = losses.compute_gae(
+        batch.reward,
+        batch.value,
+        batch.next_value,
+        batch.terminated,
+        batch.truncated,
+        config.gamma,
+        config.gae_lambda,
+    )
+    return Samples(
+        obs=batch.obs,
+        action=batch.action,
+        log_prob=batch.log_prob,
+        value=batch.value,
+        action_mean=batch.action_mean,
+        action_log_std=batch.action_log_std,
+        advantage=advantages,
+        ret=returns,
+    )
+
+
+def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] = None) -> Callable:
+    """Build ``update(train_state, batch) -> (train_state, metrics)`` for a ``Transition [T, W, ...]``.
+
+    With ``axis_name`` the function must run under ``shard_map`` with ``batch`` sharded along W
+    (see ``shard_update``); ``W`` is then the per-device env count.
+    """
+    tx = make_optimizer(config)
+    num_mb = config.num_minibatches
+    grad_fn = jax.value_and_grad(make_loss(config, networks), has_aux=True)
 
     def update(ts: TrainState, batch: Transition):
-        advantages, returns = losses.compute_gae(
-            batch.reward,
-            batch.value,
-            batch.next_value,
-            batch.terminated,
-            batch.truncated,
-            config.gamma,
-            config.gae_lambda,
-        )
-        samples = _Samples(
-            obs=batch.obs,
-            action=batch.action,
-            log_prob=batch.log_prob,
-            value=batch.value,
-            action_mean=batch.action_mean,
-            action_log_std=batch.action_log_std,
-            advantage=advantages,
-            ret=returns,
-        )
+        samples = gae_samples(config, batch)
+        advantages, returns = samples.advantage, samples.ret
         if axis_name is None:
             num_devices, device = 1, 0
         else:
