@@ -38,6 +38,11 @@ vmapped per robot it stays a batched matmul, whereas ``lax.conv_general_dilated`
 grouped convolution whose kernel gradient XLA:CPU computes 7-15x slower (measured, N=2..6).
 ``conv_impl="xla"`` selects ``lax.conv_general_dilated``.
 
+``matmul_dtype="bfloat16"`` runs every Dense and im2col-conv matmul with its operands rounded
+to bf16 and the products accumulated and returned in float32 (forward and backward, see
+``low_precision_matmul``); parameters, activations and everything downstream (log-probs,
+losses) stay float32. ``"float32"`` is the plain path. The ``"xla"`` conv stays float32.
+
 Channel / latent / hidden sizes are constructor arguments defaulting to the paper values so
 that tests can run small models; the layer structure is fixed.
 """
@@ -45,6 +50,7 @@ that tests can run small models; the layer structure is fixed.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, Mapping, Sequence
 
 import flax.linen as nn
@@ -57,6 +63,7 @@ OBS_KEYS: tuple[str, str] = ("proprio", "height_scan")
 
 ENCODER_MODES = ("per_robot", "shared")
 CONV_IMPLS = ("im2col", "xla")
+MATMUL_DTYPES = ("float32", "bfloat16")
 
 Params = Any  # nested dict of arrays: {"actor": {...}, "critic": {...}}
 Obs = Mapping[str, jax.Array]
@@ -82,16 +89,69 @@ def im2col_3x3(x: jax.Array, stride: int) -> jax.Array:
     return jnp.concatenate(cols, axis=-1)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def low_precision_matmul(x: jax.Array, w: jax.Array, dtype) -> jax.Array:
+    """``x[..., K] @ w[K, F]`` for float32 ``x`` and ``w``: operands rounded to ``dtype``, products
+    accumulated and returned in float32. Its gradient does the same with the cotangent, so the
+    backward matmuls also run in ``dtype`` while the weight gradient stays float32 (plain autodiff
+    would contract the float32 cotangent with the rounded operands and round the gradients)."""
+    return _low_precision_matmul_fwd(x, w, dtype)[0]
+
+
+def _dot_f32(a, b, contract_a, contract_b):
+    return lax.dot_general(a, b, ((contract_a, contract_b), ((), ())), preferred_element_type=jnp.float32)
+
+
+def _low_precision_matmul_fwd(x, w, dtype):
+    x_low, w_low = x.astype(dtype), w.astype(dtype)
+    return _dot_f32(x_low, w_low, (x.ndim - 1,), (0,)), (x_low, w_low)
+
+
+def _low_precision_matmul_bwd(dtype, residuals, g):
+    x_low, w_low = residuals
+    g_low = g.astype(dtype)
+    batch_axes = tuple(range(g.ndim - 1))
+    dx = _dot_f32(g_low, w_low, (g.ndim - 1,), (1,))  # [..., F] . [K, F] -> [..., K]
+    dw = _dot_f32(x_low, g_low, batch_axes, batch_axes)  # [..., K] . [..., F] -> [K, F]
+    return dx, dw
+
+
+low_precision_matmul.defvjp(_low_precision_matmul_fwd, _low_precision_matmul_bwd)
+
+
+def matmul(x: jax.Array, w: jax.Array, matmul_dtype: str) -> jax.Array:
+    """``x @ w`` in ``matmul_dtype`` (one of ``MATMUL_DTYPES``; float32 is the plain ``@``)."""
+    if matmul_dtype == "float32":
+        return x @ w
+    return low_precision_matmul(x, w, jnp.dtype(matmul_dtype))
+
+
+def _dense_dot_general(lhs, rhs, dimension_numbers, precision=None, *, matmul_dtype: str):
+    """``nn.Dense``'s contraction (last input axis with the kernel's first) through ``matmul``."""
+    assert dimension_numbers == (((lhs.ndim - 1,), (0,)), ((), ())), dimension_numbers
+    return matmul(lhs, rhs, matmul_dtype)
+
+
+def dense(features: int, matmul_dtype: str = "float32", **kwargs) -> nn.Dense:
+    """``nn.Dense(features, **kwargs)`` whose matmul runs in ``matmul_dtype`` (same parameters)."""
+    if matmul_dtype == "float32":
+        return nn.Dense(features, **kwargs)
+    return nn.Dense(features, dot_general=functools.partial(_dense_dot_general, matmul_dtype=matmul_dtype),
+                    **kwargs)
+
+
 class Conv3x3(nn.Module):
     """3x3 "SAME" convolution, NHWC, with ``nn.Conv``'s parameters and init.
 
     ``impl="im2col"``: patches @ kernel (see the module docstring for why);
     ``impl="xla"``: ``lax.conv_general_dilated``. Both equal ``nn.Conv`` (tested).
+    ``matmul_dtype`` applies to the im2col matmul only.
     """
 
     features: int
     strides: int = 1
     impl: str = "im2col"
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -99,7 +159,7 @@ class Conv3x3(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, cin, self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         if self.impl == "im2col":
-            y = im2col_3x3(x, self.strides) @ kernel.reshape(9 * cin, self.features)
+            y = matmul(im2col_3x3(x, self.strides), kernel.reshape(9 * cin, self.features), self.matmul_dtype)
         elif self.impl == "xla":
             y = lax.conv_general_dilated(
                 x, kernel, (self.strides,) * 2, "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
@@ -115,14 +175,15 @@ class HeightScanEncoder(nn.Module):
     conv_channels: tuple[int, int] = (16, 32)
     latent_dim: int = 64
     conv_impl: str = "im2col"
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, scan: jax.Array) -> jax.Array:
         x = scan[..., None]  # [B, 24, 12, 1]: single input channel
-        x = nn.relu(Conv3x3(self.conv_channels[0], 1, self.conv_impl)(x))  # [B, 24, 12, 16]
-        x = nn.relu(Conv3x3(self.conv_channels[1], 2, self.conv_impl)(x))  # [B, 12, 6, 32]
+        x = nn.relu(Conv3x3(self.conv_channels[0], 1, self.conv_impl, self.matmul_dtype)(x))  # [B, 24, 12, 16]
+        x = nn.relu(Conv3x3(self.conv_channels[1], 2, self.conv_impl, self.matmul_dtype)(x))  # [B, 12, 6, 32]
         x = x.reshape(x.shape[0], -1)  # [B, 12*6*32]
-        return nn.relu(nn.Dense(self.latent_dim)(x))
+        return nn.relu(dense(self.latent_dim, self.matmul_dtype)(x))
 
 
 class ScanEncoders(nn.Module):
@@ -132,6 +193,7 @@ class ScanEncoders(nn.Module):
     conv_channels: tuple[int, int] = (16, 32)
     latent_dim: int = 64
     conv_impl: str = "im2col"
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, scans: jax.Array) -> jax.Array:
@@ -145,11 +207,13 @@ class ScanEncoders(nn.Module):
                 variable_axes={"params": 0},
                 split_rngs={"params": True},
             )
-            return vmapped(self.conv_channels, self.latent_dim, self.conv_impl, name="per_robot")(scans)
+            return vmapped(self.conv_channels, self.latent_dim, self.conv_impl, self.matmul_dtype,
+                           name="per_robot")(scans)
         if self.mode == "shared":
             b, n = scans.shape[:2]
             # Fold robots into the batch: one parameter set sees every robot's scan.
-            lat = HeightScanEncoder(self.conv_channels, self.latent_dim, self.conv_impl, name="shared")(
+            lat = HeightScanEncoder(self.conv_channels, self.latent_dim, self.conv_impl, self.matmul_dtype,
+                                    name="shared")(
                 scans.reshape(b * n, *scans.shape[2:])
             )
             return lat.reshape(b, n, -1)
@@ -164,6 +228,7 @@ class Trunk(nn.Module):
     latent_dim: int = 64
     hidden_sizes: tuple[int, ...] = (512, 256, 128)
     conv_impl: str = "im2col"
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
@@ -173,11 +238,11 @@ class Trunk(nn.Module):
         proprio = proprio.reshape(-1, proprio.shape[-1])
         scans = scans.reshape(-1, *scans.shape[-3:])
         latents = ScanEncoders(
-            self.encoder_mode, self.conv_channels, self.latent_dim, self.conv_impl
+            self.encoder_mode, self.conv_channels, self.latent_dim, self.conv_impl, self.matmul_dtype
         )(scans)
         x = jnp.concatenate([proprio, latents.reshape(latents.shape[0], -1)], axis=-1)
         for size in self.hidden_sizes:
-            x = nn.elu(nn.Dense(size)(x))
+            x = nn.elu(dense(size, self.matmul_dtype)(x))
         return x.reshape(*batch_shape, x.shape[-1])
 
 
@@ -190,9 +255,11 @@ class _Head(nn.Module):
     latent_dim: int = 64
     hidden_sizes: tuple[int, ...] = (512, 256, 128)
     conv_impl: str = "im2col"
+    matmul_dtype: str = "float32"
 
     def features(self, obs: Obs) -> jax.Array:
-        return Trunk(self.encoder_mode, self.conv_channels, self.latent_dim, self.hidden_sizes, self.conv_impl)(obs)
+        return Trunk(self.encoder_mode, self.conv_channels, self.latent_dim, self.hidden_sizes, self.conv_impl,
+                     self.matmul_dtype)(obs)
 
 
 class Actor(_Head):
@@ -205,7 +272,7 @@ class Actor(_Head):
     def __call__(self, obs: Obs) -> tuple[jax.Array, jax.Array]:
         x = self.features(obs)
         # Small output init so the initial policy mean is ~0 and exploration is set by log_std.
-        mean = nn.Dense(self.action_dim, kernel_init=nn.initializers.orthogonal(0.01))(x)
+        mean = dense(self.action_dim, self.matmul_dtype, kernel_init=nn.initializers.orthogonal(0.01))(x)
         log_std = self.param(
             "log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,)
         )
@@ -217,7 +284,7 @@ class Critic(_Head):
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
-        return nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(self.features(obs))[..., 0]
+        return dense(1, self.matmul_dtype, kernel_init=nn.initializers.orthogonal(1.0))(self.features(obs))[..., 0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,16 +311,20 @@ def make_networks(
     latent_dim: int = 64,
     conv_channels: Sequence[int] = (16, 32),
     conv_impl: str = "im2col",
+    matmul_dtype: str = "float32",
 ) -> Networks:
     """Build the actor-critic. ``action_dim`` is ``16*N`` for the real env."""
     if encoder_mode not in ENCODER_MODES:
         raise ValueError(f"encoder_mode must be one of {ENCODER_MODES}, got {encoder_mode!r}")
+    if matmul_dtype not in MATMUL_DTYPES:
+        raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got {matmul_dtype!r}")
     trunk_kw = dict(
         encoder_mode=encoder_mode,
         conv_channels=tuple(conv_channels),
         latent_dim=latent_dim,
         hidden_sizes=tuple(hidden_sizes),
         conv_impl=conv_impl,
+        matmul_dtype=matmul_dtype,
     )
     actor = Actor(action_dim=action_dim, init_log_std=init_log_std, **trunk_kw)
     critic = Critic(**trunk_kw)

@@ -94,6 +94,9 @@ class PPOConfig:
     """Channels of the two height-scan conv layers."""
     conv_impl: str = "im2col"
     """Conv implementation: ``"im2col"`` (patches @ kernel, fast per-robot gradients) or ``"xla"``."""
+    matmul_dtype: str = "float32"
+    """Dense / im2col-conv matmuls of actor and critic: ``"float32"`` or ``"bfloat16"`` (bf16
+    operands, float32 parameters, accumulation and outputs; ``algos.networks``)."""
     normalize_obs: bool = True
     """Running mean/std normalization of the observations in ``normalize_keys``."""
     normalize_keys: tuple[str, ...] = ("proprio",)
@@ -166,6 +169,7 @@ def make_networks_from_config(config: PPOConfig, action_dim: int) -> Networks:
         latent_dim=config.latent_dim,
         conv_channels=config.conv_channels,
         conv_impl=config.conv_impl,
+        matmul_dtype=config.matmul_dtype,
     )
 
 
