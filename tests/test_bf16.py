@@ -91,3 +91,13 @@ def test_one_bf16_update_reaches_the_float32_update_loss(setup):
     assert all(x.dtype == jnp.float32 for x in leaves[2])  # parameters and optimizer stay float32
     step32, step16 = (jnp.concatenate([(a - b).ravel() for a, b in zip(new, leaves[0])]) for new in leaves[1:])
     assert float(step32 @ step16 / (jnp.linalg.norm(step32) * jnp.linalg.norm(step16))) > 0.99
+
+
+def test_training_cli_ppo_set_reaches_the_networks():
+    from scenarios.train import parse_args, parse_overrides, ppo_config
+
+    args = parse_args(["--ppo-set", "matmul_dtype=bfloat16"])
+    config = ppo_config(args.envs, args.encoder, parse_overrides(args.ppo_overrides))
+    assert config.matmul_dtype == "bfloat16" and ppo.PPOConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(ValueError, match="matmul_dtype"):
+        ppo.make_networks_from_config(ppo.PPOConfig(matmul_dtype="float16"), 32)
