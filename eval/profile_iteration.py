@@ -1,0 +1,347 @@
+"""Where one PPO iteration's time goes: the rollout and the update split into their pieces,
+the runner's device->host reads, and the compilations of steady-state iterations.
+
+    python -m eval.profile_iteration --robots 4 --worlds 2048 --device cuda:0 --repeats 10 \
+        --json eval/results/profile_gpu_n4_w2048.json [--ppo-set matmul_dtype=bfloat16 ...]
+
+The environment is the real ``TeamCarryEnv`` (``scenarios.teams.scenario``), the PPO config
+the training CLI's (Table IV defaults, ``--ppo-set`` overrides). Every timing is the median of
+``--repeats`` calls of a jitted function, each ended by ``jax.block_until_ready``, after one
+call that compiles and warms it up. A piece is timed for one iteration's worth of its work
+(T = ``num_steps`` env steps, E x M = ``update_epochs`` x ``num_minibatches`` minibatches):
+
+``iteration``  the runner's loop (``algos.runner.train``): ``ppo.make_rollout``, ``ppo.make_update``
+               and the host reads; one iteration compiles, ``repeats`` more are timed while
+               ``jax.monitoring`` counts backend compilations and traces (both must stay 0);
+``rollout``    ``physics``: ``env.fns.step`` alone in a T-step ``lax.scan`` (``eval.bench``'s
+               ``env_bare`` without the policy); ``env_step``: the full ``env.step``
+               (observations, rewards, resets) with the same fixed actions; ``policy_forward``:
+               actor + critic on a [W] batch, T times; ``action_sampling``: Gaussian draw and
+               log-prob, T times;
+``update``     ``gae``; ``minibatch_grad``: the loss's ``value_and_grad`` on one minibatch (an
+               update runs E x M); ``optimizer_step``: clip + Adam, one of E x M steps run in a
+               scan; ``normalizer_update``;
+``shares``     each piece over its whole (the ``iteration`` medians).
+
+The fixed actions are N(0, std) draws at the policy's initial std, so the physics meets the
+load an untrained policy gives it (a standing team takes far fewer solver iterations, see
+``eval.bench``); ``physics`` and ``env_step`` start every call from the simulator state the
+timed iterations left (``env.save_state`` / ``restore_state``), so they do the same work.
+Writes the command, device, versions and every number (``eval.bench``'s conventions) and
+prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import os
+import sys
+import time
+from typing import Callable
+
+import numpy as np
+
+#: ``jax.monitoring`` duration events of an XLA compilation and of a jaxpr trace.
+BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
+
+#: The device->host reads of one ``runner.train`` iteration (read from ``algos/runner.py``), in
+#: its order; its two ``jax.block_until_ready`` calls wait for the device but copy nothing.
+HOST_READS = {
+    "rollout_metrics": "jax.device_get of the rollout's metrics (RolloutGroup.rollout)",
+    "iteration_counter": "int(ts.iteration)",
+    "update_metrics": "jax.device_get of the update's metrics (runner's scalar read)",
+}
+
+
+def median_seconds(fn: Callable, *args, repeats: int, before: Callable | None = None) -> float:
+    """Median seconds of ``fn(*args)`` to its results being ready, after one warm-up call;
+    ``before()`` runs untimed ahead of every call."""
+    import jax
+
+    before = before or (lambda: None)
+    before()
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        before()
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+@contextlib.contextmanager
+def count_compilations():
+    """``{"backend_compiles", "jaxpr_traces"}`` counted while inside the block."""
+    import jax
+
+    counts = {"backend_compiles": 0, "jaxpr_traces": 0}
+
+    def listener(event, duration_secs, **_):
+        if event == BACKEND_COMPILE_EVENT:
+            counts["backend_compiles"] += 1
+        elif event == TRACE_EVENT:
+            counts["jaxpr_traces"] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield counts
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
+def profile_iterations(env, config, networks, repeats: int, jit: Callable) -> tuple[dict, dict]:
+    """Runner iterations: one that compiles, then ``repeats`` timed ones. Returns the medians
+    and what the pieces are timed on: the last rollout's batch and the train state it was
+    updated from."""
+    import jax
+
+    from algos import ppo
+
+    reset_key, init_key = jax.random.split(jax.random.PRNGKey(0))
+    env_state, obs = jit(env.reset)(reset_key)
+    ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs)
+    rollout, update = jit(ppo.make_rollout(env, config, networks)), jit(ppo.make_update(config, networks))
+
+    def iteration(ts, env_state, obs):
+        t0 = time.perf_counter()
+        ts, env_state, obs, batch, rollout_metrics = rollout(ts, env_state, obs)
+        jax.block_until_ready(batch)
+        t1 = time.perf_counter()
+        new_ts, update_metrics = update(ts, batch)
+        jax.block_until_ready(new_ts)
+        t2 = time.perf_counter()
+        # The runner's reads, each timed on its own after the device is done.
+        jax.device_get(rollout_metrics)
+        t3 = time.perf_counter()
+        int(new_ts.iteration)
+        t4 = time.perf_counter()
+        jax.device_get(update_metrics)
+        t5 = time.perf_counter()
+        times = {"rollout_s": t1 - t0, "update_s": t2 - t1, "rollout_metrics_s": t3 - t2,
+                 "iteration_counter_s": t4 - t3, "update_metrics_s": t5 - t4}
+        arrays = len(rollout_metrics) + 1 + len(update_metrics)
+        return (new_ts, env_state, obs), (ts, batch), times, arrays
+
+    t0 = time.perf_counter()
+    carry, _, _, arrays = iteration(ts, env_state, obs)
+    warmup_s = time.perf_counter() - t0
+    runs = []
+    with count_compilations() as compilations:
+        for _ in range(repeats):
+            carry, (ts_before_update, batch), times, arrays = iteration(*carry)
+            runs.append(times)
+    med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    host_s = med["rollout_metrics_s"] + med["iteration_counter_s"] + med["update_metrics_s"]
+    samples = config.num_steps * env.num_envs
+    out = {
+        "iteration": {"rollout_s": med["rollout_s"], "update_s": med["update_s"], "host_reads_s": host_s,
+                      "iteration_s": med["rollout_s"] + med["update_s"] + host_s, "first_iteration_s": warmup_s,
+                      "samples_per_iteration": samples,
+                      # as the runner reports it: samples over rollout + update
+                      "samples_per_s": samples / (med["rollout_s"] + med["update_s"])},
+        "host_syncs": {"transfers_per_iteration": len(HOST_READS), "arrays_per_iteration": arrays,
+                       "seconds_per_iteration": host_s,
+                       **{f"{name}_s": med[f"{name}_s"] for name in HOST_READS}},
+        "recompilations": {"steady_state_iterations": repeats, **compilations},
+    }
+    return out, {"ts": ts_before_update, "env_state": carry[1], "batch": batch}
+
+
+def profile_rollout(env, config, networks, state: dict, repeats: int, jit: Callable) -> dict:
+    """The rollout's pieces, each for T env steps (the whole is timed by ``profile_iterations``)."""
+    import jax
+    import jax.numpy as jnp
+    import warp as wp
+    from jax import lax
+
+    from algos import ppo
+
+    T, W = config.num_steps, env.num_envs
+    ts, batch = state["ts"], state["batch"]
+    # numpy draws: eager jax.random would compile a program for them
+    noise = np.random.default_rng(1).normal(size=(T, W, env.action_dim))
+    actions = jnp.asarray(math.exp(config.init_log_std) * noise, jnp.float32)
+    push = jnp.zeros((W, 3), jnp.float32)
+    saved = env.save_state(state["env_state"])
+
+    def restore():
+        env.restore_state(saved)
+        wp.synchronize_device(env.sim.device)  # the restore's copies and kernels are done
+
+    def physics(actions):
+        def body(checksum, action):
+            ro = env.fns.step(env.joint_targets(env.clip_actions(action)).astype(jnp.float32), push)
+            return checksum + jnp.sum(ro["joint_q"]), None  # a consumed read-out keeps the call
+
+        return lax.scan(body, jnp.zeros(()), actions)[0]
+
+    def env_steps(env_state, actions):
+        def body(s, action):
+            s, obs, reward, terminated, truncated, info = env.step(s, action)
+            return s, (obs, reward, terminated, truncated, info)  # kept, as the rollout keeps them
+
+        return lax.scan(body, env_state, actions)
+
+    def policy_forward(params, normalizer, obs):
+        def body(_, o):
+            net_obs = ppo.network_inputs(config, normalizer, o)
+            return None, (networks.actor(params, net_obs)[0], networks.critic(params, net_obs))
+
+        return lax.scan(body, None, obs)[1]
+
+    def action_sampling(key, mean, log_std):
+        def body(key, x):
+            key, sample_key = jax.random.split(key)
+            return key, ppo.sample_action(sample_key, *x)
+
+        return lax.scan(body, key, (mean, log_std))[1]
+
+    return {
+        "steps": T,
+        "physics_s": median_seconds(jit(physics), actions, repeats=repeats, before=restore),
+        "env_step_s": median_seconds(jit(env_steps), state["env_state"], actions, repeats=repeats, before=restore),
+        "policy_forward_s": median_seconds(jit(policy_forward), ts.params, ts.normalizer, batch.obs,
+                                           repeats=repeats),
+        "action_sampling_s": median_seconds(jit(action_sampling), jax.random.PRNGKey(2), batch.action_mean,
+                                            batch.action_log_std, repeats=repeats),
+    }
+
+
+def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -> dict:
+    """The update's pieces: GAE, one minibatch gradient, one optimizer step, the normalizer (the
+    whole is timed by ``profile_iterations``)."""
+    import jax
+    import optax
+    from jax import lax
+
+    from algos import losses, ppo
+    from algos.normalizer import update_normalizer
+
+    ts, batch = state["ts"], state["batch"]
+    steps = config.update_epochs * config.num_minibatches
+    gae = jit(lambda b: ppo.gae_samples(config, b))
+
+    def first_minibatch(samples):
+        """The first T W / M samples and their advantages as the update feeds them."""
+        size = samples.ret.size // config.num_minibatches
+        mb = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:size], samples)
+        return mb, losses.normalize_advantages(mb.advantage, None) if config.normalize_advantage else mb.advantage
+
+    minibatch, advantage = jit(first_minibatch)(gae(batch))
+    grad = jit(jax.value_and_grad(ppo.make_loss(config, networks), has_aux=True))
+    _, grads = grad(ts.params, ts.normalizer, minibatch, advantage)
+    tx = ppo.make_optimizer(config)
+
+    def optimizer_steps(params, opt_state, grads):
+        def body(carry, _):
+            params, opt_state = carry
+            updates, opt_state = tx.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), None
+
+        return lax.scan(body, (params, opt_state), None, length=steps)[0]
+
+    return {
+        "minibatches": steps,
+        "gae_s": median_seconds(gae, batch, repeats=repeats),
+        "minibatch_grad_s": median_seconds(grad, ts.params, ts.normalizer, minibatch, advantage, repeats=repeats),
+        "optimizer_step_s": median_seconds(jit(optimizer_steps), ts.params, ts.opt_state, grads,
+                                           repeats=repeats) / steps,
+        "normalizer_update_s": median_seconds(jit(update_normalizer), ts.normalizer, batch.obs, repeats=repeats),
+    }
+
+
+def shares(it: dict, roll: dict, upd: dict) -> dict:
+    """Each piece over the whole it belongs to (E x M minibatch gradients and optimizer steps)."""
+    n, rollout_s, update_s = upd["minibatches"], it["rollout_s"], it["update_s"]
+    return {
+        "update_of_rollout_and_update": update_s / (rollout_s + update_s),
+        "host_reads_of_iteration": it["host_reads_s"] / it["iteration_s"],
+        **{f"{k}_of_rollout": roll[f"{k}_s"] / rollout_s
+           for k in ("physics", "env_step", "policy_forward", "action_sampling")},
+        "gae_of_update": upd["gae_s"] / update_s,
+        "minibatch_grads_of_update": n * upd["minibatch_grad_s"] / update_s,
+        "optimizer_steps_of_update": n * upd["optimizer_step_s"] / update_s,
+        "normalizer_update_of_update": upd["normalizer_update_s"] / update_s,
+    }
+
+
+def table(out: dict) -> str:
+    it, roll, upd, sh = out["iteration"], out["rollout"], out["update"], out["shares"]
+    n, T = upd["minibatches"], roll["steps"]
+    hs = out["host_syncs"]
+    rows = [
+        ("iteration (runner loop)", it["iteration_s"], ""),
+        ("  rollout (make_rollout)", it["rollout_s"], f"{it['rollout_s'] / it['iteration_s']:.1%} of iteration"),
+        (f"    physics (fns.step x {T})", roll["physics_s"], f"{sh['physics_of_rollout']:.1%} of rollout"),
+        (f"    env step (x {T}, physics in it)", roll["env_step_s"], f"{sh['env_step_of_rollout']:.1%} of rollout"),
+        (f"    policy forward (x {T})", roll["policy_forward_s"], f"{sh['policy_forward_of_rollout']:.1%} of rollout"),
+        (f"    action sampling (x {T})", roll["action_sampling_s"],
+         f"{sh['action_sampling_of_rollout']:.1%} of rollout"),
+        ("  update (make_update)", it["update_s"], f"{sh['update_of_rollout_and_update']:.1%} of rollout + update"),
+        ("    GAE", upd["gae_s"], f"{sh['gae_of_update']:.1%} of update"),
+        (f"    minibatch grad (x {n})", n * upd["minibatch_grad_s"],
+         f"{sh['minibatch_grads_of_update']:.1%} of update"),
+        (f"    optimizer step (x {n})", n * upd["optimizer_step_s"],
+         f"{sh['optimizer_steps_of_update']:.1%} of update"),
+        ("    normalizer update", upd["normalizer_update_s"], f"{sh['normalizer_update_of_update']:.1%} of update"),
+        (f"  host reads ({hs['transfers_per_iteration']} transfers, {hs['arrays_per_iteration']} arrays)",
+         it["host_reads_s"], f"{sh['host_reads_of_iteration']:.1%} of iteration"),
+    ]
+    lines = [f"{'piece':<40} {'ms':>10}  share"] + [f"{name:<40} {1e3 * s:>10.2f}  {share}" for name, s, share in rows]
+    rc = out["recompilations"]
+    lines.append(f"{it['samples_per_s']:.0f} samples/s; {rc['backend_compiles']} compilations and "
+                 f"{rc['jaxpr_traces']} traces in {rc['steady_state_iterations']} steady-state iterations")
+    return "\n".join(lines)
+
+
+def main(argv=None, compiler_options: dict | None = None) -> dict:
+    """``compiler_options`` go to every ``jax.jit`` (the tests cut CPU compile time with them)."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--robots", type=int, default=4)
+    p.add_argument("--worlds", type=int, default=2048)
+    p.add_argument("--device", default=None, help="Warp device (cpu, cuda:0); default: Warp's default")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--ppo-set", action="append", default=[], metavar="PATH=VALUE", dest="ppo_overrides",
+                   help="override a PPOConfig field as scenarios.train does (repeatable)")
+    p.add_argument("--json", default=None, help="write the results here")
+    args = p.parse_args(argv)
+
+    import jax
+
+    from algos import ppo
+    from eval.bench import device_name, peak_memory, versions, write_json
+    from newtoncarry.env import TeamCarryEnv
+    from scenarios.teams import scenario
+    from scenarios.train import parse_overrides, ppo_config
+
+    def jit(f):
+        return jax.jit(f, compiler_options=compiler_options)
+
+    t0 = time.perf_counter()
+    env = TeamCarryEnv(scenario(robots=args.robots, envs=args.worlds, device=args.device))
+    build_s = time.perf_counter() - t0
+    config = ppo_config(args.worlds, "per_robot", parse_overrides(args.ppo_overrides))
+    networks = ppo.make_networks_from_config(config, env.action_dim)
+    out = {"command": " ".join(["python -m eval.profile_iteration", *(sys.argv[1:] if argv is None else argv)]),
+           "robots": args.robots, "worlds": args.worlds, "device": device_name(args.device),
+           "jax_device": jax.devices()[0].device_kind, "versions": versions(), "graph_mode": env.fns.graph_mode.name,
+           "repeats": args.repeats, "ppo": config.to_dict(), "build_s": build_s, "host_reads": HOST_READS}
+    iteration, state = profile_iterations(env, config, networks, args.repeats, jit)
+    out.update(iteration)
+    out["rollout"] = profile_rollout(env, config, networks, state, args.repeats, jit)
+    out["update"] = profile_update(config, networks, state, args.repeats, jit)
+    out["shares"] = shares(out["iteration"], out["rollout"], out["update"])
+    out["memory"] = peak_memory()
+    print(table(out), flush=True)
+    if args.json:
+        write_json(args.json, out)
+        print(f"wrote {os.path.relpath(args.json)}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

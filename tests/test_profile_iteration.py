@@ -1,0 +1,46 @@
+"""The iteration profiler runs on the CPU at a tiny size (N = 2, W = 2, tiny networks, one
+repeat), reports every piece, and sees no compilation in steady-state iterations."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from eval import profile_iteration
+from tests.toy_env import FAST_COMPILE
+
+TINY = ["hidden_sizes=32,32", "latent_dim=8", "conv_channels=4,8", "num_steps=4", "num_minibatches=2",
+        "update_epochs=2"]
+
+
+def test_compilation_counter_sees_a_new_program_and_not_a_cached_one():
+    f, x = jax.jit(lambda x: x * 3.0 + 1.0), np.ones(3, np.float32)  # numpy: no eager program
+    with profile_iteration.count_compilations() as counts:
+        f(x).block_until_ready()
+        f(x + 1.0).block_until_ready()
+    assert counts == {"backend_compiles": 1, "jaxpr_traces": 1}
+
+
+def test_profile_json_has_every_piece_positive_and_no_steady_state_compilation(tmp_path):
+    path = tmp_path / "profile.json"
+    argv = ["--robots", "2", "--worlds", "2", "--device", "cpu", "--repeats", "1", "--json", str(path)]
+    profile_iteration.main(argv + [a for s in TINY for a in ("--ppo-set", s)], compiler_options=FAST_COMPILE)
+    out = json.loads(path.read_text())
+    assert out["command"].startswith("python -m eval.profile_iteration --robots 2 --worlds 2")
+    assert out["device"].startswith("cpu") and out["versions"]["jax"] and out["robots"] == out["worlds"] == 2
+    assert out["ppo"]["hidden_sizes"] == [32, 32] and out["ppo"]["update_epochs"] == 2  # --ppo-set reached it
+    for section in ("iteration", "rollout", "update", "host_syncs", "shares"):
+        for key, value in out[section].items():
+            assert value > 0, (section, key, value)
+    assert out["recompilations"] == {"steady_state_iterations": 1, "backend_compiles": 0, "jaxpr_traces": 0}
+    it, shares = out["iteration"], out["shares"]
+    assert out["rollout"]["steps"] == 4 and out["update"]["minibatches"] == 4
+    assert it["samples_per_iteration"] == 4 * 2
+    assert it["samples_per_s"] == pytest.approx(8 / (it["rollout_s"] + it["update_s"]))
+    assert shares["update_of_rollout_and_update"] == pytest.approx(it["update_s"] / (it["rollout_s"] + it["update_s"]))
+    assert shares["physics_of_rollout"] == pytest.approx(out["rollout"]["physics_s"] / it["rollout_s"])
+    # the runner's reads: rollout metrics, the iteration counter, update metrics
+    assert out["host_syncs"]["transfers_per_iteration"] == 3 and out["host_syncs"]["arrays_per_iteration"] > 3
