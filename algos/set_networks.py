@@ -171,6 +171,9 @@ def make_set_networks(
         raise ValueError(f"set_mixing must be one of {SET_MIXINGS}, got {set_mixing!r}")
     if action_dim % ROBOT_ACTIONS:
         raise ValueError(f"action_dim must be {ROBOT_ACTIONS} per robot, got {action_dim}")
+    if sizes.pop("matmul_dtype", "float32") != "float32":
+        raise ValueError("matmul_dtype=bfloat16 is built for the per_robot network only; the set and "
+                         "decentralized networks compute in float32")
     sizes = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in sizes.items()}
     head_kw = dict(sizes, mixing=set_mixing, mixing_layers=set_layers, num_heads=set_heads)
     # Decentralized: no mixing block in the actor, so no path from a teammate's inputs to an action.
