@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, Callable, Mapping, Sequence
 
 import flax.linen as nn
@@ -67,6 +68,41 @@ MATMUL_DTYPES = ("float32", "bfloat16")
 
 Params = Any  # nested dict of arrays: {"actor": {...}, "critic": {...}}
 Obs = Mapping[str, jax.Array]
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    """Actor and critic settings (``PPOConfig.network``; defaults: the paper's network)."""
+
+    init_log_std: float = math.log(0.5)
+    """Initial log std of the Gaussian policy: log(0.5), std 0.5 (rsl_rl starts at 1.0). With
+    the arm's smaller action scale the legs can explore at this std without saturating the arm
+    torques (``python -m eval.reward_signal``); at 0.25 the legs only jitter and no step appears
+    (``docs/design.md``)."""
+    policy_arch: str = "per_robot"
+    """``"per_robot"``: the paper's network (this module), its input width fixed by N;
+    ``"set"`` or ``"decentralized"``: one token per robot, the same parameters for any N
+    (``algos.set_networks``)."""
+    encoder_mode: str = "per_robot"
+    """Height-scan encoder of the per_robot arch: ``"per_robot"`` (N parameter sets, paper) or
+    ``"shared"``. The set archs always share one encoder."""
+    hidden_sizes: tuple[int, ...] = (512, 256, 128)
+    """ELU MLP widths of actor and critic trunks."""
+    latent_dim: int = 64
+    """Per-robot height-scan latent size."""
+    conv_channels: tuple[int, int] = (16, 32)
+    """Channels of the two height-scan conv layers."""
+    conv_impl: str = "im2col"
+    """Conv implementation: ``"im2col"`` (patches @ kernel, fast per-robot gradients) or ``"xla"``."""
+    set_mixing: str = "attention"
+    """How the set arch's robots exchange information: ``"attention"`` (multi-head
+    self-attention) or ``"pool"`` (masked mean/max pooling); also the decentralized critic's."""
+    set_layers: int = 2
+    """Mixing blocks of the set arch (and of the decentralized critic)."""
+    set_heads: int = 4
+    """Attention heads; must divide ``hidden_sizes[-1]`` (the token width)."""
+    matmul_dtype: str = "float32"
+    """Dense / im2col-conv matmuls of actor and critic: ``"float32"`` or ``"bfloat16"`` (bf16
+    operands, float32 parameters, accumulation and outputs)."""
 
 
 def _same_padding(size: int, stride: int, k: int = 3) -> tuple[tuple[int, int], int]:

@@ -36,7 +36,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from algos import losses
 from algos import set_networks
-from algos.networks import Networks, make_networks
+from algos.networks import NetworkConfig, Networks, make_networks
 from algos.normalizer import NormalizerState, init_normalizer, normalize, update_normalizer
 from newtoncarry import metrics as metric_names
 
@@ -83,36 +83,8 @@ class PPOConfig:
     """Upper LR bound of the adaptive schedule."""
     normalize_advantage: bool = True
     """Normalize advantages per minibatch (global moments across devices)."""
-    init_log_std: float = math.log(0.5)
-    """Initial log std of the Gaussian policy: log(0.5), std 0.5 (rsl_rl starts at 1.0). With
-    the arm's smaller action scale the legs can explore at this std without saturating the arm
-    torques (``python -m eval.reward_signal``); at 0.25 the legs only jitter and no step appears
-    (``docs/design.md``)."""
-    policy_arch: str = "per_robot"
-    """``"per_robot"``: the paper's network (``algos.networks``), its input width fixed by N;
-    ``"set"`` or ``"decentralized"``: one token per robot, the same parameters for any N
-    (``algos.set_networks``)."""
-    encoder_mode: str = "per_robot"
-    """Height-scan encoder of the per_robot arch: ``"per_robot"`` (N parameter sets, paper) or
-    ``"shared"``. The set archs always share one encoder."""
-    hidden_sizes: tuple[int, ...] = (512, 256, 128)
-    """ELU MLP widths of actor and critic trunks."""
-    latent_dim: int = 64
-    """Per-robot height-scan latent size."""
-    conv_channels: tuple[int, int] = (16, 32)
-    """Channels of the two height-scan conv layers."""
-    conv_impl: str = "im2col"
-    """Conv implementation: ``"im2col"`` (patches @ kernel, fast per-robot gradients) or ``"xla"``."""
-    set_mixing: str = "attention"
-    """How the set arch's robots exchange information: ``"attention"`` (multi-head
-    self-attention) or ``"pool"`` (masked mean/max pooling); also the decentralized critic's."""
-    set_layers: int = 2
-    """Mixing blocks of the set arch (and of the decentralized critic)."""
-    set_heads: int = 4
-    """Attention heads; must divide ``hidden_sizes[-1]`` (the token width)."""
-    matmul_dtype: str = "float32"
-    """Dense / im2col-conv matmuls of actor and critic: ``"float32"`` or ``"bfloat16"`` (bf16
-    operands, float32 parameters, accumulation and outputs; ``algos.networks``)."""
+    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+    """Actor and critic (``NetworkConfig``); ``--ppo-set network.hidden_sizes=256,128``."""
     normalize_obs: bool = True
     """Running mean/std normalization of the observations in ``normalize_keys``."""
     normalize_keys: tuple[str, ...] = ("proprio",)
@@ -127,13 +99,25 @@ class PPOConfig:
         return dataclasses.asdict(self)
 
     @classmethod
+    def from_flat(cls, **kwargs) -> "PPOConfig":
+        """A config from flat keyword arguments, network fields (``hidden_sizes=...``) included."""
+        net_names = {f.name for f in dataclasses.fields(NetworkConfig)}
+        net = {k: kwargs.pop(k) for k in list(kwargs) if k in net_names}
+        base = kwargs.pop("network", NetworkConfig())
+        return cls(network=dataclasses.replace(base, **net), **kwargs)
+
+    @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "PPOConfig":
-        """Inverse of ``to_dict`` (JSON turns tuples into lists; unknown keys are an error)."""
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = set(d) - set(fields)
+        """Inverse of ``to_dict`` (JSON turns tuples into lists; unknown keys are an error). Files
+        written before ``network`` was its own section keep their flat network fields."""
+        tupled = lambda items: {k: tuple(v) if isinstance(v, list) else v for k, v in items}  # noqa: E731
+        d = dict(d)
+        network = d.pop("network", {})
+        names = {f.name for f in dataclasses.fields(cls)} | {f.name for f in dataclasses.fields(NetworkConfig)}
+        unknown = (set(d) | set(network)) - names
         if unknown:
             raise ValueError(f"unknown PPOConfig fields: {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return cls.from_flat(network=NetworkConfig(**tupled(network.items())), **tupled(d.items()))
 
 
 @flax.struct.dataclass
@@ -179,15 +163,16 @@ class Samples:
 
 
 def make_networks_from_config(config: PPOConfig, action_dim: int) -> Networks:
-    sizes = dict(init_log_std=config.init_log_std, hidden_sizes=config.hidden_sizes, latent_dim=config.latent_dim,
-                 conv_channels=config.conv_channels, conv_impl=config.conv_impl,
-                 matmul_dtype=config.matmul_dtype)
-    if config.policy_arch in set_networks.SET_ARCHS:
-        return set_networks.make_set_networks(action_dim, config.policy_arch, config.set_mixing, config.set_layers,
-                                              config.set_heads, **sizes)
-    if config.policy_arch != "per_robot":
-        raise ValueError(f"policy_arch must be one of {POLICY_ARCHS}, got {config.policy_arch!r}")
-    return make_networks(action_dim, encoder_mode=config.encoder_mode, **sizes)
+    """The actor-critic of ``config.network`` for ``action_dim`` (16 N) actions."""
+    net = config.network
+    sizes = dict(init_log_std=net.init_log_std, hidden_sizes=net.hidden_sizes, latent_dim=net.latent_dim,
+                 conv_channels=net.conv_channels, conv_impl=net.conv_impl, matmul_dtype=net.matmul_dtype)
+    if net.policy_arch in set_networks.SET_ARCHS:
+        return set_networks.make_set_networks(action_dim, net.policy_arch, net.set_mixing, net.set_layers,
+                                              net.set_heads, **sizes)
+    if net.policy_arch != "per_robot":
+        raise ValueError(f"policy_arch must be one of {POLICY_ARCHS}, got {net.policy_arch!r}")
+    return make_networks(action_dim, encoder_mode=net.encoder_mode, **sizes)
 
 
 def make_optimizer(config: PPOConfig) -> optax.GradientTransformation:

@@ -100,6 +100,9 @@ def actor_model(policy, opset: int = 17):
     from onnx import TensorProto, helper
 
     config, N = policy.config, policy.num_robots
+    if config.network.policy_arch != "per_robot":
+        raise ValueError(f"ONNX export is built for the per_robot network; this policy is "
+                         f"{config.network.policy_arch!r}")
     shapes = policy.meta["env"]["obs_shapes"]
     actor = jax.tree.map(np.asarray, jax.device_get(policy.params["actor"]))
     g = _Graph()
@@ -109,7 +112,7 @@ def actor_model(policy, opset: int = 17):
             x[key] = _normalized(g, x[key], stats, config.obs_clip)
     trunk = actor["Trunk_0"]
     h = g.op("Concat", x["proprio"], _robot_encoders(g, x["height_scan"], trunk["ScanEncoders_0"], N), axis=1)
-    for i in range(len(config.hidden_sizes)):
+    for i in range(len(config.network.hidden_sizes)):
         h = g.op("Elu", g.dense(h, trunk[f"Dense_{i}"]), alpha=1.0)
     g.dense(h, actor["Dense_0"], output=OUTPUT)
 
@@ -139,14 +142,13 @@ def main(argv=None) -> str:
     if args.opset < 13:
         raise SystemExit(f"eval.export_onnx: --opset must be 13 or newer, got {args.opset}")
     try:
-        policy = load_policy(args.policy)
-    except PolicyFileError as e:
+        model = actor_model(load_policy(args.policy), args.opset)
+    except (PolicyFileError, ValueError) as e:
         raise SystemExit(f"eval.export_onnx: {e}") from None
-    model = actor_model(policy, args.opset)
     onnx.save(model, args.out)
     shapes = ", ".join(f"{i.name} [B, {', '.join(str(d.dim_value) for d in i.type.tensor_type.shape.dim[1:])}]"
                        for i in model.graph.input)
-    print(f"wrote {args.out}: {shapes} -> {OUTPUT} [B, {16 * policy.num_robots}]", file=sys.stderr)
+    print(f"wrote {args.out}: {shapes} -> {OUTPUT} [B, {model.graph.output[0].type.tensor_type.shape.dim[1].dim_value}]", file=sys.stderr)
     return args.out
 
 

@@ -164,7 +164,7 @@ def profile_rollout(env, config, networks, state: dict, repeats: int, jit: Calla
     ts, batch = state["ts"], state["batch"]
     # numpy draws: eager jax.random would compile a program for them
     noise = np.random.default_rng(1).normal(size=(T, W, env.action_dim))
-    actions = jnp.asarray(math.exp(config.init_log_std) * noise, jnp.float32)
+    actions = jnp.asarray(math.exp(config.network.init_log_std) * noise, jnp.float32)
     push = jnp.zeros((W, 3), jnp.float32)
     saved = env.save_state(state["env_state"])
 

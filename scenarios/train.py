@@ -16,6 +16,7 @@ new run from a policy folder (fresh optimizer and episodes, its PPO config unles
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -63,9 +64,13 @@ def parse_args(argv=None):
 def ppo_config(envs: int, encoder: str, overrides: dict[str, str], base=None):
     """The run's PPO config: ``base`` (a policy's, when continuing from one) or the defaults
     with this encoder, the env count of this run, then ``overrides``."""
+    from algos.networks import NetworkConfig
     from algos.ppo import PPOConfig
 
-    base = PPOConfig(encoder_mode=encoder) if base is None else base
+    base = PPOConfig.from_flat(encoder_mode=encoder) if base is None else base
+    # network settings may be named without their section: --ppo-set init_log_std=0
+    net_names = {f.name for f in dataclasses.fields(NetworkConfig)}
+    overrides = {("network." + k if k.partition(".")[0] in net_names else k): v for k, v in overrides.items()}
     return apply_overrides(replace(base, num_envs=envs), overrides)
 
 

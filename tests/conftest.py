@@ -28,7 +28,7 @@ def write_tiny_policy(directory, robots: int = 2, action_gain: float = 100.0, se
     from newtoncarry.observations import observation_shapes
     from tests.toy_env import FAST_COMPILE
 
-    config = ppo.PPOConfig(num_envs=1, **(TINY_NETWORKS | config))
+    config = ppo.PPOConfig.from_flat(num_envs=1, **(TINY_NETWORKS | config))
     networks = ppo.make_networks_from_config(config, 16 * robots)
     shapes = {k: observation_shapes(robots)[k] for k in networks.obs_keys}
     rng = np.random.default_rng(seed)  # numpy: eager jax.random takes seconds to compile here

@@ -98,6 +98,6 @@ def test_training_cli_ppo_set_reaches_the_networks():
 
     args = parse_args(["--ppo-set", "matmul_dtype=bfloat16"])
     config = ppo_config(args.envs, args.encoder, parse_overrides(args.ppo_overrides))
-    assert config.matmul_dtype == "bfloat16" and ppo.PPOConfig.from_dict(config.to_dict()) == config
+    assert config.network.matmul_dtype == "bfloat16" and ppo.PPOConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="matmul_dtype"):
-        ppo.make_networks_from_config(ppo.PPOConfig(matmul_dtype="float16"), 32)
+        ppo.make_networks_from_config(ppo.PPOConfig.from_flat(matmul_dtype="float16"), 32)

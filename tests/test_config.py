@@ -43,8 +43,9 @@ def test_overrides_are_saved_with_the_run(tmp_path):
 
 def test_ppo_overrides_reach_the_learner_config():
     config = ppo_config(64, "shared", parse_overrides(["init_log_std=0", "learning_rate=3e-4"]))
-    assert config.init_log_std == 0.0 and config.learning_rate == 3e-4
-    assert config.num_envs == 64 and config.encoder_mode == "shared"
+    assert config.network.init_log_std == 0.0 and config.learning_rate == 3e-4  # flat network names still work
+    assert config.num_envs == 64 and config.network.encoder_mode == "shared"
+    assert ppo_config(64, "shared", {"network.hidden_sizes": "64,32"}).network.hidden_sizes == (64, 32)
     assert ppo_config(64, "shared", {"desired_kl": "none"}).desired_kl is None  # Optional: fixed LR
     with pytest.raises(ValueError, match="expected float"):
         ppo_config(64, "shared", {"learning_rate": "none"})  # not Optional

@@ -154,4 +154,4 @@ def tiny_config(num_envs=16, **overrides):
         init_log_std=0.0,
     )
     kw.update(overrides)
-    return PPOConfig(**kw)
+    return PPOConfig.from_flat(**kw)
