@@ -148,7 +148,8 @@ def main(argv=None) -> str:
     onnx.save(model, args.out)
     shapes = ", ".join(f"{i.name} [B, {', '.join(str(d.dim_value) for d in i.type.tensor_type.shape.dim[1:])}]"
                        for i in model.graph.input)
-    print(f"wrote {args.out}: {shapes} -> {OUTPUT} [B, {model.graph.output[0].type.tensor_type.shape.dim[1].dim_value}]", file=sys.stderr)
+    actions = model.graph.output[0].type.tensor_type.shape.dim[1].dim_value
+    print(f"wrote {args.out}: {shapes} -> {OUTPUT} [B, {actions}]", file=sys.stderr)
     return args.out
 
 

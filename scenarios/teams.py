@@ -44,13 +44,13 @@ def load_scenario(run_dir: str, **overrides) -> tuple[dict, EnvConfig]:
     return kwargs, scenario(**kwargs)
 
 
-def parse_overrides(items: list[str]) -> dict[str, str]:
+def parse_overrides(items: list[str], flag: str = "--set") -> dict[str, str]:
     """``["path=value", ...]`` from ``--set`` / ``--ppo-set`` as ``{path: value}``; a malformed
-    item is one ``SystemExit`` line."""
+    item is one ``SystemExit`` line naming ``flag``."""
     out = {}
     for item in items:
         path, sep, value = item.partition("=")
         if not sep or not path.strip():
-            raise SystemExit(f"--set and --ppo-set take PATH=VALUE, got {item!r}")
+            raise SystemExit(f"{flag} takes PATH=VALUE, got {item!r}")
         out[path.strip()] = value.strip()
     return out

@@ -125,7 +125,7 @@ def main(argv=None):
         mesh = ppo.make_mesh(devices)
     else:
         env, mesh = TeamCarryEnv(cfg), None
-    config = ppo_config(args.envs, args.encoder, parse_overrides(args.ppo_overrides),
+    config = ppo_config(args.envs, args.encoder, parse_overrides(args.ppo_overrides, "--ppo-set"),
                         base=None if init_policy is None else init_policy.config)
     first_env = env[0] if isinstance(env, list) else env
     policy_out = args.policy_out or os.path.join(args.out, "policy")

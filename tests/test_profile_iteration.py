@@ -31,7 +31,7 @@ def test_profile_json_has_every_piece_positive_and_no_steady_state_compilation(t
     out = json.loads(path.read_text())
     assert out["command"].startswith("python -m eval.profile_iteration --robots 2 --worlds 2")
     assert out["device"].startswith("cpu") and out["versions"]["jax"] and out["robots"] == out["worlds"] == 2
-    assert out["ppo"]["hidden_sizes"] == [32, 32] and out["ppo"]["update_epochs"] == 2  # --ppo-set reached it
+    assert out["ppo"]["network"]["hidden_sizes"] == [32, 32] and out["ppo"]["update_epochs"] == 2  # --ppo-set reached it
     for section in ("iteration", "rollout", "update", "host_syncs", "shares"):
         for key, value in out[section].items():
             assert value > 0, (section, key, value)
