@@ -1,0 +1,111 @@
+"""Per-step records of a rollout and the suite's metrics on them (``eval.suite``).
+
+:class:`Trace` is an ``on_step`` for ``scenarios.play.rollout`` that keeps, on the host, what
+the metrics need of every world: command, payload velocities (payload frame), net arm force
+(world frame), worst hinge gap, payload tilt and the ends of episodes. A world counts from
+t = 0 until its first episode ends (as in ``eval.walking``), and only if it started on the
+terrain row ``curriculum.initial_max_level`` (``eval.conditions``: the hardest row).
+
+The payload tilt is not in the step's info; it is recovered from the ``payload_orientation``
+reward term, weight x dt x |g - R^T g|^2 = weight x dt x 2 (1 - cos tilt) (``newtoncarry.rewards``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+TOLERANCE_MPS = 0.1
+"""xy velocity error [m/s] that counts as tracking (settling and recovery times)."""
+HOLD_S = 1.0
+"""How long the error must stay within the tolerance [s]."""
+SERIES_HZ = 10.0
+"""Rate of the world time series kept for the figures."""
+
+TILT_TERM = "reward/payload_orientation"
+
+
+class Trace:
+    def __init__(self, env):
+        self.dt = env.dt
+        self.tilt_scale = env.cfg.rewards.payload_orientation * env.dt  # 0: the term is off, no tilt
+        self.level = env.cfg.curriculum.initial_max_level
+        self.steps = []
+
+    def __call__(self, t, info, terminated, truncated):
+        import jax
+
+        keys = ["command", "payload_lin_vel", "payload_ang_vel", "payload_force", "hinge_error_m",
+                "curriculum/terrain_level"] + ([TILT_TERM] if TILT_TERM in info else [])
+        self.steps.append(jax.device_get({k: info[k] for k in keys} | {"terminated": terminated, "ended": terminated
+                                                                         | truncated}))
+
+    def arrays(self) -> dict:
+        """``[T, W, ...]`` arrays, plus ``live`` (the steps each world counts), ``counted``
+        ([W]: worlds on the measured terrain row) and ``tilt_deg``."""
+        a = {k: np.stack([np.asarray(s[k]) for s in self.steps]) for k in self.steps[0]}
+        ended_before = np.cumsum(a["ended"], axis=0) - a["ended"]  # the ending step itself still counts
+        counted = a["curriculum/terrain_level"][0] == self.level
+        if not counted.any():  # too few worlds to land one on the row: count them all rather than none
+            counted = np.ones_like(counted)
+        a["live"] = (ended_before == 0) & counted[None]
+        a["counted"] = counted
+        if TILT_TERM in a and self.tilt_scale != 0.0:
+            cos_tilt = 1.0 - a[TILT_TERM] / (2.0 * self.tilt_scale)
+            a["tilt_deg"] = np.degrees(np.arccos(np.clip(cos_tilt, -1.0, 1.0)))
+        else:
+            a["tilt_deg"] = np.full(a["hinge_error_m"].shape, np.nan)
+        a["xy_err"] = np.linalg.norm(a["command"][..., :2] - a["payload_lin_vel"][..., :2], axis=-1)
+        return a
+
+
+def rms(x, mask) -> float:
+    return float(np.sqrt(np.sum(np.square(x) * mask) / max(mask.sum(), 1)))
+
+
+def masked_max(x, mask):
+    """The maximum over the masked entries; ``None`` (JSON null) where there is none or it is NaN."""
+    value = float(np.max(np.where(mask, x, -np.inf))) if mask.any() else float("nan")
+    return value if np.isfinite(value) else None
+
+
+def survival(a) -> float:
+    """Share of the counted worlds whose first episode ended without a termination."""
+    failed = np.any(a["terminated"] & a["live"], axis=0)[a["counted"]]
+    return float(1.0 - failed.mean())
+
+
+def time_to_track(xy_err, start: int, stop: int, dt: float):
+    """Seconds from step ``start`` until the error first stays within :data:`TOLERANCE_MPS`
+    for :data:`HOLD_S` before step ``stop`` (per world, ``None`` where it never does)."""
+    hold = max(int(round(HOLD_S / dt)), 1)
+    within = xy_err[start:stop] <= TOLERANCE_MPS
+    out = []
+    for w in range(within.shape[1]):
+        runs = np.convolve(within[:, w].astype(int), np.ones(hold, int), mode="valid")  # in-band steps per window
+        first = np.flatnonzero(runs == hold)
+        out.append(float(first[0] * dt) if first.size else None)
+    return out
+
+
+def settle_summary(times: list, counted) -> dict:
+    """Median time over the worlds that settle, and their share (JSON null where none do)."""
+    done = [t for t, c in zip(times, counted) if c and t is not None]
+    return {"median_s": float(np.median(done)) if done else None, "share": len(done) / max(int(np.sum(counted)), 1)}
+
+
+def world_series(a, dt: float, hz: float = SERIES_HZ) -> dict:
+    """The first counted world's record, downsampled to ``hz``, as lists (for the figures)."""
+    w, every = int(np.flatnonzero(a["counted"])[0]), max(int(round(1.0 / (hz * dt))), 1)
+    pick = slice(0, None, every)
+
+    def col(x):
+        return [round(float(v), 4) for v in x[pick, w]]
+
+    v, om, f, c = a["payload_lin_vel"], a["payload_ang_vel"], a["payload_force"], a["command"]
+    return {"world": w, "hz": 1.0 / (every * dt), "t_s": [round((i + 1) * dt, 3) for i in range(len(v))][pick],
+            "cmd_vx": col(c[..., 0]), "cmd_vy": col(c[..., 1]), "cmd_wz": col(c[..., 2]),
+            "vx": col(v[..., 0]), "vy": col(v[..., 1]), "vz": col(v[..., 2]),
+            "wx": col(om[..., 0]), "wy": col(om[..., 1]), "wz": col(om[..., 2]),
+            "force_x": col(f[..., 0]), "force_y": col(f[..., 1]), "force_z": col(f[..., 2]),
+            "force_norm": col(np.linalg.norm(f, axis=-1)), "hinge_error_m": col(a["hinge_error_m"]),
+            "tilt_deg": col(np.nan_to_num(a["tilt_deg"])), "live": [bool(x) for x in a["live"][pick, w]]}
