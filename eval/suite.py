@@ -1,0 +1,226 @@
+"""The evaluation suite: velocity tracking, disturbance rejection and a generalization grid.
+
+    python -m eval.suite --policy policies/n2_flat --out eval/results/suite_n2 [--worlds 64]
+        [--device cuda:0] [--quick] [--seed 0]
+
+Writes ``tracking.json``, ``disturbance.json``, ``generalization.json`` (each with the
+conditions' overrides and the first counted world's time series at 10 Hz), ``summary.md``
+and the grid's heat maps; ``python -m paper_figs.all --results OUT`` redraws the figures
+from these files. The conditions are data in ``eval.conditions``; ``eval.trace`` has the
+metrics. Every run drives the team with a fixed command from t = 0 (``eval.walking``'s
+evaluation settings) and counts a world until its first episode ends.
+
+- tracking (paper IV-A1): per command phase, xy velocity RMSE (and a motionless team's),
+  settling time after the phase starts (median over the worlds whose xy error comes to stay
+  within 0.1 m/s for 1 s, and their share), RMS roll and pitch rates, maximum payload tilt,
+  maximum hinge error.
+- disturbance (IV-A2): one run per push; peak net arm force on the payload after the push
+  (and its mean over the second before), recovery time (the same 0.1 m/s for 1 s rule from
+  the push), survival, maximum hinge error and tilt.
+- generalization: per cell, survival, xy RMSE, motionless xy RMSE, maximum hinge error and
+  tilt. Cost of transport is skipped: joint power is not in the step's info, and the payload
+  force (world frame) cannot be dotted with the payload velocity (payload frame) without the
+  payload's orientation, which the info does not carry either.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+from eval import conditions as C
+from eval.trace import Trace, masked_max, rms, settle_summary, survival, time_to_track, world_series
+
+COST_OF_TRANSPORT_NOTE = ("cost of transport skipped: no joint power in the step info, and the payload force "
+                          "(world frame) and velocity (payload frame) cannot be combined without the payload "
+                          "orientation")
+TIMED_OVERRIDES = ("randomization.push_time", "episode_length")
+
+
+class Suite:
+    """Runs conditions of one policy: ``run`` gives a rollout's :class:`eval.trace.Trace` arrays."""
+
+    def __init__(self, policy, worlds: int, device, seed: int = 0, time_scale: float = 1.0, progress: bool = True):
+        self.policy, self.worlds, self.device, self.seed = policy, worlds, device, seed
+        self.time_scale, self.progress = time_scale, progress
+
+    def overrides(self, condition_overrides: list[dict]) -> dict:
+        """The condition's overrides on top of the evaluation settings, times scaled for ``--quick``."""
+        from eval.walking import eval_overrides
+
+        merged = C.merged(condition_overrides)
+        for key in TIMED_OVERRIDES:
+            if key in merged:
+                merged[key] = f"{float(merged[key]) * self.time_scale:g}"
+        return eval_overrides(merged)
+
+    def run(self, name: str, condition_overrides: list[dict], seconds: float, command, then=None, then_at=None,
+            push_velocity=None):
+        from tqdm.auto import tqdm
+
+        from eval.fixed_push import FixedPush
+        from eval.walking import schedule
+        from scenarios.play import policy_env, rollout
+
+        env = policy_env(self.policy, self.worlds, self.device, self.overrides(condition_overrides))
+        if push_velocity is not None:
+            env = FixedPush(env, push_velocity)
+        steps = int(round(seconds * self.time_scale / env.dt))
+        at = (then_at or 0.0) * self.time_scale
+        trace = Trace(env)
+        bar = tqdm(total=steps, desc=name, unit="step", leave=False, disable=not self.progress)
+
+        def on_step(t, info, terminated, truncated):
+            trace(t, info, terminated, truncated)
+            bar.update(1)
+
+        rollout(self.policy, env, steps, schedule(command, then, at, env.dt), self.seed, on_step)
+        bar.close()
+        return env, trace.arrays()
+
+
+def tracking(suite: Suite, spec: dict = C.TRACKING) -> dict:
+    env, a = suite.run(spec["name"], spec["overrides"], spec["seconds"], spec["command"], spec["then"],
+                       spec["then_at"])
+    T, switch = a["live"].shape[0], int(round(spec["then_at"] * suite.time_scale / env.dt))
+    phases = []
+    for command, start, stop in ((spec["command"], 0, switch), (spec["then"], switch, T)):
+        live = a["live"][start:stop]
+        settle = time_to_track(a["xy_err"], start, stop, env.dt)
+        phases.append({
+            "command": list(command), "start_s": start * env.dt, "end_s": stop * env.dt,
+            "xy_vel_rmse": rms(a["xy_err"][start:stop], live),
+            "xy_vel_rmse_motionless": rms(np.linalg.norm(a["command"][start:stop, :, :2], axis=-1), live),
+            "settling_time_s": settle_summary(settle, a["counted"]),
+            "wx_rms": rms(a["payload_ang_vel"][start:stop, :, 0], live),
+            "wy_rms": rms(a["payload_ang_vel"][start:stop, :, 1], live),
+            "max_tilt_deg": masked_max(a["tilt_deg"][start:stop], live),
+            "max_hinge_error_m": masked_max(a["hinge_error_m"][start:stop], live),
+        })
+    return {"condition": spec, "counted_worlds": int(a["counted"].sum()), "survival": survival(a),
+            "phases": phases, "series": world_series(a, env.dt)}
+
+
+def disturbance(suite: Suite, pushes: list[dict] = C.DISTURBANCES, spec: dict = C.DISTURBANCE_RUN) -> dict:
+    runs = []
+    for push in pushes:
+        env, a = suite.run(push["name"], spec["overrides"], spec["seconds"], spec["command"],
+                           push_velocity=push["push_velocity"])
+        T, at = a["live"].shape[0], env.push_step
+        live, before = a["live"][at:], a["live"][max(at - int(round(1.0 / env.dt)), 0):at]
+        force = np.linalg.norm(a["payload_force"], axis=-1)
+        recovery = time_to_track(a["xy_err"], at, T, env.dt)
+        runs.append({
+            "name": push["name"], "push_velocity_mps": list(push["push_velocity"]), "push_at_s": at * env.dt,
+            "counted_worlds": int(a["counted"].sum()),
+            "peak_force_N": masked_max(force[at:], live),
+            "force_before_push_N": float(np.sum(force[:at][-before.shape[0]:] * before) / max(before.sum(), 1)),
+            "recovery_time_s": settle_summary(recovery, a["counted"]),
+            "survival": survival(a),
+            "max_hinge_error_m": masked_max(a["hinge_error_m"], a["live"]),
+            "max_tilt_deg": masked_max(a["tilt_deg"], a["live"]),
+            "series": world_series(a, env.dt)})
+    return {"condition": spec, "runs": runs}
+
+
+def generalization(suite: Suite, cells: list[dict], spec: dict = C.GRID_RUN) -> dict:
+    out = []
+    for cell in cells:
+        env, a = suite.run(cell["label"], cell["overrides"], spec["seconds"], spec["command"])
+        live = a["live"]
+        out.append({**cell, "counted_worlds": int(a["counted"].sum()), "survival": survival(a),
+                    "xy_vel_rmse": rms(a["xy_err"], live),
+                    "xy_vel_rmse_motionless": rms(np.linalg.norm(a["command"][..., :2], axis=-1), live),
+                    "max_hinge_error_m": masked_max(a["hinge_error_m"], live),
+                    "max_tilt_deg": masked_max(a["tilt_deg"], live)})
+    return {"condition": spec, "factors": {k: list(v) for k, v in C.GRID_FACTORS.items()},
+            "pairs": [list(p) for p in C.GRID_PAIRS], "nominal": C.NOMINAL_VALUES, "cells": out,
+            "cost_of_transport": COST_OF_TRANSPORT_NOTE}
+
+
+def fmt(x, digits: int = 3) -> str:
+    if isinstance(x, dict):  # a settle summary
+        return "never" if x["median_s"] is None else f"{x['median_s']:.2f} s ({x['share']:.0%})"
+    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{digits}g}"
+
+
+def summary_markdown(results: dict) -> str:
+    lines = []
+    tr = results.get("tracking")
+    if tr:
+        lines += ["## Tracking (IV-A1)", "", f"survival {fmt(tr['survival'])}, {tr['counted_worlds']} worlds", "",
+                  "| command | xy RMSE [m/s] | motionless [m/s] | settling (share) | wx RMS | wy RMS "
+                  "| max tilt [deg] | max hinge [m] |", "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {tuple(p['command'])} from {p['start_s']:.1f} s | {fmt(p['xy_vel_rmse'])} "
+                  f"| {fmt(p['xy_vel_rmse_motionless'])} | {fmt(p['settling_time_s'])} | {fmt(p['wx_rms'])} "
+                  f"| {fmt(p['wy_rms'])} | {fmt(p['max_tilt_deg'])} | {fmt(p['max_hinge_error_m'])} |"
+                  for p in tr["phases"]]
+    dist = results.get("disturbance")
+    if dist:
+        lines += ["", "## Disturbance rejection (IV-A2)", "",
+                  "| push | peak force [N] | force before [N] | recovery (share) | survival | max hinge [m] |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {r['name']} | {fmt(r['peak_force_N'])} | {fmt(r['force_before_push_N'])} "
+                  f"| {fmt(r['recovery_time_s'])} | {fmt(r['survival'])} | {fmt(r['max_hinge_error_m'])} |"
+                  for r in dist["runs"]]
+    grid = results.get("generalization")
+    if grid:
+        lines += ["", "## Generalization", "", f"({grid['cost_of_transport']})", "",
+                  "| cell | survival | xy RMSE [m/s] | motionless [m/s] | max hinge [m] | max tilt [deg] |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {c['label']} | {fmt(c['survival'])} | {fmt(c['xy_vel_rmse'])} "
+                  f"| {fmt(c['xy_vel_rmse_motionless'])} | {fmt(c['max_hinge_error_m'])} "
+                  f"| {fmt(c['max_tilt_deg'])} |" for c in grid["cells"]]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--policy", required=True)
+    p.add_argument("--out", required=True, help="folder for the JSON files, summary.md and heat maps")
+    p.add_argument("--worlds", type=int, default=64)
+    p.add_argument("--device", default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="a smoke test: few worlds and seconds, a few cells")
+    args = p.parse_args(argv)
+
+    from algos.policy_file import PolicyFileError, load_policy
+    from eval.bench import device_name, versions, write_json
+    from paper_figs.generalization import plot_heatmaps
+
+    try:
+        policy = load_policy(args.policy)
+    except PolicyFileError as e:
+        raise SystemExit(f"eval.suite: {e}") from None
+    quick = C.QUICK if args.quick else None
+    worlds = min(args.worlds, quick["worlds"]) if quick else args.worlds
+    # --quick runs every experiment for QUICK["seconds"]: all its times shrink alike
+    suite = Suite(policy, worlds, args.device, args.seed, C.QUICK["seconds"] / C.TRACKING["seconds"] if quick else 1.0)
+    cells = C.grid_cells()
+    pushes = C.DISTURBANCES[:quick["disturbances"]] if quick else C.DISTURBANCES
+    if quick:
+        cells = [c for c in cells if c["label"] in quick["cells"]]
+    meta = {"command": "python -m eval.suite " + " ".join(sys.argv[1:] if argv is None else argv),
+            "policy": args.policy, "worlds": worlds, "quick": bool(quick), "time_scale": suite.time_scale,
+            "device": device_name(args.device), "versions": versions()}
+    try:
+        results = {"tracking": tracking(suite), "disturbance": disturbance(suite, pushes),
+                   "generalization": generalization(suite, cells)}
+    except (PolicyFileError, ValueError) as e:
+        raise SystemExit(f"eval.suite: {e}") from None
+    os.makedirs(args.out, exist_ok=True)
+    for name, result in results.items():
+        write_json(os.path.join(args.out, f"{name}.json"), meta | result)
+    with open(os.path.join(args.out, "summary.md"), "w") as f:
+        f.write(summary_markdown(results))
+    plot_heatmaps(results["generalization"], args.out)
+    print(f"wrote {args.out}: tracking, disturbance, generalization ({len(cells)} cells), summary.md",
+          file=sys.stderr)
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""Heat maps of the generalization grid from ``eval.suite``'s ``generalization.json``.
+
+    python -m paper_figs.generalization eval/results/suite/generalization.json --out paper_figs/out
+
+One figure per factor pair of the grid (``eval.conditions.GRID_PAIRS``): survival and xy
+velocity RMSE over the pair's values, the other factors at their nominal values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+
+METRICS = (("survival", "survival", "RdYlGn", (0.0, 1.0)), ("xy_vel_rmse", "xy velocity RMSE [m/s]", "viridis", None))
+
+
+def pair_table(grid: dict, a: str, b: str, metric: str):
+    """(values of a, values of b, [len a, len b] array) over the cells where only a and b may
+    differ from nominal; NaN where no such cell ran."""
+    nominal, others = grid["nominal"], [f for f in grid["nominal"] if f not in (a, b)]
+    cells = [c for c in grid["cells"] if all(c["factors"][f] == nominal[f] for f in others)]
+    va = [v for v in grid["factors"][a] if any(c["factors"][a] == v for c in cells)]
+    vb = [v for v in grid["factors"][b] if any(c["factors"][b] == v for c in cells)]
+    table = np.full((len(va), len(vb)), np.nan)
+    for c in cells:
+        if c["factors"][a] in va and c["factors"][b] in vb and c.get(metric) is not None:
+            table[va.index(c["factors"][a]), vb.index(c["factors"][b])] = c[metric]
+    return va, vb, table
+
+
+def plot_heatmaps(grid: dict, out_dir: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(out_dir, exist_ok=True)
+    paths = []
+    for a, b in grid["pairs"]:
+        fig, axes = plt.subplots(1, len(METRICS), figsize=(5.5 * len(METRICS), 4))
+        for ax, (metric, title, cmap, limits) in zip(np.atleast_1d(axes), METRICS):
+            va, vb, table = pair_table(grid, a, b, metric)
+            vmin, vmax = limits if limits else (None, None)
+            image = ax.imshow(table, cmap=cmap, vmin=vmin, vmax=vmax, origin="lower", aspect="auto")
+            ax.set(xticks=range(len(vb)), xticklabels=[str(v) for v in vb], yticks=range(len(va)),
+                   yticklabels=[str(v) for v in va], xlabel=b, ylabel=a, title=title)
+            for i, j in np.ndindex(table.shape):
+                ax.text(j, i, "-" if np.isnan(table[i, j]) else f"{table[i, j]:.2f}", ha="center", va="center",
+                        fontsize=8)
+            fig.colorbar(image, ax=ax)
+        fig.tight_layout()
+        path = os.path.join(out_dir, f"heatmap_{a}_x_{b}.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def main(argv=None) -> list[str]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("results", help="generalization.json of eval.suite")
+    p.add_argument("--out", default="paper_figs/out")
+    args = p.parse_args(argv)
+    with open(args.results) as f:
+        paths = plot_heatmaps(json.load(f), args.out)
+    print("wrote " + ", ".join(paths))
+    return paths
+
+
+if __name__ == "__main__":
+    main()
