@@ -6,9 +6,9 @@ against the command and the net arm force on the payload over time (first counte
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
+
+from paper_figs.results_file import read_results, save_figure
 
 
 def plot_push(run: dict, path: str) -> str:
@@ -34,21 +34,12 @@ def plot_push(run: dict, path: str) -> str:
         ax.grid(alpha=0.3)
     push = ", ".join(f"{v:.2f}" for v in run["push_velocity_mps"])
     fig.suptitle(f"{run['name']}: push ({push}) m/s at {run['push_at_s']:.1f} s", fontsize=10)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def main(argv=None) -> list[str]:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("results", help="disturbance.json of eval.suite")
-    p.add_argument("--out", default="paper_figs/out")
-    args = p.parse_args(argv)
-    with open(args.results) as f:
-        runs = json.load(f)["runs"]
-    paths = [plot_push(r, os.path.join(args.out, f"fig7_8_{r['name']}.png")) for r in runs]
+    results, out = read_results(argv, __doc__, "disturbance.json")
+    paths = [plot_push(r, os.path.join(out, f"fig7_8_{r['name']}.png")) for r in results["runs"]]
     print("wrote " + ", ".join(paths))
     return paths
 

@@ -8,11 +8,11 @@ velocity RMSE over the pair's values, the other factors at their nominal values.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 
 import numpy as np
+
+from paper_figs.results_file import read_results, save_figure
 
 METRICS = (("survival", "survival", "RdYlGn", (0.0, 1.0)), ("xy_vel_rmse", "xy velocity RMSE [m/s]", "viridis", None))
 
@@ -51,21 +51,13 @@ def plot_heatmaps(grid: dict, out_dir: str) -> list[str]:
                 ax.text(j, i, "-" if np.isnan(table[i, j]) else f"{table[i, j]:.2f}", ha="center", va="center",
                         fontsize=8)
             fig.colorbar(image, ax=ax)
-        fig.tight_layout()
-        path = os.path.join(out_dir, f"heatmap_{a}_x_{b}.png")
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(save_figure(fig, os.path.join(out_dir, f"heatmap_{a}_x_{b}.png")))
     return paths
 
 
 def main(argv=None) -> list[str]:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("results", help="generalization.json of eval.suite")
-    p.add_argument("--out", default="paper_figs/out")
-    args = p.parse_args(argv)
-    with open(args.results) as f:
-        paths = plot_heatmaps(json.load(f), args.out)
+    results, out = read_results(argv, __doc__, "generalization.json")
+    paths = plot_heatmaps(results, out)
     print("wrote " + ", ".join(paths))
     return paths
 

@@ -6,9 +6,9 @@
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
+
+from paper_figs.results_file import read_results, save_figure
 
 
 def plot_tracking(result: dict, path: str) -> str:
@@ -38,20 +38,12 @@ def plot_tracking(result: dict, path: str) -> str:
     for a in axes:
         a.grid(alpha=0.3)
     fig.suptitle(f"payload velocity tracking (world {s['world']})", fontsize=10)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def main(argv=None) -> str:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("results", help="tracking.json of eval.suite")
-    p.add_argument("--out", default="paper_figs/out")
-    args = p.parse_args(argv)
-    with open(args.results) as f:
-        path = plot_tracking(json.load(f), os.path.join(args.out, "fig5_tracking.png"))
+    results, out = read_results(argv, __doc__, "tracking.json")
+    path = plot_tracking(results, os.path.join(out, "fig5_tracking.png"))
     print(f"wrote {path}")
     return path
 

@@ -1,0 +1,28 @@
+"""What the figure scripts of ``eval.suite``'s files share: reading the one results file
+named on the command line, and writing a figure."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+
+def read_results(argv, doc: str, name: str) -> tuple[dict, str]:
+    """(the parsed JSON ``name`` given as the first argument, the ``--out`` folder)."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    p.add_argument("results", help=f"{name} of eval.suite")
+    p.add_argument("--out", default="paper_figs/out")
+    args = p.parse_args(argv)
+    with open(args.results) as f:
+        return json.load(f), args.out
+
+
+def save_figure(fig, path: str) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
