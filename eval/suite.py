@@ -4,7 +4,8 @@
         [--device cuda:0] [--quick] [--seed 0]
 
 Writes ``tracking.json``, ``disturbance.json``, ``generalization.json`` (each with the
-conditions' overrides and the first counted world's time series at 10 Hz), ``summary.md``
+conditions' overrides as applied, times scaled under ``--quick``, and the first counted
+world's time series at 10 Hz), ``summary.md``
 and the grid's heat maps; ``python -m paper_figs.all --results OUT`` redraws the figures
 from these files. The conditions are data in ``eval.conditions``; ``eval.trace`` has the
 metrics. Every run drives the team with a fixed command from t = 0 (``eval.walking``'s
@@ -100,7 +101,8 @@ def tracking(suite: Suite, spec: dict = C.TRACKING) -> dict:
             "max_tilt_deg": masked_max(a["tilt_deg"][start:stop], live),
             "max_hinge_error_m": masked_max(a["hinge_error_m"][start:stop], live),
         })
-    return {"condition": spec, "counted_worlds": int(a["counted"].sum()), "survival": survival(a),
+    return {"condition": spec, "applied_overrides": suite.overrides(spec["overrides"]),
+            "counted_worlds": int(a["counted"].sum()), "survival": survival(a),
             "phases": phases, "series": world_series(a, env.dt)}
 
 
@@ -123,7 +125,7 @@ def disturbance(suite: Suite, pushes: list[dict] = C.DISTURBANCES, spec: dict = 
             "max_hinge_error_m": masked_max(a["hinge_error_m"], a["live"]),
             "max_tilt_deg": masked_max(a["tilt_deg"], a["live"]),
             "series": world_series(a, env.dt)})
-    return {"condition": spec, "runs": runs}
+    return {"condition": spec, "applied_overrides": suite.overrides(spec["overrides"]), "runs": runs}
 
 
 def generalization(suite: Suite, cells: list[dict], spec: dict = C.GRID_RUN) -> dict:
@@ -131,7 +133,8 @@ def generalization(suite: Suite, cells: list[dict], spec: dict = C.GRID_RUN) -> 
     for cell in cells:
         env, a = suite.run(cell["label"], cell["overrides"], spec["seconds"], spec["command"])
         live = a["live"]
-        out.append({**cell, "counted_worlds": int(a["counted"].sum()), "survival": survival(a),
+        out.append({**cell, "applied_overrides": suite.overrides(cell["overrides"]),
+                    "counted_worlds": int(a["counted"].sum()), "survival": survival(a),
                     "xy_vel_rmse": rms(a["xy_err"], live),
                     "xy_vel_rmse_motionless": rms(np.linalg.norm(a["command"][..., :2], axis=-1), live),
                     "max_hinge_error_m": masked_max(a["hinge_error_m"], live),
