@@ -56,12 +56,19 @@ TRACKING = {
     "overrides": [NOMINAL, payload(10), ROUGH_10CM, {"episode_length": "40"}],
 }
 
-#: IV-A2: a payload velocity impulse [m/s, world frame] at 10 s while walking at (0.5, 0, 0) on
-#: flat ground; the team faces +x at reset so that 45 deg is measured from its heading.
+def fixed_push(speed: float, direction) -> dict:
+    """Every episode's impulse: ``speed`` m/s along the world-frame ``direction``."""
+    return {"randomization.push_speed_range": f"{speed:g},{speed:g}", "randomization.push_direction": "fixed",
+            "randomization.push_vector": ",".join(f"{v:g}" for v in direction)}
+
+
+#: IV-A2: a payload velocity impulse at 10 s while walking at (0.5, 0, 0) on flat ground; the
+#: team faces +x at reset so that 45 deg is measured from its heading.
 DISTURBANCES = [
-    {"name": "push_horizontal_2.8_45deg",
-     "push_velocity": (2.8 * math.cos(math.radians(45)), 2.8 * math.sin(math.radians(45)), 0.0)},
-    {"name": "push_down_2.0", "push_velocity": (0.0, 0.0, -2.0)},
+    {"name": "push_horizontal_2.8_45deg", "push_velocity": (2.8 * math.cos(math.radians(45)),
+                                                            2.8 * math.sin(math.radians(45)), 0.0),
+     "overrides": fixed_push(2.8, (math.cos(math.radians(45)), math.sin(math.radians(45)), 0.0))},
+    {"name": "push_down_2.0", "push_velocity": (0.0, 0.0, -2.0), "overrides": fixed_push(2.0, (0.0, 0.0, -1.0))},
 ]
 DISTURBANCE_RUN = {
     "seconds": 20.0, "command": (0.5, 0.0, 0.0),

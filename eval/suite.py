@@ -58,17 +58,13 @@ class Suite:
                 merged[key] = f"{float(merged[key]) * self.time_scale:g}"
         return eval_overrides(merged)
 
-    def run(self, name: str, condition_overrides: list[dict], seconds: float, command, then=None, then_at=None,
-            push_velocity=None):
+    def run(self, name: str, condition_overrides: list[dict], seconds: float, command, then=None, then_at=None):
         from tqdm.auto import tqdm
 
-        from eval.fixed_push import FixedPush
         from eval.walking import schedule
         from scenarios.play import policy_env, rollout
 
         env = policy_env(self.policy, self.worlds, self.device, self.overrides(condition_overrides))
-        if push_velocity is not None:
-            env = FixedPush(env, push_velocity)
         steps = int(round(seconds * self.time_scale / env.dt))
         at = (then_at or 0.0) * self.time_scale
         trace = Trace(env)
@@ -109,8 +105,7 @@ def tracking(suite: Suite, spec: dict = C.TRACKING) -> dict:
 def disturbance(suite: Suite, pushes: list[dict] = C.DISTURBANCES, spec: dict = C.DISTURBANCE_RUN) -> dict:
     runs = []
     for push in pushes:
-        env, a = suite.run(push["name"], spec["overrides"], spec["seconds"], spec["command"],
-                           push_velocity=push["push_velocity"])
+        env, a = suite.run(push["name"], [*spec["overrides"], push["overrides"]], spec["seconds"], spec["command"])
         T, at = a["live"].shape[0], env.push_step
         live, before = a["live"][at:], a["live"][max(at - int(round(1.0 / env.dt)), 0):at]
         force = np.linalg.norm(a["payload_force"], axis=-1)

@@ -379,7 +379,10 @@ class RandomizationConfig:
     """[s] into the episode."""
     push_speed_range: tuple[float, float] = (0.0, 1.0)
     push_direction: str = "horizontal"
-    """'horizontal' (uniform azimuth) or 'sphere' (uniform on the unit sphere)."""
+    """'horizontal' (uniform azimuth), 'sphere' (uniform on the unit sphere) or 'fixed'
+    (``push_vector``'s direction, for disturbance experiments)."""
+    push_vector: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    """World-frame direction of the push with ``push_direction='fixed'`` (normalized)."""
     spawn_jitter: float = 0.5
     """Spawn offset from the tile centre, uniform in [-j, j]^2 [m]."""
     spawn_yaw: bool = True
@@ -430,8 +433,10 @@ def validate_env_config(cfg: EnvConfig) -> None:
         raise ValueError(f"payload_mass_range must satisfy 0 < low <= high, got {rc.payload_mass_range}")
     if not 0.0 <= rc.friction_range[0] <= rc.friction_range[1]:
         raise ValueError(f"friction_range must satisfy 0 <= low <= high, got {rc.friction_range}")
-    if rc.push_direction not in ("horizontal", "sphere"):
-        raise ValueError(f"push_direction must be 'horizontal' or 'sphere', got {rc.push_direction!r}")
+    if rc.push_direction not in ("horizontal", "sphere", "fixed"):
+        raise ValueError(f"push_direction must be 'horizontal', 'sphere' or 'fixed', got {rc.push_direction!r}")
+    if rc.push_direction == "fixed" and (len(rc.push_vector) != 3 or not any(rc.push_vector)):
+        raise ValueError(f"push_vector must be a non-zero 3-vector, got {rc.push_vector!r}")
     if cfg.rewards.vertical_motion_of not in ("payload", "base"):
         raise ValueError(f"vertical_motion_of must be 'payload' or 'base', got {cfg.rewards.vertical_motion_of!r}")
     if cfg.episode_length <= 0:

@@ -111,6 +111,9 @@ class TeamCarryEnv:
         if rc.push_direction == "sphere":
             d = jax.random.normal(k2, (self.num_envs, 3))
             d = d / jnp.maximum(jnp.linalg.norm(d, axis=1, keepdims=True), 1e-6)
+        elif rc.push_direction == "fixed":
+            v = jnp.asarray(rc.push_vector, jnp.float32)
+            d = jnp.broadcast_to(v / jnp.linalg.norm(v), (self.num_envs, 3))
         else:
             a = jax.random.uniform(k2, (self.num_envs,), minval=-jnp.pi, maxval=jnp.pi)
             d = jnp.stack([jnp.cos(a), jnp.sin(a), jnp.zeros_like(a)], axis=1)

@@ -143,3 +143,12 @@ def test_mixed_team_sizes_in_one_environment():
 def test_bad_environment_configuration_raises_value_error():
     with pytest.raises(ValueError, match="payload_mass_range"):
         TeamCarryEnv(env_config(randomization=RandomizationConfig(payload_mass_range=(-5.0, 25.0))))
+
+
+def test_a_fixed_push_direction_gives_every_world_the_same_impulse():
+    # the disturbance experiments' impulse (eval.conditions.fixed_push): speed x normalized vector
+    rc = RandomizationConfig(push_direction="fixed", push_vector=(0.0, 3.0, -4.0), push_speed_range=(2.0, 2.0))
+    state, _ = TeamCarryEnv(env_config(randomization=rc)).reset(jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(state.push_velocity), [[0.0, 1.2, -1.6]] * 2, atol=1e-6)
+    with pytest.raises(ValueError, match="push_vector must be a non-zero"):
+        TeamCarryEnv(env_config(randomization=replace(rc, push_vector=(0.0, 0.0, 0.0))))
