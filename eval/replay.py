@@ -37,9 +37,7 @@ def replay_env(policy, device: Optional[str] = None, overrides: Optional[dict] =
     from eval.walking import eval_overrides
     from scenarios.play import policy_env
 
-    env = policy_env(policy, 1, device, eval_overrides(overrides or {}))
-    policy.check_observations({k: np.zeros((1, *s)) for k, s in env.observation_shapes.items()})
-    return env
+    return policy_env(policy, 1, device, eval_overrides(overrides or {}))
 
 
 def open_rollout(args: argparse.Namespace, tool: str):

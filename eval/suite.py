@@ -19,9 +19,8 @@ evaluation settings) and counts a world until its first episode ends.
   (and its mean over the second before), recovery time (the same 0.1 m/s for 1 s rule from
   the push), survival, maximum hinge error and tilt.
 - generalization: per cell, survival, xy RMSE, motionless xy RMSE, maximum hinge error and
-  tilt. Cost of transport is skipped: joint power is not in the step's info, and the payload
-  force (world frame) cannot be dotted with the payload velocity (payload frame) without the
-  payload's orientation, which the info does not carry either.
+  tilt, and the cost of transport: the joints' mechanical power (sum of |torque x velocity|)
+  over (team weight x payload speed).
 """
 
 from __future__ import annotations
@@ -33,11 +32,9 @@ import sys
 import numpy as np
 
 from eval import conditions as C
-from eval.trace import Trace, masked_max, rms, settle_summary, survival, time_to_track, world_series
+from eval.trace import (Trace, cost_of_transport, masked_max, rms, settle_summary, survival, time_to_track,
+                        world_series)
 
-COST_OF_TRANSPORT_NOTE = ("cost of transport skipped: no joint power in the step info, and the payload force "
-                          "(world frame) and velocity (payload frame) cannot be combined without the payload "
-                          "orientation")
 TIMED_OVERRIDES = ("randomization.push_time", "episode_length")
 
 
@@ -133,10 +130,10 @@ def generalization(suite: Suite, cells: list[dict], spec: dict = C.GRID_RUN) -> 
                     "xy_vel_rmse": rms(a["xy_err"], live),
                     "xy_vel_rmse_motionless": rms(np.linalg.norm(a["command"][..., :2], axis=-1), live),
                     "max_hinge_error_m": masked_max(a["hinge_error_m"], live),
-                    "max_tilt_deg": masked_max(a["tilt_deg"], live)})
+                    "max_tilt_deg": masked_max(a["tilt_deg"], live),
+                    "cost_of_transport": cost_of_transport(a)})
     return {"condition": spec, "factors": {k: list(v) for k, v in C.GRID_FACTORS.items()},
-            "pairs": [list(p) for p in C.GRID_PAIRS], "nominal": C.NOMINAL_VALUES, "cells": out,
-            "cost_of_transport": COST_OF_TRANSPORT_NOTE}
+            "pairs": [list(p) for p in C.GRID_PAIRS], "nominal": C.NOMINAL_VALUES, "cells": out}
 
 
 def fmt(x, digits: int = 3) -> str:
@@ -166,12 +163,12 @@ def summary_markdown(results: dict) -> str:
                   for r in dist["runs"]]
     grid = results.get("generalization")
     if grid:
-        lines += ["", "## Generalization", "", f"({grid['cost_of_transport']})", "",
-                  "| cell | survival | xy RMSE [m/s] | motionless [m/s] | max hinge [m] | max tilt [deg] |",
-                  "|---|---|---|---|---|---|"]
+        lines += ["", "## Generalization", "",
+                  "| cell | survival | xy RMSE [m/s] | motionless [m/s] | max hinge [m] | max tilt [deg] "
+                  "| cost of transport |", "|---|---|---|---|---|---|---|"]
         lines += [f"| {c['label']} | {fmt(c['survival'])} | {fmt(c['xy_vel_rmse'])} "
                   f"| {fmt(c['xy_vel_rmse_motionless'])} | {fmt(c['max_hinge_error_m'])} "
-                  f"| {fmt(c['max_tilt_deg'])} |" for c in grid["cells"]]
+                  f"| {fmt(c['max_tilt_deg'])} | {fmt(c['cost_of_transport'])} |" for c in grid["cells"]]
     return "\n".join(lines) + "\n"
 
 

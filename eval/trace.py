@@ -6,13 +6,17 @@ the metrics need of every world: command, payload velocities (payload frame), ne
 t = 0 until its first episode ends (as in ``eval.walking``), and only if it started on the
 terrain row ``curriculum.initial_max_level`` (``eval.conditions``: the hardest row).
 
-The payload tilt is not in the step's info; it is recovered from the ``payload_orientation``
-reward term, weight x dt x |g - R^T g|^2 = weight x dt x 2 (1 - cos tilt) (``newtoncarry.rewards``).
+The payload tilt and the team's mechanical power come from the step's info
+(``payload_tilt_rad``, ``mechanical_power_w``).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from newtoncarry.robot import ROBOT_MASS
+
+GRAVITY_MPS2 = 9.81
 
 TOLERANCE_MPS = 0.1
 """xy velocity error [m/s] that counts as tracking (settling and recovery times)."""
@@ -21,21 +25,19 @@ HOLD_S = 1.0
 SERIES_HZ = 10.0
 """Rate of the world time series kept for the figures."""
 
-TILT_TERM = "reward/payload_orientation"
-
-
 class Trace:
     def __init__(self, env):
         self.dt = env.dt
-        self.tilt_scale = env.cfg.rewards.payload_orientation * env.dt  # 0: the term is off, no tilt
         self.level = env.cfg.curriculum.initial_max_level
+        robots = env.num_robots * ROBOT_MASS
+        self.weight_n = (robots + float(np.mean(env.cfg.randomization.payload_mass_range))) * GRAVITY_MPS2
         self.steps = []
 
     def __call__(self, t, info, terminated, truncated):
         import jax
 
         keys = ["command", "payload_lin_vel", "payload_ang_vel", "payload_force", "hinge_error_m",
-                "curriculum/terrain_level"] + ([TILT_TERM] if TILT_TERM in info else [])
+                "payload_tilt_rad", "mechanical_power_w", "curriculum/terrain_level"]
         self.steps.append(jax.device_get({k: info[k] for k in keys} | {"terminated": terminated, "ended": terminated
                                                                          | truncated}))
 
@@ -49,13 +51,19 @@ class Trace:
             counted = np.ones_like(counted)
         a["live"] = (ended_before == 0) & counted[None]
         a["counted"] = counted
-        if TILT_TERM in a and self.tilt_scale != 0.0:
-            cos_tilt = 1.0 - a[TILT_TERM] / (2.0 * self.tilt_scale)
-            a["tilt_deg"] = np.degrees(np.arccos(np.clip(cos_tilt, -1.0, 1.0)))
-        else:
-            a["tilt_deg"] = np.full(a["hinge_error_m"].shape, np.nan)
+        a["tilt_deg"] = np.degrees(a["payload_tilt_rad"])
+        a["weight_n"] = self.weight_n
         a["xy_err"] = np.linalg.norm(a["command"][..., :2] - a["payload_lin_vel"][..., :2], axis=-1)
         return a
+
+
+def cost_of_transport(a):
+    """Mechanical power (sum of |joint torque x joint velocity|) / (team weight x payload speed),
+    both averaged over the counted steps; ``None`` (JSON null) for a team that does not move."""
+    live = a["live"]
+    power = np.sum(a["mechanical_power_w"] * live) / max(live.sum(), 1)
+    speed = np.sum(np.linalg.norm(a["payload_lin_vel"][..., :2], axis=-1) * live) / max(live.sum(), 1)
+    return float(power / (a["weight_n"] * speed)) if speed > 1e-3 else None
 
 
 def rms(x, mask) -> float:

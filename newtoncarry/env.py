@@ -290,6 +290,9 @@ class TeamCarryEnv:
             "payload_ang_vel": q.payload_ang_vel,
             "payload_force": ro["payload_force"],  # [W, 3] world frame
             "hinge_error_m": jnp.max(ro["hinge_error"], axis=1),  # [W] worst tip-anchor gap of the team
+            "payload_tilt_rad": jnp.arccos(jnp.clip(-q.payload_gravity[:, 2], -1.0, 1.0)),
+            # [W] the joints' mechanical power, sum of |tau x qd| (the cost of transport's numerator)
+            "mechanical_power_w": jnp.sum(jnp.abs(ro["joint_tau"] * ro["joint_qd"]), axis=(1, 2)),
             "command": state.command,  # [W, 3] the command this step was rewarded against
             "curriculum/terrain_level": terrain_level.astype(jnp.float32),
             "curriculum/command_level": command_level.astype(jnp.float32),

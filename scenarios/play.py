@@ -30,9 +30,17 @@ def policy_env(policy, envs: int, device: Optional[str] = None, overrides: Optio
 
     from .teams import scenario
 
+    import numpy as np
+
+    from newtoncarry.observations import observation_shapes
+
     kwargs = policy.scenario | scenario_changes | {"envs": envs, "device": device}
     kwargs["overrides"] = dict(kwargs.get("overrides") or {}) | dict(overrides or {})
-    return TeamCarryEnv(scenario(**kwargs))
+    cfg = scenario(**kwargs)
+    # a policy for another team size is refused before the simulator is built
+    shapes = observation_shapes(cfg.model.team.num_robots)
+    policy.check_observations({k: np.zeros((1, *shape)) for k, shape in shapes.items()})
+    return TeamCarryEnv(cfg)
 
 
 def rollout(policy, env, steps: int, command_at: Optional[Callable[[int], Optional[Sequence[float]]]] = None,

@@ -14,12 +14,13 @@ from eval import suite
 EXPERIMENTS = {
     "tracking": ["condition", "counted_worlds", "survival", "phases", "series"],
     "disturbance": ["condition", "runs"],
-    "generalization": ["condition", "factors", "pairs", "nominal", "cells", "cost_of_transport"],
+    "generalization": ["condition", "factors", "pairs", "nominal", "cells"],
 }
 PHASE_KEYS = ["xy_vel_rmse", "xy_vel_rmse_motionless", "settling_time_s", "wx_rms", "wy_rms", "max_tilt_deg",
               "max_hinge_error_m"]
 PUSH_KEYS = ["peak_force_N", "force_before_push_N", "recovery_time_s", "survival", "max_hinge_error_m", "series"]
-CELL_KEYS = ["label", "factors", "survival", "xy_vel_rmse", "xy_vel_rmse_motionless", "max_hinge_error_m"]
+CELL_KEYS = ["label", "factors", "survival", "xy_vel_rmse", "xy_vel_rmse_motionless", "max_hinge_error_m",
+             "cost_of_transport"]
 
 
 @pytest.fixture(scope="module")
