@@ -21,6 +21,24 @@ import numpy as np
 from .config import RobotConfig, SimConfig, TeamConfig, validate_model_config, ModelConfig
 
 
+def reference_qpos(model, compiled) -> np.ndarray:
+    """The Newton model's reference joint coordinates as MuJoCo ``qpos``: joints matched by name
+    (Newton's ``robot0/LF_HAA`` is MuJoCo's ``robot0_LF_HAA``), free joints' quaternions
+    reordered from Newton's (x, y, z, w) to MuJoCo's (w, x, y, z)."""
+    import mujoco
+
+    q, starts = model.joint_q.numpy(), model.joint_q_start.numpy()
+    index = {label.replace("/", "_"): i for i, label in enumerate(model.joint_label)}
+    qpos = np.array(compiled.qpos0)
+    for j in range(compiled.njnt):
+        adr, s = compiled.jnt_qposadr[j], starts[index[compiled.joint(j).name]]
+        if compiled.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+            qpos[adr:adr + 3], qpos[adr + 3], qpos[adr + 4:adr + 7] = q[s:s + 3], q[s + 6], q[s + 3:s + 6]
+        else:
+            qpos[adr] = q[s]
+    return qpos
+
+
 def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConfig | None = None,
                      sim: SimConfig | None = None, device=None) -> str:
     import mujoco
@@ -39,16 +57,15 @@ def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConf
     model = builder.finalize(device=device)
     with tempfile.TemporaryDirectory() as tmp:
         raw = os.path.join(tmp, "team.xml")
-        solver = newton.solvers.SolverMuJoCo(
+        # Newton's MuJoCo converter writes the MJCF of the model it builds (the simulator's own)
+        newton.solvers.SolverMuJoCo(
             model, use_mujoco_cpu=True, save_to_mjcf=raw, solver=sim.solver, integrator=sim.integrator,
             cone=sim.cone, iterations=sim.iterations, ls_iterations=sim.ls_iterations, impratio=sim.impratio,
             njmax=sim.njmax(team.num_robots), nconmax=sim.nconmax(team.num_robots),
         )
-        # The solver's MjData starts at qpos0 (all joints zero); write the Newton
-        # reference state (stance legs, holding arms) into it to read the keyframe.
-        solver._update_mjc_data(solver.mj_data, model, model.state())
-        qpos = np.array(solver.mj_data.qpos)
         spec = mujoco.MjSpec.from_file(raw)
+        # The keyframe is Newton's reference state (stance legs, holding arms), not qpos0 (all zero).
+        qpos = reference_qpos(model, spec.compile())
     spec.modelname = f"newtoncarry_team_{team.num_robots}"
     spec.option.timestep = sim.dt
     compiled = spec.compile()

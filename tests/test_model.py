@@ -312,3 +312,19 @@ def test_mixed_team_sizes_step_and_reset_in_one_batch():
     assert max(r[n]["hinge_error"].max() for n in (2, 3)) < 0.005
     with pytest.raises(ValueError, match="builds teams of 2"):
         MixedTeamSim({3: ModelConfig(team=TeamConfig(num_robots=2))})
+
+
+def test_the_exported_mjcf_keyframe_is_newtons_reference_state(tmp_path):
+    # the keyframe "stand" holds Newton's reference coordinates: stance legs, bases at their spawn
+    # pose with MuJoCo's w-first quaternions (newtoncarry.export_mjcf.reference_qpos)
+    import mujoco
+
+    from newtoncarry.export_mjcf import export_team_mjcf
+
+    m = mujoco.MjModel.from_xml_path(export_team_mjcf(str(tmp_path / "team.xml"), RobotConfig(),
+                                                      TeamConfig(num_robots=2), SimConfig(), device="cpu"))
+    qpos = m.key("stand").qpos
+    root, hfe = m.joint("robot0_root").qposadr[0], m.joint("robot0_LF_HFE").qposadr[0]
+    np.testing.assert_allclose(qpos[root + 3:root + 7], [1.0, 0.0, 0.0, 0.0], atol=1e-6)  # upright, w first
+    assert qpos[root + 2] > 0.4  # the base above the ground, not at qpos0
+    assert qpos[hfe] == pytest.approx(rb.default_joint_positions(RobotConfig())[1])
