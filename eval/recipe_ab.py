@@ -70,24 +70,23 @@ def pack(arm: str, run_dir: str, export: str) -> None:
 
 
 def training_tail(metrics_csv: str, tail: int) -> dict:
-    """Mean of the walking metrics (and samples, episode length) over the last ``tail`` rows."""
-    import csv
-
+    """Mean of the walking metrics (and episode length, entropy, throughput) over the last
+    ``tail`` logged iterations, with the iteration and sample counts reached."""
     import numpy as np
 
     from newtoncarry.metrics import WALKING_METRICS
+    from paper_figs.learning_curve import read_columns
 
-    with open(metrics_csv, newline="") as f:
-        rows = list(csv.DictReader(f))[-tail:]
-    if not rows:
+    keys = (*WALKING_METRICS, "episode/length_s@done", "train/entropy", "perf/samples_per_s")
+    cols = read_columns(metrics_csv, ["step", "perf/total_samples", *keys])
+    if not cols["step"]:
         return {}
 
     def mean(key):
-        values = [float(r[key]) for r in rows if r.get(key) not in (None, "")]
-        return float(np.nanmean(values)) if values else float("nan")
+        values = np.asarray(cols[key][-tail:])
+        return float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
 
-    keys = (*WALKING_METRICS, "episode/length_s@done", "train/entropy", "perf/samples_per_s")
-    return {"iterations": int(float(rows[-1]["step"])), "samples": float(rows[-1]["perf/total_samples"]),
+    return {"iterations": int(cols["step"][-1]), "samples": cols["perf/total_samples"][-1],
             **{k: mean(k) for k in keys}}
 
 

@@ -333,8 +333,8 @@ class CommandConfig:
     policy settles into standing; off, every world samples the top level's ranges (legged_gym's
     default)."""
     min_lin_speed: float = 0.2
-    """xy commands slower than this [m/s] are set to zero (legged_gym), so about 6 % of the
-    episodes at the top level teach standing still."""
+    """xy commands slower than this [m/s] are set to zero (legged_gym): the disc of 0.2 m/s covers
+    pi 0.2^2 / (2 x 1) m^2/s^2 = 6 % of the top level's xy range, so those episodes teach standing."""
     initial_level: int = 0
     """Start level with ``curriculum``; without it every world is at the top level."""
     promote_threshold: float = 0.8
