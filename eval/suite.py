@@ -32,8 +32,8 @@ import sys
 import numpy as np
 
 from eval import conditions as C
-from eval.trace import (Trace, cost_of_transport, masked_max, rms, settle_summary, survival, time_to_track,
-                        world_series)
+from eval.trace import (Trace, cost_of_transport, masked_max, rms, settle_summary, sim_failures, survival,
+                        time_to_track, world_series)
 
 TIMED_OVERRIDES = ("randomization.push_time", "episode_length")
 
@@ -95,7 +95,7 @@ def tracking(suite: Suite, spec: dict = C.TRACKING) -> dict:
             "max_hinge_error_m": masked_max(a["hinge_error_m"][start:stop], live),
         })
     return {"condition": spec, "applied_overrides": suite.overrides(spec["overrides"]),
-            "counted_worlds": int(a["counted"].sum()), "survival": survival(a),
+            "counted_worlds": int(a["counted"].sum()), "survival": survival(a), "sim_failures": sim_failures(a),
             "phases": phases, "series": world_series(a, env.dt)}
 
 
@@ -113,7 +113,7 @@ def disturbance(suite: Suite, pushes: list[dict] = C.DISTURBANCES, spec: dict = 
             "peak_force_N": masked_max(force[at:], live),
             "force_before_push_N": float(np.sum(force[:at][-before.shape[0]:] * before) / max(before.sum(), 1)),
             "recovery_time_s": settle_summary(recovery, a["counted"]),
-            "survival": survival(a),
+            "survival": survival(a), "sim_failures": sim_failures(a),
             "max_hinge_error_m": masked_max(a["hinge_error_m"], a["live"]),
             "max_tilt_deg": masked_max(a["tilt_deg"], a["live"]),
             "series": world_series(a, env.dt)})
@@ -126,7 +126,7 @@ def generalization(suite: Suite, cells: list[dict], spec: dict = C.GRID_RUN) -> 
         env, a = suite.run(cell["label"], cell["overrides"], spec["seconds"], spec["command"])
         live = a["live"]
         out.append({**cell, "applied_overrides": suite.overrides(cell["overrides"]),
-                    "counted_worlds": int(a["counted"].sum()), "survival": survival(a),
+                    "counted_worlds": int(a["counted"].sum()), "survival": survival(a), "sim_failures": sim_failures(a),
                     "xy_vel_rmse": rms(a["xy_err"], live),
                     "xy_vel_rmse_motionless": rms(np.linalg.norm(a["command"][..., :2], axis=-1), live),
                     "max_hinge_error_m": masked_max(a["hinge_error_m"], live),

@@ -37,19 +37,21 @@ class Trace:
         import jax
 
         keys = ["command", "payload_lin_vel", "payload_ang_vel", "payload_force", "hinge_error_m",
-                "payload_tilt_rad", "mechanical_power_w", "curriculum/terrain_level"]
+                "payload_tilt_rad", "mechanical_power_w", "curriculum/terrain_level", "sim_failure"]
         self.steps.append(jax.device_get({k: info[k] for k in keys} | {"terminated": terminated, "ended": terminated
                                                                          | truncated}))
 
     def arrays(self) -> dict:
-        """``[T, W, ...]`` arrays, plus ``live`` (the steps each world counts), ``counted``
-        ([W]: worlds on the measured terrain row) and ``tilt_deg``."""
+        """``[T, W, ...]`` arrays, plus ``alive`` (each world's steps until its first episode
+        ends), ``live`` (those measured: not a solver failure's read-out), ``counted`` ([W]:
+        worlds on the measured terrain row) and ``tilt_deg``."""
         a = {k: np.stack([np.asarray(s[k]) for s in self.steps]) for k in self.steps[0]}
         ended_before = np.cumsum(a["ended"], axis=0) - a["ended"]  # the ending step itself still counts
         counted = a["curriculum/terrain_level"][0] == self.level
         if not counted.any():  # too few worlds to land one on the row: count them all rather than none
             counted = np.ones_like(counted)
-        a["live"] = (ended_before == 0) & counted[None]
+        a["alive"] = (ended_before == 0) & counted[None]
+        a["live"] = a["alive"] & (a["sim_failure"] == 0)
         a["counted"] = counted
         a["tilt_deg"] = np.degrees(a["payload_tilt_rad"])
         a["weight_n"] = self.weight_n
@@ -78,8 +80,13 @@ def masked_max(x, mask):
 
 def survival(a) -> float:
     """Share of the counted worlds whose first episode ended without a termination."""
-    failed = np.any(a["terminated"] & a["live"], axis=0)[a["counted"]]
+    failed = np.any(a["terminated"] & a["alive"], axis=0)[a["counted"]]
     return float(1.0 - failed.mean())
+
+
+def sim_failures(a) -> float:
+    """Share of the counted worlds whose first episode the solver ended (``env.SIM_FAILURES``)."""
+    return float(np.any((a["sim_failure"] > 0) & a["alive"], axis=0)[a["counted"]].mean())
 
 
 def time_to_track(xy_err, start: int, stop: int, dt: float):

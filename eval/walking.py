@@ -13,7 +13,9 @@ counted world-steps:
 - ``xy_vel_rmse`` [m/s] and ``yaw_rate_rmse`` [rad/s] of the payload against the command,
   and the same for a motionless team (``*_motionless``: the RMS of the command itself);
 - ``distance_ratio``: distance covered along the commanded direction / commanded distance;
-- ``survival``: share of worlds whose episode ended without a termination.
+- ``survival``: share of worlds whose episode ended without a termination;
+- ``sim_failures``: share of worlds ended by the solver failing (``env.SIM_FAILURES``; they
+  count against survival, and their failed step is left out of the RMSEs).
 """
 
 from __future__ import annotations
@@ -45,14 +47,17 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         # the info's velocities and command are the step's, before any reset of the done worlds
         inc = walking_increments(info["command"], info["payload_lin_vel"], info["payload_ang_vel"], env.dt)
         live = alive.astype(jnp.float32)
-        sums = {k: sums[k] + inc[k] * live for k in WALK_SUMS} | {
-            "steps": sums["steps"] + live,
+        failed = alive & (info["sim_failure"] > 0)
+        counted = live * (1.0 - failed)  # a diverged read-out is not a state of the team
+        sums = {k: sums[k] + inc[k] * counted for k in WALK_SUMS} | {
+            "steps": sums["steps"] + counted,
             "command_distance_m": sums["command_distance_m"] + jnp.linalg.norm(info["command"][:, :2], axis=1)
             * env.dt * live,
-            "terminated": sums["terminated"] + (terminated & alive).astype(jnp.float32)}
+            "terminated": sums["terminated"] + (terminated & alive).astype(jnp.float32),
+            "sim_failures": sums["sim_failures"] + failed.astype(jnp.float32)}
         return sums, alive & ~(terminated | truncated)
 
-    sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, "steps", "command_distance_m", "terminated")}
+    sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, "steps", "command_distance_m", "terminated", "sim_failures")}
     carry = {"sums": sums, "alive": jnp.ones(W, dtype=bool)}
     bar = _progress(steps, progress)
 
@@ -76,6 +81,7 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         "travelled_along_command_m": float(s["progress_m"].mean()),
         "commanded_distance_m": float(s["command_distance_m"].mean()),
         "survival": float(1.0 - s["terminated"].mean()),
+        "sim_failures": float(s["sim_failures"].mean()),
         "mean_episode_s": float(s["steps"].mean() * env.dt),
         "wall_s": round(time.perf_counter() - started, 1),
     }

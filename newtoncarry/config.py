@@ -406,6 +406,10 @@ class EnvConfig:
     clip_actions: float = 10.0
     hinge_break_distance: float = 0.05
     """A hinge whose tip-anchor error exceeds this [m] is torn open: terminal."""
+    divergence_speed: float = 10.0
+    """[m/s] A payload or robot base faster than this means the solver diverged (a walking team
+    stays under 2 m/s, the largest push is 3.5 m/s): terminal, and the step's read-out is not
+    counted in the walking metrics."""
     contact_threshold: float = 1.0
     """Ground force [N] above which base, leg or payload count as touching."""
     random_initial_time: bool = True

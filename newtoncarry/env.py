@@ -13,7 +13,8 @@ terminations in :data:`TERMINATIONS` here, curricula in ``update_command_level``
 ``update_terrain_level``. ``step`` runs the stages in order: actions to joint targets (legs
 and arm scaled separately) and the push at 15 s; physics; the non-finite guard (a world whose
 state turns non-finite is zeroed, terminated and counted in ``info["nan_resets"]``);
-terminations and the 30 s truncation; feet air time; rewards; episode statistics; curricula;
+terminations and the 30 s truncation (a solver failure, :data:`SIM_FAILURES`, also leaves the walking metrics);
+feet air time; rewards; episode statistics; curricula;
 command resampling at 20 s; the reset of the done worlds with freshly sampled tile, heading,
 friction, payload mass, command and push.
 """
@@ -208,7 +209,7 @@ class TeamCarryEnv:
         reward = total_reward(terms, cfg.rewards.only_positive_total)
         air_time = air_time * ~(contact | state.last_contact)  # feet on the ground start a new swing
 
-        episode = self.accumulate_episode(state, q, terms, ro)
+        episode = self.accumulate_episode(state, q, terms, ro, sim_failure(ended))
         command_level, terrain_level = self.update_curricula(state, episode, t, done)
 
         key, k_cmd, k_new_cmd, k_push, k_reset = jax.random.split(state.key, 5)
@@ -254,9 +255,12 @@ class TeamCarryEnv:
         push = jnp.where((state.t == self.push_step)[:, None], state.push_velocity, 0.0)
         return self.fns.step(self.joint_targets(actions).astype(jnp.float32), push.astype(jnp.float32))
 
-    def accumulate_episode(self, state: EnvState, q: rw.TeamQuantities, terms: dict, ro: dict) -> "EpisodeStats":
-        """The running per-episode sums, with this step added."""
+    def accumulate_episode(self, state: EnvState, q: rw.TeamQuantities, terms: dict, ro: dict,
+                           failed) -> "EpisodeStats":
+        """The running per-episode sums, with this step added (its walking values only where the
+        physics did not fail, ``failed`` [W])."""
         walk = walking_increments(q.command, q.payload_lin_vel, q.payload_ang_vel, self.dt)
+        walk = {k: jnp.where(failed, 0.0, v) for k, v in walk.items()}
         return EpisodeStats(
             reward_sums={k: state.episode_sums[k] + terms[k] for k in self.reward_names},
             tracking=state.episode_tracking + rw.tracking_score(q, self.cfg.rewards),
@@ -297,6 +301,7 @@ class TeamCarryEnv:
             "curriculum/terrain_level": terrain_level.astype(jnp.float32),
             "curriculum/command_level": command_level.astype(jnp.float32),
             "done": done.astype(jnp.float32),
+            "sim_failure": sim_failure(ended).astype(jnp.float32),  # [W] see SIM_FAILURES
             "nan_resets": state.nan_resets + jnp.sum(~finite),
             "overflow_resets": state.overflow_resets + jnp.sum(ended["constraint_overflow"]),
             "contact_overflow_steps": jnp.any(contact_capacity_overflow(ro)).astype(jnp.int32),
@@ -392,13 +397,30 @@ def constraint_overflow(ro, finite, cfg: EnvConfig):
     return (ro["overflow"] & 1) != 0
 
 
+def diverged(ro, finite, cfg: EnvConfig):
+    """The payload or a base moves faster than ``divergence_speed``: the solver blew up (seen
+    on the GPU as rare single worlds at 20 to 10^5 m/s before any value turned non-finite)."""
+    payload = jnp.linalg.norm(ro["payload_vel"][:, :3], axis=1)
+    bases = jnp.max(jnp.linalg.norm(ro["base_vel"][..., :3], axis=-1), axis=1)
+    return jnp.maximum(payload, bases) > cfg.divergence_speed
+
+
 def contact_capacity_overflow(ro):
     """Contact and broadphase overflow bits (2-5): global buffers shared by all worlds, so they
     are counted and reported, not held against one world."""
     return (ro["overflow"] & 0b111110) != 0
 
 
-TERMINATIONS = {f.__name__: f for f in (base_contact, payload_contact, hinge_torn, non_finite, constraint_overflow)}
+TERMINATIONS = {f.__name__: f for f in (base_contact, payload_contact, hinge_torn, non_finite, constraint_overflow,
+                                         diverged)}
+SIM_FAILURES = ("non_finite", "constraint_overflow", "diverged")
+"""Terminations where the physics, not the policy, failed: the step's read-out is not a state of
+the team, so it is left out of the walking metrics (the episode still counts as ended)."""
+
+
+def sim_failure(ended: dict):
+    """[W] bool: the step ended by one of :data:`SIM_FAILURES`."""
+    return jnp.any(jnp.stack([ended[name] for name in SIM_FAILURES]), axis=0)
 
 
 def total_reward(terms: dict, only_positive: bool):

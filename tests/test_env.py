@@ -107,6 +107,22 @@ def test_injected_nan_resets_only_that_world_and_is_counted(env, step):
     assert bool(jnp.all(jnp.isfinite(reward))) and int(state.nan_resets) == 1
 
 
+def test_a_diverging_world_ends_as_a_solver_failure_outside_the_walking_metrics(env, step):
+    state, _ = env.reset(jax.random.PRNGKey(4))
+    for _ in range(3):
+        state, *_ = step(state, jnp.zeros((2, 32)))
+    jax.block_until_ready(state)
+    qd = env.sim.state_0.joint_qd.numpy().reshape(2, -1)
+    qd[1] = 30.0  # every joint of world 1 at 30 m/s or rad/s: the blow-up seen on the GPU
+    env.sim.state_0.joint_qd.assign(qd.reshape(-1))
+    state, obs, reward, terminated, truncated, info = step(state, jnp.zeros((2, 32)))
+    assert terminated.tolist() == [False, True]
+    assert info["termination/diverged"].tolist() == [0.0, 1.0] and info["sim_failure"].tolist() == [0.0, 1.0]
+    # the failed step's 30 m/s is not in the episode's error (it would add ~30^2 / 4 steps)
+    assert float(info["episode/xy_vel_mse"][1]) < 1.0
+    assert float(jnp.linalg.norm(info["payload_lin_vel"][1])) > env.cfg.divergence_speed
+
+
 def test_fixed_seed_reproduces_the_first_50_steps():
     def run():
         env = TeamCarryEnv(env_config())
