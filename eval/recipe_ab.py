@@ -70,7 +70,7 @@ def pack(arm: str, run_dir: str, export: str) -> None:
 
 
 def training_tail(metrics_csv: str, tail: int) -> dict:
-    """Mean of the walking metrics (and episode length, entropy, throughput) over the last
+    """Median of the walking metrics (and episode length, entropy, throughput) over the last
     ``tail`` logged iterations, with the iteration and sample counts reached."""
     import numpy as np
 
@@ -82,12 +82,12 @@ def training_tail(metrics_csv: str, tail: int) -> dict:
     if not cols["step"]:
         return {}
 
-    def mean(key):
+    def median(key):  # the median: one world's solver blow-up can put an iteration's mean at 10^4 m/s
         values = np.asarray(cols[key][-tail:])
-        return float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
+        return float(np.nanmedian(values)) if np.isfinite(values).any() else float("nan")
 
     return {"iterations": int(cols["step"][-1]), "samples": cols["perf/total_samples"][-1],
-            **{k: mean(k) for k in keys}}
+            **{k: median(k) for k in keys}}
 
 
 def markdown_table(rows: list[dict]) -> str:

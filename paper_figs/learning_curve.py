@@ -59,6 +59,14 @@ def plot_defined(ax, x, y, *args, **kwargs):
     return ax.plot(x[keep], y[keep], *args, **kwargs)
 
 
+def rolling_median(y, window: int = 15):
+    """The median of each ``window`` iterations up to this one, NaNs left out: one world's solver
+    blow-up (before the ``diverged`` termination existed) puts a single iteration at 10^4 m/s."""
+    y = np.asarray(y, dtype=float)
+    chunks = [y[max(i - window + 1, 0):i + 1] for i in range(len(y))]
+    return np.array([np.nanmedian(c) if np.isfinite(c).any() else np.nan for c in chunks])
+
+
 def throughput(cols: dict[str, list[float]]) -> dict[str, float]:
     """Median samples/s and update share over the iterations (the median leaves out the
     first iteration of each chunk, which includes compilation)."""
@@ -78,6 +86,7 @@ def main(argv=None):
     import matplotlib.pyplot as plt
 
     cols = read_columns(args.metrics, COLUMNS + list(WALKING_METRICS))
+    cols.update({k: rolling_median(cols[k]) for k in WALKING_METRICS})
     it = cols["step"]
     fig, axes = plt.subplots(2, 2, figsize=(12, 7))
     # Walking in physical units: a team that stands still scores the dashed lines.
@@ -86,14 +95,17 @@ def main(argv=None):
     plot_defined(ax, it, cols[XY_RMSE_MOTIONLESS], "--", color="tab:blue", lw=1, label="motionless team, xy")
     plot_defined(ax, it, cols[YAW_RMSE], color="tab:green", label="yaw-rate RMSE [rad/s]")
     plot_defined(ax, it, cols[YAW_RMSE_MOTIONLESS], "--", color="tab:green", lw=1, label="motionless team, yaw")
-    ax.set(xlabel="PPO iteration", ylabel="RMSE against the command", ylim=(0, None),
-           title="velocity tracking error (finished episodes)")
+    # log scale: a solver blow-up in one world (runs before the ``diverged`` termination) puts
+    # an iteration at 10^4 m/s; the walking range stays readable under it
+    ax.set_yscale("log")
+    ax.set(xlabel="PPO iteration", ylabel="RMSE against the command", ylim=(0.03, None),
+           title="velocity tracking error (finished episodes, median of 15 it.)")
     ax.legend(loc="upper right", fontsize=8)
     ax = axes[0, 1]
     plot_defined(ax, it, cols[DISTANCE_RATIO], color="tab:purple")
     ax.axhline(1.0, color="k", ls=":", lw=1)
     ax.set(xlabel="PPO iteration", ylabel="distance along the command / commanded", ylim=(-0.1, 1.2),
-           title="distance travelled against commanded")
+           title="distance travelled against commanded (median of 15 it.)")
     ax = axes[1, 0]
     ax.plot(it, cols["tracking"], label="tracking")
     # What a team that never moves scores at the logged mean command level (exact while

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -74,15 +75,32 @@ def ppo_config(envs: int, encoder: str, overrides: dict[str, str], base=None):
     return apply_overrides(replace(base, num_envs=envs), overrides)
 
 
-def training_progress(ts, config, started: float, init_policy, argv) -> dict:
-    """What a policy file records of how it was trained: samples and wall seconds of this run
-    and, through ``--init-from``, of the runs it continues."""
+PROGRESS_FILE = "progress.json"
+"""The run folder's record of its training progress, so that ``--resume`` adds to it."""
+
+
+def earlier_progress(out: str, resume: bool, init_policy) -> dict:
+    """Samples and wall seconds this run continues, not counted in its own iterations: on
+    ``--resume`` the time of the run's earlier calls (and whatever they continued), else the
+    ``--init-from`` policy's whole chain."""
+    path = os.path.join(out, PROGRESS_FILE)
+    if resume and os.path.exists(path):
+        with open(path) as f:
+            saved = json.load(f)
+        return {"samples_total": saved["samples_total"] - saved["samples"], "wall_s_total": saved["wall_s_total"]}
     before = init_policy.meta.get("progress", {}) if init_policy is not None else {}
+    return {"samples_total": int(before.get("samples_total", 0)),
+            "wall_s_total": float(before.get("wall_s_total", 0.0))}
+
+
+def training_progress(ts, config, started: float, before: dict, init_policy, argv) -> dict:
+    """What a policy file records of how it was trained: samples and wall seconds of this call
+    and, with ``before`` (:func:`earlier_progress`), of the calls and runs it continues."""
     samples = int(ts.iteration) * config.num_steps * config.num_envs
     seconds = time.perf_counter() - started
     return {"iteration": int(ts.iteration), "samples": samples, "wall_s": round(seconds, 1),
-            "samples_total": samples + int(before.get("samples_total", 0)),
-            "wall_s_total": round(seconds + float(before.get("wall_s_total", 0.0)), 1),
+            "samples_total": samples + int(before["samples_total"]),
+            "wall_s_total": round(seconds + float(before["wall_s_total"]), 1),
             "init_from": init_policy.directory if init_policy is not None else None,
             "command": "python -m scenarios.train " + " ".join(sys.argv[1:] if argv is None else argv)}
 
@@ -133,11 +151,15 @@ def main(argv=None):
     reads = ppo.make_networks_from_config(config, first_env.action_dim).obs_keys
     obs_shapes = {k: first_env.observation_shapes[k] for k in reads}
 
+    before = earlier_progress(args.out, args.resume, init_policy)
+
     def export_policy(ts):
+        progress = training_progress(ts, config, started, before, init_policy, argv)
         policy_file.save_policy(
             policy_out, ts, config, runner.env_info(first_env), obs_shapes,
-            scenario={k: v for k, v in env_kwargs.items() if k not in ("envs", "device")},
-            progress=training_progress(ts, config, started, init_policy, argv))
+            scenario={k: v for k, v in env_kwargs.items() if k not in ("envs", "device")}, progress=progress)
+        with open(os.path.join(args.out, PROGRESS_FILE), "w") as f:
+            json.dump(progress, f, indent=1)
 
     try:
         state, history = runner.train(env, config, args.out, iterations=args.iterations, seed=args.seed,

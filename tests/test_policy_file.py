@@ -111,3 +111,17 @@ def test_train_cli_refuses_a_policy_for_another_team_size(tmp_path):
         train.main(["--init-from", str(tmp_path / "nowhere"), "--out", str(tmp_path / "run")])
     meta = json.load(open(os.path.join(path, "policy.json")))
     assert meta["env"]["obs_shapes"]["height_scan"] == [2, 24, 12]
+
+
+def test_progress_adds_up_over_resumed_calls_and_init_from_chains(tmp_path):
+    from scenarios.train import PROGRESS_FILE, earlier_progress
+
+    out = tmp_path / "run"
+    out.mkdir()
+    assert earlier_progress(str(out), True, None) == {"samples_total": 0, "wall_s_total": 0.0}
+    # a run that continued a 1000-sample policy, saved after 300 of its own samples and 50 s
+    (out / PROGRESS_FILE).write_text(json.dumps({"samples": 300, "samples_total": 1300, "wall_s_total": 50.0}))
+    assert earlier_progress(str(out), True, None) == {"samples_total": 1000, "wall_s_total": 50.0}
+    # without --resume only the --init-from policy's chain counts
+    path, _, _ = _save(tmp_path)
+    assert earlier_progress(str(out), False, load_policy(path))["samples_total"] == 123
