@@ -9,7 +9,9 @@ after ``--budget`` seconds. Every minute each arm's compact policy, metrics and 
 into ``--export/<arm>.tgz`` (so a run cut off still returns them). The table gives each arm's
 walking metrics over its last ``--tail`` training iterations (stochastic policy, training
 commands) and, unless ``--eval-worlds 0``, the deterministic evaluation of ``eval.walking``
-(top-level commands, 30 s); it is written as JSON and markdown.
+(top-level commands, 30 s); it is written as JSON and markdown. ``--from-runs DIR`` skips
+the training and builds the table from the arms' folders there (the unpacked ``.tgz`` files),
+for example to evaluate GPU-trained arms on the CPU.
 """
 
 from __future__ import annotations
@@ -90,6 +92,50 @@ def training_tail(metrics_csv: str, tail: int) -> dict:
             **{k: median(k) for k in keys}}
 
 
+def train_arms(args, run_dirs: dict, export: str) -> dict:
+    """Train every arm as its own process on one device, all at once; pack each into ``export``
+    every minute and at the end. Returns each arm's exit code."""
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
+    procs = {}
+    for arm, run_dir in run_dirs.items():
+        os.makedirs(run_dir, exist_ok=True)
+        log = open(os.path.join(run_dir, "train.log"), "w")
+        procs[arm] = (subprocess.Popen(train_command(arm, args, run_dir), stdout=log, stderr=subprocess.STDOUT,
+                                       env=env), log)
+    started = time.time()
+    while any(proc.poll() is None for proc, _ in procs.values()):
+        time.sleep(5)
+        if time.time() - started > 60:
+            started = time.time()
+            for arm, run_dir in run_dirs.items():
+                pack(arm, run_dir, export)
+    for arm, (_, log) in procs.items():
+        log.close()
+        pack(arm, run_dirs[arm], export)
+    return {arm: proc.returncode for arm, (proc, _) in procs.items()}
+
+
+def arm_row(arm: str, run_dir: str, returncode, args) -> dict:
+    """One arm's table row: its training tail and, unless ``--eval-worlds 0``, the deterministic
+    evaluation of its policy (``eval.walking``, top-level commands, 30 s)."""
+    from algos.policy_file import PolicyFileError, load_policy
+    from eval.walking import eval_overrides, evaluate
+    from scenarios.play import policy_env
+
+    row = {"arm": arm, "set": ARMS[arm][0], "ppo_set": ARMS[arm][1], "returncode": returncode}
+    metrics_csv = os.path.join(run_dir, "metrics.csv")
+    row["train"] = training_tail(metrics_csv, args.tail) if os.path.exists(metrics_csv) else {}
+    try:
+        if args.eval_worlds > 0:
+            policy = load_policy(os.path.join(run_dir, "policy"))
+            eval_env = policy_env(policy, args.eval_worlds, args.device, eval_overrides({}))
+            row["eval"] = evaluate(policy, eval_env, 30.0, seed=args.seed)
+    except (PolicyFileError, ValueError) as e:
+        row["error"] = str(e)
+    print(json.dumps(row), flush=True)
+    return row
+
+
 def markdown_table(rows: list[dict]) -> str:
     nan = float("nan")
     head = ("| arm | iterations | samples | train xy RMSE [m/s] | motionless | train yaw RMSE [rad/s] | motionless "
@@ -124,52 +170,23 @@ def main(argv=None) -> dict:
     p.add_argument("--tail", type=int, default=20, help="training iterations averaged for the table")
     p.add_argument("--device", default=None)
     p.add_argument("--json", default=None)
+    p.add_argument("--from-runs", default=None, metavar="DIR",
+                   help="no training: the table from DIR/<arm>/ (an earlier --out, or the unpacked --export files)")
+    p.add_argument("--training-device", default=None, help="recorded with --from-runs: where the arms trained")
     args = p.parse_args(argv)
     export = args.export or args.out
     os.makedirs(export, exist_ok=True)
 
-    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
-    procs = {}
-    for arm in args.arms:
-        run_dir = os.path.join(args.out, arm)
-        os.makedirs(run_dir, exist_ok=True)
-        log = open(os.path.join(run_dir, "train.log"), "w")
-        procs[arm] = (subprocess.Popen(train_command(arm, args, run_dir), stdout=log, stderr=subprocess.STDOUT,
-                                       env=env), log, run_dir)
-    started = time.time()
-    while any(proc.poll() is None for proc, _, _ in procs.values()):
-        time.sleep(5)
-        if time.time() - started > 60:
-            started = time.time()
-            for arm, (_, _, run_dir) in procs.items():
-                pack(arm, run_dir, export)
-    for arm, (proc, log, run_dir) in procs.items():
-        log.close()
-        pack(arm, run_dir, export)
-
-    from algos.policy_file import PolicyFileError, load_policy
-    from eval.walking import eval_overrides, evaluate
-    from scenarios.play import policy_env
-
-    rows = []
-    for arm, (proc, _, run_dir) in procs.items():
-        row = {"arm": arm, "set": ARMS[arm][0], "ppo_set": ARMS[arm][1], "returncode": proc.returncode}
-        metrics_csv = os.path.join(run_dir, "metrics.csv")
-        row["train"] = training_tail(metrics_csv, args.tail) if os.path.exists(metrics_csv) else {}
-        try:
-            if args.eval_worlds > 0:
-                policy = load_policy(os.path.join(run_dir, "policy"))
-                eval_env = policy_env(policy, args.eval_worlds, args.device, eval_overrides({}))
-                row["eval"] = evaluate(policy, eval_env, 30.0)
-        except (PolicyFileError, ValueError) as e:
-            row["error"] = str(e)
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+    run_dirs = {arm: os.path.join(args.from_runs or args.out, arm) for arm in args.arms}
+    returncodes = {arm: None for arm in args.arms} if args.from_runs else train_arms(args, run_dirs, export)
+    rows = [arm_row(arm, run_dirs[arm], returncodes[arm], args) for arm in args.arms]
     result = {"command": "python -m eval.recipe_ab " + " ".join(sys.argv[1:] if argv is None else argv),
               "arms": rows}
     from eval.bench import device_name, versions, write_json
 
     result.update(device=device_name(args.device), versions=versions())
+    if args.training_device:
+        result["training_device"] = args.training_device
     write_json(os.path.join(export, "ab.json"), result)
     if args.json:
         write_json(args.json, result)

@@ -7,7 +7,7 @@ import pytest
 from eval.recipe_ab import ARMS, markdown_table, train_command, training_tail
 
 
-def test_training_tail_averages_the_last_iterations_and_skips_gaps(tmp_path):
+def test_training_tail_takes_medians_of_the_last_iterations_and_skips_gaps(tmp_path):
     path = tmp_path / "metrics.csv"
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -19,6 +19,23 @@ def test_training_tail_averages_the_last_iterations_and_skips_gaps(tmp_path):
     assert tail["walk/xy_vel_rmse_motionless"] == pytest.approx(0.625)
     table = markdown_table([{"arm": "recipe", "train": tail}])
     assert "| recipe | 4 | 0.0 M | 0.400 | 0.625 |" in table
+    # one world's solver blow-up in one iteration does not move the row
+    with open(path, "a", newline="") as f:
+        csv.writer(f).writerows([[5, 500, 2.0e4, 0.6], [6, 600, 0.35, 0.6]])
+    assert training_tail(str(path), 5)["walk/xy_vel_rmse"] == pytest.approx(0.425)  # of 0.3, 0.5, 2e4, 0.35
+
+
+def test_the_table_of_earlier_runs_needs_no_training(tmp_path):
+    from eval.recipe_ab import main
+
+    for arm, rmse in (("recipe", 0.2), ("table3", 0.7)):
+        (tmp_path / "runs" / arm).mkdir(parents=True)
+        with open(tmp_path / "runs" / arm / "metrics.csv", "w", newline="") as f:
+            csv.writer(f).writerows([["step", "perf/total_samples", "walk/xy_vel_rmse"], [9, 900, rmse]])
+    result = main(["--from-runs", str(tmp_path / "runs"), "--eval-worlds", "0", "--export", str(tmp_path / "x"),
+                   "--training-device", "NVIDIA H100"])
+    assert [r["train"]["walk/xy_vel_rmse"] for r in result["arms"]] == [0.2, 0.7]
+    assert result["training_device"] == "NVIDIA H100" and (tmp_path / "x" / "ab.md").exists()
 
 
 def test_each_arm_is_one_train_command_with_its_overrides():

@@ -1,0 +1,29 @@
+"""The committed policies walk: each one, loaded on the CPU, carries the payload at a fixed
+command (0.5 m/s forward, then 0.3 m/s sideways) and clears ``eval.walking.walks``'s bar. An
+untrained policy fails the same bar (``tests/test_walking_eval.py``)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from algos.policy_file import load_policy
+from eval.walking import eval_overrides, evaluate, schedule, walks
+from scenarios.play import policy_env
+
+POLICIES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "policies")
+SHIPPED = sorted(d for d in os.listdir(POLICIES_DIR) if os.path.exists(os.path.join(POLICIES_DIR, d, "policy.json")))
+
+
+def test_the_walking_policies_of_the_readme_are_committed():
+    assert "n2_flat" in SHIPPED
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_a_shipped_policy_tracks_a_fixed_command_on_the_cpu(name):
+    policy = load_policy(os.path.join(POLICIES_DIR, name))
+    env = policy_env(policy, envs=4, device="cpu", overrides=eval_overrides({}))
+    result = evaluate(policy, env, seconds=12.0, command_at=schedule((0.5, 0.0, 0.0), (0.0, 0.3, 0.0), 6.0, env.dt))
+    assert walks(result), result
+    assert result["sim_failures"] == 0.0
