@@ -120,20 +120,23 @@ def disturbance(suite: Suite, pushes: list[dict] = C.DISTURBANCES, spec: dict = 
     return {"condition": spec, "applied_overrides": suite.overrides(spec["overrides"]), "runs": runs}
 
 
+def cell_result(suite: Suite, cell: dict, spec: dict = C.GRID_RUN) -> dict:
+    """One grid cell's run (``cell``: ``eval.conditions.grid_cells``'s form) and its metrics."""
+    env, a = suite.run(cell["label"], cell["overrides"], spec["seconds"], spec["command"])
+    live = a["live"]
+    return {**cell, "applied_overrides": suite.overrides(cell["overrides"]),
+            "counted_worlds": int(a["counted"].sum()), "survival": survival(a), "sim_failures": sim_failures(a),
+            "xy_vel_rmse": rms(a["xy_err"], live),
+            "xy_vel_rmse_motionless": rms(np.linalg.norm(a["command"][..., :2], axis=-1), live),
+            "max_hinge_error_m": masked_max(a["hinge_error_m"], live),
+            "max_tilt_deg": masked_max(a["tilt_deg"], live),
+            "cost_of_transport": cost_of_transport(a)}
+
+
 def generalization(suite: Suite, cells: list[dict], spec: dict = C.GRID_RUN) -> dict:
-    out = []
-    for cell in cells:
-        env, a = suite.run(cell["label"], cell["overrides"], spec["seconds"], spec["command"])
-        live = a["live"]
-        out.append({**cell, "applied_overrides": suite.overrides(cell["overrides"]),
-                    "counted_worlds": int(a["counted"].sum()), "survival": survival(a), "sim_failures": sim_failures(a),
-                    "xy_vel_rmse": rms(a["xy_err"], live),
-                    "xy_vel_rmse_motionless": rms(np.linalg.norm(a["command"][..., :2], axis=-1), live),
-                    "max_hinge_error_m": masked_max(a["hinge_error_m"], live),
-                    "max_tilt_deg": masked_max(a["tilt_deg"], live),
-                    "cost_of_transport": cost_of_transport(a)})
     return {"condition": spec, "factors": {k: list(v) for k, v in C.GRID_FACTORS.items()},
-            "pairs": [list(p) for p in C.GRID_PAIRS], "nominal": C.NOMINAL_VALUES, "cells": out}
+            "pairs": [list(p) for p in C.GRID_PAIRS], "nominal": C.NOMINAL_VALUES,
+            "cells": [cell_result(suite, cell, spec) for cell in cells]}
 
 
 def fmt(x, digits: int = 3) -> str:

@@ -1,0 +1,162 @@
+"""The scaling study: each policy over team sizes x payload masses (x terrains).
+
+    python -m scenarios.scaling --policies policies/set_mixed policies/n2_flat --out DIR
+        [--robots 2 3 4 5 6] [--masses 5 15 30 45] [--terrains flat rough] [--worlds 32]
+        [--seconds 30] [--device cuda:0]
+
+Every cell is one ``eval.suite`` grid cell (``cell_result``: the team walks at a fixed 0.5 m/s
+forward for ``--seconds`` from rest; survival, xy velocity RMSE and a motionless team's, hinge
+error, tilt, cost of transport), with the team size as one more ``EnvConfig`` override
+(``model.team.num_robots``). A policy built for one N (the paper's network) runs only at its
+own N; the other cells say so. Sizes a policy did not train on are marked held out.
+
+Per policy it also reports the samples its training took to reach the walking bar
+(``samples_to_bar``, from the ``metrics.csv`` beside the policy, where there is one).
+
+Writes ``scaling.json``, ``summary.md`` and per policy and terrain a heat map of survival and
+xy RMSE over N x payload mass (``<policy>_<terrain>/heatmap_robots_x_payload_mass_kg.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import sys
+
+import numpy as np
+
+from eval import conditions as C
+
+BAR_WINDOW = 15
+"""Training iterations whose median must clear the bar (one episode's blow-up spikes one)."""
+
+
+def trained_sizes(policy) -> list[int]:
+    """The team sizes a policy trained on (its scenario's ``team_sizes``, else its one N)."""
+    scenario = policy.meta.get("scenario", {})
+    return sorted(scenario.get("team_sizes") or [scenario.get("robots", policy.num_robots)])
+
+
+def cells(robots: list[int], masses: list[float], terrain: str) -> list[dict]:
+    """The N x mass cells on one terrain, in ``eval.conditions.grid_cells``'s form."""
+    ground = {} if terrain == "flat" else C.GRID_FACTORS["terrain"][terrain]
+    out = []
+    for n, kg in itertools.product(robots, masses):
+        out.append({"label": f"robots={n}, payload_mass_kg={kg:g}, terrain={terrain}",
+                    "factors": {"robots": n, "payload_mass_kg": kg, "terrain": terrain},
+                    "overrides": [C.NOMINAL, C.payload(kg), ground, {"model.team.num_robots": str(n)}]})
+    return out
+
+
+def samples_to_bar(metrics_csv: str, min_distance_ratio: float = 0.7, max_rmse_share: float = 0.5):
+    """Samples at the first training iteration whose last :data:`BAR_WINDOW` iterations clear
+    ``eval.walking.walks``'s bar in median (distance ratio and xy RMSE against a motionless
+    team's; survival is not in the training log). ``None`` if never or no log."""
+    from newtoncarry.metrics import DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS
+    from paper_figs.learning_curve import read_columns, rolling_median
+
+    if not os.path.exists(metrics_csv):
+        return None
+    cols = read_columns(metrics_csv, ["perf/total_samples", XY_RMSE, XY_RMSE_MOTIONLESS, DISTANCE_RATIO])
+    ratio, rmse, still = (rolling_median(cols[k], BAR_WINDOW) for k in (DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS))
+    with np.errstate(invalid="ignore"):
+        ok = np.flatnonzero((ratio >= min_distance_ratio) & (rmse <= max_rmse_share * still))
+    return float(cols["perf/total_samples"][ok[0]]) if ok.size else None
+
+
+def study(policy_dirs: list[str], robots: list[int], masses: list[float], terrains: list[str], worlds: int,
+          seconds: float, device=None, seed: int = 0, progress: bool = True) -> dict:
+    from algos.policy_file import PolicyFileError, load_policy
+    from eval.suite import Suite, cell_result
+
+    spec = C.GRID_RUN | {"seconds": seconds}
+    out = []
+    for directory in policy_dirs:
+        policy = load_policy(directory)
+        suite = Suite(policy, worlds, device, seed, progress=progress)
+        sizes = trained_sizes(policy)
+        grids = {}
+        for terrain in terrains:
+            results = []
+            for cell in cells(robots, masses, terrain):
+                n = cell["factors"]["robots"]
+                try:
+                    result = cell_result(suite, cell, spec)
+                except PolicyFileError as e:  # a one-N policy at another N
+                    result = {**cell, "unsupported": str(e)}
+                results.append(result | {"held_out": n not in sizes})
+            grids[terrain] = {"factors": {"robots": robots, "payload_mass_kg": masses},
+                              "pairs": [["robots", "payload_mass_kg"]],
+                              "nominal": {"robots": sizes[0], "payload_mass_kg": masses[0]}, "cells": results}
+        out.append({"policy": directory, "arch": policy.config.network.policy_arch, "trained_sizes": sizes,
+                    "samples_to_bar": samples_to_bar(os.path.join(directory, "metrics.csv")),
+                    "samples_trained": policy.meta.get("progress", {}).get("samples_total"), "grids": grids})
+    return {"condition": spec, "robots": robots, "masses": masses, "terrains": terrains, "worlds": worlds,
+            "policies": out}
+
+
+def summary_markdown(result: dict) -> str:
+    from eval.suite import fmt
+
+    lines = ["| policy | arch | trained N | samples to bar | samples trained |", "|---|---|---|---|---|"]
+    lines += [f"| {p['policy']} | {p['arch']} | {p['trained_sizes']} | {fmt(p['samples_to_bar'])} "
+              f"| {fmt(p['samples_trained'])} |" for p in result["policies"]]
+    lines += ["", "| policy | terrain | N | payload [kg] | survival | xy RMSE [m/s] | motionless [m/s] "
+              "| cost of transport |", "|---|---|---|---|---|---|---|---|"]
+    for p in result["policies"]:
+        for terrain, grid in p["grids"].items():
+            for c in grid["cells"]:
+                f = c["factors"]
+                n = f"{f['robots']}{' (held out)' if c['held_out'] else ''}"
+                if "unsupported" in c:
+                    lines.append(f"| {p['policy']} | {terrain} | {n} | {f['payload_mass_kg']:g} | not for this N "
+                                 "| | | |")
+                    continue
+                lines.append(f"| {p['policy']} | {terrain} | {n} | {f['payload_mass_kg']:g} | {fmt(c['survival'])} "
+                             f"| {fmt(c['xy_vel_rmse'])} | {fmt(c['xy_vel_rmse_motionless'])} "
+                             f"| {fmt(c['cost_of_transport'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--policies", nargs="+", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--robots", type=int, nargs="+", default=[2, 3, 4, 5, 6])
+    p.add_argument("--masses", type=float, nargs="+", default=[5.0, 15.0, 30.0, 45.0])
+    p.add_argument("--terrains", nargs="+", default=["flat"], choices=["flat", *C.GRID_FACTORS["terrain"]])
+    p.add_argument("--worlds", type=int, default=32)
+    p.add_argument("--seconds", type=float, default=30.0)
+    p.add_argument("--device", default=None)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    from algos.policy_file import MAX_ROBOTS, MIN_ROBOTS, PolicyFileError
+    from eval.bench import device_name, versions, write_json
+    from paper_figs.generalization import plot_heatmaps
+
+    bad = [n for n in args.robots if not MIN_ROBOTS <= n <= MAX_ROBOTS] + [m for m in args.masses if m <= 0]
+    if bad or args.worlds < 1 or args.seconds <= 0:
+        raise SystemExit(f"scenarios.scaling: --robots in {MIN_ROBOTS}..{MAX_ROBOTS}, --masses, --worlds and "
+                         f"--seconds positive (got {bad or [args.worlds, args.seconds]})")
+    try:
+        result = study(args.policies, args.robots, args.masses, args.terrains, args.worlds, args.seconds,
+                       args.device, args.seed)
+    except (PolicyFileError, ValueError) as e:
+        raise SystemExit(f"scenarios.scaling: {e}") from None
+    result = {"command": "python -m scenarios.scaling " + " ".join(sys.argv[1:] if argv is None else argv),
+              "device": device_name(args.device), "versions": versions(), **result}
+    os.makedirs(args.out, exist_ok=True)
+    write_json(os.path.join(args.out, "scaling.json"), result)
+    with open(os.path.join(args.out, "summary.md"), "w") as f:
+        f.write(summary_markdown(result))
+    for entry in result["policies"]:
+        for terrain, grid in entry["grids"].items():
+            name = os.path.basename(os.path.normpath(entry["policy"]))
+            plot_heatmaps(grid, os.path.join(args.out, f"{name}_{terrain}"))
+    print(f"wrote {args.out}: scaling.json, summary.md, heat maps", file=sys.stderr)
+    return result
+
+
+if __name__ == "__main__":
+    main()
