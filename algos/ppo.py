@@ -420,6 +420,38 @@ def make_loss(config: PPOConfig, networks: Networks) -> Callable:
     return loss_fn
 
 
+def check_team_sizes(config: PPOConfig, sizes) -> None:
+    """One clear ``ValueError`` when ``config``'s networks cannot train on several team sizes."""
+    arch = config.network.policy_arch
+    if len(tuple(sizes)) > 1 and arch not in set_networks.SET_ARCHS:
+        raise ValueError(f"mixed-size training (team sizes {sorted(sizes)}) needs a team-size-agnostic "
+                         f"policy_arch {set_networks.SET_ARCHS}; {arch!r} sizes its inputs for one N")
+
+
+def make_pooled_loss(config: PPOConfig, networks: Networks) -> Callable:
+    """Build ``loss(params, normalizer, minibatches, advantages) -> (loss, (aux, aux_by_size))``
+    for ``{N: Samples [B_N, ...]}`` and ``{N: [B_N]}``: ``make_loss`` per team size, combined as
+
+        L = Σ_N (B_N / B) L_N,  B = Σ_N B_N,
+
+    the loss over the pooled samples (every term of ``make_loss`` is a mean over samples); ``aux``
+    is combined the same way (KL included), ``aux_by_size`` holds each size's own. One size is
+    ``make_loss`` itself (``aux_by_size`` empty)."""
+    loss_fn = make_loss(config, networks)
+
+    def pooled_loss(params, normalizer, minibatches: dict, advantages: dict):
+        parts = {n: loss_fn(params, normalizer, mb, advantages[n]) for n, mb in minibatches.items()}
+        if len(parts) == 1:
+            ((loss, aux),) = parts.values()
+            return loss, (aux, {})
+        weights = [advantages[n].shape[0] for n in parts]
+        weights = [b / sum(weights) for b in weights]
+        aux = jax.tree.map(lambda *xs: sum(w * x for w, x in zip(weights, xs)), *[a for _, a in parts.values()])
+        return aux["loss"], (aux, {n: a for n, (_, a) in parts.items()})
+
+    return pooled_loss
+
+
 def gae_samples(config: PPOConfig, batch: Transition) -> Samples:
     """The rollout with its GAE advantages and returns, every field ``[T, W, ...]``."""
     advantages, returns = losses.compute_gae(
@@ -443,50 +475,85 @@ def gae_samples(config: PPOConfig, batch: Transition) -> Samples:
     )
 
 
+def _minibatch_indices(key: jax.Array, num_samples: int, num_mb: int, num_devices: int, device) -> jax.Array:
+    """``[num_mb, mb / G]``: one epoch's permutation of the sample indices, device ``device``'s share.
+
+    Same key on every device -> same global permutation; device g takes slice g of each
+    minibatch: perm[k*mb + g*mb/G : k*mb + (g+1)*mb/G]."""
+    perm = jax.random.permutation(key, num_samples)
+    perm = perm.reshape(num_mb, num_devices, num_samples // num_mb // num_devices)
+    return lax.dynamic_index_in_dim(perm, device, axis=1, keepdims=False)
+
+
+def _value_stats(samples: dict, batches: dict, axis_name) -> dict:
+    """``_rollout_value_stats`` over the pooled samples of every team size, and per size under
+    ``metrics.team_size_prefix(N)`` when there are several."""
+    if len(samples) == 1:
+        ((s, b),) = zip(samples.values(), batches.values())
+        return _rollout_value_stats(s.advantage, s.ret, b.value, axis_name)
+    pooled = lambda f: jnp.concatenate([f(n).ravel() for n in samples])  # noqa: E731
+    out = _rollout_value_stats(pooled(lambda n: samples[n].advantage), pooled(lambda n: samples[n].ret),
+                               pooled(lambda n: batches[n].value), axis_name)
+    for n, s in samples.items():
+        size_stats = _rollout_value_stats(s.advantage, s.ret, batches[n].value, axis_name)
+        out.update({metric_names.team_size_prefix(n) + k: v for k, v in size_stats.items()})
+    return out
+
+
 def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] = None) -> Callable:
-    """Build ``update(train_state, batch) -> (train_state, metrics)`` for a ``Transition [T, W, ...]``.
+    """Build ``update(train_state, batch) -> (train_state, metrics)`` for a ``Transition [T, W, ...]``
+    or, for mixed-size training, ``{N: Transition [T, W_N, ...]}`` (one rollout per team size).
+
+    Several sizes: every size is split into ``num_minibatches`` minibatches of its own (T W_N /
+    ``num_minibatches`` samples each, its own permutation per epoch); minibatch step k takes
+    minibatch k of every size, normalizes each size's advantages with that size's moments,
+    and takes one optimizer step on ``make_pooled_loss`` (the loss over the pooled samples),
+    with the LR adapted from the pooled KL. The normalizer folds in every size's observations.
+    Metrics are pooled, plus each size's under ``metrics.team_size_prefix(N)``.
 
     With ``axis_name`` the function must run under ``shard_map`` with ``batch`` sharded along W
     (see ``shard_update``); ``W`` is then the per-device env count.
     """
     tx = make_optimizer(config)
     num_mb = config.num_minibatches
-    grad_fn = jax.value_and_grad(make_loss(config, networks), has_aux=True)
+    grad_fn = jax.value_and_grad(make_pooled_loss(config, networks), has_aux=True)
 
-    def update(ts: TrainState, batch: Transition):
-        samples = gae_samples(config, batch)
-        advantages, returns = samples.advantage, samples.ret
+    def update(ts: TrainState, batch):
+        batches = batch if isinstance(batch, dict) else {None: batch}
+        check_team_sizes(config, batches)
+        samples = {n: gae_samples(config, b) for n, b in batches.items()}
+        value_stats = _value_stats(samples, batches, axis_name)
         if axis_name is None:
             num_devices, device = 1, 0
         else:
             num_devices, device = lax.axis_size(axis_name), lax.axis_index(axis_name)
             # [T, W/G, ...] -> [T, W, ...] in global env order on every device, so that all
             # devices can index the same global permutation.
-            samples = jax.tree.map(
-                lambda x: lax.all_gather(x, axis_name, axis=1, tiled=True), samples
-            )
-        num_steps, num_envs = samples.ret.shape
-        num_samples = num_steps * num_envs
-        if num_samples % num_mb or (num_samples // num_mb) % num_devices:
-            raise ValueError(
-                f"T*W={num_samples} must split into {num_mb} minibatches whose size is a "
-                f"multiple of the {num_devices} devices"
-            )
-        mb_size = num_samples // num_mb
+            samples = jax.tree.map(lambda x: lax.all_gather(x, axis_name, axis=1, tiled=True), samples)
+        num_samples = {n: s.ret.size for n, s in samples.items()}
+        for n, count in num_samples.items():
+            if count % num_mb or (count // num_mb) % num_devices:
+                raise ValueError(
+                    f"T*W={count}{'' if n is None else f' (team size {n})'} must split into {num_mb} "
+                    f"minibatches whose size is a multiple of the {num_devices} devices"
+                )
 
         def minibatch_step(carry, idx):
             params, opt_state, lr = carry
-            # Sample i is (t, w) = (i % T, i // T); gather in place, no flattened copy.
-            t_idx, w_idx = idx % num_steps, idx // num_steps
-            mb = jax.tree.map(lambda x: x[t_idx, w_idx], samples)
-            adv = mb.advantage
-            if config.normalize_advantage:
-                adv = losses.normalize_advantages(adv, axis_name)
-            (_, aux), grads = grad_fn(params, ts.normalizer, mb, adv)
+            minibatches, advantages = {}, {}
+            for n, s in samples.items():
+                # Sample i is (t, w) = (i % T, i // T); gather in place, no flattened copy.
+                num_steps = s.ret.shape[0]
+                minibatches[n] = jax.tree.map(lambda x: x[idx[n] % num_steps, idx[n] // num_steps], s)
+                adv = minibatches[n].advantage
+                # Per size: team returns differ in scale between team sizes, pooled moments would
+                # shift gradient weight to the size with the wider spread beyond its sample share.
+                advantages[n] = losses.normalize_advantages(adv, axis_name) if config.normalize_advantage else adv
+            (_, (aux, aux_by_size)), grads = grad_fn(params, ts.normalizer, minibatches, advantages)
             if axis_name is not None:
                 # Equal shard sizes: mean of per-device mean-loss gradients = full-minibatch gradient.
                 grads = lax.pmean(grads, axis_name)
-                aux = lax.pmean(aux, axis_name)
+                aux, aux_by_size = lax.pmean((aux, aux_by_size), axis_name)
             aux["grad_norm"] = optax.tree.norm(grads)
             # rsl_rl order: adapt the LR from this minibatch's KL, then step with the new LR.
             lr = adapt_learning_rate(
@@ -495,25 +562,28 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
             opt_state = _set_learning_rate(opt_state, lr)
             updates, opt_state = tx.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
-            return (params, opt_state, lr), aux
+            return (params, opt_state, lr), (aux, aux_by_size)
 
         def epoch(carry, epoch_key):
-            # Same key on every device -> same global permutation of the T*W sample indices;
-            # device g takes slice g of each minibatch: perm[k*mb + g*mb/G : k*mb + (g+1)*mb/G].
-            perm = jax.random.permutation(epoch_key, num_samples)
-            perm = perm.reshape(num_mb, num_devices, mb_size // num_devices)
-            idx = lax.dynamic_index_in_dim(perm, device, axis=1, keepdims=False)
+            keys = jax.random.split(epoch_key, len(samples)) if len(samples) > 1 else [epoch_key]
+            idx = {n: _minibatch_indices(k, num_samples[n], num_mb, num_devices, device)
+                   for n, k in zip(samples, keys)}
             return lax.scan(minibatch_step, carry, idx)
 
         key, perm_key = jax.random.split(ts.key)
-        (params, opt_state, lr), aux = lax.scan(
+        (params, opt_state, lr), (aux, aux_by_size) = lax.scan(
             epoch, (ts.params, ts.opt_state, ts.lr), jax.random.split(perm_key, config.update_epochs)
         )
         metrics = {f"train/{k}": jnp.mean(v) for k, v in aux.items()}
+        for n, size_aux in aux_by_size.items():
+            metrics.update({f"{metric_names.team_size_prefix(n)}train/{k}": jnp.mean(v) for k, v in size_aux.items()})
         metrics["train/learning_rate"] = lr
-        metrics.update(_rollout_value_stats(advantages, returns, batch.value, axis_name))
-        # Fold this rollout's raw observations into the stats used by the next rollout.
-        normalizer = update_normalizer(ts.normalizer, batch.obs, axis_name)
+        metrics.update(value_stats)
+        # Fold this rollout's raw observations into the stats used by the next rollout (every
+        # size into the same statistics: the set archs' are per robot, so they fit every N).
+        normalizer = ts.normalizer
+        for b in batches.values():
+            normalizer = update_normalizer(normalizer, b.obs, axis_name)
         new_ts = ts.replace(
             params=params,
             opt_state=opt_state,

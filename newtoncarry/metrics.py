@@ -27,6 +27,12 @@ FINAL_OBS = "final_obs"
 """``info`` entry of the observation before an auto-reset (for the time-out bootstrap)."""
 
 
+def team_size_prefix(n: int) -> str:
+    """The prefix of a team size's own metrics in a mixed-size run (``n4/walk/xy_vel_rmse``);
+    unprefixed names are pooled over the sizes."""
+    return f"n{n}/"
+
+
 def episode_mean(name: str) -> str:
     """The logged name of ``episode/<name>``'s mean over finished episodes."""
     return f"{EPISODE}{name}{DONE}"
