@@ -53,6 +53,11 @@ class Policy:
         return int(self.meta["env"]["num_robots"])
 
     @property
+    def team_sizes(self) -> list[int]:
+        """The team sizes it was trained on (several for a mixed-size run)."""
+        return [int(n) for n in self.meta["env"].get("team_sizes", [self.num_robots])]
+
+    @property
     def scenario(self) -> dict:
         """Keyword arguments of ``scenarios.teams.scenario`` for its training environment."""
         return dict(self.meta.get("scenario", {}))
@@ -89,7 +94,9 @@ def save_policy(directory: str, train_state: ppo.TrainState, config: ppo.PPOConf
                 obs_shapes: dict, scenario: Optional[dict] = None, progress: Optional[dict] = None,
                 dtype: str = "float16") -> str:
     """Write ``directory/policy.msgpack`` and ``policy.json`` (atomically, each). ``env_info``
-    has ``num_robots`` and ``action_dim``; ``obs_shapes`` the per-world observation shapes."""
+    has ``num_robots`` and ``action_dim`` (and ``team_sizes``, the sizes of a mixed-size run;
+    default ``[num_robots]``); ``obs_shapes`` the per-world observation shapes (of
+    ``num_robots``)."""
     os.makedirs(directory, exist_ok=True)
     host = jax.device_get({"params": train_state.params, "normalizer": train_state.normalizer})
     params = jax.tree.map(lambda x: np.asarray(x, dtype), host["params"])
@@ -99,6 +106,7 @@ def save_policy(directory: str, train_state: ppo.TrainState, config: ppo.PPOConf
         "format": FORMAT,
         "ppo": config.to_dict(),
         "env": {"num_robots": int(env_info["num_robots"]), "action_dim": int(env_info["action_dim"]),
+                "team_sizes": [int(n) for n in env_info.get("team_sizes", [env_info["num_robots"]])],
                 "obs_shapes": {k: [int(d) for d in v] for k, v in obs_shapes.items()}},
         "scenario": scenario or {},
         "progress": progress or {},

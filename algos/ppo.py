@@ -18,6 +18,14 @@ advantages normalized with global moments, so G devices compute the same update 
 on the full batch (up to float reduction order). After the all-gather every device holds the
 whole rollout batch (as a single device would); the forward/backward work is split G ways.
 ``shard_map`` runs with ``check_vma=False`` (see ``shard_update``).
+
+Mixed-size training (set and decentralized archs only, ``check_team_sizes``): ``update`` also
+takes ``{N: Transition [T, W_N, ...]}``, one rollout per team size with no padding. Each size is
+split into ``num_minibatches`` minibatches of its own; minibatch step k combines minibatch k of
+every size weighted by its sample count (``make_pooled_loss``: the loss over the pooled samples),
+takes one optimizer step and adapts the LR from the pooled KL; advantages are normalized per
+size; the normalizer folds in every size (its per-robot statistics fit any N). See
+``docs/design.md``, "Mixed-size training".
 """
 
 from __future__ import annotations

@@ -30,13 +30,27 @@ from tqdm.auto import tqdm
 from algos import checkpoint as ckpt
 from algos import ppo
 from algos.policy_file import Policy, init_from
-from algos.rollout_group import RolloutGroup
+from algos.rollout_group import MixedSizeGroup, RolloutGroup
 from newtoncarry.logging import RunLogger
 from newtoncarry.metrics import walking_metrics
 
 
 def env_info(env) -> dict:
-    return {"num_envs": env.num_envs, "num_robots": env.num_robots, "action_dim": env.action_dim}
+    """Sizes of ``env``; a mixed-size env (``envs``: ``{N: env}``) also gives its ``team_sizes``
+    and ``envs_per_size``, and its smallest team's ``num_robots`` and ``action_dim``."""
+    sizes = _team_envs(env)
+    if sizes is None:
+        return {"num_envs": env.num_envs, "num_robots": env.num_robots, "action_dim": env.action_dim}
+    first = next(iter(sizes.values()))
+    return {"num_envs": sum(e.num_envs for e in sizes.values()), "num_robots": first.num_robots,
+            "action_dim": first.action_dim, "team_sizes": list(sizes),
+            "envs_per_size": [e.num_envs for e in sizes.values()]}
+
+
+def _team_envs(env) -> Optional[dict]:
+    """``{N: env}`` of a mixed-size env (``newtoncarry.env.MixedTeamEnv``), else ``None``."""
+    envs = getattr(env, "envs", None)
+    return envs if isinstance(envs, dict) else None
 
 
 def _scalars(tree: dict) -> dict:
@@ -107,7 +121,10 @@ def train(
     Args:
         env: protocol env (``num_envs``, ``num_robots``, ``action_dim``, ``reset``, ``step``),
             or a list of G such envs, one per device of ``mesh`` (each with its own simulator;
-            ``config.num_envs`` is then their total), see ``algos.rollout_group``.
+            ``config.num_envs`` is then their total), see ``algos.rollout_group``; or a
+            ``MixedTeamEnv`` (``envs``: ``{N: env}``) for mixed-size training of a set or
+            decentralized policy on one device: one rollout per N, one update over all of them
+            (``ppo.make_update``), metrics pooled and per size under ``n<N>/``.
         config: ``PPOConfig``; ``config.num_envs`` must equal ``env.num_envs``.
         out_dir: run directory.
         iterations: number of iterations to run in this call (rsl_rl ``learn`` semantics);
@@ -137,7 +154,8 @@ def train(
         final train state and the list of per-iteration metric dicts (``"iteration"`` = step).
         The first iteration's timings include compilation.
     """
-    envs = list(env) if isinstance(env, (list, tuple)) else [env]
+    sizes = _team_envs(env)
+    envs = list(sizes.values()) if sizes is not None else list(env) if isinstance(env, (list, tuple)) else [env]
     total_envs = sum(e.num_envs for e in envs)
     if config.num_envs != total_envs:
         raise ValueError(f"config.num_envs={config.num_envs} != env.num_envs={total_envs}")
@@ -147,7 +165,8 @@ def train(
 
     jit = lambda f: jax.jit(f, compiler_options=compiler_options)  # noqa: E731
     networks = ppo.make_networks_from_config(config, envs[0].action_dim)
-    group = RolloutGroup(envs, config, networks, jit, mesh)
+    group = (RolloutGroup(envs, config, networks, jit, mesh) if sizes is None
+             else MixedSizeGroup(env, config, networks, jit))
     init_key, env_key = jax.random.split(jax.random.PRNGKey(seed))
     env_states, obs = group.reset(env_key)
     ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs[0])
@@ -165,8 +184,9 @@ def train(
     env_states, obs = group.place(env_states, obs)
     start = int(ts.iteration)
 
-    run_info = {"config": config.to_dict(), "env": dict(env_info(envs[0]), num_envs=total_envs,
-                                                        num_devices=len(envs)), "seed": seed}
+    run_info = {"config": config.to_dict(), "seed": seed,
+                "env": dict(env_info(envs[0] if sizes is None else env), num_envs=total_envs,
+                            num_devices=len(envs) if sizes is None else 1)}
     with open(os.path.join(out_dir, "config.json"), "w") as f:
         json.dump(run_info, f, indent=2, sort_keys=True)
 
@@ -201,7 +221,9 @@ def train(
 
             it = int(ts.iteration)
             metrics = {**_scalars(rollout_metrics), **_scalars(update_metrics)}
-            metrics.update(walking_metrics(metrics))
+            for prefix in group.metric_prefixes:  # pooled, and each team size's in a mixed run
+                own = {k[len(prefix):]: v for k, v in metrics.items() if k.startswith(prefix)}
+                metrics.update({prefix + k: v for k, v in walking_metrics(own).items()})
             metrics.update(
                 {
                     "perf/rollout_time_s": t1 - t0,

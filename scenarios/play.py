@@ -1,10 +1,13 @@
 """Roll a trained policy out deterministically and write its per-step record as CSV.
 
-    python -m scenarios.play --policy policies/n2_flat [--command VX VY WZ] [--seconds 30]
+    python -m scenarios.play --policy policies/n2_flat [--robots N] [--command VX VY WZ] [--seconds 30]
         [--envs 1] [--set PATH=VALUE ...] [--csv play.csv] [--seed 0] [--device cpu]
 
 The environment is the one the policy was trained on (its ``policy.json``), with ``--set``
-overrides on top (payload mass, friction, terrain, pushes: any ``EnvConfig`` field). Without
+overrides on top (payload mass, friction, terrain, pushes: any ``EnvConfig`` field).
+``--robots N`` plays another team size: any N in 2..6 for a set or decentralized policy (a
+mixed-size run's policy plays its smallest trained size by default); a per_robot policy
+refuses any N but its own with one line. Without
 ``--command`` the env samples commands as in training. Columns: step, time, world, commanded
 V*lx, V*ly, w*lz, payload Vlx, Vly, Vlz, wlx, wly, wlz (payload frame), net arm force on the
 payload Fx, Fy, Fz (world frame), tracking score, done. ``eval.walking`` builds on
@@ -74,6 +77,8 @@ def main(argv=None):
                    help="fixed payload command [m/s, m/s, rad/s] in the payload frame")
     p.add_argument("--seconds", type=float, default=30.0)
     p.add_argument("--envs", type=int, default=1)
+    p.add_argument("--robots", type=int, default=None, metavar="N",
+                   help="team size (default: the policy's); any N in 2..6 for a set or decentralized policy")
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
                    help="override any EnvConfig field, e.g. --set model.team.payload_mass=30")
     p.add_argument("--csv", default="play.csv")
@@ -89,7 +94,8 @@ def main(argv=None):
 
     try:
         policy = load_policy(args.policy)
-        env = policy_env(policy, args.envs, args.device, parse_overrides(args.overrides))
+        team = {} if args.robots is None else {"robots": args.robots}
+        env = policy_env(policy, args.envs, args.device, parse_overrides(args.overrides), **team)
     except (PolicyFileError, ValueError) as e:
         raise SystemExit(f"play: {e}") from None
     steps = int(round(args.seconds / env.dt))

@@ -39,9 +39,12 @@ def save_scenario(out_dir: str, **kwargs) -> None:
 
 
 def load_scenario(run_dir: str, **overrides) -> tuple[dict, EnvConfig]:
+    """The run's scenario arguments and config; a mixed-size run's arguments list its team
+    sizes (``"robots": [2, 3, 4, 6]``), its config is the smallest size's."""
     with open(os.path.join(run_dir, SCENARIO_FILE)) as f:
         kwargs = json.load(f) | overrides
-    return kwargs, scenario(**kwargs)
+    robots = kwargs.get("robots", 2)
+    return kwargs, scenario(**dict(kwargs, robots=min(robots) if isinstance(robots, list) else robots))
 
 
 def parse_overrides(items: list[str], flag: str = "--set") -> dict[str, str]:

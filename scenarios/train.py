@@ -2,8 +2,14 @@
 
     python -m scenarios.train --robots N --terrain {flat,rough,stairs,mixed} --envs W \
         --iterations K --out DIR --seed S [--resume] [--encoder per_robot|shared] \
+        [--policy-arch per_robot|set|decentralized] \
         [--set rewards.tracking_sigma=0.25 ...] [--time-budget SECONDS] [--gpus G] \
         [--init-from policies/NAME] [--policy-out DIR] [--report-every K]
+
+Mixed-size training: several sizes, ``--policy-arch set --robots 2 3 4 6 --envs 1024``, train one
+set (or decentralized) policy on a ``MixedTeamEnv`` whose W worlds are split evenly over the
+sizes (256 teams of each here), on one device; ``docs/design.md``, "Mixed-size training". A wider
+payload mass range for such runs: ``--set randomization.payload_mass_range=5,45``.
 
 With no flags it trains two robots on flat ground with 8 parallel teams on the CPU for a
 few minutes: the README's main job. The run folder gets ``scenario.json`` (the
@@ -29,14 +35,19 @@ from .teams import SCENARIO_FILE, load_scenario, parse_overrides, save_scenario,
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description="Train a carrying team with PPO (Table IV).")
-    p.add_argument("--robots", type=int, default=2, help="team size N (2..6)")
+    p.add_argument("--robots", type=int, nargs="+", default=[2], metavar="N",
+                   help="team size N (2..6); several sizes (--robots 2 3 4 6) train one set or decentralized "
+                        "policy on all of them, --envs split evenly over the sizes")
     p.add_argument("--terrain", choices=TERRAIN_CHOICES, default="flat")
-    p.add_argument("--envs", type=int, default=8, help="parallel teams W (paper: 2048)")
+    p.add_argument("--envs", type=int, default=8, help="parallel teams W in all (paper: 2048)")
     p.add_argument("--iterations", type=int, default=40, help="PPO iterations to run in this call")
     p.add_argument("--out", default="runs/default", help="run folder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     p.add_argument("--encoder", choices=("per_robot", "shared"), default="per_robot")
+    p.add_argument("--policy-arch", choices=("per_robot", "set", "decentralized"), default=None,
+                   help="the networks (algos/set_networks.py); same as --ppo-set policy_arch=... "
+                        "(default: per_robot, or the --init-from policy's)")
     p.add_argument("--checkpoint-every", type=int, default=20)
     p.add_argument("--device", default=None, help="Warp device for the simulation (cpu, cuda:0)")
     p.add_argument("--terrain-levels", type=int, default=None)
@@ -59,6 +70,17 @@ def parse_args(argv=None):
                    help="data-parallel training over this many devices, one simulator of W/G worlds "
                         "each (default: all visible)")
     return p.parse_args(argv)
+
+
+def team_sizes(robots: list[int], envs: int) -> dict[int, int]:
+    """``{N: worlds}`` for ``--robots`` and ``--envs``: the worlds split evenly over the sizes
+    (a ``SystemExit`` line when they do not split or a size repeats)."""
+    sizes = sorted(set(robots))
+    if len(sizes) != len(robots):
+        raise SystemExit(f"--robots lists a team size twice: {robots}")
+    if envs % len(sizes):
+        raise SystemExit(f"--envs {envs} does not split evenly over the {len(sizes)} team sizes {sizes}")
+    return {n: envs // len(sizes) for n in sizes}
 
 
 def ppo_config(envs: int, encoder: str, overrides: dict[str, str], base=None):
@@ -92,26 +114,51 @@ def warp_device_of(jax_device) -> str:
     return "cpu" if jax_device.platform == "cpu" else f"cuda:{jax_device.id}"
 
 
+def check_init_policy(policy, sizes) -> None:
+    """``SystemExit`` unless ``policy`` reads every team size of this run (any N for a set
+    or decentralized policy, its own N for a per_robot one)."""
+    import numpy as np
+
+    from algos.policy_file import PolicyFileError
+    from newtoncarry.observations import observation_shapes
+
+    for n in sizes:
+        try:
+            policy.check_observations({k: np.zeros((1, *s)) for k, s in observation_shapes(n).items()})
+        except PolicyFileError:
+            raise SystemExit(f"--init-from: {policy.directory} is a policy for N = {policy.num_robots} robots, "
+                             f"this run has --robots {n}") from None
+
+
 def main(argv=None):
     started = time.perf_counter()
     args = parse_args(argv)
     import jax
 
     from algos import policy_file, ppo, runner
-    from newtoncarry.env import TeamCarryEnv, make_device_envs
+    from newtoncarry.env import MixedTeamEnv, TeamCarryEnv, make_device_envs
 
+    sizes = team_sizes(args.robots, args.envs)
+    mixed = len(sizes) > 1
     init_policy = None
     if args.init_from:
         try:
             init_policy = policy_file.load_policy(args.init_from)
         except policy_file.PolicyFileError as e:
             raise SystemExit(f"--init-from: {e}") from None
-        if init_policy.num_robots != args.robots:
-            raise SystemExit(f"--init-from: {args.init_from} is a policy for N = {init_policy.num_robots} robots, "
-                             f"this run has --robots {args.robots}")
-    env_kwargs = dict(robots=args.robots, terrain=args.terrain, envs=args.envs, device=args.device,
+        check_init_policy(init_policy, sizes)
+    ppo_overrides = parse_overrides(args.ppo_overrides, "--ppo-set")
+    if args.policy_arch is not None:
+        ppo_overrides = {"network.policy_arch": args.policy_arch, **ppo_overrides}
+    config = ppo_config(args.envs, args.encoder, ppo_overrides,
+                        base=None if init_policy is None else init_policy.config)
+    try:
+        ppo.check_team_sizes(config, sizes)
+    except ValueError as e:
+        raise SystemExit(f"--robots: {e} (--policy-arch set)") from None
+    robots = list(sizes) if mixed else args.robots[0]
+    env_kwargs = dict(robots=robots, terrain=args.terrain, envs=args.envs, device=args.device,
                       terrain_levels=args.terrain_levels, overrides=parse_overrides(args.overrides))
-    cfg = scenario(**env_kwargs)
     if args.resume and os.path.exists(os.path.join(args.out, SCENARIO_FILE)):
         saved, _ = load_scenario(args.out)
         changed = runner.config_diff(saved, env_kwargs)
@@ -119,25 +166,29 @@ def main(argv=None):
             warnings.warn(f"resuming with scenario arguments that differ from the run's: {changed}")
     save_scenario(args.out, **env_kwargs)
     devices = jax.devices()[: args.gpus] if args.gpus else jax.devices()
-    if len(devices) > 1:
+    if mixed:
+        if args.gpus and args.gpus > 1:
+            raise SystemExit(f"--gpus {args.gpus}: mixed-size training runs on one device (one MixedTeamSim)")
+        env, mesh = MixedTeamEnv({n: scenario(**dict(env_kwargs, robots=n, envs=w)) for n, w in sizes.items()}), None
+    elif len(devices) > 1:
         # one simulator per device (Warp's device of the same ordinal), policy replicated
-        env = make_device_envs(cfg, [warp_device_of(d) for d in devices])
+        env = make_device_envs(scenario(**env_kwargs), [warp_device_of(d) for d in devices])
         mesh = ppo.make_mesh(devices)
     else:
-        env, mesh = TeamCarryEnv(cfg), None
-    config = ppo_config(args.envs, args.encoder, parse_overrides(args.ppo_overrides, "--ppo-set"),
-                        base=None if init_policy is None else init_policy.config)
-    first_env = env[0] if isinstance(env, list) else env
+        env, mesh = TeamCarryEnv(scenario(**env_kwargs)), None
+    first_env = env[0] if isinstance(env, list) else next(iter(env.envs.values())) if mixed else env
     policy_out = args.policy_out or os.path.join(args.out, "policy")
     # the shapes of what the policy reads (the env gives more views than one arch reads)
     reads = ppo.make_networks_from_config(config, first_env.action_dim).obs_keys
     obs_shapes = {k: first_env.observation_shapes[k] for k in reads}
+    # a mixed run's policy file plays its smallest size by default (policy.json lists them all)
+    policy_scenario = {k: v for k, v in env_kwargs.items() if k not in ("envs", "device")}
+    policy_scenario["robots"] = first_env.num_robots
 
     def export_policy(ts):
         policy_file.save_policy(
-            policy_out, ts, config, runner.env_info(first_env), obs_shapes,
-            scenario={k: v for k, v in env_kwargs.items() if k not in ("envs", "device")},
-            progress=training_progress(ts, config, started, init_policy, argv))
+            policy_out, ts, config, runner.env_info(env if mixed else first_env), obs_shapes,
+            scenario=policy_scenario, progress=training_progress(ts, config, started, init_policy, argv))
 
     try:
         state, history = runner.train(env, config, args.out, iterations=args.iterations, seed=args.seed,

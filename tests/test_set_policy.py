@@ -5,14 +5,13 @@ actor cannot read a teammate, PPO trains them, and a policy file saved at N = 2 
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from algos import ppo
 from algos.policy_file import PolicyFileError, load_policy, save_policy
 from algos.set_networks import MASK_KEY, OBS_KEYS, ROBOT_INPUTS
-from tests.toy_env import ToyCarryEnv, fast_jit, tiny_config
+from tests.toy_env import ToyTeamEnv, fast_jit, tiny_config
 
 ARCHS = [("set", "attention"), ("set", "pool"), ("decentralized", "attention")]
 
@@ -95,18 +94,6 @@ def test_a_decentralized_actor_cannot_read_a_teammate(model):
             assert (teammates == 0.0).all(), key
         elif key == "robots":
             assert (teammates > 0).all()
-
-
-class ToyTeamEnv(ToyCarryEnv):
-    """The toy env with the real env's per-robot views (payload, robots, robot_anchor)."""
-
-    def _obs(self, s):
-        obs = super()._obs(s)
-        w, n = self.num_envs, self.num_robots
-        i = np.arange(n)
-        anchor = np.stack([0.5 * (i - (n - 1) / 2), 0.2 * (-1.0) ** i, np.full(n, -0.025)], axis=-1)
-        return dict(obs, payload=obs["proprio"][:, :6], robots=obs["proprio"][:, 6:].reshape(w, n, 58),
-                    robot_anchor=jnp.broadcast_to(jnp.asarray(anchor, jnp.float32), (w, n, 3)))
 
 
 @pytest.fixture(scope="module", params=["set", "decentralized"])

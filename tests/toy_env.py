@@ -5,7 +5,8 @@ the first 2 of its 16 action entries as a velocity target (the other 14 are igno
     v' = 0.5 v + 0.5 clip(a[:2], -2, 2),  p' = p + dt v'
     reward = mean_robots exp(-|v' - v_cmd|²)
 Termination: any robot leaves the box |p|_inf > arena. Truncation: time limit.
-Observations have the real env's shapes:
+Observations have the real env's shapes (``ToyTeamEnv`` adds the set networks' per-robot views,
+``ToyMixedEnv`` holds several team sizes):
     proprio     [W, 6 + 58N] = [cmd_x, cmd_y, 0, 0, 0, -1, N x (p(2), v(2), zeros(54))]
     height_scan [W, N, 24, 12] = a smooth height field sampled around each robot
     extra       [W, N, 3]     (a key the networks must ignore)
@@ -135,6 +136,26 @@ class ToyCarryEnv:
 
     def restore_state(self, saved):
         return {k: jnp.asarray(v) for k, v in saved.items()}
+
+
+class ToyTeamEnv(ToyCarryEnv):
+    """The toy env with the real env's per-robot views (payload, robots, robot_anchor)."""
+
+    def _obs(self, s):
+        obs = super()._obs(s)
+        w, n = self.num_envs, self.num_robots
+        i = np.arange(n)
+        anchor = np.stack([0.5 * (i - (n - 1) / 2), 0.2 * (-1.0) ** i, np.full(n, -0.025)], axis=-1)
+        return dict(obs, payload=obs["proprio"][:, :6], robots=obs["proprio"][:, 6:].reshape(w, n, 58),
+                    robot_anchor=jnp.broadcast_to(jnp.asarray(anchor, jnp.float32), (w, n, 3)))
+
+
+class ToyMixedEnv:
+    """Toy teams of several sizes side by side, as ``newtoncarry.env.MixedTeamEnv`` holds them
+    (``envs``: ``{N: env}``, increasing N)."""
+
+    def __init__(self, sizes=(2, 3), num_envs=4, **kwargs):
+        self.envs = {n: ToyTeamEnv(num_envs=num_envs, num_robots=n, **kwargs) for n in sorted(sizes)}
 
 
 def tiny_config(num_envs=16, **overrides):
