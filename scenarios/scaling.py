@@ -32,12 +32,6 @@ BAR_WINDOW = 15
 """Training iterations whose median must clear the bar (one episode's blow-up spikes one)."""
 
 
-def trained_sizes(policy) -> list[int]:
-    """The team sizes a policy trained on (its scenario's ``team_sizes``, else its one N)."""
-    scenario = policy.meta.get("scenario", {})
-    return sorted(scenario.get("team_sizes") or [scenario.get("robots", policy.num_robots)])
-
-
 def cells(robots: list[int], masses: list[float], terrain: str) -> list[dict]:
     """The N x mass cells on one terrain, in ``eval.conditions.grid_cells``'s form."""
     ground = {} if terrain == "flat" else C.GRID_FACTORS["terrain"][terrain]
@@ -75,7 +69,7 @@ def study(policy_dirs: list[str], robots: list[int], masses: list[float], terrai
     for directory in policy_dirs:
         policy = load_policy(directory)
         suite = Suite(policy, worlds, device, seed, progress=progress)
-        sizes = trained_sizes(policy)
+        sizes = sorted(policy.team_sizes)
         grids = {}
         for terrain in terrains:
             results = []
