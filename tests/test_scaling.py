@@ -1,0 +1,48 @@
+"""The scaling study on the CPU: a policy over team sizes x payload masses, a one-N policy only
+at its own N, held-out sizes marked, and samples-to-bar read from a training log."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from scenarios import scaling
+
+
+def test_a_one_team_size_policy_runs_at_its_n_and_declines_the_others(tiny_policy_dir, tmp_path):
+    result = scaling.main(["--policies", tiny_policy_dir, "--out", str(tmp_path), "--robots", "2", "3",
+                           "--masses", "15", "--worlds", "2", "--seconds", "0.2"])
+    (entry,) = result["policies"]
+    assert entry["arch"] == "per_robot" and entry["trained_sizes"] == [2] and entry["samples_to_bar"] is None
+    n2, n3 = entry["grids"]["flat"]["cells"]
+    assert n2["factors"] == {"robots": 2, "payload_mass_kg": 15.0, "terrain": "flat"} and not n2["held_out"]
+    assert n2["counted_worlds"] == 2 and 0.0 <= n2["survival"] <= 1.0
+    # a motionless team's error at the fixed 0.5 m/s command is the command itself
+    assert n2["xy_vel_rmse_motionless"] == pytest.approx(0.5, rel=1e-3)
+    assert n2["applied_overrides"]["model.team.num_robots"] == "2"
+    assert n3["held_out"] and "N = 2" in n3["unsupported"] and "survival" not in n3
+    assert json.loads((tmp_path / "scaling.json").read_text())["robots"] == [2, 3]
+    assert "not for this N" in (tmp_path / "summary.md").read_text()
+    assert (tmp_path / "tiny_flat" / "heatmap_robots_x_payload_mass_kg.png").stat().st_size > 1000
+
+
+def test_bad_team_sizes_are_one_line(tiny_policy_dir, tmp_path):
+    with pytest.raises(SystemExit, match="--robots in 2..6"):
+        scaling.main(["--policies", tiny_policy_dir, "--out", str(tmp_path), "--robots", "7"])
+
+
+def test_samples_to_bar_is_the_first_window_whose_medians_clear_it(tmp_path):
+    path = tmp_path / "metrics.csv"
+    rows = [[i, 1000 * i, 0.6, 0.65, 0.1] for i in range(1, 21)]  # standing
+    rows += [[i, 1000 * i, 0.2, 0.65, 0.9] for i in range(21, 51)]  # walking from iteration 21
+    rows[30][2] = 1.0e4  # one blow-up does not hold the bar back
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "perf/total_samples", "walk/xy_vel_rmse", "walk/xy_vel_rmse_motionless",
+                    "walk/distance_ratio"])
+        w.writerows(rows)
+    # the median of 15 iterations clears the bar once 8 of them walk: iteration 28
+    assert scaling.samples_to_bar(str(path)) == 28000.0
+    assert scaling.samples_to_bar(str(tmp_path / "none.csv")) is None
