@@ -241,7 +241,7 @@ def train(
                 lr=f"{metrics['train/learning_rate']:.1e}",
             )
             if report_every and it % report_every == 0:
-                print(report_line(it, metrics), flush=True)
+                bar.write(report_line(it, metrics))  # its own line, not glued to the bar's
             if it % checkpoint_every == 0:
                 save(ts, env_states, obs)
             if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:

@@ -107,6 +107,20 @@ def test_time_budget_stops_early_with_a_checkpoint(tmp_path):
     assert [h["iteration"] for h in more] == [2, 3]
 
 
+def test_report_lines_stand_on_their_own_lines(tmp_path):
+    import contextlib
+    import io
+
+    # one stream for both, as in `... 2>&1 > log`: the bar's text must not precede a report line
+    both = io.StringIO()
+    with contextlib.redirect_stdout(both), contextlib.redirect_stderr(both):
+        runner.train(_env(), CONFIG, tmp_path, 2, seed=3, progress=True, compiler_options=FAST_COMPILE,
+                     report_every=1)
+    lines = both.getvalue().replace("\r", "\n").splitlines()
+    assert sum(line.startswith("it 1: ") for line in lines) == 1
+    assert sum(line.startswith("it 2: ") for line in lines) == 1
+
+
 def test_logged_metrics(straight):
     out, _, history = straight
     keys = set(history[-1])
