@@ -13,7 +13,7 @@ evaluation settings) and counts a world until its first episode ends.
 
 - tracking (paper IV-A1): per command phase, xy velocity RMSE (and a motionless team's),
   settling time after the phase starts (median over the worlds whose xy error comes to stay
-  within 0.1 m/s for 1 s, and their share), RMS roll and pitch rates, maximum payload tilt,
+  within 0.1 m/s for 1 s within their first episode, and their share), RMS roll and pitch rates, maximum payload tilt,
   maximum hinge error.
 - disturbance (IV-A2): one run per push; peak net arm force on the payload after the push
   (and its mean over the second before), recovery time (the same 0.1 m/s for 1 s rule from
@@ -83,7 +83,7 @@ def tracking(suite: Suite, spec: dict = C.TRACKING) -> dict:
     phases = []
     for command, start, stop in ((spec["command"], 0, switch), (spec["then"], switch, T)):
         live = a["live"][start:stop]
-        settle = time_to_track(a["xy_err"], start, stop, env.dt)
+        settle = time_to_track(a["xy_err"], start, stop, env.dt, a["live"])
         phases.append({
             "command": list(command), "start_s": start * env.dt, "end_s": stop * env.dt,
             "xy_vel_rmse": rms(a["xy_err"][start:stop], live),
@@ -106,7 +106,7 @@ def disturbance(suite: Suite, pushes: list[dict] = C.DISTURBANCES, spec: dict = 
         T, at = a["live"].shape[0], env.push_step
         live, before = a["live"][at:], a["live"][max(at - int(round(1.0 / env.dt)), 0):at]
         force = np.linalg.norm(a["payload_force"], axis=-1)
-        recovery = time_to_track(a["xy_err"], at, T, env.dt)
+        recovery = time_to_track(a["xy_err"], at, T, env.dt, a["live"])
         runs.append({
             "name": push["name"], "push_velocity_mps": list(push["push_velocity"]), "push_at_s": at * env.dt,
             "counted_worlds": int(a["counted"].sum()),

@@ -68,8 +68,10 @@ def cost_of_transport(a):
     return float(power / (a["weight_n"] * speed)) if speed > 1e-3 else None
 
 
-def rms(x, mask) -> float:
-    return float(np.sqrt(np.sum(np.square(x) * mask) / max(mask.sum(), 1)))
+def rms(x, mask):
+    """The RMS over the masked entries; ``None`` (JSON null) where there is none (e.g. a
+    command phase that starts after every counted world's episode ended)."""
+    return float(np.sqrt(np.sum(np.square(x) * mask) / mask.sum())) if np.any(mask) else None
 
 
 def masked_max(x, mask):
@@ -89,11 +91,15 @@ def sim_failures(a) -> float:
     return float(np.any((a["sim_failure"] > 0) & a["alive"], axis=0)[a["counted"]].mean())
 
 
-def time_to_track(xy_err, start: int, stop: int, dt: float):
+def time_to_track(xy_err, start: int, stop: int, dt: float, live=None):
     """Seconds from step ``start`` until the error first stays within :data:`TOLERANCE_MPS`
-    for :data:`HOLD_S` before step ``stop`` (per world, ``None`` where it never does)."""
+    for :data:`HOLD_S` before step ``stop`` (per world, ``None`` where it never does). Only
+    ``live`` steps count as within (``Trace.arrays``): a world's next episode after it ended
+    is not the team tracking."""
     hold = max(int(round(HOLD_S / dt)), 1)
     within = xy_err[start:stop] <= TOLERANCE_MPS
+    if live is not None:
+        within &= live[start:stop].astype(bool)
     out = []
     for w in range(within.shape[1]):
         runs = np.convolve(within[:, w].astype(int), np.ones(hold, int), mode="valid")  # in-band steps per window

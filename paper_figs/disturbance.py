@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 
-from paper_figs.results_file import read_results, save_figure
+from paper_figs.results_file import live_series, read_results, save_figure
 
 
 def plot_push(run: dict, path: str) -> str:
@@ -17,7 +17,7 @@ def plot_push(run: dict, path: str) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    s = run["series"]
+    s = live_series(run["series"])
     t = s["t_s"]
     fig, (vel, force) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for v, cmd, color in (("vx", "cmd_vx", "tab:blue"), ("vy", "cmd_vy", "tab:orange"), ("vz", None, "tab:green")):

@@ -17,13 +17,23 @@ from paper_figs.results_file import read_results, save_figure
 METRICS = (("survival", "survival", "RdYlGn", (0.0, 1.0)), ("xy_vel_rmse", "xy velocity RMSE [m/s]", "viridis", None))
 
 
+def axis_values(grid: dict, factor: str, cells: list) -> list:
+    """The factor's grid values that ran, its nominal value among them (in order where numeric):
+    the one-factor cells sit at the other factor's nominal value, which need not be a grid value."""
+    values = list(grid["factors"][factor])
+    if grid["nominal"][factor] not in values:
+        values.append(grid["nominal"][factor])
+        if all(isinstance(v, (int, float)) for v in values):
+            values.sort()
+    return [v for v in values if any(c["factors"][factor] == v for c in cells)]
+
+
 def pair_table(grid: dict, a: str, b: str, metric: str):
     """(values of a, values of b, [len a, len b] array) over the cells where only a and b may
     differ from nominal; NaN where no such cell ran."""
     nominal, others = grid["nominal"], [f for f in grid["nominal"] if f not in (a, b)]
     cells = [c for c in grid["cells"] if all(c["factors"][f] == nominal[f] for f in others)]
-    va = [v for v in grid["factors"][a] if any(c["factors"][a] == v for c in cells)]
-    vb = [v for v in grid["factors"][b] if any(c["factors"][b] == v for c in cells)]
+    va, vb = (axis_values(grid, f, cells) for f in (a, b))
     table = np.full((len(va), len(vb)), np.nan)
     for c in cells:
         if c["factors"][a] in va and c["factors"][b] in vb and c.get(metric) is not None:

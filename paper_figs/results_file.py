@@ -26,3 +26,11 @@ def save_figure(fig, path: str) -> str:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def live_series(series: dict) -> dict:
+    """The series with every value after the world's first episode (``live`` false: a later
+    episode, or a solver failure's read-out) as NaN, so that a figure shows only that team."""
+    live = series["live"]
+    return {k: [x if ok else float("nan") for x, ok in zip(v, live)] if isinstance(v, list) and len(v) == len(live)
+            and k not in ("t_s", "live") else v for k, v in series.items()}

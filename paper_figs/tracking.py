@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 
-from paper_figs.results_file import read_results, save_figure
+from paper_figs.results_file import live_series, read_results, save_figure
 
 
 def plot_tracking(result: dict, path: str) -> str:
@@ -17,7 +17,7 @@ def plot_tracking(result: dict, path: str) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    s = result["series"]
+    s = live_series(result["series"])
     t = s["t_s"]
     fig, axes = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
     for ax, (v, cmd, name) in zip(axes[:2], (("vx", "cmd_vx", "V_x"), ("vy", "cmd_vy", "V_y"))):
@@ -37,7 +37,9 @@ def plot_tracking(result: dict, path: str) -> str:
             a.axvline(p["start_s"], color="gray", ls=":", lw=1)
     for a in axes:
         a.grid(alpha=0.3)
-    fig.suptitle(f"payload velocity tracking (world {s['world']})", fontsize=10)
+    ended = [x for x, ok in zip(t, s["live"]) if not ok]
+    note = f", first episode ended at {ended[0]:.1f} s" if ended else ""
+    fig.suptitle(f"payload velocity tracking (world {s['world']}{note})", fontsize=10)
     return save_figure(fig, path)
 
 

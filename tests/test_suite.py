@@ -76,3 +76,47 @@ def test_paper_figs_all_draws_every_figure_from_the_suite_files(quick_suite, tmp
     assert pngs == ["fig5_tracking.png", "fig7_8_push_horizontal_2.8_45deg.png",
                     "heatmap_payload_mass_kg_x_friction.png"]
     assert all((out / p).stat().st_size > 1000 for p in pngs)
+
+
+def test_settling_counts_only_the_worlds_own_episode():
+    # world 1 ends its episode at step 100 and its next episode tracks from step 120: not a recovery
+    import numpy as np
+
+    from eval.trace import time_to_track
+
+    err, live = np.ones((200, 2)), np.ones((200, 2), bool)
+    err[120:] = 0.0
+    live[100:, 1] = False
+    assert time_to_track(err, 0, 200, 0.02, live) == [pytest.approx(2.4), None]
+    assert time_to_track(err, 0, 200, 0.02) == [pytest.approx(2.4), pytest.approx(2.4)]
+
+
+def test_a_heat_map_has_the_nominal_column_where_the_one_factor_cells_ran():
+    from paper_figs.generalization import pair_table
+
+    grid = {"factors": {"m": [5, 15], "f": [0.3, 1.25]}, "nominal": {"m": 15, "f": 0.8, "t": "flat"},
+            "cells": [{"factors": {"m": m, "f": f, "t": "flat"}, "survival": s}
+                      for m, f, s in ((15, 0.8, 1.0), (5, 0.8, 0.5), (5, 0.3, 0.25), (15, 1.25, 0.75))]}
+    va, vb, table = pair_table(grid, "m", "f", "survival")
+    assert va == [5, 15] and vb == [0.3, 0.8, 1.25]
+    assert table[0].tolist()[:2] == [0.25, 0.5] and table[1, 1] == 1.0 and table[1, 2] == 0.75
+
+
+def test_a_phase_with_no_live_step_has_no_rmse():
+    # a phase after every counted world's episode ended read 0 m/s (perfect tracking) before
+    import numpy as np
+
+    from eval.trace import rms
+
+    assert rms(np.ones((5, 2)), np.zeros((5, 2), bool)) is None
+    assert rms(np.full((5, 2), 2.0), np.ones((5, 2), bool)) == pytest.approx(2.0)
+
+
+def test_the_figures_draw_only_the_worlds_first_episode():
+    import math
+
+    from paper_figs.results_file import live_series
+
+    s = live_series({"world": 3, "hz": 10.0, "t_s": [0.1, 0.2, 0.3], "vx": [0.5, 0.4, 3.0],
+                     "live": [True, True, False]})
+    assert s["t_s"] == [0.1, 0.2, 0.3] and s["world"] == 3 and s["vx"][:2] == [0.5, 0.4] and math.isnan(s["vx"][2])
