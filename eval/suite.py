@@ -1,7 +1,7 @@
 """The evaluation suite: velocity tracking, disturbance rejection and a generalization grid.
 
     python -m eval.suite --policy policies/n2_flat --out eval/results/suite_n2 [--worlds 64]
-        [--device cuda:0] [--quick] [--seed 0]
+        [--device cuda:0] [--quick] [--seed 0] [--experiments tracking disturbance generalization]
 
 Writes ``tracking.json``, ``disturbance.json``, ``generalization.json`` (each with the
 conditions' overrides as applied, times scaled under ``--quick``, and the first counted
@@ -36,6 +36,7 @@ from eval.trace import (Trace, cost_of_transport, masked_max, rms, settle_summar
                         time_to_track, world_series)
 
 TIMED_OVERRIDES = ("randomization.push_time", "episode_length")
+EXPERIMENTS = ("tracking", "disturbance", "generalization")
 
 
 class Suite:
@@ -183,6 +184,8 @@ def main(argv=None) -> dict:
     p.add_argument("--device", default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="a smoke test: few worlds and seconds, a few cells")
+    p.add_argument("--experiments", nargs="+", choices=EXPERIMENTS, default=list(EXPERIMENTS),
+                   help="run only these; summary.md also reads the others' JSON files already in --out")
     args = p.parse_args(argv)
 
     from algos.policy_file import PolicyFileError, load_policy
@@ -204,20 +207,33 @@ def main(argv=None) -> dict:
     meta = {"command": "python -m eval.suite " + " ".join(sys.argv[1:] if argv is None else argv),
             "policy": args.policy, "worlds": worlds, "quick": bool(quick), "time_scale": suite.time_scale,
             "device": device_name(args.device), "versions": versions()}
+    run = {"tracking": lambda: tracking(suite), "disturbance": lambda: disturbance(suite, pushes),
+           "generalization": lambda: generalization(suite, cells)}
     try:
-        results = {"tracking": tracking(suite), "disturbance": disturbance(suite, pushes),
-                   "generalization": generalization(suite, cells)}
+        results = {name: run[name]() for name in args.experiments}
     except (PolicyFileError, ValueError) as e:
         raise SystemExit(f"eval.suite: {e}") from None
     os.makedirs(args.out, exist_ok=True)
     for name, result in results.items():
         write_json(os.path.join(args.out, f"{name}.json"), meta | result)
+    everything = {name: results[name] if name in results else read_json(os.path.join(args.out, f"{name}.json"))
+                  for name in EXPERIMENTS}
     with open(os.path.join(args.out, "summary.md"), "w") as f:
-        f.write(summary_markdown(results))
-    plot_heatmaps(results["generalization"], args.out)
-    print(f"wrote {args.out}: tracking, disturbance, generalization ({len(cells)} cells), summary.md",
-          file=sys.stderr)
+        f.write(summary_markdown({k: v for k, v in everything.items() if v is not None}))
+    if "generalization" in results:
+        plot_heatmaps(results["generalization"], args.out)
+    print(f"wrote {args.out}: {', '.join(results)}, summary.md", file=sys.stderr)
     return results
+
+
+def read_json(path: str):
+    """An earlier run's results file, or ``None``."""
+    import json
+
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,8 @@ GRAVITY_MPS2 = 9.81
 TOLERANCE_MPS = 0.1
 """xy velocity error [m/s] that counts as tracking (settling and recovery times)."""
 HOLD_S = 1.0
-"""How long the error must stay within the tolerance [s]."""
+"""The window [s] whose mean error must be within the tolerance: a walking team's xy velocity
+oscillates by a few cm/s with every step, so single steps leave the band while it tracks."""
 SERIES_HZ = 10.0
 """Rate of the world time series kept for the figures."""
 
@@ -92,18 +93,18 @@ def sim_failures(a) -> float:
 
 
 def time_to_track(xy_err, start: int, stop: int, dt: float, live=None):
-    """Seconds from step ``start`` until the error first stays within :data:`TOLERANCE_MPS`
-    for :data:`HOLD_S` before step ``stop`` (per world, ``None`` where it never does). Only
-    ``live`` steps count as within (``Trace.arrays``): a world's next episode after it ended
-    is not the team tracking."""
+    """Seconds from step ``start`` until the first :data:`HOLD_S` window (before step ``stop``)
+    whose mean xy error is within :data:`TOLERANCE_MPS`, counted to the window's start (per
+    world, ``None`` where there is none). A window must lie in ``live`` steps
+    (``Trace.arrays``): a world's next episode after it ended is not the team tracking."""
     hold = max(int(round(HOLD_S / dt)), 1)
-    within = xy_err[start:stop] <= TOLERANCE_MPS
+    err = np.asarray(xy_err[start:stop], dtype=float)
     if live is not None:
-        within &= live[start:stop].astype(bool)
+        err = np.where(live[start:stop].astype(bool), err, np.inf)
     out = []
-    for w in range(within.shape[1]):
-        runs = np.convolve(within[:, w].astype(int), np.ones(hold, int), mode="valid")  # in-band steps per window
-        first = np.flatnonzero(runs == hold)
+    for w in range(err.shape[1]):
+        means = np.convolve(err[:, w], np.ones(hold), mode="valid") / hold  # mean error per window
+        first = np.flatnonzero(means <= TOLERANCE_MPS)
         out.append(float(first[0] * dt) if first.size else None)
     return out
 

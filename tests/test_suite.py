@@ -87,8 +87,21 @@ def test_settling_counts_only_the_worlds_own_episode():
     err, live = np.ones((200, 2)), np.ones((200, 2), bool)
     err[120:] = 0.0
     live[100:, 1] = False
-    assert time_to_track(err, 0, 200, 0.02, live) == [pytest.approx(2.4), None]
-    assert time_to_track(err, 0, 200, 0.02) == [pytest.approx(2.4), pytest.approx(2.4)]
+    # the first 1 s window with a mean error within 0.1 m/s starts at step 115 (5 of its 50 steps at 1)
+    assert time_to_track(err, 0, 200, 0.02, live) == [pytest.approx(2.3), None]
+    assert time_to_track(err, 0, 200, 0.02) == [pytest.approx(2.3), pytest.approx(2.3)]
+
+
+def test_a_gait_oscillation_inside_the_band_on_average_counts_as_tracking():
+    import numpy as np
+
+    from eval.trace import time_to_track
+
+    # 0.07 m/s off the command with +-0.05 m/s every other step: half the steps leave the band
+    err = np.where(np.arange(200) % 2 == 0, 0.02, 0.12)[:, None]
+    err[:50] = 0.5
+    assert time_to_track(err, 0, 200, 0.02) == [pytest.approx(1.0, abs=0.1)]
+    assert time_to_track(err + 0.05, 0, 200, 0.02) == [None]
 
 
 def test_a_heat_map_has_the_nominal_column_where_the_one_factor_cells_ran():
@@ -120,3 +133,17 @@ def test_the_figures_draw_only_the_worlds_first_episode():
     s = live_series({"world": 3, "hz": 10.0, "t_s": [0.1, 0.2, 0.3], "vx": [0.5, 0.4, 3.0],
                      "live": [True, True, False]})
     assert s["t_s"] == [0.1, 0.2, 0.3] and s["world"] == 3 and s["vx"][:2] == [0.5, 0.4] and math.isnan(s["vx"][2])
+
+
+def test_one_experiment_reruns_alone_and_the_summary_keeps_the_others(quick_suite, tiny_policy_dir, tmp_path):
+    import shutil
+
+    out = tmp_path / "suite"
+    shutil.copytree(quick_suite, out)
+    before = json.loads((out / "generalization.json").read_text())
+    ran = suite.main(["--policy", tiny_policy_dir, "--out", str(out), "--quick", "--device", "cpu",
+                      "--experiments", "disturbance"])
+    assert list(ran) == ["disturbance"]
+    assert json.loads((out / "generalization.json").read_text()) == before  # untouched
+    summary = (out / "summary.md").read_text()
+    assert "## Tracking" in summary and "## Disturbance" in summary and "## Generalization" in summary
