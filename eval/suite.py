@@ -12,11 +12,12 @@ metrics. Every run drives the team with a fixed command from t = 0 (``eval.walki
 evaluation settings) and counts a world until its first episode ends.
 
 - tracking (paper IV-A1): per command phase, xy velocity RMSE (and a motionless team's),
-  settling time after the phase starts (median over the worlds whose xy error comes to stay
-  within 0.1 m/s for 1 s within their first episode, and their share), RMS roll and pitch rates, maximum payload tilt,
+  settling time after the phase starts (median over the worlds whose xy error, as a 0.2 s
+  running mean, comes to stay within 0.1 m/s for 1 s within their first episode, and their
+  share; ``eval.trace.time_to_track``), RMS roll and pitch rates, maximum payload tilt,
   maximum hinge error.
 - disturbance (IV-A2): one run per push; peak net arm force on the payload after the push
-  (and its mean over the second before), recovery time (the same 0.1 m/s for 1 s rule from
+  (and its mean over the second before), recovery time (the same rule, from
   the push), survival, maximum hinge error and tilt.
 - generalization: per cell, survival, xy RMSE, motionless xy RMSE, maximum hinge error and
   tilt, and the cost of transport: the joints' mechanical power (sum of |torque x velocity|)

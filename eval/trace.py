@@ -21,8 +21,11 @@ GRAVITY_MPS2 = 9.81
 TOLERANCE_MPS = 0.1
 """xy velocity error [m/s] that counts as tracking (settling and recovery times)."""
 HOLD_S = 1.0
-"""The window [s] whose mean error must be within the tolerance: a walking team's xy velocity
-oscillates by a few cm/s with every step, so single steps leave the band while it tracks."""
+"""How long the smoothed error must stay within the tolerance [s]."""
+SMOOTH_S = 0.2
+"""Trailing window [s] of the error's running mean: a walking team's xy velocity oscillates by a
+few cm/s with every step, so single steps leave the band while it tracks; a push's response
+(tenths of a second at 1 m/s) is not averaged away."""
 SERIES_HZ = 10.0
 """Rate of the world time series kept for the figures."""
 
@@ -93,19 +96,24 @@ def sim_failures(a) -> float:
 
 
 def time_to_track(xy_err, start: int, stop: int, dt: float, live=None):
-    """Seconds from step ``start`` until the first :data:`HOLD_S` window (before step ``stop``)
-    whose mean xy error is within :data:`TOLERANCE_MPS`, counted to the window's start (per
-    world, ``None`` where there is none). A window must lie in ``live`` steps
+    """Seconds from step ``start`` until the xy error, averaged over the trailing
+    :data:`SMOOTH_S`, first stays within :data:`TOLERANCE_MPS` for :data:`HOLD_S` before step
+    ``stop`` (per world, ``None`` where it never does). Only ``live`` steps count as within
     (``Trace.arrays``): a world's next episode after it ended is not the team tracking."""
-    hold = max(int(round(HOLD_S / dt)), 1)
+    hold, smooth = max(int(round(HOLD_S / dt)), 1), max(int(round(SMOOTH_S / dt)), 1)
     err = np.asarray(xy_err[start:stop], dtype=float)
+    sums = np.cumsum(np.vstack([np.zeros((1, err.shape[1])), err]), axis=0)
+    steps = np.arange(1, len(err) + 1)
+    first = np.maximum(steps - smooth, 0)  # trailing windows, shorter at the start
+    smoothed = (sums[steps] - sums[first]) / (steps - first)[:, None]
+    within = smoothed <= TOLERANCE_MPS
     if live is not None:
-        err = np.where(live[start:stop].astype(bool), err, np.inf)
+        within &= live[start:stop].astype(bool)
     out = []
-    for w in range(err.shape[1]):
-        means = np.convolve(err[:, w], np.ones(hold), mode="valid") / hold  # mean error per window
-        first = np.flatnonzero(means <= TOLERANCE_MPS)
-        out.append(float(first[0] * dt) if first.size else None)
+    for w in range(within.shape[1]):
+        runs = np.convolve(within[:, w].astype(int), np.ones(hold, int), mode="valid")  # in-band steps per window
+        begin = np.flatnonzero(runs == hold)
+        out.append(float(begin[0] * dt) if begin.size else None)
     return out
 
 

@@ -87,9 +87,9 @@ def test_settling_counts_only_the_worlds_own_episode():
     err, live = np.ones((200, 2)), np.ones((200, 2), bool)
     err[120:] = 0.0
     live[100:, 1] = False
-    # the first 1 s window with a mean error within 0.1 m/s starts at step 115 (5 of its 50 steps at 1)
-    assert time_to_track(err, 0, 200, 0.02, live) == [pytest.approx(2.3), None]
-    assert time_to_track(err, 0, 200, 0.02) == [pytest.approx(2.3), pytest.approx(2.3)]
+    # the 0.2 s (10-step) trailing mean is within 0.1 m/s once 9 of its steps are 0: from step 128
+    assert time_to_track(err, 0, 200, 0.02, live) == [pytest.approx(2.56), None]
+    assert time_to_track(err, 0, 200, 0.02) == [pytest.approx(2.56), pytest.approx(2.56)]
 
 
 def test_a_gait_oscillation_inside_the_band_on_average_counts_as_tracking():
@@ -100,8 +100,13 @@ def test_a_gait_oscillation_inside_the_band_on_average_counts_as_tracking():
     # 0.07 m/s off the command with +-0.05 m/s every other step: half the steps leave the band
     err = np.where(np.arange(200) % 2 == 0, 0.02, 0.12)[:, None]
     err[:50] = 0.5
-    assert time_to_track(err, 0, 200, 0.02) == [pytest.approx(1.0, abs=0.1)]
+    assert time_to_track(err, 0, 200, 0.02) == [pytest.approx(1.16, abs=0.03)]  # 0.5 m/s leaves the mean by 1.2 s
     assert time_to_track(err + 0.05, 0, 200, 0.02) == [None]
+    # a 0.3 s excursion at 1 m/s in the middle of tracking is not averaged away
+    spike = np.full((200, 1), 0.02)
+    spike[100:115] = 1.0
+    # from step 90: 0.2 s before the excursion, 0.3 s of it, then 0.18 s until the mean is clear
+    assert time_to_track(spike, 90, 200, 0.02) == [pytest.approx(0.68)]
 
 
 def test_a_heat_map_has_the_nominal_column_where_the_one_factor_cells_ran():
