@@ -13,10 +13,10 @@ terminations in :data:`TERMINATIONS` here, curricula in ``update_command_level``
 ``update_terrain_level``. ``step`` runs the stages in order: actions to joint targets (legs
 and arm scaled separately) and the push at 15 s; physics; the non-finite guard (a world whose
 state turns non-finite is zeroed, terminated and counted in ``info["nan_resets"]``);
-terminations and the 30 s truncation (a solver failure, :data:`SIM_FAILURES`, also leaves the walking metrics);
-feet air time; rewards; episode statistics; curricula;
-command resampling at 20 s; the reset of the done worlds with freshly sampled tile, heading,
-friction, payload mass, command and push.
+terminations and the 30 s truncation (a solver failure, :data:`SIM_FAILURES`, also leaves
+the walking metrics); feet air time; rewards; episode statistics; curricula; command
+resampling at 20 s; the reset of the done worlds with freshly sampled tile, heading, friction,
+payload mass, command and push.
 """
 
 from __future__ import annotations
@@ -399,7 +399,8 @@ def constraint_overflow(ro, finite, cfg: EnvConfig):
 
 def diverged(ro, finite, cfg: EnvConfig):
     """The payload or a base moves faster than ``divergence_speed``: the solver blew up (seen
-    on the GPU as rare single worlds at 20 to 10^5 m/s before any value turned non-finite)."""
+    on the GPU as single worlds at 20 to 10^5 m/s, mostly as a hinge tore, before any value
+    turned non-finite). Like a fall it is terminal and penalized: the policy drove it there."""
     payload = jnp.linalg.norm(ro["payload_vel"][:, :3], axis=1)
     bases = jnp.max(jnp.linalg.norm(ro["base_vel"][..., :3], axis=-1), axis=1)
     return jnp.maximum(payload, bases) > cfg.divergence_speed
