@@ -280,6 +280,20 @@ def bench_profile(sim, steps=3, top=15):
     }
 
 
+def ppo_start(env, config, networks, jit=None):
+    """``(train_state, env_state, obs, rollout, update)`` of a fresh PPO run on ``env`` (seed 0),
+    every function through ``jit`` (default ``jax.jit``): what the timing tools start from."""
+    import jax
+
+    from algos import ppo
+
+    jit = jit or jax.jit
+    reset_key, init_key = jax.random.split(jax.random.PRNGKey(0))
+    env_state, obs = jit(env.reset)(reset_key)
+    ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs)
+    return ts, env_state, obs, jit(ppo.make_rollout(env, config, networks)), jit(ppo.make_update(config, networks))
+
+
 def bench_ppo(env, iterations=3):
     """One PPO iteration (24 steps x W teams, 5 epochs x 4 minibatches), split in two."""
     import jax
@@ -287,11 +301,7 @@ def bench_ppo(env, iterations=3):
     from algos import ppo
 
     cfg = ppo.PPOConfig(num_envs=env.num_envs)
-    nets = ppo.make_networks_from_config(cfg, env.action_dim)
-    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
-    env_state, obs = jax.jit(env.reset)(k1)
-    ts = jax.jit(lambda k, o: ppo.init_train_state(k, cfg, nets, o))(k2, obs)
-    rollout, update = jax.jit(ppo.make_rollout(env, cfg, nets)), jax.jit(ppo.make_update(cfg, nets))
+    ts, env_state, obs, rollout, update = ppo_start(env, cfg, ppo.make_networks_from_config(cfg, env.action_dim))
     times = []
     for _ in range(iterations + 1):  # the first iteration compiles
         t0 = time.perf_counter()

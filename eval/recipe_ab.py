@@ -84,7 +84,7 @@ def training_tail(metrics_csv: str, tail: int) -> dict:
     if not cols["step"]:
         return {}
 
-    def median(key):  # the median: one world's solver blow-up can put an iteration's mean at 10^4 m/s
+    def median(key):  # the median: one world's solver blow-up can put an iteration's mean at 10^9 m/s
         values = np.asarray(cols[key][-tail:])
         return float(np.nanmedian(values)) if np.isfinite(values).any() else float("nan")
 

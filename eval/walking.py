@@ -15,7 +15,8 @@ counted world-steps:
 - ``distance_ratio``: distance covered along the commanded direction / commanded distance;
 - ``survival``: share of worlds whose episode ended without a termination;
 - ``sim_failures``: share of worlds ended by the solver failing (``env.SIM_FAILURES``; they
-  count against survival, and their failed step is left out of the RMSEs).
+  count against survival, and their failed step is left out of the RMSEs);
+- ``ended_by``: per termination (``env.TERMINATIONS``), the share of worlds it ended.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ import time
 
 import numpy as np
 
-from newtoncarry.metrics import WALK_SUMS
+from newtoncarry.metrics import TERMINATION, WALK_SUMS
+
+ENDED_BY = "ended_by/"
 
 
 def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progress: bool = False) -> dict:
@@ -35,7 +38,7 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
     import jax
     import jax.numpy as jnp
 
-    from newtoncarry.env import walking_increments
+    from newtoncarry.env import TERMINATIONS, walking_increments
     from scenarios.play import rollout
 
     W, steps = env.num_envs, int(round(seconds / env.dt))
@@ -54,10 +57,13 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
             "command_distance_m": sums["command_distance_m"] + jnp.linalg.norm(info["command"][:, :2], axis=1)
             * env.dt * live,
             "terminated": sums["terminated"] + (terminated & alive).astype(jnp.float32),
-            "sim_failures": sums["sim_failures"] + failed.astype(jnp.float32)}
+            "sim_failures": sums["sim_failures"] + failed.astype(jnp.float32)} | {
+            ENDED_BY + name: sums[ENDED_BY + name] + (alive & (info[TERMINATION + name] > 0)).astype(jnp.float32)
+            for name in TERMINATIONS}
         return sums, alive & ~(terminated | truncated)
 
-    sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, "steps", "command_distance_m", "terminated", "sim_failures")}
+    counters = ("steps", "command_distance_m", "terminated", "sim_failures", *(ENDED_BY + n for n in TERMINATIONS))
+    sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, *counters)}
     carry = {"sums": sums, "alive": jnp.ones(W, dtype=bool)}
     bar = _progress(steps, progress)
 
@@ -82,6 +88,8 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         "commanded_distance_m": float(s["command_distance_m"].mean()),
         "survival": float(1.0 - s["terminated"].mean()),
         "sim_failures": float(s["sim_failures"].mean()),
+        # share of the worlds each termination ended (several can end the same step)
+        "ended_by": {name: float(s[ENDED_BY + name].mean()) for name in TERMINATIONS},
         "mean_episode_s": float(s["steps"].mean() * env.dt),
         "wall_s": round(time.perf_counter() - started, 1),
     }

@@ -399,8 +399,8 @@ def constraint_overflow(ro, finite, cfg: EnvConfig):
 
 def diverged(ro, finite, cfg: EnvConfig):
     """The payload or a base moves faster than ``divergence_speed``: the solver blew up (seen
-    on the GPU as single worlds at 20 to 10^5 m/s, mostly as a hinge tore, before any value
-    turned non-finite). Like a fall it is terminal and penalized: the policy drove it there."""
+    in the first GPU training run as single worlds whose payload read up to 10^9 m/s before
+    any value turned non-finite). Like a fall it is terminal and penalized: the policy drove it there."""
     payload = jnp.linalg.norm(ro["payload_vel"][:, :3], axis=1)
     bases = jnp.max(jnp.linalg.norm(ro["base_vel"][..., :3], axis=-1), axis=1)
     return jnp.maximum(payload, bases) > cfg.divergence_speed

@@ -61,7 +61,7 @@ def plot_defined(ax, x, y, *args, **kwargs):
 
 def rolling_median(y, window: int = 15):
     """The median of each ``window`` iterations up to this one, NaNs left out: one world's solver
-    blow-up (before the ``diverged`` termination existed) puts a single iteration at 10^4 m/s."""
+    blow-up (before the ``diverged`` termination existed) puts a single iteration at up to 10^9 m/s."""
     y = np.asarray(y, dtype=float)
     chunks = [y[max(i - window + 1, 0):i + 1] for i in range(len(y))]
     return np.array([np.nanmedian(c) if np.isfinite(c).any() else np.nan for c in chunks])
@@ -96,7 +96,7 @@ def main(argv=None):
     plot_defined(ax, it, cols[YAW_RMSE], color="tab:green", label="yaw-rate RMSE [rad/s]")
     plot_defined(ax, it, cols[YAW_RMSE_MOTIONLESS], "--", color="tab:green", lw=1, label="motionless team, yaw")
     # log scale: a solver blow-up in one world (runs before the ``diverged`` termination) puts
-    # an iteration at 10^4 m/s; the walking range stays readable under it
+    # an iteration at up to 10^9 m/s; the walking range stays readable under it
     ax.set_yscale("log")
     ax.set(xlabel="PPO iteration", ylabel="RMSE against the command", ylim=(0.03, None),
            title="velocity tracking error (finished episodes, median of 15 it.)")
