@@ -280,41 +280,20 @@ def bench_profile(sim, steps=3, top=15):
     }
 
 
-def ppo_start(env, config, networks, jit=None):
-    """``(train_state, env_state, obs, rollout, update)`` of a fresh PPO run on ``env`` (seed 0),
-    every function through ``jit`` (default ``jax.jit``): what the timing tools start from."""
-    import jax
-
-    from algos import ppo
-
-    jit = jit or jax.jit
-    reset_key, init_key = jax.random.split(jax.random.PRNGKey(0))
-    env_state, obs = jit(env.reset)(reset_key)
-    ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs)
-    return ts, env_state, obs, jit(ppo.make_rollout(env, config, networks)), jit(ppo.make_update(config, networks))
-
-
 def bench_ppo(env, iterations=3):
-    """One PPO iteration (24 steps x W teams, 5 epochs x 4 minibatches), split in two."""
+    """One PPO iteration (24 steps x W teams, 5 epochs x 4 minibatches), split in two: the
+    medians of ``eval.profile_iteration``'s timed runner iterations (the first, compiling, left out)."""
     import jax
 
     from algos import ppo
+    from eval.profile_iteration import profile_iterations
 
     cfg = ppo.PPOConfig(num_envs=env.num_envs)
-    ts, env_state, obs, rollout, update = ppo_start(env, cfg, ppo.make_networks_from_config(cfg, env.action_dim))
-    times = []
-    for _ in range(iterations + 1):  # the first iteration compiles
-        t0 = time.perf_counter()
-        ts, env_state, obs, batch, _ = rollout(ts, env_state, obs)
-        jax.block_until_ready(batch)
-        t1 = time.perf_counter()
-        ts, _ = update(ts, batch)
-        jax.block_until_ready(ts)
-        times.append((t1 - t0, time.perf_counter() - t1))
-    roll, upd = np.mean(times[1:], axis=0)
+    timed, _ = profile_iterations(env, cfg, ppo.make_networks_from_config(cfg, env.action_dim), iterations, jax.jit)
+    roll, upd = timed["iteration"]["rollout_s"], timed["iteration"]["update_s"]
     samples = cfg.num_steps * env.num_envs
-    return {"rollout_s": float(roll), "update_s": float(upd), "update_share": float(upd / (roll + upd)),
-            "samples_per_s": samples / float(roll + upd)}
+    return {"rollout_s": roll, "update_s": upd, "update_share": upd / (roll + upd),
+            "samples_per_s": samples / (roll + upd)}
 
 
 def bench_mixed(worlds, repeats, device):

@@ -99,9 +99,12 @@ def profile_iterations(env, config, networks, repeats: int, jit: Callable) -> tu
     updated from."""
     import jax
 
-    from eval.bench import ppo_start
+    from algos import ppo
 
-    ts, env_state, obs, rollout, update = ppo_start(env, config, networks, jit)
+    reset_key, init_key = jax.random.split(jax.random.PRNGKey(0))
+    env_state, obs = jit(env.reset)(reset_key)
+    ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs)
+    rollout, update = jit(ppo.make_rollout(env, config, networks)), jit(ppo.make_update(config, networks))
 
     def iteration(ts, env_state, obs):
         t0 = time.perf_counter()
