@@ -1,4 +1,5 @@
-"""The committed policies walk: each one, loaded on the CPU, carries the payload at a fixed
+"""The committed policies walk: each one directly under ``policies/`` (``policies/training/``
+holds warm starts that do not walk yet), loaded on the CPU, carries the payload at a fixed
 command (0.5 m/s forward, then 0.3 m/s sideways) and clears ``eval.walking.walks``'s bar. An
 untrained policy fails the same bar (``tests/test_walking_eval.py``)."""
 

@@ -1,0 +1,168 @@
+"""Is the terrain collider sound? The same team under random actions (an untrained policy's
+std of 0.5) on the ground plane and on a heightfield whose tiles are flat (``rough`` at level
+0: every sample at height 0), so that both surfaces are the same plane and any difference is
+the collider's.
+
+    python -m eval.terrain_contacts --robots 2 --worlds 16 --steps 100 --json PATH
+
+Reported per surface:
+- terminations per 1000 world-steps, by cause (the environment's terms);
+- the share of active terrain contacts whose normal is more than 25 deg from vertical, by
+  robot geom type, and the deepest of them: on a flat surface every normal is vertical.
+
+On the plane MuJoCo Warp uses its analytic plane colliders; on the heightfield every pair
+goes through GJK/EPA against the triangular prisms of the heightfield cells
+(``collision_convex.ccd_hfield_kernel``). MuJoCo C, stepping the same team on the same
+heightfield, is the reference. See ``docs/terrain-contacts.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+GEOM_TYPES = {2: "sphere", 3: "capsule", 5: "cylinder", 6: "box"}
+VERTICAL_COS = float(np.cos(np.radians(25.0)))
+
+
+def terminations(robots: int, terrain: str, worlds: int, steps: int, action_std: float, seed: int) -> dict:
+    """Terminations per 1000 world-steps under N(0, action_std) actions, by cause."""
+    import jax
+    import jax.numpy as jnp
+
+    from newtoncarry.env import TeamCarryEnv
+    from newtoncarry.metrics import TERMINATION
+    from scenarios.teams import scenario
+
+    env = TeamCarryEnv(scenario(robots=robots, terrain=terrain, envs=worlds, device="cpu",
+                                overrides={"curriculum.initial_max_level": "0"}))
+    state, _ = env.reset(jax.random.PRNGKey(seed))
+    step = jax.jit(env.step)
+    key = jax.random.PRNGKey(seed + 1)
+    counts: dict[str, int] = {}
+    for _ in range(steps):
+        key, k = jax.random.split(key)
+        state, _, _, _, _, info = step(state, action_std * jax.random.normal(k, (worlds, env.action_dim)))
+        for name, value in info.items():
+            if name.startswith(TERMINATION) and getattr(value, "ndim", 0) == 1:
+                counts[name[len(TERMINATION):]] = counts.get(name[len(TERMINATION):], 0) + int(jnp.sum(value))
+    return {name: round(1000.0 * n / (worlds * steps), 2) for name, n in sorted(counts.items())}
+
+
+def contact_normals(robots: int, terrain: str, worlds: int, steps: int, action_std: float, seed: int) -> dict:
+    """Active terrain contacts of the last substep of each control step, by robot geom type:
+    how many, the share with a normal off vertical, and the deepest of those [m]."""
+    from newtoncarry.robot import NUM_JOINTS, NUM_LEG_JOINTS
+    from newtoncarry.sim import TeamSim
+    from scenarios.teams import scenario
+
+    cfg = scenario(robots=robots, terrain=terrain, envs=worlds, device="cpu")
+    sim = TeamSim(cfg.model, friction_floor=cfg.randomization.friction_range[0])
+    model, data = sim.solver.mj_model, sim.solver.mjw_data
+    terrain_geoms = {i for i in range(model.ngeom) if model.geom_bodyid[i] == 0}
+    centre = sim.terrain.tile_centers[0, 0]
+    spawn = np.tile([centre[0], centre[1], 0.0, 0.0], (worlds, 1))
+    scales = np.array([cfg.action_scale] * NUM_LEG_JOINTS + [cfg.arm_action_scale] * (NUM_JOINTS - NUM_LEG_JOINTS))
+    rng = np.random.default_rng(seed)
+    sim.reset_worlds(range(worlds), spawn=spawn)
+    rows = []  # (geom type, dist, |normal z|)
+    for k in range(steps):
+        noise = action_std * rng.normal(size=(worlds, robots, NUM_JOINTS))
+        sim.set_inputs(targets=np.tile(sim.default_q, (worlds, robots, 1)) + scales * noise)
+        sim.step()
+        n = int(data.nacon.numpy()[0])
+        geoms, dist, frame = data.contact.geom.numpy()[:n], data.contact.dist.numpy()[:n], data.contact.frame.numpy()[:n]
+        for (g1, g2), d, f in zip(geoms, dist, frame):
+            if d < 0.0 and (g1 in terrain_geoms) != (g2 in terrain_geoms):
+                other = g2 if g1 in terrain_geoms else g1
+                rows.append((int(model.geom_type[other]), float(d), abs(float(f[0][2]))))
+        if k % 25 == 24:  # fallen teams would only add contacts of bodies lying inside the terrain
+            sim.reset_worlds(range(worlds), spawn=spawn)
+    out = {}
+    table = np.array(rows) if rows else np.zeros((0, 3))
+    for code, name in GEOM_TYPES.items():
+        sel = table[table[:, 0] == code]
+        if len(sel) == 0:
+            continue
+        tilted = sel[sel[:, 2] < VERTICAL_COS]
+        out[name] = {"active_contacts": int(len(sel)), "tilted_share": round(len(tilted) / len(sel), 4),
+                     "deepest_tilted_m": round(float(tilted[:, 1].min()), 4) if len(tilted) else None,
+                     "deepest_m": round(float(sel[:, 1].min()), 4)}
+    return out
+
+
+def mujoco_c_contacts(robots: int, terrain: str, episodes: int, steps: int, action_std: float, seed: int) -> dict:
+    """The same team and random targets stepped by MuJoCo C (``SolverMuJoCo(use_mujoco_cpu=True)``,
+    one world): active terrain contacts, the share with a normal off vertical, the deepest [m],
+    and the episodes in which a body fell below 0.2 m under the surface."""
+    import newton
+
+    from newtoncarry.robot import NUM_JOINTS, NUM_LEG_JOINTS
+    from newtoncarry.sim import TeamSim
+    from scenarios.teams import scenario
+
+    cfg = scenario(robots=robots, terrain=terrain, envs=1, device="cpu")
+    sim, sc = TeamSim(cfg.model, friction_floor=cfg.randomization.friction_range[0]), cfg.model.sim
+    solver = newton.solvers.SolverMuJoCo(sim.model, use_mujoco_cpu=True, solver=sc.solver, integrator=sc.integrator,
+                                         cone=sc.cone, iterations=sc.iterations, ls_iterations=sc.ls_iterations,
+                                         impratio=sc.impratio, njmax=sc.njmax(robots), nconmax=sc.nconmax(robots))
+    model, data = solver.mj_model, solver.mj_data
+    centre = sim.terrain.tile_centers[0, 0]
+    spawn = np.array([[centre[0], centre[1], 0.0, 0.0]])
+    scales = np.array([cfg.action_scale] * NUM_LEG_JOINTS + [cfg.arm_action_scale] * (NUM_JOINTS - NUM_LEG_JOINTS))
+    rng = np.random.default_rng(seed)
+    dist, tilted, fell = [], 0, 0
+    for _ in range(episodes):
+        sim.reset_worlds([0], spawn=spawn)
+        for _ in range(steps):
+            noise = action_std * rng.normal(size=(1, robots, NUM_JOINTS))
+            sim.set_inputs(targets=np.tile(sim.default_q, (1, robots, 1)) + scales * noise)
+            sim.apply_inputs()
+            for _ in range(sc.substeps):
+                solver.step(sim.state_0, sim.state_1, sim.control, None, sc.dt)
+                sim.state_0, sim.state_1 = sim.state_1, sim.state_0
+                for c in data.contact[: data.ncon]:
+                    if c.dist < 0.0 and (model.geom_bodyid[c.geom1] == 0) != (model.geom_bodyid[c.geom2] == 0):
+                        dist.append(c.dist)
+                        tilted += abs(c.frame[2]) < VERTICAL_COS
+        fell += int(sim.state_0.body_q.numpy()[:, 2].min() < -0.2)
+    return {"active_contacts": len(dist), "tilted_share": round(tilted / max(len(dist), 1), 4),
+            "deepest_m": round(float(min(dist, default=0.0)), 4), "episodes": episodes, "episodes_fallen_through": fell}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--robots", type=int, default=2)
+    p.add_argument("--worlds", type=int, default=16)
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--action-std", type=float, default=0.5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    from eval.bench import versions
+
+    result = {"command": "python -m eval.terrain_contacts " + " ".join(sys.argv[1:] if argv is None else argv),
+              "versions": versions(), "robots": args.robots, "worlds": args.worlds, "steps": args.steps,
+              "action_std": args.action_std, "surfaces": {}}
+    for label, terrain in (("plane", "flat"), ("flat_heightfield", "rough")):
+        result["surfaces"][label] = {
+            "terminations_per_1000_world_steps": terminations(args.robots, terrain, args.worlds, args.steps,
+                                                              args.action_std, args.seed),
+            "terrain_contacts": contact_normals(args.robots, terrain, args.worlds, args.steps, args.action_std,
+                                                args.seed),
+        }
+    # MuJoCo C on the flat heightfield, the reference for MuJoCo Warp's collider (8 one-world episodes)
+    result["mujoco_c_flat_heightfield"] = mujoco_c_contacts(args.robots, "rough", 8, 50, args.action_std, args.seed)
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
