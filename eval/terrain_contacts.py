@@ -52,26 +52,38 @@ def terminations(robots: int, terrain: str, worlds: int, steps: int, action_std:
     return {name: round(1000.0 * n / (worlds * steps), 2) for name, n in sorted(counts.items())}
 
 
-def contact_normals(robots: int, terrain: str, worlds: int, steps: int, action_std: float, seed: int) -> dict:
-    """Active terrain contacts of the last substep of each control step, by robot geom type:
-    how many, the share with a normal off vertical, and the deepest of those [m]."""
+def random_target_team(robots: int, terrain: str, worlds: int, action_std: float, seed: int):
+    """A team on the level-0 tile of the first terrain column and a function that draws joint
+    targets as an untrained policy would (default pose + action scale x N(0, std)):
+    ``(cfg, sim, spawn, draw_targets)``."""
     from newtoncarry.robot import NUM_JOINTS, NUM_LEG_JOINTS
     from newtoncarry.sim import TeamSim
     from scenarios.teams import scenario
 
     cfg = scenario(robots=robots, terrain=terrain, envs=worlds, device="cpu")
     sim = TeamSim(cfg.model, friction_floor=cfg.randomization.friction_range[0])
-    model, data = sim.solver.mj_model, sim.solver.mjw_data
-    terrain_geoms = {i for i in range(model.ngeom) if model.geom_bodyid[i] == 0}
     centre = sim.terrain.tile_centers[0, 0]
     spawn = np.tile([centre[0], centre[1], 0.0, 0.0], (worlds, 1))
     scales = np.array([cfg.action_scale] * NUM_LEG_JOINTS + [cfg.arm_action_scale] * (NUM_JOINTS - NUM_LEG_JOINTS))
     rng = np.random.default_rng(seed)
+
+    def draw_targets():
+        noise = action_std * rng.normal(size=(worlds, robots, NUM_JOINTS))
+        return np.tile(sim.default_q, (worlds, robots, 1)) + scales * noise
+
+    return cfg, sim, spawn, draw_targets
+
+
+def contact_normals(robots: int, terrain: str, worlds: int, steps: int, action_std: float, seed: int) -> dict:
+    """Active terrain contacts of the last substep of each control step, by robot geom type:
+    how many, the share with a normal off vertical, and the deepest of those [m]."""
+    _, sim, spawn, draw_targets = random_target_team(robots, terrain, worlds, action_std, seed)
+    model, data = sim.solver.mj_model, sim.solver.mjw_data
+    terrain_geoms = {i for i in range(model.ngeom) if model.geom_bodyid[i] == 0}
     sim.reset_worlds(range(worlds), spawn=spawn)
     rows = []  # (geom type, dist, |normal z|)
     for k in range(steps):
-        noise = action_std * rng.normal(size=(worlds, robots, NUM_JOINTS))
-        sim.set_inputs(targets=np.tile(sim.default_q, (worlds, robots, 1)) + scales * noise)
+        sim.set_inputs(targets=draw_targets())
         sim.step()
         n = int(data.nacon.numpy()[0])
         geoms, dist, frame = data.contact.geom.numpy()[:n], data.contact.dist.numpy()[:n], data.contact.frame.numpy()[:n]
@@ -100,26 +112,17 @@ def mujoco_c_contacts(robots: int, terrain: str, episodes: int, steps: int, acti
     and the episodes in which a body fell below 0.2 m under the surface."""
     import newton
 
-    from newtoncarry.robot import NUM_JOINTS, NUM_LEG_JOINTS
-    from newtoncarry.sim import TeamSim
-    from scenarios.teams import scenario
-
-    cfg = scenario(robots=robots, terrain=terrain, envs=1, device="cpu")
-    sim, sc = TeamSim(cfg.model, friction_floor=cfg.randomization.friction_range[0]), cfg.model.sim
+    cfg, sim, spawn, draw_targets = random_target_team(robots, terrain, 1, action_std, seed)
+    sc = cfg.model.sim
     solver = newton.solvers.SolverMuJoCo(sim.model, use_mujoco_cpu=True, solver=sc.solver, integrator=sc.integrator,
                                          cone=sc.cone, iterations=sc.iterations, ls_iterations=sc.ls_iterations,
                                          impratio=sc.impratio, njmax=sc.njmax(robots), nconmax=sc.nconmax(robots))
     model, data = solver.mj_model, solver.mj_data
-    centre = sim.terrain.tile_centers[0, 0]
-    spawn = np.array([[centre[0], centre[1], 0.0, 0.0]])
-    scales = np.array([cfg.action_scale] * NUM_LEG_JOINTS + [cfg.arm_action_scale] * (NUM_JOINTS - NUM_LEG_JOINTS))
-    rng = np.random.default_rng(seed)
     dist, tilted, fell = [], 0, 0
     for _ in range(episodes):
         sim.reset_worlds([0], spawn=spawn)
         for _ in range(steps):
-            noise = action_std * rng.normal(size=(1, robots, NUM_JOINTS))
-            sim.set_inputs(targets=np.tile(sim.default_q, (1, robots, 1)) + scales * noise)
+            sim.set_inputs(targets=draw_targets())
             sim.apply_inputs()
             for _ in range(sc.substeps):
                 solver.step(sim.state_0, sim.state_1, sim.control, None, sc.dt)
