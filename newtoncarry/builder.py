@@ -8,6 +8,10 @@ frozen :class:`TeamLayout` that tells the simulator where everything sits.
 - Solver rows: ``njmax``/``nconmax`` grow with N (``SimConfig``); MuJoCo Warp's default
   overflows and the team collapses. Overflow is reported per world by the simulator, so
   MuJoCo Warp's own warning is off.
+- Terrain contacts: on non-flat terrain with ``sim.terrain_collider == "cells"`` the solver
+  takes Newton contacts (``use_mujoco_contacts=False``), filled each substep by
+  :class:`terrain_collider.CellTerrainCollider`; the heightfield stays in the model as the
+  terrain's geom (contacts name it), but MuJoCo Warp no longer collides with it.
 - Friction: MuJoCo takes the larger friction of a contact pair, so the terrain carries
   the lowest value of the randomization range (``friction_floor``) and each robot and
   payload geom of a world carries that world's sampled value.
@@ -28,6 +32,7 @@ from . import robot as rb
 from .config import ModelConfig, validate_model_config
 from .team import TeamHandles, build_team, shape_config
 from .terrain import TerrainGrid, build_terrain
+from .terrain_collider import CellTerrainCollider
 
 PER_WORLD_MODEL_FIELDS = ("geom_friction", "body_mass", "body_inertia")
 """MuJoCo Warp model fields that resets randomize per world."""
@@ -80,6 +85,8 @@ class Scene:
     terrain: TerrainGrid
     team: TeamHandles
     layout: TeamLayout
+    terrain_contacts: CellTerrainCollider | None
+    """Fills the solver's contacts each substep, or None where MuJoCo Warp collides itself."""
 
 
 def build_scene(cfg: ModelConfig, friction_floor: float = 0.5) -> Scene:
@@ -90,9 +97,15 @@ def build_scene(cfg: ModelConfig, friction_floor: float = 0.5) -> Scene:
     team_builder, team = build_team(cfg.robot, cfg.team, gap=cfg.sim.contact_gap, device=device)
     terrain = build_terrain(cfg.terrain)
     model = _build_model(cfg, team_builder, terrain, friction_floor, device)
-    solver = _build_solver(cfg, model)
+    cells = not terrain.is_flat and cfg.sim.terrain_collider == "cells"
+    solver = _build_solver(cfg, model, cells)
     layout = _build_layout(cfg, team_builder, team, model, solver)
-    return Scene(model=model, solver=solver, terrain=terrain, team=team, layout=layout)
+    collider = None
+    if cells:
+        n = cfg.team.num_robots
+        collider = CellTerrainCollider(model, terrain, contact_max=solver.mjw_data.naconmax,
+                                       contacts_per_world=cfg.sim.terrain_contacts(n), max_spacing=cfg.sim.proxy_spacing)
+    return Scene(model=model, solver=solver, terrain=terrain, team=team, layout=layout, terrain_contacts=collider)
 
 
 def _build_model(cfg: ModelConfig, team_builder: newton.ModelBuilder, grid: TerrainGrid, friction_floor: float,
@@ -114,12 +127,14 @@ def _build_model(cfg: ModelConfig, team_builder: newton.ModelBuilder, grid: Terr
     return scene.finalize(device=device)
 
 
-def _build_solver(cfg: ModelConfig, model: newton.Model) -> newton.solvers.SolverMuJoCo:
+def _build_solver(cfg: ModelConfig, model: newton.Model, cell_contacts: bool) -> newton.solvers.SolverMuJoCo:
     sim, n = cfg.sim, cfg.team.num_robots
+    # With cell contacts the solver holds Newton's contacts for the other pairs plus the terrain's.
+    nconmax = sim.nconmax(n) + (sim.terrain_contacts(n) if cell_contacts else 0)
     solver = newton.solvers.SolverMuJoCo(
         model, solver=sim.solver, integrator=sim.integrator, cone=sim.cone, iterations=sim.iterations,
-        ls_iterations=sim.ls_iterations, impratio=sim.impratio, njmax=sim.njmax(n), nconmax=sim.nconmax(n),
-        kinematic_switchable_roots=False,
+        ls_iterations=sim.ls_iterations, impratio=sim.impratio, njmax=sim.njmax(n), nconmax=nconmax,
+        kinematic_switchable_roots=False, use_mujoco_contacts=not cell_contacts,
     )
     mw = solver.mjw_model
     mw.opt.warn_overflow = 0  # reported per world through Readout.overflow

@@ -20,6 +20,7 @@ MAX_ROBOTS = 6
 TERRAIN_TYPES = ("flat", "rough", "stairs_up", "stairs_down")
 TERRAIN_CHOICES = ("flat", "rough", "stairs", "mixed")
 GRAPH_MODES = ("warp", "xla")
+TERRAIN_COLLIDERS = ("mujoco", "cells")
 
 
 @dataclass(frozen=True)
@@ -137,6 +138,20 @@ class SimConfig:
     contact_gap: float = 0.01
     """Contact detection gap [m]. Newton's default of 0.1 lets bodies fall through
     heightfields finer than twice their radius (see shared notes)."""
+    terrain_collider: str = "cells"
+    """Contacts with non-flat terrain. ``"cells"``: computed from the known cell heights
+    (``newtoncarry/terrain_collider.py``: spheres exact, other geoms by proxy spheres) and fed
+    to the solver with Newton's pipeline for the other pairs. ``"mujoco"``: MuJoCo Warp's
+    heightfield collider, unsound in 3.17 (``docs/terrain-contacts.md``). Flat terrain always
+    uses the ground plane and MuJoCo's plane colliders."""
+    terrain_contacts_per_robot: int = 24
+    """Terrain contacts a world may hold per robot with ``"cells"`` (feet, legs, base); a world
+    beyond it drops the rest and reports the contact-overflow bit."""
+    terrain_contacts_base: int = 16
+    """Terrain contacts a world may hold besides the robots' (the payload)."""
+    proxy_spacing: float = 0.1
+    """Largest distance [m] between the proxy spheres of a box or cylinder with ``"cells"``:
+    the cell size, so that no cell fits between two spheres unseen."""
     settle_time: float = 1.0
     """[s] At build, the team settles this long under the default targets; resets then
     spawn in that equilibrium. 0 spawns in the nominal stance (which sags under load)."""
@@ -159,6 +174,9 @@ class SimConfig:
 
     def nconmax(self, num_robots: int) -> int:
         return self.nconmax_per_robot * num_robots + self.nconmax_base
+
+    def terrain_contacts(self, num_robots: int) -> int:
+        return self.terrain_contacts_per_robot * num_robots + self.terrain_contacts_base
 
 
 @dataclass(frozen=True)
@@ -196,6 +214,8 @@ def validate_model_config(cfg: ModelConfig) -> None:
         raise ValueError(f"need substeps >= 1 and dt > 0, got {cfg.sim.substeps}, {cfg.sim.dt}")
     if cfg.sim.graph_mode not in GRAPH_MODES:
         raise ValueError(f"sim.graph_mode must be one of {tuple(GRAPH_MODES)}, got {cfg.sim.graph_mode!r}")
+    if cfg.sim.terrain_collider not in TERRAIN_COLLIDERS:
+        raise ValueError(f"sim.terrain_collider must be one of {TERRAIN_COLLIDERS}, got {cfg.sim.terrain_collider!r}")
     if cfg.sim.use_graph and cfg.sim.substeps % 2:
         # Graph replay must end on the state buffer it started from (double buffering).
         raise ValueError(f"use_graph needs an even number of substeps, got {cfg.sim.substeps}")

@@ -100,6 +100,7 @@ class TeamSim:
         scene = build_scene(cfg, friction_floor)
         self.cfg = cfg
         self.model, self.solver, self.team, self.layout = scene.model, scene.solver, scene.team, scene.layout
+        self._terrain_contacts = scene.terrain_contacts
         self.terrain: TerrainGrid = scene.terrain
         self.num_worlds = W = cfg.num_worlds
         self.num_robots = N = cfg.team.num_robots
@@ -165,11 +166,16 @@ class TeamSim:
         """The ``substeps`` solver steps of one control step, overflow bits OR-ed into the read-out."""
         cfg, s = self.cfg.sim, self.solver
         self.readout.overflow.zero_()
+        collider = self._terrain_contacts
         for _ in range(cfg.substeps):
-            s.step(self.state_0, self.state_1, self.control, None, cfg.dt)
+            contacts = None if collider is None else collider.collide(self.state_0)
+            s.step(self.state_0, self.state_1, self.control, contacts, cfg.dt)
             self.state_0, self.state_1 = self.state_1, self.state_0
             wp.launch(kernels.accumulate_overflow_kernel, dim=self.num_worlds, inputs=[s.mjw_data.overflow],
                       outputs=[self.readout.overflow], device=self.device)
+            if collider is not None:
+                wp.launch(kernels.accumulate_overflow_kernel, dim=self.num_worlds, inputs=[collider.overflow],
+                          outputs=[self.readout.overflow], device=self.device)
 
     def apply_inputs(self) -> None:
         """Write ``targets`` into the joint targets and add ``push`` to the payload velocity."""

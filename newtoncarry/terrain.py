@@ -57,6 +57,8 @@ class TerrainGrid:
     """Samples along one tile edge."""
     border_samples: int
     """Samples in the flat border on each side."""
+    samples_per_cell: int = 1
+    """Samples along one cell edge: heights are constant on blocks of this many samples a side."""
 
     @property
     def num_levels(self) -> int:
@@ -75,6 +77,21 @@ class TerrainGrid:
         ty, tx = fy - i, fx - j
         h = self.heights
         return ((1 - ty) * ((1 - tx) * h[i, j] + tx * h[i, j + 1]) + ty * ((1 - tx) * h[i + 1, j] + tx * h[i + 1, j + 1]))
+
+    def cells(self) -> tuple[np.ndarray, tuple[float, float], float]:
+        """The terrain as cells: ``([rows, cols] cell heights [m], world (x, y) of cell [0, 0]'s
+        lower corner, cell edge [m])``. Samples sit at cell-centred offsets, so a cell's edge
+        lies half a sample spacing before its first sample."""
+        k = self.samples_per_cell
+        ny, nx = self.heights.shape
+        if ny % k or nx % k:
+            raise ValueError(f"a {ny} x {nx} sample grid does not hold whole cells of {k} x {k} samples")
+        blocks = self.heights.reshape(ny // k, k, nx // k, k)
+        cells = blocks[:, 0, :, 0]
+        if not np.all(blocks == cells[:, None, :, None]):
+            raise ValueError("terrain heights are not constant on cells")
+        corner = (self.origin[0] - self.spacing / 2, self.origin[1] - self.spacing / 2)
+        return np.ascontiguousarray(cells, dtype=np.float32), corner, self.spacing * k
 
     def tile_slice(self, level: int, column: int) -> tuple[slice, slice]:
         """Sample index ranges (rows, cols) of one tile."""
@@ -162,4 +179,5 @@ def build_terrain(cfg: TerrainConfig) -> TerrainGrid:
                 origin[1] + (border + level * n_tile + (n_tile - 1) / 2) * spacing,
             )
     return TerrainGrid(heights=heights, spacing=spacing, origin=origin, tile_centers=centers, columns=columns,
-                       is_flat=not np.any(heights), tile_samples=n_tile, border_samples=border)
+                       is_flat=not np.any(heights), tile_samples=n_tile, border_samples=border,
+                       samples_per_cell=cfg.samples_per_cell)
