@@ -15,8 +15,8 @@ frozen :class:`TeamLayout` that tells the simulator where everything sits.
 - Friction: MuJoCo takes the larger friction of a contact pair, so the terrain carries
   the lowest value of the randomization range (``friction_floor``) and each robot and
   payload geom of a world carries that world's sampled value.
-- Per-world randomization writes MuJoCo Warp's ``geom_friction``, ``body_mass`` and
-  ``body_inertia``, so those get one row per world here.
+- Per-world randomization writes MuJoCo Warp's ``geom_friction``, ``body_mass``,
+  ``body_inertia`` and ``body_subtreemass``, so those get one row per world here.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from .team import TeamHandles, build_team, shape_config
 from .terrain import TerrainGrid, build_terrain
 from .terrain_collider import CellTerrainCollider
 
-PER_WORLD_MODEL_FIELDS = ("geom_friction", "body_mass", "body_inertia")
+PER_WORLD_MODEL_FIELDS = ("geom_friction", "body_mass", "body_inertia", "body_subtreemass")
 """MuJoCo Warp model fields that resets randomize per world."""
 
 

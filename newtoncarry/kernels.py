@@ -251,6 +251,7 @@ def randomize_kernel(
     geom_friction: wp.array2d[wp.vec3],
     body_mass: wp.array2d[wp.float32],
     body_inertia: wp.array2d[wp.vec3],
+    body_subtreemass: wp.array2d[wp.float32],
     mass_out: wp.array[wp.float32],
 ):
     w, g = wp.tid()
@@ -263,5 +264,10 @@ def randomize_kernel(
         m = payload_mass[w]
         body_mass[w, payload_mj_body] = m
         body_inertia[w, payload_mj_body] = nominal_inertia * (m / nominal_mass)
+        # MuJoCo divides by the subtree mass for the centre of mass that its dynamics are taken
+        # about; left nominal, that centre lands (1 - m / nominal) x the payload's distance from
+        # the world origin away, and float32 round-off there blows up tiles tens of metres out.
+        # The payload is a root with no children: its subtree is itself.
+        body_subtreemass[w, payload_mj_body] = m
         mass_out[w] = m
 

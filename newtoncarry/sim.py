@@ -22,7 +22,7 @@ Choices worth knowing:
 - Overflow bits of every substep are OR-ed into ``Readout.overflow`` so that the
   environment can count and reset such worlds.
 - Randomization writes MuJoCo Warp's per-world ``geom_friction`` and the payload's
-  ``body_mass``/``body_inertia`` directly for the reset worlds, inside the captured
+  ``body_mass``/``body_inertia``/``body_subtreemass`` directly for the reset worlds, inside the captured
   graph. The constraint-softness weights (``body_invweight0``) stay those of the
   nominal mass, which only rescales the payload contacts' regularisation slightly;
   a full ``notify_model_changed`` would recompute all worlds on every reset.
@@ -204,7 +204,8 @@ class TeamSim:
         wp.launch(kernels.randomize_kernel, dim=(W, L.geom_category.shape[0]),
                   inputs=[self.reset_mask, self.friction, self.payload_mass, L.nominal_payload_mass,
                           L.nominal_payload_inertia, L.geom_is_team, L.payload_mj_body],
-                  outputs=[mw.geom_friction, mw.body_mass, mw.body_inertia, self.readout.payload_mass], device=dev)
+                  outputs=[mw.geom_friction, mw.body_mass, mw.body_inertia, mw.body_subtreemass, self.readout.payload_mass],
+                  device=dev)
         # flags=0: keep the joint state written above; clear MuJoCo's warm start, ctrl, act
         # and applied forces of the reset worlds.
         self.solver.reset(self.state_0, world_mask=self._world_mask, flags=0)
@@ -310,6 +311,7 @@ class TeamSim:
             "joint_q": self.state_0.joint_q, "joint_qd": self.state_0.joint_qd,
             "joint_target_q": self.control.joint_target_q, "qacc_warmstart": d.qacc_warmstart,
             "geom_friction": mw.geom_friction, "body_mass": mw.body_mass, "body_inertia": mw.body_inertia,
+            "body_subtreemass": mw.body_subtreemass,
             "prev_payload_vel": self._prev_payload_vel,
             # MuJoCo Warp reads these two before recomputing them in the next step
             # (found by restoring every buffer and removing them one at a time).
