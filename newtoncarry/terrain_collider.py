@@ -67,7 +67,7 @@ def proxy_spheres(geo_type: int, scale, max_spacing: float) -> list[tuple[tuple[
             return [((0.0, 0.0, float(z)), r) for z in line(h - r, min(r, max_spacing))]
         # a flat one: a ring of spheres of its half height, flush with the rim, and one at the centre
         ring = r - h
-        count = max(3, int(math.ceil(2.0 * math.pi * ring / min(h, max_spacing))))
+        count = 4 * int(math.ceil(2.0 * math.pi * ring / min(h, max_spacing) / 4.0))  # the rim on both axes
         angles = 2.0 * math.pi * np.arange(count) / count
         return [((0.0, 0.0, 0.0), h)] + [((ring * math.cos(a), ring * math.sin(a), 0.0), h) for a in angles]
     if geo_type == newton.GeoType.BOX:
