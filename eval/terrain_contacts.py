@@ -1,19 +1,22 @@
 """Is the terrain collider sound? The same team under random actions (an untrained policy's
 std of 0.5) on the ground plane and on a heightfield whose tiles are flat (``rough`` at level
 0: every sample at height 0), so that both surfaces are the same plane and any difference is
-the collider's.
+the collider's; then on the top level's rough cells (U[-0.1, 0.1] m) and stairs (7 cm), off
+the flat spawn pad.
 
     python -m eval.terrain_contacts --robots 2 --worlds 16 --steps 100 --json PATH
 
 Reported per surface:
-- terminations per 1000 world-steps, by cause (the environment's terms);
+- terminations per 1000 world-steps, by cause (the environment's terms). On the spawn pad
+  through the environment (``TeamCarryEnv``); off the pad through the simulator with the
+  environment's termination functions (``measured_by``), since the environment spawns on pads;
 - the share of active terrain contacts whose normal is more than 25 deg from vertical, by
   robot geom type, and the deepest of them: on a flat surface every normal is vertical.
 
-On the plane MuJoCo Warp uses its analytic plane colliders; on the heightfield every pair
-goes through GJK/EPA against the triangular prisms of the heightfield cells
-(``collision_convex.ccd_hfield_kernel``). MuJoCo C, stepping the same team on the same
-heightfield, is the reference. See ``docs/terrain-contacts.md``.
+Colliders: on the plane MuJoCo Warp's analytic plane colliders; on the heightfield either MuJoCo
+Warp's (``mujoco``: GJK/EPA against the triangular prisms of the heightfield cells,
+``collision_convex.ccd_hfield_kernel``) or ``newtoncarry.terrain_collider`` (``cells``). MuJoCo C,
+stepping the same team on the same heightfield, is the reference. See ``docs/terrain-contacts.md``.
 """
 
 from __future__ import annotations
@@ -28,7 +31,27 @@ GEOM_TYPES = {2: "sphere", 3: "capsule", 5: "cylinder", 6: "box"}
 VERTICAL_COS = float(np.cos(np.radians(25.0)))
 
 
-def terminations(robots: int, terrain: str, worlds: int, steps: int, action_std: float, seed: int) -> dict:
+SURFACES = {
+    # label: (terrain, collider, spawn); spawn "pad": level 0 of the first column (flat),
+    # "top": the top level of the first column, off its flat spawn pad
+    "plane": ("flat", "mujoco", "pad"),
+    "flat_heightfield": ("rough", "mujoco", "pad"),
+    "flat_heightfield_cells": ("rough", "cells", "pad"),
+    "rough_top_mujoco": ("rough", "mujoco", "top"),
+    "rough_top_cells": ("rough", "cells", "top"),
+    "stairs_top_cells": ("stairs", "cells", "top"),
+}
+OFF_PAD = 3.6
+"""Spawn offset from the tile centre along x [m]: the 4.4 m pad ends at 2.2 m and an N = 2
+team reaches about 1.2 m from its centre, so it stands on the tile's cells."""
+
+
+def collider_overrides(collider: str) -> dict:
+    return {"model.sim.terrain_collider": collider}
+
+
+def terminations(robots: int, terrain: str, worlds: int, steps: int, action_std: float, seed: int,
+                 collider: str = "mujoco") -> dict:
     """Terminations per 1000 world-steps under N(0, action_std) actions, by cause."""
     import jax
     import jax.numpy as jnp
@@ -38,7 +61,7 @@ def terminations(robots: int, terrain: str, worlds: int, steps: int, action_std:
     from scenarios.teams import scenario
 
     env = TeamCarryEnv(scenario(robots=robots, terrain=terrain, envs=worlds, device="cpu",
-                                overrides={"curriculum.initial_max_level": "0"}))
+                                overrides={"curriculum.initial_max_level": "0", **collider_overrides(collider)}))
     state, _ = env.reset(jax.random.PRNGKey(seed))
     step = jax.jit(env.step)
     key = jax.random.PRNGKey(seed + 1)
@@ -52,18 +75,26 @@ def terminations(robots: int, terrain: str, worlds: int, steps: int, action_std:
     return {name: round(1000.0 * n / (worlds * steps), 2) for name, n in sorted(counts.items())}
 
 
-def random_target_team(robots: int, terrain: str, worlds: int, action_std: float, seed: int):
-    """A team on the level-0 tile of the first terrain column and a function that draws joint
-    targets as an untrained policy would (default pose + action scale x N(0, std)):
-    ``(cfg, sim, spawn, draw_targets)``."""
+def random_target_team(robots: int, terrain: str, worlds: int, action_std: float, seed: int,
+                       collider: str = "mujoco", spawn_at: str = "pad"):
+    """A team on the level-0 tile of the first terrain column (``spawn_at="pad"``) or off the
+    pad of its top level (``"top"``, at the highest cell under the team, so it drops onto the
+    cells), and a function that draws joint targets as an untrained policy would (default pose
+    + action scale x N(0, std)): ``(cfg, sim, spawn, draw_targets)``."""
     from newtoncarry.robot import NUM_JOINTS, NUM_LEG_JOINTS
     from newtoncarry.sim import TeamSim
     from scenarios.teams import scenario
 
-    cfg = scenario(robots=robots, terrain=terrain, envs=worlds, device="cpu")
+    cfg = scenario(robots=robots, terrain=terrain, envs=worlds, device="cpu", overrides=collider_overrides(collider))
     sim = TeamSim(cfg.model, friction_floor=cfg.randomization.friction_range[0])
-    centre = sim.terrain.tile_centers[0, 0]
-    spawn = np.tile([centre[0], centre[1], 0.0, 0.0], (worlds, 1))
+    grid = sim.terrain
+    if spawn_at == "pad":
+        x, y, z = *grid.tile_centers[0, 0], 0.0
+    else:
+        x, y = grid.tile_centers[-1, 0] + np.array([OFF_PAD, 0.0])
+        around = np.mgrid[-1.5:1.5:61j, -1.5:1.5:61j].reshape(2, -1)
+        z = float(grid.height_at(x + around[0], y + around[1]).max())
+    spawn = np.tile([x, y, z, 0.0], (worlds, 1))
     scales = np.array([cfg.action_scale] * NUM_LEG_JOINTS + [cfg.arm_action_scale] * (NUM_JOINTS - NUM_LEG_JOINTS))
     rng = np.random.default_rng(seed)
 
@@ -74,10 +105,43 @@ def random_target_team(robots: int, terrain: str, worlds: int, action_std: float
     return cfg, sim, spawn, draw_targets
 
 
-def contact_normals(robots: int, terrain: str, worlds: int, steps: int, action_std: float, seed: int) -> dict:
+def sim_terminations(robots: int, terrain: str, worlds: int, steps: int, action_std: float, seed: int,
+                     collider: str, spawn_at: str) -> dict:
+    """Terminations per 1000 world-steps by cause, stepping the simulator under random targets
+    and judging each read-out with the environment's termination functions; ended worlds
+    respawn. Also the contact-overflow steps (bits 2-5, not a termination)."""
+    import jax.numpy as jnp
+
+    from newtoncarry.env import TERMINATIONS, contact_capacity_overflow
+
+    cfg, sim, spawn, draw_targets = random_target_team(robots, terrain, worlds, action_std, seed, collider, spawn_at)
+    sim.reset_worlds(range(worlds), spawn=spawn)
+    counts = dict.fromkeys(TERMINATIONS, 0)
+    overflow_steps = 0
+    for _ in range(steps):
+        sim.set_inputs(targets=draw_targets())
+        sim.step()
+        ro = {k: jnp.asarray(v) for k, v in sim.numpy_readout().items()}
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v.reshape(worlds, -1)), axis=1)
+                                    for v in ro.values() if v.dtype == jnp.float32]), axis=0)
+        ended = np.zeros(worlds, dtype=bool)
+        for name, term in TERMINATIONS.items():
+            hit = np.asarray(term(ro, finite, cfg))
+            counts[name] += int(hit.sum())
+            ended |= hit
+        overflow_steps += int(np.asarray(contact_capacity_overflow(ro)).sum())
+        if ended.any():
+            sim.reset_worlds(np.flatnonzero(ended), spawn=spawn)
+    out = {name: round(1000.0 * n / (worlds * steps), 2) for name, n in sorted(counts.items())}
+    out["contact_overflow"] = round(1000.0 * overflow_steps / (worlds * steps), 2)
+    return out
+
+
+def contact_normals(robots: int, terrain: str, worlds: int, steps: int, action_std: float, seed: int,
+                    collider: str = "mujoco", spawn_at: str = "pad") -> dict:
     """Active terrain contacts of the last substep of each control step, by robot geom type:
     how many, the share with a normal off vertical, and the deepest of those [m]."""
-    _, sim, spawn, draw_targets = random_target_team(robots, terrain, worlds, action_std, seed)
+    _, sim, spawn, draw_targets = random_target_team(robots, terrain, worlds, action_std, seed, collider, spawn_at)
     model, data = sim.solver.mj_model, sim.solver.mjw_data
     terrain_geoms = {i for i in range(model.ngeom) if model.geom_bodyid[i] == 0}
     sim.reset_worlds(range(worlds), spawn=spawn)
@@ -144,21 +208,30 @@ def main(argv=None) -> int:
     p.add_argument("--action-std", type=float, default=0.5)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
+    p.add_argument("--surfaces", nargs="+", choices=tuple(SURFACES), default=tuple(SURFACES))
+    p.add_argument("--no-mujoco-c", action="store_true", help="skip the MuJoCo C reference")
     args = p.parse_args(argv)
     from eval.bench import versions
 
     result = {"command": "python -m eval.terrain_contacts " + " ".join(sys.argv[1:] if argv is None else argv),
               "versions": versions(), "robots": args.robots, "worlds": args.worlds, "steps": args.steps,
               "action_std": args.action_std, "surfaces": {}}
-    for label, terrain in (("plane", "flat"), ("flat_heightfield", "rough")):
+    for label in args.surfaces:
+        terrain, collider, spawn_at = SURFACES[label]
+        run = (args.robots, terrain, args.worlds, args.steps, args.action_std, args.seed)
+        if spawn_at == "pad":
+            ended, measured_by = terminations(*run, collider=collider), "env"
+        else:
+            ended, measured_by = sim_terminations(*run, collider=collider, spawn_at=spawn_at), "sim, off the spawn pad"
         result["surfaces"][label] = {
-            "terminations_per_1000_world_steps": terminations(args.robots, terrain, args.worlds, args.steps,
-                                                              args.action_std, args.seed),
-            "terrain_contacts": contact_normals(args.robots, terrain, args.worlds, args.steps, args.action_std,
-                                                args.seed),
+            "terrain": terrain, "collider": collider, "spawn": spawn_at, "measured_by": measured_by,
+            "terminations_per_1000_world_steps": ended,
+            "terrain_contacts": contact_normals(*run, collider=collider, spawn_at=spawn_at),
         }
+        print(label, json.dumps(result["surfaces"][label]), file=sys.stderr, flush=True)
     # MuJoCo C on the flat heightfield, the reference for MuJoCo Warp's collider (8 one-world episodes)
-    result["mujoco_c_flat_heightfield"] = mujoco_c_contacts(args.robots, "rough", 8, 50, args.action_std, args.seed)
+    if not args.no_mujoco_c:
+        result["mujoco_c_flat_heightfield"] = mujoco_c_contacts(args.robots, "rough", 8, 50, args.action_std, args.seed)
     text = json.dumps(result, indent=2)
     print(text)
     if args.json:
