@@ -166,7 +166,8 @@ def contact_normals(robots: int, terrain: str, worlds: int, steps: int, action_s
         tilted = sel[sel[:, 2] < VERTICAL_COS]
         out[name] = {"active_contacts": int(len(sel)), "tilted_share": round(len(tilted) / len(sel), 4),
                      "deepest_tilted_m": round(float(tilted[:, 1].min()), 4) if len(tilted) else None,
-                     "deepest_m": round(float(sel[:, 1].min()), 4)}
+                     "deepest_m": round(float(sel[:, 1].min()), 4),
+                     "depth_p99_m": round(float(np.percentile(sel[:, 1], 1)), 4)}
     return out
 
 

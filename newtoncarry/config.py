@@ -144,14 +144,15 @@ class SimConfig:
     to the solver with Newton's pipeline for the other pairs. ``"mujoco"``: MuJoCo Warp's
     heightfield collider, unsound in 3.17 (``docs/terrain-contacts.md``). Flat terrain always
     uses the ground plane and MuJoCo's plane colliders."""
-    terrain_contacts_per_robot: int = 24
+    terrain_contacts_per_robot: int = 32
     """Terrain contacts a world may hold per robot with ``"cells"`` (feet, legs, base); a world
     beyond it drops the rest and reports the contact-overflow bit."""
     terrain_contacts_base: int = 16
     """Terrain contacts a world may hold besides the robots' (the payload)."""
     proxy_spacing: float = 0.1
-    """Largest distance [m] between the proxy spheres of a box or cylinder with ``"cells"``:
-    the cell size, so that no cell fits between two spheres unseen."""
+    """Distance [m] between the proxy spheres of a box with ``"cells"`` (capsules and
+    cylinders: at most their radius and this): the cell size, so that no cell fits between
+    two spheres unseen."""
     settle_time: float = 1.0
     """[s] At build, the team settles this long under the default targets; resets then
     spawn in that equilibrium. 0 spawns in the nominal stance (which sags under load)."""

@@ -14,8 +14,11 @@ union of one box per cell, whose top is the cell's height and which extends down
   through the nearest exposed face (the top, or a side above the neighbour).
 - Every other geom is covered by proxy spheres (:func:`proxy_spheres`), a documented
   approximation: capsules and long cylinders by spheres of their radius along the axis, flat
-  cylinders by a ring, boxes by a grid of spheres of the smallest half extent, at most
-  ``max_spacing`` apart (a box's faces are bumpy by up to that sphere's sagitta).
+  cylinders by a ring (spheres at most their radius apart), boxes by a grid of spheres of the
+  smallest half extent ``max_spacing`` apart (a box's faces sag between them; the boxes are
+  the bases, thighs and payload, whose ground contact ends the episode or is penalized). A proxy
+  keeps only its deepest contact and detects within :data:`PROXY_GAP`, so that shanks and
+  bases do not crowd the feet out of the world's contact budget.
 
 :class:`CellTerrainCollider` fills one ``newton.Contacts`` buffer per substep for
 ``SolverMuJoCo(use_mujoco_contacts=False)``: Newton's collision pipeline writes the pairs that
@@ -42,6 +45,10 @@ OVERFLOW_BIT = wp.constant(int(mujoco_warp.OverflowType.NARROWPHASE))
 """Set in :attr:`CellTerrainCollider.overflow` for a world whose terrain contacts exceeded its budget
 (MuJoCo Warp's own "contacts dropped" bit, so the simulator's read-out reports it the same way)."""
 NO_CELL = wp.constant(-1.0e9)
+PROXY_GAP = 0.005
+"""Detection gap [m] of proxy spheres (sphere geoms keep the model's): contacts are found anew
+every substep, and 5 mm covers a 1 m/s approach within one 5 ms substep; a larger gap fills the
+budget with idle contacts of shanks standing beside a riser."""
 """Height of the missing cells outside the grid: the terrain ends there, as the heightfield does."""
 
 
@@ -73,7 +80,7 @@ def proxy_spheres(geo_type: int, scale, max_spacing: float) -> list[tuple[tuple[
     if geo_type == newton.GeoType.BOX:
         half = np.asarray(scale[:3], dtype=float)
         r = float(half.min())
-        axes = [line(e - r, min(max(r, 1e-3), max_spacing)) for e in half]
+        axes = [line(e - r, max_spacing) for e in half]  # base and payload: ground contact is terminal
         return [((float(x), float(y), float(z)), r) for x in axes[0] for y in axes[1] for z in axes[2]]
     raise ValueError(f"no proxy spheres for shape type {newton.GeoType(geo_type).name}")
 
@@ -107,6 +114,40 @@ def side_of(v: float, lo: float, hi: float) -> int:
     return 0
 
 
+@wp.func
+def emit_contact(
+    w: int, shape0: int, terrain_shape: int, center_body: wp.vec3, rotation: wp.quat, r: float,
+    q: wp.vec3, out_dir: wp.vec3, shape_margin: wp.array[wp.float32], budget: int,
+    world_count: wp.array[wp.int32], contact_max: int, contact_count: wp.array[wp.int32],
+    out_shape0: wp.array[wp.int32], out_shape1: wp.array[wp.int32], out_point0: wp.array[wp.vec3],
+    out_point1: wp.array[wp.vec3], out_normal: wp.array[wp.vec3], out_offset0: wp.array[wp.vec3],
+    out_offset1: wp.array[wp.vec3], out_margin0: wp.array[wp.float32], out_margin1: wp.array[wp.float32],
+    overflow: wp.array[wp.int32],
+):
+    """Append one contact of the sphere (centre ``center_body`` in its body's frame, radius r)
+    with terrain point q, ``out_dir`` pointing from the terrain to the centre."""
+    slot = wp.atomic_add(world_count, w, 1)
+    if slot >= budget:
+        overflow[w] = OVERFLOW_BIT
+        return
+    k = wp.atomic_add(contact_count, 0, 1)
+    if k >= contact_max:
+        overflow[w] = OVERFLOW_BIT
+        return
+    # Newton's convention: normal from shape 0 (the robot) to shape 1 (the terrain), points in
+    # each body's frame (the terrain is static: world frame), the sphere's radius as thickness.
+    n = -out_dir
+    out_shape0[k] = shape0
+    out_shape1[k] = terrain_shape
+    out_point0[k] = center_body
+    out_point1[k] = q
+    out_normal[k] = n
+    out_offset0[k] = wp.quat_rotate_inv(rotation, n * r)
+    out_offset1[k] = wp.vec3(0.0, 0.0, 0.0)
+    out_margin0[k] = r + shape_margin[shape0]
+    out_margin1[k] = shape_margin[terrain_shape]
+
+
 @wp.kernel(enable_backward=False)
 def terrain_contacts_kernel(
     body_q: wp.array[wp.transform],
@@ -114,17 +155,19 @@ def terrain_contacts_kernel(
     proxy_body: wp.array[wp.int32],  # [P] its body in the template world
     proxy_center: wp.array[wp.vec3],  # [P] its centre in the body frame
     proxy_radius: wp.array[wp.float32],
+    proxy_exact: wp.array[wp.int32],  # [P] 1 where the sphere is the geom itself
     shapes_per_world: int,
     bodies_per_world: int,
     terrain_shape: int,
     shape_margin: wp.array[wp.float32],
     gap: float,
+    proxy_gap: float,
     cells: wp.array2d[wp.float32],  # [rows (y), cols (x)] cell heights
     corner: wp.vec2,  # world (x, y) of cell [0, 0]'s lower corner
     cell_size: float,
     blocks: wp.array2d[wp.float32],  # block_maxima(cells, BLOCK_CELLS)
     budget: int,  # terrain contacts per world
-    world_count: wp.array[wp.int32],  # [W] terrain contacts written per world this substep
+    world_count: wp.array[wp.int32],  # [W] terrain contacts asked for per world this substep
     contact_max: int,
     contact_count: wp.array[wp.int32],
     out_shape0: wp.array[wp.int32],
@@ -140,9 +183,11 @@ def terrain_contacts_kernel(
 ):
     w, p = wp.tid()
     X = body_q[w * bodies_per_world + proxy_body[p]]
+    rotation = wp.transform_get_rotation(X)
     c = wp.transform_point(X, proxy_center[p])
     r = proxy_radius[p]
-    reach = r + gap
+    exact = proxy_exact[p] != 0
+    reach = r + wp.where(exact, gap, proxy_gap)
     bi = wp.clamp(int(wp.floor((c[1] - corner[1]) / (cell_size * float(BLOCK_CELLS)))), 0, blocks.shape[0] - 1)
     bj = wp.clamp(int(wp.floor((c[0] - corner[0]) / (cell_size * float(BLOCK_CELLS)))), 0, blocks.shape[1] - 1)
     if c[2] - reach > blocks[bi, bj]:
@@ -152,6 +197,9 @@ def terrain_contacts_kernel(
     j0 = int(wp.floor((c[0] - reach - corner[0]) / cell_size))
     j1 = int(wp.floor((c[0] + reach - corner[0]) / cell_size))
     shape0 = w * shapes_per_world + proxy_shape[p]
+    best = float(1.0e9)  # a proxy keeps only its deepest contact
+    best_q = wp.vec3(0.0, 0.0, 0.0)
+    best_dir = wp.vec3(0.0, 0.0, 1.0)
     for i in range(i0, i1 + 1):
         for j in range(j0, j1 + 1):
             top = cell_top(cells, i, j)
@@ -189,26 +237,18 @@ def terrain_contacts_kernel(
                 if separation > reach or separation == 0.0:
                     continue
                 out_dir = delta / separation
-            slot = wp.atomic_add(world_count, w, 1)
-            if slot >= budget:
-                overflow[w] = OVERFLOW_BIT
-                continue
-            k = wp.atomic_add(contact_count, 0, 1)
-            if k >= contact_max:
-                overflow[w] = OVERFLOW_BIT
-                continue
-            # Newton's convention: normal from shape 0 (the robot) to shape 1 (the terrain),
-            # points in each body's frame (the terrain is static: world frame), thickness in margin.
-            n = -out_dir
-            out_shape0[k] = shape0
-            out_shape1[k] = terrain_shape
-            out_point0[k] = proxy_center[p]
-            out_point1[k] = q
-            out_normal[k] = n
-            out_offset0[k] = wp.quat_rotate_inv(wp.transform_get_rotation(X), n * r)
-            out_offset1[k] = wp.vec3(0.0, 0.0, 0.0)
-            out_margin0[k] = r + shape_margin[shape0]
-            out_margin1[k] = shape_margin[terrain_shape]
+            if exact:
+                emit_contact(w, shape0, terrain_shape, proxy_center[p], rotation, r, q, out_dir, shape_margin, budget,
+                             world_count, contact_max, contact_count, out_shape0, out_shape1, out_point0, out_point1,
+                             out_normal, out_offset0, out_offset1, out_margin0, out_margin1, overflow)
+            elif separation < best:
+                best = separation
+                best_q = q
+                best_dir = out_dir
+    if best < 1.0e9:
+        emit_contact(w, shape0, terrain_shape, proxy_center[p], rotation, r, best_q, best_dir, shape_margin, budget,
+                     world_count, contact_max, contact_count, out_shape0, out_shape1, out_point0, out_point1,
+                     out_normal, out_offset0, out_offset1, out_margin0, out_margin1, overflow)
 
 
 @wp.kernel(enable_backward=False)
@@ -238,7 +278,7 @@ class CellTerrainCollider:
         collides = (model.shape_flags.numpy() & int(newton.ShapeFlags.COLLIDE_SHAPES)) != 0
         types, scales = model.shape_type.numpy(), model.shape_scale.numpy()
         xforms = model.shape_transform.numpy()
-        shape, body, center, radius = [], [], [], []
+        shape, body, center, radius, exact = [], [], [], [], []
         for s in range(shapes_per_world):
             if not collides[s]:
                 continue
@@ -248,8 +288,9 @@ class CellTerrainCollider:
                 body.append(bodies[s])
                 center.append(list(wp.transform_point(X, wp.vec3(*local))))
                 radius.append(rad)
+                exact.append(int(types[s]) == newton.GeoType.SPHERE)
         i32 = lambda v: wp.array(np.asarray(v, dtype=np.int32), dtype=wp.int32, device=device)  # noqa: E731
-        self.proxy_shape, self.proxy_body = i32(shape), i32(body)
+        self.proxy_shape, self.proxy_body, self.proxy_exact = i32(shape), i32(body), i32(exact)
         self.proxy_center = wp.array(np.asarray(center, dtype=np.float32), dtype=wp.vec3, device=device)
         self.proxy_radius = wp.array(np.asarray(radius, dtype=np.float32), dtype=wp.float32, device=device)
         self.num_worlds, self.shapes_per_world = W, shapes_per_world
@@ -283,8 +324,9 @@ class CellTerrainCollider:
         self.pipeline.collide(state, c)  # clears the buffer and bumps its generation
         wp.launch(clear_world_counts_kernel, dim=self.num_worlds, outputs=[self.world_count, self.overflow], device=dev)
         wp.launch(terrain_contacts_kernel, dim=(self.num_worlds, self.proxies_per_world), inputs=[
-            state.body_q, self.proxy_shape, self.proxy_body, self.proxy_center, self.proxy_radius,
+            state.body_q, self.proxy_shape, self.proxy_body, self.proxy_center, self.proxy_radius, self.proxy_exact,
             self.shapes_per_world, self.bodies_per_world, self.terrain_shape, self.model.shape_margin, self.gap,
+            min(self.gap, PROXY_GAP),
             self.cells, self.corner, self.cell_size, self.blocks, self.budget, self.world_count,
             c.rigid_contact_max, c.rigid_contact_count,
         ], outputs=[
