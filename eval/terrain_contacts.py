@@ -171,6 +171,39 @@ def contact_normals(robots: int, terrain: str, worlds: int, steps: int, action_s
     return out
 
 
+def standing_heights(robots: int, worlds: int, steps: int) -> dict:
+    """A team standing under its default targets for ``steps`` control steps on the ground plane
+    and on the flat heightfield with the cell collider (payload masses spread over 5-25 kg):
+    base and payload heights on each, their largest difference [m], the feet's load, the OR of
+    every world's overflow bits over the run, and the constraint rows used."""
+    from newtoncarry.sim import TeamSim
+    from scenarios.teams import scenario
+
+    masses = np.linspace(5.0, 25.0, worlds)
+    out = {}
+    for label, terrain, collider in (("plane", "flat", "mujoco"), ("flat_heightfield_cells", "rough", "cells")):
+        cfg = scenario(robots=robots, terrain=terrain, envs=worlds, device="cpu", overrides=collider_overrides(collider))
+        sim = TeamSim(cfg.model, friction_floor=cfg.randomization.friction_range[0])
+        x, y = sim.terrain.tile_centers[0, 0]
+        sim.reset_worlds(range(worlds), spawn=np.tile([x, y, 0.0, 0.0], (worlds, 1)), payload_mass=masses)
+        overflow, nefc = 0, 0
+        for _ in range(steps):
+            sim.step()
+            ro = sim.numpy_readout()
+            overflow |= int(np.bitwise_or.reduce(ro["overflow"]))
+            nefc = max(nefc, int(sim.solver.mjw_data.nefc.numpy().max()))
+        out[label] = {"base_z_m": ro["base_pose"][..., 2].astype(float).round(4).tolist(),
+                      "payload_z_m": ro["payload_pose"][:, 2].astype(float).round(4).tolist(),
+                      "foot_force_n": ro["foot_force"].sum(axis=(1, 2)).astype(float).round(1).tolist(),
+                      "hinge_error_max_m": round(float(ro["hinge_error"].max()), 4), "overflow_bits_or": overflow,
+                      "nefc_max": nefc, "njmax": int(sim.solver.mjw_data.njmax)}
+    a, b = out["plane"], out["flat_heightfield_cells"]
+    out.update(robots=robots, worlds=worlds, steps=steps, payload_mass_kg=masses.round(2).tolist(),
+               base_z_max_abs_diff_m=round(float(np.abs(np.subtract(a["base_z_m"], b["base_z_m"])).max()), 4),
+               payload_z_max_abs_diff_m=round(float(np.abs(np.subtract(a["payload_z_m"], b["payload_z_m"])).max()), 4))
+    return out
+
+
 def mujoco_c_contacts(robots: int, terrain: str, episodes: int, steps: int, action_std: float, seed: int) -> dict:
     """The same team and random targets stepped by MuJoCo C (``SolverMuJoCo(use_mujoco_cpu=True)``,
     one world): active terrain contacts, the share with a normal off vertical, the deepest [m],
@@ -211,8 +244,15 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None)
     p.add_argument("--surfaces", nargs="+", choices=tuple(SURFACES), default=tuple(SURFACES))
     p.add_argument("--no-mujoco-c", action="store_true", help="skip the MuJoCo C reference")
+    p.add_argument("--standing", action="store_true",
+                   help="only the standing team on the plane against the flat heightfield with the cell collider")
     args = p.parse_args(argv)
     from eval.bench import versions
+
+    if args.standing:
+        result = {"command": "python -m eval.terrain_contacts " + " ".join(sys.argv[1:] if argv is None else argv),
+                  "versions": versions(), **standing_heights(args.robots, args.worlds, args.steps)}
+        return _write(result, args.json)
 
     result = {"command": "python -m eval.terrain_contacts " + " ".join(sys.argv[1:] if argv is None else argv),
               "versions": versions(), "robots": args.robots, "worlds": args.worlds, "steps": args.steps,
@@ -233,10 +273,14 @@ def main(argv=None) -> int:
     # MuJoCo C on the flat heightfield, the reference for MuJoCo Warp's collider (8 one-world episodes)
     if not args.no_mujoco_c:
         result["mujoco_c_flat_heightfield"] = mujoco_c_contacts(args.robots, "rough", 8, 50, args.action_std, args.seed)
+    return _write(result, args.json)
+
+
+def _write(result: dict, path: str | None) -> int:
     text = json.dumps(result, indent=2)
     print(text)
-    if args.json:
-        with open(args.json, "w") as f:
+    if path:
+        with open(path, "w") as f:
             f.write(text + "\n")
     return 0
 

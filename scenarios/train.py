@@ -177,10 +177,10 @@ def main(argv=None):
     robots = list(sizes) if mixed else args.robots[0]
     env_kwargs = dict(robots=robots, terrain=args.terrain, envs=args.envs, device=args.device,
                       terrain_levels=args.terrain_levels, overrides=parse_overrides(args.overrides))
-    if args.terrain != "flat":
-        # the heightfield collider throws teams through the terrain (docs/terrain-contacts.md)
-        warnings.warn(f"--terrain {args.terrain}: heightfield contacts are unsound in MuJoCo Warp 3.17, teams tear "
-                      "their hinges within a second (docs/terrain-contacts.md); only flat ground trains today")
+    if args.terrain != "flat" and env_kwargs["overrides"].get("model.sim.terrain_collider") == "mujoco":
+        # MuJoCo Warp's heightfield collider throws teams through the terrain (docs/terrain-contacts.md)
+        warnings.warn(f"--terrain {args.terrain} with MuJoCo Warp's heightfield collider: its contacts are unsound "
+                      "in 3.17 (docs/terrain-contacts.md); the default cell collider is not")
     if args.resume and os.path.exists(os.path.join(args.out, SCENARIO_FILE)):
         saved, _ = load_scenario(args.out)
         changed = runner.config_diff(saved, env_kwargs)
