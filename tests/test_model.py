@@ -178,6 +178,22 @@ def test_heavier_payload_raises_arm_torques_and_push_sets_velocity():
     np.testing.assert_allclose(qd2 - qd, [[0.5, -0.25, 0.0], [0.0, 0.0, 0.0]], atol=1e-6)
 
 
+def test_light_and_heavy_payloads_stay_finite_far_from_the_origin():
+    # MuJoCo takes the dynamics about sum(m x) / body_subtreemass: left nominal, that point sat
+    # tens of metres from a payload 45 m out (where the rough tiles lie) and the world blew up.
+    sim = make_sim(2, worlds=4)
+    masses = [5.0, 25.0, 5.0, 25.0]
+    sim.reset_worlds(range(4), spawn=np.tile([1.0, -44.7, 0.0, 0.0], (4, 1)), payload_mass=masses)
+    L, mw = sim.layout, sim.solver.mjw_model
+    assert mw.body_subtreemass.numpy()[:, L.payload_mj_body].tolist() == masses
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        sim.set_inputs(targets=np.tile(sim.default_q, (4, 2, 1)) + 0.25 * rng.normal(size=(4, 2, rb.NUM_JOINTS)))
+        sim.step()
+    hinge = sim.numpy_readout()["hinge_error"]
+    assert np.all(np.isfinite(hinge)) and hinge.max() < 0.01
+
+
 def test_per_world_friction_is_written_to_the_solver():
     sim = make_sim(2, worlds=2)
     sim.reset_worlds([0, 1], friction=[0.6, 1.2])
