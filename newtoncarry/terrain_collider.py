@@ -45,11 +45,11 @@ OVERFLOW_BIT = wp.constant(int(mujoco_warp.OverflowType.NARROWPHASE))
 """Set in :attr:`CellTerrainCollider.overflow` for a world whose terrain contacts exceeded its budget
 (MuJoCo Warp's own "contacts dropped" bit, so the simulator's read-out reports it the same way)."""
 NO_CELL = wp.constant(-1.0e9)
+"""Height of the missing cells outside the grid: the terrain ends there, as the heightfield does."""
 PROXY_GAP = 0.005
 """Detection gap [m] of proxy spheres (sphere geoms keep the model's): contacts are found anew
 every substep, and 5 mm covers a 1 m/s approach within one 5 ms substep; a larger gap fills the
 budget with idle contacts of shanks standing beside a riser."""
-"""Height of the missing cells outside the grid: the terrain ends there, as the heightfield does."""
 
 
 def proxy_spheres(geo_type: int, scale, max_spacing: float) -> list[tuple[tuple[float, float, float], float]]:
