@@ -28,13 +28,20 @@ def cell_grid(cells, samples_per_cell: int = 2) -> TerrainGrid:
                        tile_samples=heights.shape[0], border_samples=0, samples_per_cell=k)
 
 
-def sphere_contacts(cells, center, worlds: int = 1):
+def sphere_contacts(cells, center, worlds: int = 1, capsule_half_height: float | None = None):
     """``[(normal robot -> terrain, terrain point, separation [m]), ...]`` of one sphere of
-    ``RADIUS`` at ``center`` (in every world) against the cells."""
+    ``RADIUS`` at ``center`` (in every world) against the cells; with ``capsule_half_height``
+    a capsule of that radius lying along x instead."""
     grid = cell_grid(cells)
     world = newton.ModelBuilder()
     body = world.add_body(xform=wp.transform(wp.vec3(*center), wp.quat_identity()), mass=1.0)
-    world.add_shape_sphere(body, radius=RADIUS, cfg=newton.ModelBuilder.ShapeConfig(gap=GAP, density=0.0))
+    shape_cfg = newton.ModelBuilder.ShapeConfig(gap=GAP, density=0.0)
+    if capsule_half_height is None:
+        world.add_shape_sphere(body, radius=RADIUS, cfg=shape_cfg)
+    else:
+        along_x = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), np.pi / 2)
+        world.add_shape_capsule(body, xform=wp.transform(wp.vec3(0.0, 0.0, 0.0), along_x), radius=RADIUS,
+                                half_height=capsule_half_height, cfg=shape_cfg)
     scene = newton.ModelBuilder()
     scene.replicate(world, worlds)
     ny, nx = grid.heights.shape
@@ -49,10 +56,11 @@ def sphere_contacts(cells, center, worlds: int = 1):
     c = collider.collide(model.state())
     n = int(c.rigid_contact_count.numpy()[0])
     normal, point, margin = c.rigid_contact_normal.numpy()[:n], c.rigid_contact_point1.numpy()[:n], c.rigid_contact_margin0.numpy()[:n]
+    centers = np.asarray(center) + c.rigid_contact_point0.numpy()[:n]  # the body is not rotated
     shape0 = c.rigid_contact_shape0.numpy()[:n]
     assert np.all(c.rigid_contact_shape1.numpy()[:n] == collider.terrain_shape)
     assert sorted(shape0 // collider.shapes_per_world) == sorted(list(range(worlds)) * (n // worlds))
-    return [(normal[i], point[i], float(normal[i] @ (point[i] - np.asarray(center)) - margin[i])) for i in range(n)]
+    return [(normal[i], point[i], float(normal[i] @ (point[i] - centers[i]) - margin[i])) for i in range(n)]
 
 
 FLAT = np.zeros((5, 5))
@@ -111,6 +119,17 @@ def test_centre_inside_a_column_leaves_through_the_nearest_exposed_face():
 def test_far_above_the_cells_and_outside_the_grid_there_are_no_contacts():
     assert sphere_contacts(FLAT, (0.25, 0.25, RADIUS + GAP + 0.01)) == []
     assert sphere_contacts(FLAT, (-0.2, 0.25, 0.0)) == []
+
+
+def test_a_capsule_lying_on_cells_gets_one_contact_per_proxy_sphere_on_the_highest_cells():
+    cells = FLAT.copy()
+    cells[:, 2] = 0.02  # a raised row across the capsule's middle
+    contacts = sphere_contacts(cells, (0.25, 0.25, 0.02 + RADIUS - 0.003), capsule_half_height=0.15)
+    spheres = proxy_spheres(int(newton.GeoType.CAPSULE), (RADIUS, 0.15, 0.0), CELL)
+    assert 0 < len(contacts) <= len(spheres)
+    deepest = min(c[2] for c in contacts)
+    assert deepest == pytest.approx(-0.003, abs=1e-5)  # resting on the raised row, not on the floor
+    assert all(c[2] > -0.02 for c in contacts)
 
 
 def test_every_world_gets_its_own_contacts():
