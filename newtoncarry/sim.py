@@ -22,7 +22,7 @@ Choices worth knowing:
 - Overflow bits of every substep are OR-ed into ``Readout.overflow`` so that the
   environment can count and reset such worlds.
 - Randomization writes MuJoCo Warp's per-world ``geom_friction`` and the payload's
-  ``body_mass``/``body_inertia`` directly for the reset worlds, inside the captured
+  ``body_mass``/``body_inertia``/``body_subtreemass`` directly for the reset worlds, inside the captured
   graph. The constraint-softness weights (``body_invweight0``) stay those of the
   nominal mass, which only rescales the payload contacts' regularisation slightly;
   a full ``notify_model_changed`` would recompute all worlds on every reset.
@@ -100,6 +100,7 @@ class TeamSim:
         scene = build_scene(cfg, friction_floor)
         self.cfg = cfg
         self.model, self.solver, self.team, self.layout = scene.model, scene.solver, scene.team, scene.layout
+        self._terrain_contacts = scene.terrain_contacts
         self.terrain: TerrainGrid = scene.terrain
         self.num_worlds = W = cfg.num_worlds
         self.num_robots = N = cfg.team.num_robots
@@ -165,11 +166,16 @@ class TeamSim:
         """The ``substeps`` solver steps of one control step, overflow bits OR-ed into the read-out."""
         cfg, s = self.cfg.sim, self.solver
         self.readout.overflow.zero_()
+        collider = self._terrain_contacts
         for _ in range(cfg.substeps):
-            s.step(self.state_0, self.state_1, self.control, None, cfg.dt)
+            contacts = None if collider is None else collider.collide(self.state_0)
+            s.step(self.state_0, self.state_1, self.control, contacts, cfg.dt)
             self.state_0, self.state_1 = self.state_1, self.state_0
             wp.launch(kernels.accumulate_overflow_kernel, dim=self.num_worlds, inputs=[s.mjw_data.overflow],
                       outputs=[self.readout.overflow], device=self.device)
+            if collider is not None:
+                wp.launch(kernels.accumulate_overflow_kernel, dim=self.num_worlds, inputs=[collider.overflow],
+                          outputs=[self.readout.overflow], device=self.device)
 
     def apply_inputs(self) -> None:
         """Write ``targets`` into the joint targets and add ``push`` to the payload velocity."""
@@ -198,7 +204,8 @@ class TeamSim:
         wp.launch(kernels.randomize_kernel, dim=(W, L.geom_category.shape[0]),
                   inputs=[self.reset_mask, self.friction, self.payload_mass, L.nominal_payload_mass,
                           L.nominal_payload_inertia, L.geom_is_team, L.payload_mj_body],
-                  outputs=[mw.geom_friction, mw.body_mass, mw.body_inertia, self.readout.payload_mass], device=dev)
+                  outputs=[mw.geom_friction, mw.body_mass, mw.body_inertia, mw.body_subtreemass, self.readout.payload_mass],
+                  device=dev)
         # flags=0: keep the joint state written above; clear MuJoCo's warm start, ctrl, act
         # and applied forces of the reset worlds.
         self.solver.reset(self.state_0, world_mask=self._world_mask, flags=0)
@@ -304,6 +311,7 @@ class TeamSim:
             "joint_q": self.state_0.joint_q, "joint_qd": self.state_0.joint_qd,
             "joint_target_q": self.control.joint_target_q, "qacc_warmstart": d.qacc_warmstart,
             "geom_friction": mw.geom_friction, "body_mass": mw.body_mass, "body_inertia": mw.body_inertia,
+            "body_subtreemass": mw.body_subtreemass,
             "prev_payload_vel": self._prev_payload_vel,
             # MuJoCo Warp reads these two before recomputing them in the next step
             # (found by restoring every buffer and removing them one at a time).
