@@ -280,15 +280,17 @@ def bench_profile(sim, steps=3, top=15):
     }
 
 
-def bench_ppo(env, iterations=3):
-    """One PPO iteration (24 steps x W teams, 5 epochs x 4 minibatches), split in two: the
-    medians of ``eval.profile_iteration``'s timed runner iterations (the first, compiling, left out)."""
+def bench_ppo(env, ppo_overrides=(), iterations=3):
+    """One PPO iteration (the training CLI's config: 24 steps x W teams, 5 epochs x 4 minibatches,
+    ``--ppo-set`` overrides), split in two: the medians of ``eval.profile_iteration``'s timed
+    runner iterations (the first, compiling, left out)."""
     import jax
 
     from algos import ppo
     from eval.profile_iteration import profile_iterations
+    from scenarios.train import parse_overrides, ppo_config
 
-    cfg = ppo.PPOConfig(num_envs=env.num_envs)
+    cfg = ppo_config(env.num_envs, "per_robot", parse_overrides(list(ppo_overrides)))
     timed, _ = profile_iterations(env, cfg, ppo.make_networks_from_config(cfg, env.action_dim), iterations, jax.jit)
     roll, upd = timed["iteration"]["rollout_s"], timed["iteration"]["update_s"]
     samples = cfg.num_steps * env.num_envs
@@ -374,6 +376,8 @@ def main(argv=None) -> dict:
                         help="give MJX no contact budget (max_contact_points); it then sizes for every "
                              "possible heightfield contact and does not fit at W = 2048, N = 4 on 80 GB")
     parser.add_argument("--ls-iterations", type=int, default=None, help="override SimConfig.ls_iterations")
+    parser.add_argument("--ppo-set", action="append", default=[], metavar="PATH=VALUE", dest="ppo_overrides",
+                        help="override a PPOConfig field of the ppo section as scenarios.train does (repeatable)")
     parser.add_argument("--sections", default="physics,mujoco_warp,env,env_bare,ppo,profile,mjx",
                         help="comma list of physics,mujoco_warp,env,env_bare,ppo,profile,mixed,env_xla,env_bare_xla,mjx "
                              "(run in this order; MJX last because it compiles longest)")
@@ -432,7 +436,7 @@ def main(argv=None) -> dict:
         # the same physics on the states the policy drove the teams into
         run("physics_after_env", bench_physics, sim, args.repeats, False)
         run("env_bare", bench_env_bare, env, few)
-        run("ppo", bench_ppo, env)
+        run("ppo", bench_ppo, env, args.ppo_overrides)
         run("profile", bench_profile, sim)
         run("mixed", bench_mixed, args.worlds, args.repeats, device)
         # The same simulation stepped from inside XLA's graph (config sim.graph_mode="xla"). Its

@@ -8,6 +8,17 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One on-disk XLA compilation cache for the whole run, both xdist workers and the subprocess
+# tests (they inherit the environment): compile time, not run time, dominates these tests,
+# and many of them build the same programs (the same tiny team, the same PPO update). Keyed by
+# the program and the JAX version, so a stale entry is never used.
+_JAX_CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".pytest_cache", "jax-compile")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _JAX_CACHE)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# LLVM -O0 for every XLA program of the run (tests.toy_env.FAST_COMPILE does it per jit where a
+# test passes it): 17 % less CPU time over the CLI and evaluation tests, which jit with defaults.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 import pytest  # noqa: E402
 

@@ -5,12 +5,14 @@ from __future__ import annotations
 import json
 
 from eval import bench
+from tests.toy_env import TINY_PPO_SET
 
 
 def test_benchmark_json_has_every_field_positive(tmp_path):
     path = tmp_path / "bench.json"
     bench.main(["--robots", "2", "--worlds", "2", "--device", "cpu", "--repeats", "2",
-                "--sections", "physics,mujoco_warp,env,env_bare,ppo,profile,env_xla", "--json", str(path)])
+                "--sections", "physics,mujoco_warp,env,env_bare,ppo,profile,env_xla", "--json", str(path)]
+               + [a for s in TINY_PPO_SET for a in ("--ppo-set", s)])
     out = json.loads(path.read_text())
     for key in ("command", "device", "versions", "robots", "worlds"):
         assert out[key]

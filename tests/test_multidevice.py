@@ -13,11 +13,10 @@ SCRIPT = textwrap.dedent(
     import json, sys, tempfile
     import jax, jax.numpy as jnp, numpy as np
     from algos import ppo, runner
-    from tests.toy_env import FAST_COMPILE, ToyCarryEnv, fast_jit, persistent_compile_cache, tiny_config
+    from tests.toy_env import FAST_COMPILE, ToyCarryEnv, fast_jit, tiny_config
 
-    # Persistent cache: the runner calls below reuse the programs compiled here.
-    cache = persistent_compile_cache(tempfile.mkdtemp())
-    cache.__enter__()
+    # The runner calls below reuse the programs compiled here through the test run's
+    # persistent compilation cache (tests/conftest.py; the environment carries it here).
     out = {"device_count": jax.device_count()}
     W = 8
     env = ToyCarryEnv(num_envs=W, num_robots=2, episode_length=5, arena=0.6)
@@ -55,7 +54,6 @@ SCRIPT = textwrap.dedent(
     kw = dict(seed=1, checkpoint_every=10, progress=False, compiler_options=FAST_COMPILE)
     r1, h1 = runner.train(env, config, tempfile.mkdtemp(), 2, **kw)
     r2, h2 = runner.train(env, config, tempfile.mkdtemp(), 2, mesh=mesh, **kw)
-    cache.__exit__(None, None, None)
     out["runner_params_err"] = max_err(r1.params, r2.params)
     out["runner_reward"] = [h1[-1]["rollout/reward_mean"], h2[-1]["rollout/reward_mean"]]
     print("RESULT" + json.dumps(out))

@@ -1,6 +1,8 @@
 """Issue 6 on the real environment: one simulator per device, rollouts on their own
 device, the batch joined as one array sharded over the mesh, and exact resume of the
-G-device run (two forced host devices stand in for two GPUs)."""
+G-device run (two forced host devices stand in for two GPUs). Every ``runner.train`` call
+compiles its rollout anew (programs with host callbacks are not cached), so the resumed run
+starts from the straight run's own iteration-1 checkpoint instead of training a first half."""
 
 import textwrap
 
@@ -8,16 +10,15 @@ from tests.host_devices import run_on_two_host_devices
 
 SCRIPT = textwrap.dedent(
     """
-    import json, tempfile
+    import json, os, shutil, tempfile
     import jax, numpy as np
     from algos import ppo, runner
+    from algos.checkpoint import checkpoint_path
     from algos.rollout_group import RolloutGroup
     from newtoncarry.env import make_device_envs
     from scenarios.teams import scenario
-    from tests.toy_env import FAST_COMPILE, persistent_compile_cache, tiny_config
+    from tests.toy_env import FAST_COMPILE, tiny_config
 
-    cache = persistent_compile_cache(tempfile.mkdtemp())
-    cache.__enter__()
     W = 4
     config = tiny_config(num_envs=W, num_steps=4, num_minibatches=2, update_epochs=2)
     mesh = ppo.make_mesh()
@@ -47,11 +48,13 @@ SCRIPT = textwrap.dedent(
 
     # Runner: straight K iterations == K/2 + resume + K/2 on the two-device run.
     kw = dict(seed=2, checkpoint_every=1, progress=False, compiler_options=FAST_COMPILE, mesh=mesh)
-    straight, hs = runner.train(envs(), config, tempfile.mkdtemp(), 2, **kw)
-    split = tempfile.mkdtemp()
-    runner.train(envs(), config, split, 1, **kw)
+    straight_dir = tempfile.mkdtemp()
+    straight, hs = runner.train(envs(), config, straight_dir, 2, **kw)
+    # the split run's first half is the straight run's (same seed): resume from its iteration 1
+    split = tempfile.mkdtemp() + "/split"
+    shutil.copytree(straight_dir, split)
+    os.remove(checkpoint_path(split + "/checkpoints", 2))
     resumed, hr = runner.train(envs(), config, split, 1, resume=True, **kw)
-    cache.__exit__(None, None, None)
     err = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
               for a, b in zip(jax.tree.leaves(straight.params), jax.tree.leaves(resumed.params)))
     out["resume_params_err"] = err

@@ -10,10 +10,7 @@ import numpy as np
 import pytest
 
 from eval import profile_iteration
-from tests.toy_env import FAST_COMPILE
-
-TINY = ["hidden_sizes=32,32", "latent_dim=8", "conv_channels=4,8", "num_steps=4", "num_minibatches=2",
-        "update_epochs=2"]
+from tests.toy_env import FAST_COMPILE, TINY_PPO_SET as TINY
 
 
 def test_compilation_counter_sees_a_new_program_and_not_a_cached_one():

@@ -9,7 +9,7 @@ import pytest
 from algos import checkpoint as ckpt
 from algos import runner
 from newtoncarry.logging import RunLogger
-from tests.toy_env import FAST_COMPILE, ToyCarryEnv, fast_jit, persistent_compile_cache, tiny_config
+from tests.toy_env import FAST_COMPILE, ToyCarryEnv, fast_jit, tiny_config
 
 W, K = 32, 16  # envs, iterations of the straight run
 CONFIG = tiny_config(num_envs=W, num_steps=8, update_epochs=4)
@@ -24,12 +24,6 @@ def _train(out_dir, iterations, resume=False, progress=False):
         _env(), CONFIG, out_dir, iterations, seed=3, resume=resume, checkpoint_every=K // 2,
         progress=progress, compiler_options=FAST_COMPILE,
     )
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _compile_cache(tmp_path_factory):
-    with persistent_compile_cache(tmp_path_factory.mktemp("jax_cache")):
-        yield
 
 
 @pytest.fixture(scope="module")

@@ -3,6 +3,9 @@ straight one (this exercises the simulator snapshot inside the checkpoint)."""
 
 from __future__ import annotations
 
+import os
+import shutil
+
 import jax
 import numpy as np
 
@@ -23,7 +26,10 @@ def _train(out_dir, iterations, resume=False):
 
 def test_resume_on_the_team_environment_equals_a_straight_run(tmp_path):
     straight, _ = _train(tmp_path / "straight", K)
-    _train(tmp_path / "split", K // 2)
+    # The split run's first half is the straight run's (same seed; each train call compiles its
+    # rollout anew): resume from the straight run's checkpoint at K / 2.
+    shutil.copytree(tmp_path / "straight", tmp_path / "split")
+    os.remove(ckpt.checkpoint_path(tmp_path / "split" / "checkpoints", K))
     resumed, history = _train(tmp_path / "split", K // 2, resume=True)
     assert [h["iteration"] for h in history] == [K // 2 + 1, K]
     a, b = jax.tree_util.tree_leaves(straight.params), jax.tree_util.tree_leaves(resumed.params)

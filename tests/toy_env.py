@@ -15,8 +15,6 @@ Auto-reset with ``info["final_obs"]``; ``save_state`` / ``restore_state`` round-
 
 from __future__ import annotations
 
-import contextlib
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,35 +27,14 @@ _GRID_Y = np.linspace(-0.6, 0.6, 12, dtype=np.float32)
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
+#: ``--ppo-set`` overrides of the CLIs (eval.bench, eval.profile_iteration) for a tiny PPO
+#: iteration: small networks, 4 steps, 2 epochs x 2 minibatches.
+TINY_PPO_SET = ["hidden_sizes=32,32", "latent_dim=8", "conv_channels=4,8", "num_steps=4", "num_minibatches=2",
+                "update_epochs=2"]
+
+
 def fast_jit(fun, **kwargs):
     return jax.jit(fun, compiler_options=FAST_COMPILE, **kwargs)
-
-
-@contextlib.contextmanager
-def persistent_compile_cache(path):
-    """Use an on-disk XLA compilation cache in ``path`` while inside the block.
-
-    Every ``runner.train`` call builds fresh closures, so jit's in-memory cache misses and the
-    same programs would be compiled again; the persistent cache (keyed by the program) makes
-    the repeated compiles of the resume test cheap. Previous settings are restored after.
-    """
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    names = (
-        "jax_compilation_cache_dir",
-        "jax_persistent_cache_min_compile_time_secs",
-        "jax_persistent_cache_min_entry_size_bytes",
-    )
-    old = {n: getattr(jax.config, n) for n in names}
-    for n, v in zip(names, (str(path), 0.0, 0)):
-        jax.config.update(n, v)
-    cc.reset_cache()  # the "is the cache used" decision is made once per process otherwise
-    try:
-        yield
-    finally:
-        for n, v in old.items():
-            jax.config.update(n, v)
-        cc.reset_cache()
 
 
 class ToyCarryEnv:
