@@ -112,7 +112,7 @@ def sim_terminations(robots: int, terrain: str, worlds: int, steps: int, action_
     respawn. Also the contact-overflow steps (bits 2-5, not a termination)."""
     import jax.numpy as jnp
 
-    from newtoncarry.env import TERMINATIONS, contact_capacity_overflow
+    from newtoncarry.env import TERMINATIONS, contact_capacity_overflow, guard_non_finite
 
     cfg, sim, spawn, draw_targets = random_target_team(robots, terrain, worlds, action_std, seed, collider, spawn_at)
     sim.reset_worlds(range(worlds), spawn=spawn)
@@ -121,9 +121,8 @@ def sim_terminations(robots: int, terrain: str, worlds: int, steps: int, action_
     for _ in range(steps):
         sim.set_inputs(targets=draw_targets())
         sim.step()
-        ro = {k: jnp.asarray(v) for k, v in sim.numpy_readout().items()}
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v.reshape(worlds, -1)), axis=1)
-                                    for v in ro.values() if v.dtype == jnp.float32]), axis=0)
+        # the read-out as the environment's step stage sees it (non-finite worlds zeroed)
+        ro, finite = guard_non_finite({k: jnp.asarray(v) for k, v in sim.numpy_readout().items()})
         ended = np.zeros(worlds, dtype=bool)
         for name, term in TERMINATIONS.items():
             hit = np.asarray(term(ro, finite, cfg))
