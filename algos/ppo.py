@@ -614,7 +614,7 @@ def shard_update(update_fn: Callable, mesh: Mesh, compiler_options: Optional[dic
     device (a single simulator) is scattered here. ``compiler_options`` go to ``jax.jit``.
     """
     (axis,) = mesh.axis_names
-    replicated, by_env = NamedSharding(mesh, P()), NamedSharding(mesh, P(None, axis))
+    by_env = NamedSharding(mesh, P(None, axis))
     # check_vma=False: with replication checking on, autodiff of a device-varying loss w.r.t.
     # replicated params already psums the gradient (so our explicit pmean would see the *sum*
     # over devices). Without it, gradients are per-device and the explicit pmean averages them
@@ -632,9 +632,16 @@ def shard_update(update_fn: Callable, mesh: Mesh, compiler_options: Optional[dic
     )
 
     def update(ts: TrainState, batch: Transition):
-        return sharded(jax.device_put(ts, replicated), jax.device_put(batch, by_env))
+        return sharded(replicate(ts, mesh), jax.device_put(batch, by_env))
 
     return update
+
+
+def replicate(tree, mesh: Mesh):
+    """``tree`` replicated over ``mesh``, typed as the sharded update's outputs are: a train
+    state placed otherwise makes every program that takes it compile twice (once for the
+    first iteration's placement, once for the update's)."""
+    return jax.device_put(tree, NamedSharding(mesh, P()))
 
 
 def make_mesh(devices=None, axis_name: str = "data") -> Mesh:

@@ -67,7 +67,7 @@ class RolloutGroup:
         return len(self.envs) > 1
 
     def _put(self, tree, g):
-        return tree if self.devices[g] is None else jax.device_put(tree, self.devices[g])
+        return tree if self.devices[g] is None else jax.tree.map(lambda x: _on_device(x, self.devices[g]), tree)
 
     def reset(self, key):
         """Per-device (env_states, obs) lists; device g resets from ``fold_in(key, g)`` (G > 1)."""
@@ -134,3 +134,13 @@ class MixedSizeGroup(RolloutGroup):
         for n, m in zip(self.sizes, metrics):
             merged.update({team_size_prefix(n) + k: float(v) for k, v in m.items()})
         return dict(zip(self.sizes, batches)), merged
+
+
+def _on_device(x, device):
+    """``x`` on ``device``. A replicated array gives its local copy: ``device_put`` would keep the
+    mesh in its type, and every output it touches (actions, observations) would then differ in
+    type from a fresh carry, compiling the rollout a second time."""
+    if isinstance(x, jax.Array) and x.sharding.is_fully_replicated and device in x.devices() and len(x.devices()) > 1:
+        return next(s.data for s in x.addressable_shards if s.device == device)
+    return jax.device_put(x, device)
+

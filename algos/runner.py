@@ -182,6 +182,8 @@ def train(
         if diff:
             warnings.warn(f"resuming with a config that differs from the checkpoint: {diff}")
     env_states, obs = group.place(env_states, obs)
+    if mesh is not None:
+        ts = ppo.replicate(ts, mesh)
     start = int(ts.iteration)
 
     run_info = {"config": config.to_dict(), "seed": seed,

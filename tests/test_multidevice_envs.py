@@ -10,7 +10,7 @@ from tests.host_devices import run_on_two_host_devices
 
 SCRIPT = textwrap.dedent(
     """
-    import json, os, shutil, tempfile
+    import json, logging, os, shutil, tempfile
     import jax, numpy as np
     from algos import ppo, runner
     from algos.checkpoint import checkpoint_path
@@ -46,10 +46,18 @@ SCRIPT = textwrap.dedent(
     out["noise_differs"] = bool(np.abs(noise[:, :2] - noise[:, 2:]).max() > 1e-3)
     out["reward_finite"] = bool(np.isfinite(metrics["rollout/reward_mean"]))
 
-    # Runner: straight K iterations == K/2 + resume + K/2 on the two-device run.
+    # Runner: straight K iterations == K/2 + resume + K/2 on the two-device run. Each device's
+    # rollout compiles once (a train state typed by the mesh used to compile it again).
     kw = dict(seed=2, checkpoint_every=1, progress=False, compiler_options=FAST_COMPILE, mesh=mesh)
     straight_dir = tempfile.mkdtemp()
-    straight, hs = runner.train(envs(), config, straight_dir, 2, **kw)
+    compiles = []
+    handler = logging.Handler()
+    handler.emit = lambda record: compiles.append(record.getMessage().split(" with ")[0])
+    logging.getLogger("jax").addHandler(handler)
+    with jax.log_compiles(True):
+        straight, hs = runner.train(envs(), config, straight_dir, 2, **kw)
+    logging.getLogger("jax").removeHandler(handler)
+    out["rollout_compiles"] = compiles.count("Compiling jit(rollout)")
     # the split run's first half is the straight run's (same seed): resume from its iteration 1
     split = tempfile.mkdtemp() + "/split"
     shutil.copytree(straight_dir, split)
@@ -77,3 +85,4 @@ def test_one_simulator_per_device_trains_and_resumes_exactly():
     assert r["iterations"] == [1, 2, 2] and r["replicated_on"] == 2 and r["saved_devices"] == 2
     assert r["samples_per_iter"] == 4 * 4  # T x W over both devices
     assert r["resume_params_err"] < 1e-5, r
+    assert r["rollout_compiles"] == 2, r  # once per device over both iterations
