@@ -2,7 +2,8 @@
 
 :func:`init` initialises Warp quietly: Warp otherwise prints a line for every kernel
 module it loads (hundreds per simulation). ``NEWTONCARRY_VERBOSE=1`` keeps Warp's own
-log level. On a Warp build without a CPU compiler (the GPU machine's), it also gives
+log level. Kernels are built without their adjoints (no gradients are taken through the
+simulation). On a Warp build without a CPU compiler (the GPU machine's), it also gives
 Newton a numpy version of the one CPU kernel step it needs (graph colouring groups).
 """
 
@@ -30,6 +31,9 @@ def init() -> None:
     if os.environ.get("NEWTONCARRY_VERBOSE") != "1":
         # Warp 1.19 has no ``config.quiet``; its module-load lines are INFO messages.
         wp.config.log_level = wp.LOG_WARNING
+    # Nothing here differentiates through Warp: without adjoint code every kernel module
+    # compiles about a quarter faster (a fresh kernel cache: 127 s instead of 164 s on the CPU).
+    wp.config.enable_backward = False
     wp.init()
     if not wp.is_cpu_available():
         # SolverMuJoCo's collision colouring groups its colours with two tiny CPU kernels.

@@ -9,9 +9,17 @@ import pytest
 import warp as wp
 
 import newton
+from newtoncarry import warp_setup
 from newtoncarry.config import ModelConfig, SimConfig, TeamConfig, TerrainConfig, validate_model_config
 from newtoncarry.terrain import TerrainGrid
 from newtoncarry.terrain_collider import CellTerrainCollider, block_maxima, proxy_spheres
+
+
+@pytest.fixture(autouse=True, scope="module")
+def warp_as_the_simulator_sets_it_up():
+    """Kernels built as a ``TeamSim`` builds them (the same cached modules)."""
+    warp_setup.init()
+
 
 CELL = 0.1
 RADIUS = 0.03
