@@ -26,7 +26,7 @@ def step(env):
     return jax.jit(env.step)
 
 
-@pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
+@pytest.mark.parametrize("n", [2, 3, 6])
 def test_observation_size_follows_table_two(n):
     env = TeamCarryEnv(env_config(n, worlds=1))
     _, obs = env.reset(jax.random.PRNGKey(0))

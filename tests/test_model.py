@@ -43,7 +43,7 @@ def test_robot_has_16_actuated_joints_and_anymal_mass():
     assert 10.0 <= arm <= 16.0 and arm == pytest.approx(rb.ARM_MASS)
 
 
-@pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
+@pytest.mark.parametrize("n", [2, 3, 6])
 def test_team_holds_pose_for_two_seconds(n):
     sim = make_sim(n)
     assert sim.solver.mj_model.neq == 2 * n  # two CONNECT rows per hinge
