@@ -143,4 +143,3 @@ def _on_device(x, device):
     if isinstance(x, jax.Array) and x.sharding.is_fully_replicated and device in x.devices() and len(x.devices()) > 1:
         return next(s.data for s in x.addressable_shards if s.device == device)
     return jax.device_put(x, device)
-
