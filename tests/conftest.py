@@ -18,7 +18,11 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # LLVM -O0 for every XLA program of the run (tests.toy_env.FAST_COMPILE does it per jit where a
 # test passes it): 17 % less CPU time over the CLI and evaluation tests, which jit with defaults.
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# XLA's older (non-MLIR) CPU fusion emitters compile the N = 2 team's step in 2 s instead of 5
+# at the same run time: 4 CPU-minutes less over the run. Toy PPO loops that run for many
+# iterations opt back in (tests.toy_env.MANY_ITERATIONS): their programs run 3x slower without.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                           + " --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false").strip()
 
 import pytest  # noqa: E402
 
@@ -74,3 +78,16 @@ def tiny_env(tiny_policy):
     from eval.replay import replay_env
 
     return replay_env(tiny_policy, "cpu")
+
+
+# The files that take longest from empty caches (2 cores), longest first after the two that
+# compile most of the Warp kernels, so that no long file starts last while the other worker
+# idles (pyproject's --no-loadscope-reorder keeps this order; xdist would order by test count).
+SLOW_FILES_FIRST = ("test_model.py", "test_terrain_collider.py", "test_multidevice.py", "test_set_policy.py",
+                    "test_runner.py", "test_env.py", "test_mixed_training.py", "test_suite.py", "test_bench.py",
+                    "test_graph_capture.py", "test_shipped_policies.py", "test_train_real_env.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept

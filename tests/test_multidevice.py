@@ -83,11 +83,11 @@ ENV_SCRIPT = textwrap.dedent(
     mesh = ppo.make_mesh()
     out = {"device_count": jax.device_count()}
 
-    def envs():
-        return make_device_envs(scenario(robots=2, envs=W), ["cpu", "cpu"])
+    # One simulator per device, built once: the group check, the straight run and the resumed
+    # run all step them, so the resumed run must take its state from the checkpoint.
+    e = make_device_envs(scenario(robots=2, envs=W), ["cpu", "cpu"])
 
     # The group on its own: each env keeps its carry on its device; the batch spans both.
-    e = envs()
     out["sims_distinct"] = e[0].sim is not e[1].sim and e[0].num_envs == e[1].num_envs == W // 2
     nets = ppo.make_networks_from_config(config, e[0].action_dim)
     jit = lambda f: jax.jit(f, compiler_options=FAST_COMPILE)
@@ -114,14 +114,14 @@ ENV_SCRIPT = textwrap.dedent(
     handler.emit = lambda record: compiles.append(record.getMessage().split(" with ")[0])
     logging.getLogger("jax").addHandler(handler)
     with jax.log_compiles(True):
-        straight, hs = runner.train(envs(), config, straight_dir, 2, **kw)
+        straight, hs = runner.train(e, config, straight_dir, 2, **kw)
     logging.getLogger("jax").removeHandler(handler)
     out["rollout_compiles"] = compiles.count("Compiling jit(rollout)")
     # the split run's first half is the straight run's (same seed): resume from its iteration 1
     split = tempfile.mkdtemp() + "/split"
     shutil.copytree(straight_dir, split)
     os.remove(checkpoint_path(split + "/checkpoints", 2))
-    resumed, hr = runner.train(envs(), config, split, 1, resume=True, **kw)
+    resumed, hr = runner.train(e, config, split, 1, resume=True, **kw)
     err = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
               for a, b in zip(jax.tree.leaves(straight.params), jax.tree.leaves(resumed.params)))
     out["resume_params_err"] = err

@@ -1,6 +1,7 @@
 import csv
 import json
 import os
+import shutil
 
 import jax
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 from algos import checkpoint as ckpt
 from algos import runner
 from newtoncarry.logging import RunLogger
-from tests.toy_env import FAST_COMPILE, ToyCarryEnv, fast_jit, tiny_config
+from tests.toy_env import FAST_COMPILE, MANY_ITERATIONS, ToyCarryEnv, fast_jit, tiny_config
 
 W, K = 32, 16  # envs, iterations of the straight run
 CONFIG = tiny_config(num_envs=W, num_steps=8, update_epochs=4)
@@ -22,7 +23,7 @@ def _env():
 def _train(out_dir, iterations, resume=False, progress=False):
     return runner.train(
         _env(), CONFIG, out_dir, iterations, seed=3, resume=resume, checkpoint_every=K // 2,
-        progress=progress, compiler_options=FAST_COMPILE,
+        progress=progress, compiler_options=MANY_ITERATIONS,
     )
 
 
@@ -59,7 +60,7 @@ def test_training_improves_reward(straight, tmp_path):
     rewards = np.array([h["rollout/reward_mean"] for h in history])
     assert rewards[-4:].mean() > rewards[:4].mean() + 0.05, rewards
     # Deterministic policy: trained vs untrained (0 iterations, same seed -> same initial params).
-    runner.train(_env(), CONFIG, tmp_path, 0, seed=3, progress=False, compiler_options=FAST_COMPILE)
+    runner.train(_env(), CONFIG, tmp_path, 0, seed=3, progress=False, compiler_options=MANY_ITERATIONS)
     untrained = _evaluate(ckpt.latest_checkpoint(tmp_path / "checkpoints"))
     trained = _evaluate(ckpt.latest_checkpoint(out / "checkpoints"))
     assert trained > untrained + 0.1, (untrained, trained)
@@ -67,9 +68,13 @@ def test_training_improves_reward(straight, tmp_path):
 
 def test_resume_matches_straight_run(straight, tmp_path):
     out, ts_straight, hist_straight = straight
-    _, hist_a = _train(tmp_path, K // 2, progress=True)
+    # The split run's first half is the straight run's own (same seed): a copy of its folder
+    # without the last checkpoint is a run killed after logging iterations K/2+1..K but before
+    # checkpointing them. The resume continues from K/2 and replaces those CSV rows.
+    shutil.copytree(out, tmp_path, dirs_exist_ok=True)
+    os.remove(ckpt.checkpoint_path(tmp_path / "checkpoints", K))
     ts_resumed, hist_b = _train(tmp_path, K // 2, resume=True)
-    assert [h["iteration"] for h in hist_a + hist_b] == list(range(1, K + 1))
+    assert [h["iteration"] for h in hist_b] == list(range(K // 2 + 1, K + 1))
     assert int(ts_resumed.iteration) == K
     np.testing.assert_array_equal(ts_resumed.key, ts_straight.key)
     jax.tree.map(
@@ -93,11 +98,11 @@ def test_time_budget_stops_early_with_a_checkpoint(tmp_path):
     # A zero budget is spent by the first iteration: the run stops there, checkpointed,
     # and --resume continues from iteration 1.
     _, history = runner.train(_env(), CONFIG, tmp_path, K, seed=3, checkpoint_every=K, progress=False,
-                              compiler_options=FAST_COMPILE, time_budget_s=0.0)
+                              compiler_options=MANY_ITERATIONS, time_budget_s=0.0)
     assert [h["iteration"] for h in history] == [1]
     assert os.path.basename(ckpt.latest_checkpoint(tmp_path / "checkpoints")) == "ckpt_000000001.msgpack"
     _, more = runner.train(_env(), CONFIG, tmp_path, 2, seed=3, resume=True, progress=False,
-                           compiler_options=FAST_COMPILE)
+                           compiler_options=MANY_ITERATIONS)
     assert [h["iteration"] for h in more] == [2, 3]
 
 
@@ -108,7 +113,7 @@ def test_report_lines_stand_on_their_own_lines(tmp_path):
     # one stream for both, as in `... 2>&1 > log`: the bar's text must not precede a report line
     both = io.StringIO()
     with contextlib.redirect_stdout(both), contextlib.redirect_stderr(both):
-        runner.train(_env(), CONFIG, tmp_path, 2, seed=3, progress=True, compiler_options=FAST_COMPILE,
+        runner.train(_env(), CONFIG, tmp_path, 2, seed=3, progress=True, compiler_options=MANY_ITERATIONS,
                      report_every=1)
     lines = both.getvalue().replace("\r", "\n").splitlines()
     assert sum(line.startswith("it 1: ") for line in lines) == 1

@@ -18,19 +18,21 @@ from tests.toy_env import FAST_COMPILE, tiny_config
 W, K = 2, 4
 
 
-def _train(out_dir, iterations, resume=False):
-    env = TeamCarryEnv(scenario(robots=2, envs=W))
+def _train(env, out_dir, iterations, resume=False):
     return runner.train(env, tiny_config(num_envs=W, num_steps=6), out_dir, iterations, seed=5, resume=resume,
                         checkpoint_every=K // 2, progress=False, compiler_options=FAST_COMPILE)
 
 
 def test_resume_on_the_team_environment_equals_a_straight_run(tmp_path):
-    straight, _ = _train(tmp_path / "straight", K)
+    # One simulator for both runs: the resumed run must take its state from the checkpoint,
+    # not from where the straight run left the simulator.
+    env = TeamCarryEnv(scenario(robots=2, envs=W))
+    straight, _ = _train(env, tmp_path / "straight", K)
     # The split run's first half is the straight run's (same seed; each train call compiles its
     # rollout anew): resume from the straight run's checkpoint at K / 2.
     shutil.copytree(tmp_path / "straight", tmp_path / "split")
     os.remove(ckpt.checkpoint_path(tmp_path / "split" / "checkpoints", K))
-    resumed, history = _train(tmp_path / "split", K // 2, resume=True)
+    resumed, history = _train(env, tmp_path / "split", K // 2, resume=True)
     assert [h["iteration"] for h in history] == [K // 2 + 1, K]
     a, b = jax.tree_util.tree_leaves(straight.params), jax.tree_util.tree_leaves(resumed.params)
     for x, y in zip(a, b):

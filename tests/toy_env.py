@@ -26,6 +26,11 @@ _GRID_Y = np.linspace(-0.6, 0.6, 12, dtype=np.float32)
 #: faster, and compile time (not run time) dominates the tests.
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
+#: For a toy PPO loop run for many iterations: ``tests/conftest.py`` turns XLA's MLIR fusion
+#: emitters off for the whole run (they halve the compile time of the one-shot programs), but
+#: the toy rollout and update then run 3x slower, which costs a 16-iteration run more than it saves.
+MANY_ITERATIONS = FAST_COMPILE | {"xla_cpu_use_fusion_emitters": True}
+
 
 #: ``--ppo-set`` overrides of the CLIs (eval.bench, eval.profile_iteration) for a tiny PPO
 #: iteration: small networks, 4 steps, 2 epochs x 2 minibatches.
