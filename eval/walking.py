@@ -16,7 +16,8 @@ counted world-steps:
 - ``survival``: share of worlds whose episode ended without a termination;
 - ``sim_failures``: share of worlds ended by the solver failing (``env.SIM_FAILURES``; they
   count against survival, and their failed step is left out of the RMSEs);
-- ``ended_by``: per termination (``env.TERMINATIONS``), the share of worlds it ended.
+- ``ended_by``: per termination (``env.TERMINATIONS``), the share of worlds it ended;
+- ``left_terrain``: share of worlds truncated at the terrain's edge (not a failure).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import time
 
 import numpy as np
 
-from newtoncarry.metrics import TERMINATION, WALK_SUMS
+from newtoncarry.metrics import LEFT_TERRAIN, TERMINATION, WALK_SUMS
 
 ENDED_BY = "ended_by/"
 
@@ -57,12 +58,14 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
             "command_distance_m": sums["command_distance_m"] + jnp.linalg.norm(info["command"][:, :2], axis=1)
             * env.dt * live,
             "terminated": sums["terminated"] + (terminated & alive).astype(jnp.float32),
-            "sim_failures": sums["sim_failures"] + failed.astype(jnp.float32)} | {
+            "sim_failures": sums["sim_failures"] + failed.astype(jnp.float32),
+            "left_terrain": sums["left_terrain"] + live * info[LEFT_TERRAIN]} | {
             ENDED_BY + name: sums[ENDED_BY + name] + (alive & (info[TERMINATION + name] > 0)).astype(jnp.float32)
             for name in TERMINATIONS}
         return sums, alive & ~(terminated | truncated)
 
-    counters = ("steps", "command_distance_m", "terminated", "sim_failures", *(ENDED_BY + n for n in TERMINATIONS))
+    counters = ("steps", "command_distance_m", "terminated", "sim_failures", "left_terrain",
+                *(ENDED_BY + n for n in TERMINATIONS))
     sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, *counters)}
     carry = {"sums": sums, "alive": jnp.ones(W, dtype=bool)}
     bar = _progress(steps, progress)
@@ -90,6 +93,7 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         "sim_failures": float(s["sim_failures"].mean()),
         # share of the worlds each termination ended (several can end the same step)
         "ended_by": {name: float(s[ENDED_BY + name].mean()) for name in TERMINATIONS},
+        "left_terrain": float(s["left_terrain"].mean()),
         "mean_episode_s": float(s["steps"].mean() * env.dt),
         "wall_s": round(time.perf_counter() - started, 1),
     }

@@ -431,6 +431,11 @@ class EnvConfig:
     """[m/s] A payload or robot base faster than this means the solver diverged (a walking team
     stays under 2 m/s, the largest push is 3.5 m/s): terminal, and the step's read-out is not
     counted in the walking metrics."""
+    terrain_edge_margin: float = 1.0
+    """[m] A team whose payload or any base comes this close to the terrain grid's edge is
+    truncated (Isaac Lab's ``terrain_out_of_bounds``): off the grid there is no ground, and a
+    team that walked there fell and read as ``diverged``. Not a failure: PPO bootstraps it. An
+    all-flat grid is a ground plane without an edge."""
     contact_threshold: float = 1.0
     """Ground force [N] above which base, leg or payload count as touching."""
     random_initial_time: bool = True
@@ -464,6 +469,8 @@ def validate_env_config(cfg: EnvConfig) -> None:
         raise ValueError(f"push_vector must be a non-zero 3-vector, got {rc.push_vector!r}")
     if cfg.rewards.vertical_motion_of not in ("payload", "base"):
         raise ValueError(f"vertical_motion_of must be 'payload' or 'base', got {cfg.rewards.vertical_motion_of!r}")
+    if cfg.terrain_edge_margin < 0.0:
+        raise ValueError(f"terrain_edge_margin must be >= 0 m, got {cfg.terrain_edge_margin}")
     if cfg.episode_length <= 0:
         raise ValueError(f"episode_length must be > 0, got {cfg.episode_length}")
     if cfg.rewards.per_robot_reduction not in ("mean", "sum"):

@@ -36,6 +36,7 @@ from . import metrics
 from .metrics import WALK_SUMS
 from .robot import NUM_JOINTS, NUM_LEG_JOINTS, effort_limits
 from .sim import MixedTeamSim, TeamSim
+from .terrain import SPAWN_PAD
 
 observation_size = observations.proprio_size  # Table II without the scans: 6 + 58 N
 
@@ -85,6 +86,8 @@ class TeamCarryEnv:
         self.tile_centers = jnp.asarray(grid.tile_centers, dtype=jnp.float32)
         self.num_levels, self.num_columns = grid.tile_centers.shape[:2]
         self.terrain_column = jnp.arange(W, dtype=jnp.int32) % self.num_columns
+        #: xy box the payload and bases must stay in (``terrain_edge_margin``); None on a ground plane
+        self.terrain_bounds = None if grid.is_flat else terrain_bounds(grid, cfg.terrain_edge_margin)
         self.reward_names = tuple(rw.active_terms(cfg.rewards))
         #: per-world shapes of the observations the networks read
         self.observation_shapes = observations.observation_shapes(N)
@@ -199,7 +202,8 @@ class TeamCarryEnv:
         t = state.t + 1
         ended = {name: f(ro, finite, cfg) for name, f in TERMINATIONS.items()}
         terminated = jnp.any(jnp.stack(list(ended.values())), axis=0)
-        truncated = (t >= self.max_steps) & ~terminated
+        off_grid = left_terrain(ro, self.terrain_bounds)
+        truncated = ((t >= self.max_steps) | off_grid) & ~terminated
         done = terminated | truncated
 
         contact, first_contact, air_time = feet_air_time(state.air_time, state.last_contact, ro["foot_force"],
@@ -226,6 +230,7 @@ class TeamCarryEnv:
         ro_obs = {k: jnp.where(done.reshape((W,) + (1,) * (v.ndim - 1)), ro_new[k], v) for k, v in ro.items()}
 
         info = self.step_info(state, q, terms, ro, ended, finite, t, done, episode, command_level, terrain_level)
+        info[metrics.LEFT_TERRAIN] = (off_grid & ~terminated).astype(jnp.float32)
         info[metrics.FINAL_OBS] = final_obs
         new_state = EnvState(
             key=key, t=jnp.where(done, 0, t), command=new_command, command_level=command_level,
@@ -404,6 +409,28 @@ def diverged(ro, finite, cfg: EnvConfig):
     payload = jnp.linalg.norm(ro["payload_vel"][:, :3], axis=1)
     bases = jnp.max(jnp.linalg.norm(ro["base_vel"][..., :3], axis=-1), axis=1)
     return jnp.maximum(payload, bases) > cfg.divergence_speed
+
+
+def left_terrain(ro, bounds):
+    """``[W]`` The payload or a base is outside ``bounds`` (``[2, 2]`` xy low and high; None: a
+    ground plane, no edge). A truncation, not a termination: see ``terrain_edge_margin``."""
+    if bounds is None:
+        return jnp.zeros(ro["payload_pose"].shape[0], dtype=bool)
+    xy = jnp.concatenate([ro["payload_pose"][:, None, :2], ro["base_pose"][..., :2]], axis=1)  # [W, 1 + N, 2]
+    return jnp.any((xy < bounds[0]) | (xy > bounds[1]), axis=(1, 2))
+
+
+def terrain_bounds(grid, margin: float) -> jnp.ndarray:
+    """:func:`left_terrain`'s bounds for ``grid``; a margin that leaves a tile's spawn pad
+    outside them is a ``ValueError``."""
+    edge = grid.inner_bounds(0.0)
+    centers = grid.tile_centers.reshape(-1, 2)
+    room = min((centers.min(axis=0) - edge[0]).min(), (edge[1] - centers.max(axis=0)).min()) - SPAWN_PAD / 2
+    if margin > room:
+        raise ValueError(f"terrain_edge_margin {margin} m leaves the outer tiles' spawn pads off the terrain; "
+                         f"use at most {room:.2f} m")
+    bounds = grid.inner_bounds(margin)
+    return jnp.asarray(bounds, jnp.float32)
 
 
 def contact_capacity_overflow(ro):

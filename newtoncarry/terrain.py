@@ -94,6 +94,11 @@ class TerrainGrid:
         corner = (self.origin[0] - self.spacing / 2, self.origin[1] - self.spacing / 2)
         return np.ascontiguousarray(cells, dtype=np.float32), corner, self.spacing * k
 
+    def inner_bounds(self, margin: float) -> np.ndarray:
+        """``[[x_lo, y_lo], [x_hi, y_hi]]`` [m]: the grid's xy extent shrunk by ``margin`` on each side."""
+        lo = np.asarray(self.origin, dtype=np.float64)
+        return np.stack([lo + margin, lo + np.asarray(self.extent) - margin])
+
     def tile_slice(self, level: int, column: int) -> tuple[slice, slice]:
         """Sample index ranges (rows, cols) of one tile."""
         i0 = self.border_samples + level * self.tile_samples

@@ -168,3 +168,39 @@ def test_a_fixed_push_direction_gives_every_world_the_same_impulse():
     np.testing.assert_allclose(np.asarray(state.push_velocity), [[0.0, 1.2, -1.6]] * 2, atol=1e-6)
     with pytest.raises(ValueError, match="push_vector must be a non-zero"):
         TeamCarryEnv(env_config(randomization=replace(rc, push_vector=(0.0, 0.0, 0.0))))
+
+
+def test_terrain_bounds_are_the_grid_edge_less_the_margin():
+    from newtoncarry.config import TerrainConfig
+    from newtoncarry.env import left_terrain, terrain_bounds
+    from newtoncarry.terrain import build_terrain
+
+    grid = build_terrain(TerrainConfig(kind="rough", num_levels=2))
+    lo, hi = np.asarray(terrain_bounds(grid, 1.0))
+    ny, nx = grid.heights.shape
+    assert np.allclose(lo, np.asarray(grid.origin) + 1.0, atol=1e-5)
+    assert np.allclose(hi, np.asarray(grid.origin) + grid.spacing * np.array([nx - 1, ny - 1]) - 1.0, atol=1e-5)
+    center = grid.tile_centers[0, 0]
+    payload = np.tile(np.r_[center, 0.5, 0, 0, 0, 1], (3, 1)).astype(np.float32)  # [W = 3, 7]
+    bases = np.tile(payload[:, None], (1, 2, 1))  # [W, N = 2, 7]
+    bases[1, 1, 0] = hi[0] + 0.01  # world 1: one base past the high x bound
+    payload[2, 1] = lo[1] - 0.01  # world 2: the payload past the low y bound
+    ro = {"payload_pose": jnp.asarray(payload), "base_pose": jnp.asarray(bases)}
+    assert left_terrain(ro, terrain_bounds(grid, 1.0)).tolist() == [False, True, True]
+    assert left_terrain(ro, None).tolist() == [False] * 3  # a ground plane has no edge
+    with pytest.raises(ValueError, match="spawn pads off the terrain"):
+        terrain_bounds(grid, 5.0)
+
+
+def test_a_team_past_the_terrain_edge_is_truncated_not_terminated(env):
+    from newtoncarry.metrics import LEFT_TERRAIN
+
+    edged = TeamCarryEnv(env.cfg, sim=env.sim)
+    # a box that the spawn tile's centre lies outside of: every world is off the terrain
+    edged.terrain_bounds = jnp.asarray(np.asarray(env.tile_centers[0, 0]) + np.array([[1.0, 1.0], [50.0, 50.0]]),
+                                       jnp.float32)
+    state, _ = edged.reset(jax.random.PRNGKey(5))
+    state, obs, reward, terminated, truncated, info = jax.jit(edged.step)(state, jnp.zeros((2, 32)))
+    assert truncated.tolist() == [True, True] and terminated.tolist() == [False, False]
+    assert info[LEFT_TERRAIN].tolist() == [1.0, 1.0] and state.t.tolist() == [0, 0]
+    assert env.terrain_bounds is None  # the default flat grid is a ground plane
