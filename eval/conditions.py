@@ -35,10 +35,17 @@ def friction(mu: float) -> dict:
     return {"randomization.friction_range": f"{mu:g},{mu:g}"}
 
 
+#: [m] Tile edge of the experiments' terrains. From the tile centre a team covers up to 18.5 m in
+#: the 40 s tracking run (20 s at 0.5 m/s, 20 s at 0.42), plus its 2 m half-span and the 1 m
+#: ``terrain_edge_margin``; on the 10 m training tiles it reaches the grid's edge in about 10 s.
+EXPERIMENT_TILE_M = 44.0
+TILE_SIZE = "model.terrain.tile_size"
+
+
 def terrain(kind: str, **fields) -> dict:
     """Two difficulty rows, levels 0..1 at reset: the counted worlds stand on row 1 (full height)."""
     return {"model.terrain.kind": kind, "model.terrain.num_levels": "2", "curriculum.initial_max_level": "1",
-            **{f"model.terrain.{k}": f"{v:g}" for k, v in fields.items()}}
+            TILE_SIZE: f"{EXPERIMENT_TILE_M:g}", **{f"model.terrain.{k}": f"{v:g}" for k, v in fields.items()}}
 
 
 def push(speed: float, at: float = 15.0, direction: str = "horizontal") -> dict:

@@ -55,6 +55,8 @@ class Suite:
         for key in TIMED_OVERRIDES:
             if key in merged:
                 merged[key] = f"{float(merged[key]) * self.time_scale:g}"
+        if self.time_scale < 1.0:  # a shortened run walks less far: the default tile does, and builds faster
+            merged.pop(C.TILE_SIZE, None)
         return eval_overrides(merged)
 
     def run(self, name: str, condition_overrides: list[dict], seconds: float, command, then=None, then_at=None):
