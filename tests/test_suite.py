@@ -152,3 +152,15 @@ def test_one_experiment_reruns_alone_and_the_summary_keeps_the_others(quick_suit
     assert json.loads((out / "generalization.json").read_text()) == before  # untouched
     summary = (out / "summary.md").read_text()
     assert "## Tracking" in summary and "## Disturbance" in summary and "## Generalization" in summary
+
+
+def test_the_experiment_terrains_hold_the_tracking_run_and_quick_runs_keep_the_default_tile():
+    from eval import conditions as C
+    from newtoncarry.config import TerrainConfig
+
+    full = suite.Suite(None, 4, "cpu").overrides(C.TRACKING["overrides"])
+    # the farthest the commands carry a team from the tile centre, plus its half-span and edge margin
+    reach = sum(math.hypot(*c[:2]) * 20.0 for c in (C.TRACKING["command"], C.TRACKING["then"])) + 2.0 + 1.0
+    assert float(full[C.TILE_SIZE]) / 2 + TerrainConfig().flat_border >= reach
+    quick = suite.Suite(None, 4, "cpu", time_scale=C.QUICK["seconds"] / C.TRACKING["seconds"])
+    assert C.TILE_SIZE not in quick.overrides(C.TRACKING["overrides"])
