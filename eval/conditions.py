@@ -6,9 +6,9 @@ value or a heat-map pair is one entry in :data:`TRACKING`, :data:`DISTURBANCES`,
 :data:`GRID_FACTORS` or :data:`GRID_PAIRS`; no code changes.
 
 Terrain difficulty is ``level / (num_levels - 1)``, so a single-row grid is flat. The terrain
-conditions use two rows with levels 0..1 drawn at reset, and the suite counts only the worlds
-that start on the row ``curriculum.initial_max_level`` (here the hardest: exactly the
-configured heights).
+conditions use two rows and start every world on row 1 (``curriculum.initial_min_level`` =
+``initial_max_level`` = 1: exactly the configured heights); the suite counts the worlds that
+start on row ``initial_max_level``, which is then all of them.
 """
 
 from __future__ import annotations
@@ -43,8 +43,9 @@ TILE_SIZE = "model.terrain.tile_size"
 
 
 def terrain(kind: str, **fields) -> dict:
-    """Two difficulty rows, levels 0..1 at reset: the counted worlds stand on row 1 (full height)."""
+    """Two difficulty rows, every world on row 1 (full height) at reset."""
     return {"model.terrain.kind": kind, "model.terrain.num_levels": "2", "curriculum.initial_max_level": "1",
+            "curriculum.initial_min_level": "1",
             TILE_SIZE: f"{EXPERIMENT_TILE_M:g}", **{f"model.terrain.{k}": f"{v:g}" for k, v in fields.items()}}
 
 

@@ -4,7 +4,8 @@
 the metrics need of every world: command, payload velocities (payload frame), net arm force
 (world frame), worst hinge gap, payload tilt and the ends of episodes. A world counts from
 t = 0 until its first episode ends (as in ``eval.walking``), and only if it started on the
-terrain row ``curriculum.initial_max_level`` (``eval.conditions``: the hardest row).
+terrain row ``curriculum.initial_max_level`` (``eval.conditions`` starts every world on that
+row, the hardest).
 
 The payload tilt and the team's mechanical power come from the step's info
 (``payload_tilt_rad``, ``mechanical_power_w``).

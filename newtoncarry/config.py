@@ -388,7 +388,9 @@ class CurriculumConfig:
     """Episodes whose commanded distance is shorter than this [m] keep their level: the
     rule says nothing about standing still."""
     initial_max_level: int = 0
-    """Terrain levels at the start are drawn from 0..initial_max_level."""
+    """Terrain levels at the start are drawn from initial_min_level..initial_max_level."""
+    initial_min_level: int = 0
+    """Evaluations set both to the hardest row, so that no world starts on an easier one."""
 
 
 @dataclass(frozen=True)
@@ -469,6 +471,10 @@ def validate_env_config(cfg: EnvConfig) -> None:
         raise ValueError(f"push_vector must be a non-zero 3-vector, got {rc.push_vector!r}")
     if cfg.rewards.vertical_motion_of not in ("payload", "base"):
         raise ValueError(f"vertical_motion_of must be 'payload' or 'base', got {cfg.rewards.vertical_motion_of!r}")
+    cc = cfg.curriculum
+    if not 0 <= cc.initial_min_level <= cc.initial_max_level:
+        raise ValueError(f"curriculum levels must satisfy 0 <= initial_min_level <= initial_max_level, got "
+                         f"{cc.initial_min_level} and {cc.initial_max_level}")
     if cfg.terrain_edge_margin < 0.0:
         raise ValueError(f"terrain_edge_margin must be >= 0 m, got {cfg.terrain_edge_margin}")
     if cfg.episode_length <= 0:

@@ -172,7 +172,8 @@ class TeamCarryEnv:
     def reset(self, key) -> tuple[EnvState, dict]:
         W, N, cc = self.num_envs, self.num_robots, self.cfg.curriculum
         key, k_lvl, k_cmd, k_push, k_reset, k_t = jax.random.split(key, 6)
-        terrain_level = jax.random.randint(k_lvl, (W,), 0, min(cc.initial_max_level, self.num_levels - 1) + 1)
+        top = min(cc.initial_max_level, self.num_levels - 1)
+        terrain_level = jax.random.randint(k_lvl, (W,), min(cc.initial_min_level, top), top + 1)
         cc_cmd = self.cfg.commands
         start_level = cc_cmd.initial_level if cc_cmd.curriculum else cc_cmd.num_levels - 1
         command_level = jnp.full((W,), start_level, dtype=jnp.int32)

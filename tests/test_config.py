@@ -31,6 +31,17 @@ def test_bad_overrides_name_the_problem(path, value, message):
         override(EnvConfig(), path, value)
 
 
+@pytest.mark.parametrize("overrides, message", [
+    ({"curriculum.initial_min_level": "2", "curriculum.initial_max_level": "1"}, "initial_min_level <= initial_max"),
+    ({"terrain_edge_margin": "-1"}, "terrain_edge_margin must be >= 0"),
+])
+def test_bad_environment_values_are_one_error(overrides, message):
+    from newtoncarry.config import validate_env_config
+
+    with pytest.raises(ValueError, match=message):
+        validate_env_config(scenario(overrides=overrides))
+
+
 def test_overrides_are_saved_with_the_run(tmp_path):
     kwargs = dict(robots=2, envs=4, overrides=parse_overrides(["rewards.tracking_sigma=0.25"]))
     save_scenario(str(tmp_path), **kwargs)

@@ -50,6 +50,7 @@ def test_the_quick_suite_writes_every_experiment_with_finite_metrics(quick_suite
     phases = results["tracking"]["phases"]
     assert len(phases) == 2 and all(set(PHASE_KEYS) <= set(p) for p in phases)
     assert phases[1]["command"] == [0.3, 0.3, 0.0]
+    assert results["tracking"]["counted_worlds"] == 4  # every world starts on the full-height row
     assert all(set(PUSH_KEYS) <= set(r) for r in results["disturbance"]["runs"])
     cells = results["generalization"]["cells"]
     assert cells and all(set(CELL_KEYS) <= set(c) and 0.0 <= c["survival"] <= 1.0 for c in cells)
