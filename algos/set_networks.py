@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 
 from algos.networks import Networks, Obs, ScanEncoders, actor_critic_functions
-from newtoncarry.robot import NUM_JOINTS
+from newtoncarry.joints import NUM_JOINTS
 
 SET_ARCHS = ("set", "decentralized")
 SET_MIXINGS = ("attention", "pool")

@@ -219,7 +219,7 @@ def bench_env_bare(env, repeats, steps=24):
     import jax.numpy as jnp
 
     from algos.networks import make_networks
-    from newtoncarry.robot import NUM_JOINTS
+    from newtoncarry.joints import NUM_JOINTS
 
     nets = make_networks(action_dim=env.action_dim)
     key = jax.random.PRNGKey(0)
@@ -337,7 +337,6 @@ def device_name(device) -> str:
 
 def peak_memory() -> dict:
     import jax
-    import warp as wp
 
     out = {}
     try:
@@ -346,6 +345,8 @@ def peak_memory() -> dict:
     except Exception:  # noqa: BLE001 - CPU backends may not report memory
         pass
     try:
+        import warp as wp  # absent from a JAX-only run (eval.profile_iteration --update-only)
+
         dev = wp.get_cuda_device() if wp.is_cuda_available() else None
         if dev is not None and wp.is_mempool_enabled(dev):
             out["warp_peak_bytes"] = int(wp.get_mempool_used_mem_high(dev))

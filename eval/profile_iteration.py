@@ -23,6 +23,11 @@ call that compiles and warms it up. A piece is timed for one iteration's worth o
                scan; ``normalizer_update``;
 ``shares``     each piece over its whole (the ``iteration`` medians).
 
+``--update-only --policy DIR`` times the update alone, with no simulator (it runs where Warp is
+absent): the rollout is ``SyntheticObsEnv``'s random observations shaped like DIR's policy, so
+only the ``update`` pieces and its memory mean anything; the PPO config is the policy's, then
+``--ppo-set``.
+
 The fixed actions are N(0, std) draws at the policy's initial std, so the physics meets the
 load an untrained policy gives it (a standing team takes far fewer solver iterations, see
 ``eval.bench``); ``physics`` and ``env_step`` start every call from the simulator state the
@@ -54,6 +59,33 @@ HOST_READS = {
     "iteration_counter": "int(ts.iteration)",
     "update_metrics": "jax.device_get of the update's metrics (runner's scalar read)",
 }
+
+
+class SyntheticObsEnv:
+    """Random observations, rewards and episode ends of a policy's shapes (the env protocol of
+    ``ppo.make_rollout``): a batch for timing the update where no simulator runs. About one
+    world in 100 ends its episode each step, a fifth of them by the time limit."""
+
+    def __init__(self, num_envs: int, obs_shapes: dict, action_dim: int):
+        self.num_envs, self.action_dim = num_envs, action_dim
+        self.obs_shapes = {k: tuple(v) for k, v in obs_shapes.items()}
+
+    def _obs(self, key):
+        import jax
+
+        keys = jax.random.split(key, len(self.obs_shapes))
+        return {k: jax.random.normal(kk, (self.num_envs, *s)) for kk, (k, s) in zip(keys, self.obs_shapes.items())}
+
+    def reset(self, key):
+        return key, self._obs(key)
+
+    def step(self, key, action):
+        import jax
+
+        key, obs_key, reward_key, end_key = jax.random.split(key, 4)
+        obs, end = self._obs(obs_key), jax.random.uniform(end_key, (self.num_envs,))
+        reward = jax.random.normal(reward_key, (self.num_envs,))
+        return key, obs, reward, end < 0.008, (end >= 0.008) & (end < 0.01), {"final_obs": obs}
 
 
 def median_seconds(fn: Callable, *args, repeats: int, before: Callable | None = None) -> float:
@@ -254,14 +286,18 @@ def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -
     }
 
 
-def shares(it: dict, roll: dict, upd: dict) -> dict:
-    """Each piece over the whole it belongs to (E x M minibatch gradients and optimizer steps)."""
+def shares(it: dict, roll: dict | None, upd: dict) -> dict:
+    """Each piece over the whole it belongs to (E x M minibatch gradients and optimizer steps);
+    with no ``roll`` (``--update-only``), the update's pieces only."""
     n, rollout_s, update_s = upd["minibatches"], it["rollout_s"], it["update_s"]
-    return {
+    rollout = {} if roll is None else {
         "update_of_rollout_and_update": update_s / (rollout_s + update_s),
-        "host_reads_of_iteration": it["host_reads_s"] / it["iteration_s"],
         **{f"{k}_of_rollout": roll[f"{k}_s"] / rollout_s
            for k in ("physics", "env_step", "policy_forward", "action_sampling")},
+    }
+    return {
+        **rollout,
+        "host_reads_of_iteration": it["host_reads_s"] / it["iteration_s"],
         "gae_of_update": upd["gae_s"] / update_s,
         "minibatch_grads_of_update": n * upd["minibatch_grad_s"] / update_s,
         "optimizer_steps_of_update": n * upd["optimizer_step_s"] / update_s,
@@ -270,18 +306,23 @@ def shares(it: dict, roll: dict, upd: dict) -> dict:
 
 
 def table(out: dict) -> str:
-    it, roll, upd, sh = out["iteration"], out["rollout"], out["update"], out["shares"]
-    n, T = upd["minibatches"], roll["steps"]
-    hs = out["host_syncs"]
+    it, roll, upd, sh = out["iteration"], out.get("rollout"), out["update"], out["shares"]
+    n, hs = upd["minibatches"], out["host_syncs"]
     rows = [
         ("iteration (runner loop)", it["iteration_s"], ""),
         ("  rollout (make_rollout)", it["rollout_s"], f"{it['rollout_s'] / it['iteration_s']:.1%} of iteration"),
+    ]
+    T = None if roll is None else roll["steps"]
+    rows += [] if roll is None else [
         (f"    physics (fns.step x {T})", roll["physics_s"], f"{sh['physics_of_rollout']:.1%} of rollout"),
         (f"    env step (x {T}, physics in it)", roll["env_step_s"], f"{sh['env_step_of_rollout']:.1%} of rollout"),
         (f"    policy forward (x {T})", roll["policy_forward_s"], f"{sh['policy_forward_of_rollout']:.1%} of rollout"),
         (f"    action sampling (x {T})", roll["action_sampling_s"],
          f"{sh['action_sampling_of_rollout']:.1%} of rollout"),
-        ("  update (make_update)", it["update_s"], f"{sh['update_of_rollout_and_update']:.1%} of rollout + update"),
+    ]
+    rows += [
+        ("  update (make_update)", it["update_s"],
+         "" if roll is None else f"{sh['update_of_rollout_and_update']:.1%} of rollout + update"),
         ("    GAE", upd["gae_s"], f"{sh['gae_of_update']:.1%} of update"),
         (f"    minibatch grad (x {n})", n * upd["minibatch_grad_s"],
          f"{sh['minibatch_grads_of_update']:.1%} of update"),
@@ -293,7 +334,9 @@ def table(out: dict) -> str:
     ]
     lines = [f"{'piece':<40} {'ms':>10}  share"] + [f"{name:<40} {1e3 * s:>10.2f}  {share}" for name, s, share in rows]
     rc = out["recompilations"]
-    lines.append(f"{it['samples_per_s']:.0f} samples/s; {rc['backend_compiles']} compilations and "
+    speed = (f"update of {it['samples_per_iteration']} samples" if roll is None
+             else f"{it['samples_per_s']:.0f} samples/s")
+    lines.append(f"{speed}; {rc['backend_compiles']} compilations and "
                  f"{rc['jaxpr_traces']} traces in {rc['steady_state_iterations']} steady-state iterations")
     return "\n".join(lines)
 
@@ -307,34 +350,57 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--ppo-set", action="append", default=[], metavar="PATH=VALUE", dest="ppo_overrides",
                    help="override a PPOConfig field as scenarios.train does (repeatable)")
+    p.add_argument("--update-only", action="store_true",
+                   help="time the update alone on random observations shaped like --policy's (no simulator)")
+    p.add_argument("--policy", default=None, help="with --update-only: the policy folder whose shapes and PPO "
+                   "config to use (its parameters are not used)")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
+    if args.update_only != (args.policy is not None):
+        p.error("--update-only and --policy go together")
 
     import jax
 
     from algos import ppo
-    from eval.bench import device_name, peak_memory, versions, write_json
-    from newtoncarry.env import TeamCarryEnv
-    from scenarios.teams import scenario
+    from eval.bench import peak_memory, versions, write_json
     from scenarios.train import parse_overrides, ppo_config
 
     def jit(f):
         return jax.jit(f, compiler_options=compiler_options)
 
+    overrides = parse_overrides(args.ppo_overrides)
+    command = " ".join(["python -m eval.profile_iteration", *(sys.argv[1:] if argv is None else argv)])
     t0 = time.perf_counter()
-    env = TeamCarryEnv(scenario(robots=args.robots, envs=args.worlds, device=args.device))
+    if args.update_only:
+        from algos.policy_file import PolicyFileError, load_policy
+
+        try:
+            policy = load_policy(args.policy)
+        except PolicyFileError as e:
+            p.error(str(e))
+        env = SyntheticObsEnv(args.worlds, policy.meta["env"]["obs_shapes"], policy.meta["env"]["action_dim"])
+        config = ppo_config(args.worlds, "per_robot", overrides, base=policy.config)
+        robots, device, graph_mode = policy.num_robots, jax.devices()[0].device_kind, None
+    else:
+        from eval.bench import device_name
+        from newtoncarry.env import TeamCarryEnv
+        from scenarios.teams import scenario
+
+        env = TeamCarryEnv(scenario(robots=args.robots, envs=args.worlds, device=args.device))
+        config = ppo_config(args.worlds, "per_robot", overrides)
+        robots, device, graph_mode = args.robots, device_name(args.device), env.fns.graph_mode.name
     build_s = time.perf_counter() - t0
-    config = ppo_config(args.worlds, "per_robot", parse_overrides(args.ppo_overrides))
     networks = ppo.make_networks_from_config(config, env.action_dim)
-    out = {"command": " ".join(["python -m eval.profile_iteration", *(sys.argv[1:] if argv is None else argv)]),
-           "robots": args.robots, "worlds": args.worlds, "device": device_name(args.device),
-           "jax_device": jax.devices()[0].device_kind, "versions": versions(), "graph_mode": env.fns.graph_mode.name,
-           "repeats": args.repeats, "ppo": config.to_dict(), "build_s": build_s, "host_reads": HOST_READS}
+    out = {"command": command, "robots": robots, "worlds": args.worlds, "device": device,
+           "jax_device": jax.devices()[0].device_kind, "versions": versions(), "graph_mode": graph_mode,
+           "update_only": args.update_only, "repeats": args.repeats, "ppo": config.to_dict(), "build_s": build_s,
+           "host_reads": HOST_READS}
     iteration, state = profile_iterations(env, config, networks, args.repeats, jit)
     out.update(iteration)
-    out["rollout"] = profile_rollout(env, config, networks, state, args.repeats, jit)
+    if not args.update_only:
+        out["rollout"] = profile_rollout(env, config, networks, state, args.repeats, jit)
     out["update"] = profile_update(config, networks, state, args.repeats, jit)
-    out["shares"] = shares(out["iteration"], out["rollout"], out["update"])
+    out["shares"] = shares(out["iteration"], out.get("rollout"), out["update"])
     out["memory"] = peak_memory()
     print(table(out), flush=True)
     if args.json:

@@ -81,7 +81,7 @@ def random_target_team(robots: int, terrain: str, worlds: int, action_std: float
     pad of its top level (``"top"``, at the highest cell under the team, so it drops onto the
     cells), and a function that draws joint targets as an untrained policy would (default pose
     + action scale x N(0, std)): ``(cfg, sim, spawn, draw_targets)``."""
-    from newtoncarry.robot import NUM_JOINTS, NUM_LEG_JOINTS
+    from newtoncarry.joints import NUM_JOINTS, NUM_LEG_JOINTS
     from newtoncarry.sim import TeamSim
     from scenarios.teams import scenario
 

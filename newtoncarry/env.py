@@ -34,7 +34,8 @@ from .config import EnvConfig, replace, validate_env_config
 from .frames import GRAVITY, quat_rotate_inverse
 from . import metrics
 from .metrics import WALK_SUMS
-from .robot import NUM_JOINTS, NUM_LEG_JOINTS, effort_limits
+from .joints import NUM_JOINTS, NUM_LEG_JOINTS
+from .robot import effort_limits
 from .sim import MixedTeamSim, TeamSim
 from .terrain import SPAWN_PAD
 

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import warp as wp
 
+from . import joints
 from . import robot as rb
 
-NUM_JOINTS = wp.constant(rb.NUM_JOINTS)  # actuated joints per robot, as a kernel constant
+NUM_JOINTS = wp.constant(joints.NUM_JOINTS)  # actuated joints per robot, as a kernel constant
 
 @wp.kernel
 def write_targets_kernel(

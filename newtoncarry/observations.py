@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from .config import EnvConfig
 from .frames import GRAVITY, quat_rotate_inverse
 from .heightscan import SCAN_X, SCAN_Y
-from .robot import NUM_JOINTS
+from .joints import NUM_JOINTS
 
 
 class ObsInputs(NamedTuple):

@@ -38,15 +38,8 @@ import warp as wp
 import newton
 
 from .config import RobotConfig
+from .joints import LEG_NAMES, NUM_JOINTS, NUM_LEG_JOINTS
 
-LEG_NAMES = ("LF", "RF", "LH", "RH")
-LEG_JOINTS = ("HAA", "HFE", "KFE")
-ARM_JOINTS = ("arm_yaw", "arm_pitch", "arm_roll", "arm_elbow")
-JOINT_NAMES = tuple(f"{leg}_{j}" for leg in LEG_NAMES for j in LEG_JOINTS) + ARM_JOINTS
-"""The 16 actuated joints of one robot, in action/observation order."""
-NUM_JOINTS = len(JOINT_NAMES)
-NUM_LEG_JOINTS = 12
-NUM_FEET = 4
 
 FOOT_RADIUS = 0.03
 

@@ -48,7 +48,7 @@ from . import warp_setup
 from .builder import build_scene
 from .config import ModelConfig
 from .heightscan import SCAN_X, SCAN_Y, HeightScanner
-from .robot import NUM_JOINTS
+from .joints import NUM_JOINTS
 from .terrain import TerrainGrid
 
 

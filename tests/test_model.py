@@ -12,6 +12,7 @@ import newton
 from newtoncarry import robot as rb
 from newtoncarry.config import ModelConfig, RobotConfig, SimConfig, TeamConfig, TerrainConfig
 from newtoncarry.heightscan import HeightScanner, SCAN_X, SCAN_Y
+from newtoncarry.joints import JOINT_NAMES, NUM_JOINTS
 from newtoncarry.sim import TeamSim
 from newtoncarry.terrain import build_terrain, difficulty
 
@@ -35,7 +36,7 @@ def test_robot_has_16_actuated_joints_and_anymal_mass():
     model = b.finalize(device="cpu")
     assert len(h.joints) == 17  # free root + 16
     assert model.joint_dof_count == 6 + 16
-    assert [lbl.split("/")[1] for lbl in model.joint_label[1:]] == list(rb.JOINT_NAMES)
+    assert [lbl.split("/")[1] for lbl in model.joint_label[1:]] == list(JOINT_NAMES)
     masses = dict(zip(model.body_label, model.body_mass.numpy()))
     anymal = sum(m for name, m in masses.items() if "arm" not in name)
     assert anymal == pytest.approx(44.97, abs=0.01)
@@ -165,7 +166,7 @@ def test_heavier_payload_raises_arm_torques_and_push_sets_velocity():
     assert r["payload_mass"].tolist() == [5.0, 25.0]
     # The tip stands straight above the pitch joint, so the payload's weight loads the
     # elbow (0.21 m lever): 10 kg more per arm is about 20 N m more.
-    elbow = np.abs(r["joint_tau"][:, :, rb.JOINT_NAMES.index("arm_elbow")]).mean(axis=1)
+    elbow = np.abs(r["joint_tau"][:, :, JOINT_NAMES.index("arm_elbow")]).mean(axis=1)
     assert elbow[1] > elbow[0] + 10.0
     # net arm force holds each payload's weight
     assert r["payload_force"][:, 2] == pytest.approx([5.0 * 9.81, 25.0 * 9.81], rel=0.1)
@@ -188,7 +189,7 @@ def test_light_and_heavy_payloads_stay_finite_far_from_the_origin():
     assert mw.body_subtreemass.numpy()[:, L.payload_mj_body].tolist() == masses
     rng = np.random.default_rng(0)
     for _ in range(60):
-        sim.set_inputs(targets=np.tile(sim.default_q, (4, 2, 1)) + 0.25 * rng.normal(size=(4, 2, rb.NUM_JOINTS)))
+        sim.set_inputs(targets=np.tile(sim.default_q, (4, 2, 1)) + 0.25 * rng.normal(size=(4, 2, NUM_JOINTS)))
         sim.step()
     hinge = sim.numpy_readout()["hinge_error"]
     assert np.all(np.isfinite(hinge)) and hinge.max() < 0.01

@@ -4,6 +4,9 @@ repeat), reports every piece, and sees no compilation in steady-state iterations
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -11,6 +14,8 @@ import pytest
 
 from eval import profile_iteration
 from tests.toy_env import FAST_COMPILE, TINY_PPO_SET as TINY
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def test_compilation_counter_sees_a_new_program_and_not_a_cached_one():
@@ -41,3 +46,40 @@ def test_profile_json_has_every_piece_positive_and_no_steady_state_compilation(t
     assert shares["physics_of_rollout"] == pytest.approx(out["rollout"]["physics_s"] / it["rollout_s"])
     # the runner's reads: rollout metrics, the iteration counter, update metrics
     assert out["host_syncs"]["transfers_per_iteration"] == 3 and out["host_syncs"]["arrays_per_iteration"] > 3
+
+
+UPDATE_ONLY_SCRIPT = """
+import json, sys
+for name in ("warp", "newton", "mujoco", "mujoco_warp"):
+    sys.modules[name] = None  # the GPU machine before its simulation stack is installed
+from eval import profile_iteration
+from tests.toy_env import FAST_COMPILE, TINY_PPO_SET
+argv = ["--update-only", "--policy", "policies/n2_flat", "--worlds", "2", "--repeats", "1", "--json", sys.argv[1]]
+profile_iteration.main(argv + [a for s in TINY_PPO_SET for a in ("--ppo-set", s)], compiler_options=FAST_COMPILE)
+"""
+
+
+def test_update_only_times_the_update_without_the_simulator(tmp_path):
+    """``--update-only`` imports no simulator package and times the update of a batch shaped
+    like the policy's (N = 2: proprio 6 + 58 x 2, the scans [2, 24, 12])."""
+    path = tmp_path / "update.json"
+    proc = subprocess.run([sys.executable, "-c", UPDATE_ONLY_SCRIPT, str(path)], cwd=REPO, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(path.read_text())
+    assert out["update_only"] and out["robots"] == 2 and "rollout" not in out and out["graph_mode"] is None
+    assert out["ppo"]["network"]["hidden_sizes"] == [32, 32]  # the policy's config, then --ppo-set
+    for key, value in out["update"].items():
+        assert value > 0, (key, value)
+    assert out["update"]["minibatches"] == 4 and out["iteration"]["samples_per_iteration"] == 4 * 2
+    assert out["shares"]["minibatch_grads_of_update"] > 0.1
+    assert "physics_of_rollout" not in out["shares"]
+
+
+def test_update_only_needs_a_readable_policy(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        profile_iteration.main(["--update-only", "--policy", str(tmp_path)])
+    assert "is not a policy folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        profile_iteration.main(["--update-only"])
+    assert "--update-only and --policy go together" in capsys.readouterr().err
