@@ -200,7 +200,8 @@ def test_a_team_past_the_terrain_edge_is_truncated_not_terminated(env):
     edged.terrain_bounds = jnp.asarray(np.asarray(env.tile_centers[0, 0]) + np.array([[1.0, 1.0], [50.0, 50.0]]),
                                        jnp.float32)
     state, _ = edged.reset(jax.random.PRNGKey(5))
-    state, obs, reward, terminated, truncated, info = jax.jit(edged.step)(state, jnp.zeros((2, 32)))
-    assert truncated.tolist() == [True, True] and terminated.tolist() == [False, False]
-    assert info[LEFT_TERRAIN].tolist() == [1.0, 1.0] and state.t.tolist() == [0, 0]
+    state, obs, reward, terminated, truncated, info = jax.jit(edged.step)(state, jnp.zeros((env.num_envs, env.action_dim)))
+    W = env.num_envs
+    assert truncated.tolist() == [True] * W and terminated.tolist() == [False] * W
+    assert info[LEFT_TERRAIN].tolist() == [1.0] * W and state.t.tolist() == [0] * W
     assert env.terrain_bounds is None  # the default flat grid is a ground plane
