@@ -11,7 +11,7 @@ import pytest
 from newtoncarry import rewards as rw
 from newtoncarry.config import CommandConfig, CurriculumConfig, RewardConfig
 from newtoncarry.frames import quat_rotate_inverse
-from newtoncarry.env import (curriculum_tracking, total_reward, update_command_level,
+from newtoncarry.env import (column_level_weights, curriculum_tracking, total_reward, update_command_level,
                              update_terrain_level)
 
 W, N = 1, 2
@@ -153,6 +153,15 @@ def test_terrain_curriculum_promotes_and_demotes():
     new = update_terrain_level(level, travelled, commanded, done, cfg, num_levels=10)
     # 90 % -> up, 60 % -> stays, 40 % -> down, floor at 0, ceiling at 9, too short a command keeps
     assert new.tolist() == [4, 3, 2, 0, 9, 3]
+
+
+def test_the_curriculum_log_gives_each_tile_type_its_worlds_mean_level():
+    mixed = ("flat", "rough", "stairs_up", "stairs_down")
+    level = jnp.array([1, 2, 3, 4, 5, 6], jnp.float32)  # world i stands on column i % 4
+    got = {name: float(w @ level) for name, w in column_level_weights(mixed, 6).items()}
+    assert got == {"flat": 3.0, "rough": 4.0, "stairs_up": 3.0, "stairs_down": 4.0}
+    assert list(column_level_weights(mixed, 2)) == ["flat", "rough"]  # types without a world are left out
+    assert column_level_weights(("rough",), 6) == {}  # one type: the overall mean says it all
 
 
 def test_motionless_tracking_baseline_matches_sampling():
