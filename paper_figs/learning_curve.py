@@ -1,6 +1,7 @@
 """A run's learning curve from its ``metrics.csv``: the payload's velocity RMSE against the
 command [m/s, rad/s] next to what a motionless team scores on the same commands, the distance
-travelled along the command against the commanded one, and the paper's Figs. 4 (mean
+travelled along the command against the commanded one (with the terrain level it promotes,
+per tile type on a mixed grid), and the paper's Figs. 4 (mean
 velocity-tracking reward against its motionless value) and 6 (mean total reward), with the
 command level and the episode length, per PPO iteration.
 
@@ -49,6 +50,21 @@ def read_columns(path: str, names: list[str]) -> dict[str, list[float]]:
                 value = row.get(n, "")
                 out[n].append(float(value) if value not in ("", None) else float("nan"))
     return out
+
+
+TERRAIN_LEVEL = "curriculum/terrain_level"
+
+
+def terrain_level_series(path: str) -> dict[str, list[float]]:
+    """``{label: per-iteration mean terrain level}``: the overall mean, and one per tile type where
+    the run logged them (``curriculum/terrain_level/<type>``); empty for a run that never left
+    level 0 (flat ground), whose panel would only show a line at zero."""
+    with open(path) as f:
+        names = [n for n in (csv.DictReader(f).fieldnames or []) if n.startswith(TERRAIN_LEVEL)]
+    cols = read_columns(path, names)
+    if not any(np.nan_to_num(v).any() for v in cols.values()):
+        return {}
+    return {("all tiles" if n == TERRAIN_LEVEL else n[len(TERRAIN_LEVEL) + 1:]): v for n, v in cols.items()}
 
 
 def plot_defined(ax, x, y, *args, **kwargs):
@@ -106,6 +122,14 @@ def main(argv=None):
     ax.axhline(1.0, color="k", ls=":", lw=1)
     ax.set(xlabel="PPO iteration", ylabel="distance along the command / commanded", ylim=(-0.1, 1.2),
            title="distance travelled against commanded (median of 15 it.)")
+    terrain = terrain_level_series(args.metrics)
+    if terrain:  # the distance ratio is what promotes a team to the next terrain row
+        rows = ax.twinx()
+        for label, levels in terrain.items():
+            plot_defined(rows, it, levels, lw=2 if label == "all tiles" else 1, label=label,
+                         color="k" if label == "all tiles" else None, alpha=0.8)
+        rows.set_ylabel("mean terrain level (row)")
+        rows.legend(loc="lower right", fontsize=7, title="terrain level", title_fontsize=7)
     ax = axes[1, 0]
     ax.plot(it, cols["tracking"], label="tracking")
     # What a team that never moves scores at the logged mean command level (exact while

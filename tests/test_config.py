@@ -71,3 +71,19 @@ def test_learning_curve_baseline_uses_the_runs_own_sigma(tmp_path):
     assert run_env_config(str(metrics)).rewards.tracking_sigma == 0.25  # no scenario.json: defaults
     save_scenario(str(tmp_path), robots=2, envs=4, overrides={"rewards.tracking_sigma": "1"})
     assert run_env_config(str(metrics)).rewards.tracking_sigma == 1.0
+
+
+def test_learning_curve_plots_the_terrain_level_per_tile_type_and_skips_flat_runs(tmp_path):
+    from paper_figs import learning_curve
+
+    mixed = tmp_path / "mixed.csv"
+    mixed.write_text("step,curriculum/terrain_level,curriculum/terrain_level/flat,curriculum/terrain_level/rough\n"
+                     "1,0.0,0.0,0.0\n2,1.5,2.0,1.0\n")
+    assert learning_curve.terrain_level_series(str(mixed)) == {
+        "all tiles": [0.0, 1.5], "flat": [0.0, 2.0], "rough": [0.0, 1.0]}
+    flat = tmp_path / "flat.csv"
+    flat.write_text("step,curriculum/terrain_level\n1,0.0\n2,0.0\n")
+    assert learning_curve.terrain_level_series(str(flat)) == {}  # a line at zero says nothing
+    out = tmp_path / "curve.png"  # a real run with a terrain curriculum draws the panel
+    learning_curve.main(["policies/training/n4_rough/metrics.csv", "--out", str(out)])
+    assert out.stat().st_size > 10_000
