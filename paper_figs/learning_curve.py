@@ -123,7 +123,7 @@ def main(argv=None):
     ax.set(xlabel="PPO iteration", ylabel="distance along the command / commanded", ylim=(-0.1, 1.2),
            title="distance travelled against commanded (median of 15 it.)")
     terrain = terrain_level_series(args.metrics)
-    if terrain:  # the distance ratio is what promotes a team to the next terrain row
+    if terrain:  # covering most of the commanded distance is what promotes a team a row
         rows = ax.twinx()
         for label, levels in terrain.items():
             plot_defined(rows, it, levels, lw=2 if label == "all tiles" else 1, label=label,
