@@ -87,7 +87,7 @@ class TeamCarryEnv:
         self.tile_centers = jnp.asarray(grid.tile_centers, dtype=jnp.float32)
         self.num_levels, self.num_columns = grid.tile_centers.shape[:2]
         self.terrain_column = jnp.arange(W, dtype=jnp.int32) % self.num_columns
-        self.column_level_weights = column_level_weights(grid.columns, W)
+        self.column_level_weights = column_level_weights(grid.columns, np.asarray(self.terrain_column))
         #: xy box the payload and bases must stay in (``terrain_edge_margin``); None on a ground plane
         self.terrain_bounds = None if grid.is_flat else terrain_bounds(grid, cfg.terrain_edge_margin)
         self.reward_names = tuple(rw.active_terms(cfg.rewards))
@@ -512,14 +512,14 @@ def update_command_level(level, mean_tracking, done, cfg):
     return jnp.clip(level + up.astype(jnp.int32) - down.astype(jnp.int32), 0, cfg.num_levels - 1)
 
 
-def column_level_weights(columns: tuple[str, ...], num_envs: int) -> dict[str, jnp.ndarray]:
+def column_level_weights(columns: tuple[str, ...], terrain_column: np.ndarray) -> dict[str, jnp.ndarray]:
     """``{tile type: [W] weights}`` whose dot product with the worlds' terrain levels is the mean
-    level of that type's worlds (world i stands on column ``i % len(columns)``). A mixed grid's
-    overall mean hides which type holds the teams back, so the curriculum logs one per type;
-    empty for a one-type grid, and types with no world are left out."""
+    level of that type's worlds (``terrain_column[i]``: world i's column). A mixed grid's overall
+    mean hides which type holds the teams back, so the curriculum logs one per type; empty for a
+    one-type grid, and types with no world are left out."""
     if len(columns) < 2:
         return {}
-    on_column = np.arange(len(columns))[:, None] == np.arange(num_envs)[None, :] % len(columns)
+    on_column = np.arange(len(columns))[:, None] == np.asarray(terrain_column)[None, :]
     return {name: jnp.asarray(row / row.sum(), jnp.float32) for name, row in zip(columns, on_column) if row.any()}
 
 

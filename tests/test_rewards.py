@@ -157,11 +157,12 @@ def test_terrain_curriculum_promotes_and_demotes():
 
 def test_the_curriculum_log_gives_each_tile_type_its_worlds_mean_level():
     mixed = ("flat", "rough", "stairs_up", "stairs_down")
-    level = jnp.array([1, 2, 3, 4, 5, 6], jnp.float32)  # world i stands on column i % 4
-    got = {name: float(w @ level) for name, w in column_level_weights(mixed, 6).items()}
+    level = jnp.array([1, 2, 3, 4, 5, 6], jnp.float32)
+    column = np.arange(6) % 4  # as the env assigns them
+    got = {name: float(w @ level) for name, w in column_level_weights(mixed, column).items()}
     assert got == {"flat": 3.0, "rough": 4.0, "stairs_up": 3.0, "stairs_down": 4.0}
-    assert list(column_level_weights(mixed, 2)) == ["flat", "rough"]  # types without a world are left out
-    assert column_level_weights(("rough",), 6) == {}  # one type: the overall mean says it all
+    assert list(column_level_weights(mixed, np.array([0, 1]))) == ["flat", "rough"]  # no world: left out
+    assert column_level_weights(("rough",), np.zeros(6, int)) == {}  # one type: the overall mean says it all
 
 
 def test_motionless_tracking_baseline_matches_sampling():
