@@ -365,6 +365,8 @@ def make_networks(
         raise ValueError(f"encoder_mode must be one of {ENCODER_MODES}, got {encoder_mode!r}")
     if matmul_dtype not in MATMUL_DTYPES:
         raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got {matmul_dtype!r}")
+    if conv_impl not in CONV_IMPLS:
+        raise ValueError(f"conv_impl must be one of {CONV_IMPLS}, got {conv_impl!r}")
     trunk_kw = dict(
         encoder_mode=encoder_mode,
         conv_channels=tuple(conv_channels),

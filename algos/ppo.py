@@ -428,6 +428,31 @@ def make_loss(config: PPOConfig, networks: Networks) -> Callable:
     return loss_fn
 
 
+def validate_ppo_config(config: PPOConfig, worlds_per_size=None, num_devices: int = 1) -> None:
+    """One clear ``ValueError`` for a PPO config that cannot train: a count or rate out of range,
+    unknown network options, or (with ``worlds_per_size``, ``{N: W_N}``) a rollout batch
+    ``T * W_N`` that does not split into the minibatches over ``num_devices``."""
+    c = config
+    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs"):
+        if getattr(c, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
+    if not (0.0 < c.gamma <= 1.0 and 0.0 <= c.gae_lambda <= 1.0):
+        raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {c.gamma}, {c.gae_lambda}")
+    for name in ("clip_eps", "value_clip_eps", "max_grad_norm", "learning_rate", "lr_factor", "obs_clip"):
+        if not getattr(c, name) > 0.0:
+            raise ValueError(f"{name} must be > 0, got {getattr(c, name)}")
+    if not 0.0 < c.lr_min <= c.lr_max:
+        raise ValueError(f"need 0 < lr_min <= lr_max, got {c.lr_min}, {c.lr_max}")
+    if c.desired_kl is not None and not c.desired_kl > 0.0:
+        raise ValueError(f"desired_kl must be > 0 (or None for a fixed learning rate), got {c.desired_kl}")
+    make_networks_from_config(c, 16)  # the network modules check their own options when built
+    for n, worlds in (worlds_per_size or {}).items():
+        count = c.num_steps * worlds
+        if count % c.num_minibatches or (count // c.num_minibatches) % num_devices:
+            raise ValueError(f"T*W = {c.num_steps}*{worlds} (team size {n}) must split into {c.num_minibatches} "
+                             f"minibatches whose size is a multiple of the {num_devices} devices")
+
+
 def check_team_sizes(config: PPOConfig, sizes) -> None:
     """One clear ``ValueError`` when ``config``'s networks cannot train on several team sizes."""
     arch = config.network.policy_arch

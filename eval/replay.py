@@ -44,17 +44,16 @@ def open_rollout(args: argparse.Namespace, tool: str):
     """``(policy, env, steps)`` from the shared flags: the policy, its :func:`replay_env` and
     the control steps of ``--seconds``. Bad input is one ``SystemExit`` line."""
     from algos.policy_file import PolicyFileError, load_policy
+    from scenarios.play import control_steps
     from scenarios.teams import parse_overrides
 
     overrides = parse_overrides(args.overrides)
     try:
         policy = load_policy(args.policy)
         env = replay_env(policy, args.device, overrides)
+        steps = control_steps(args.seconds, env.dt)
     except (PolicyFileError, ValueError) as e:
         raise SystemExit(f"{tool}: {e}") from None
-    steps = int(round(args.seconds / env.dt))
-    if steps < 1:
-        raise SystemExit(f"{tool}: --seconds {args.seconds} is shorter than one control step ({env.dt} s)")
     return policy, env, steps
 
 

@@ -40,9 +40,9 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
     import jax.numpy as jnp
 
     from newtoncarry.env import TERMINATIONS, walking_increments
-    from scenarios.play import rollout
+    from scenarios.play import control_steps, rollout
 
-    W, steps = env.num_envs, int(round(seconds / env.dt))
+    W, steps = env.num_envs, control_steps(seconds, env.dt)
     if env.cfg.random_initial_time:
         raise ValueError("evaluate needs random_initial_time off, so that every episode starts at t = 0")
 

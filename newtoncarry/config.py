@@ -479,6 +479,12 @@ def validate_env_config(cfg: EnvConfig) -> None:
         raise ValueError(f"terrain_edge_margin must be >= 0 m, got {cfg.terrain_edge_margin}")
     if cfg.episode_length <= 0:
         raise ValueError(f"episode_length must be > 0, got {cfg.episode_length}")
+    if cfg.rewards.tracking_sigma <= 0.0:
+        raise ValueError(f"rewards.tracking_sigma must be > 0 (exp(-err^2 / sigma)), got {cfg.rewards.tracking_sigma}")
+    if not 0.0 < cfg.rewards.soft_torque_limit <= 1.0:
+        raise ValueError(f"rewards.soft_torque_limit must be in (0, 1], got {cfg.rewards.soft_torque_limit}")
+    if cfg.rewards.feet_air_time_target < 0.0:
+        raise ValueError(f"rewards.feet_air_time_target must be >= 0 s, got {cfg.rewards.feet_air_time_target}")
     if cfg.rewards.per_robot_reduction not in ("mean", "sum"):
         raise ValueError(f"per_robot_reduction must be 'mean' or 'sum', got {cfg.rewards.per_robot_reduction!r}")
     if cfg.commands.min_lin_speed < 0.0:

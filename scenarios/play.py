@@ -46,6 +46,14 @@ def policy_env(policy, envs: int, device: Optional[str] = None, overrides: Optio
     return TeamCarryEnv(cfg)
 
 
+def control_steps(seconds: float, dt: float) -> int:
+    """The control steps in ``seconds`` (``ValueError`` for less than one)."""
+    steps = int(round(seconds / dt))
+    if steps < 1:
+        raise ValueError(f"{seconds} s is shorter than one control step ({dt} s)")
+    return steps
+
+
 def rollout(policy, env, steps: int, command_at: Optional[Callable[[int], Optional[Sequence[float]]]] = None,
             seed: int = 0, on_step: Optional[Callable] = None):
     """Run ``policy`` deterministically for ``steps`` control steps of ``env``.
@@ -96,9 +104,9 @@ def main(argv=None):
         policy = load_policy(args.policy)
         team = {} if args.robots is None else {"robots": args.robots}
         env = policy_env(policy, args.envs, args.device, parse_overrides(args.overrides), **team)
+        steps = control_steps(args.seconds, env.dt)
     except (PolicyFileError, ValueError) as e:
         raise SystemExit(f"play: {e}") from None
-    steps = int(round(args.seconds / env.dt))
     command = None if args.command is None else list(args.command)
     with open(args.csv, "w", newline="") as f:
         writer = csv.writer(f)

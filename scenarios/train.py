@@ -148,6 +148,23 @@ def check_init_policy(policy, sizes) -> None:
                              f"this run has --robots {n}") from None
 
 
+def check_run_config(config, env_kwargs: dict, sizes: dict[int, int], num_devices: int) -> None:
+    """``ValueError`` for a run that cannot train: a bad PPO config, a batch that does not split
+    into minibatches, a policy arch for one N on several sizes, or a bad environment config of
+    any team size."""
+    from algos import ppo
+    from newtoncarry.config import validate_env_config
+
+    try:
+        ppo.check_team_sizes(config, sizes)
+    except ValueError as e:
+        raise ValueError(f"--robots: {e} (--policy-arch set)") from None
+    # several devices split the worlds and the update gathers them back, so the global W counts
+    ppo.validate_ppo_config(config, sizes, num_devices)
+    for n, worlds in sizes.items():
+        validate_env_config(scenario(**dict(env_kwargs, robots=n, envs=worlds)))
+
+
 def main(argv=None):
     started = time.perf_counter()
     args = parse_args(argv)
@@ -168,15 +185,17 @@ def main(argv=None):
     ppo_overrides = parse_overrides(args.ppo_overrides, "--ppo-set")
     if args.policy_arch is not None:
         ppo_overrides = {"network.policy_arch": args.policy_arch, **ppo_overrides}
-    config = ppo_config(args.envs, args.encoder, ppo_overrides,
-                        base=None if init_policy is None else init_policy.config)
-    try:
-        ppo.check_team_sizes(config, sizes)
-    except ValueError as e:
-        raise SystemExit(f"--robots: {e} (--policy-arch set)") from None
+    devices = jax.devices()[: args.gpus] if args.gpus else jax.devices()
     robots = list(sizes) if mixed else args.robots[0]
     env_kwargs = dict(robots=robots, terrain=args.terrain, envs=args.envs, device=args.device,
                       terrain_levels=args.terrain_levels, overrides=parse_overrides(args.overrides))
+    try:
+        config = ppo_config(args.envs, args.encoder, ppo_overrides,
+                            base=None if init_policy is None else init_policy.config)
+        # every configuration mistake is one line here, before anything is built or compiled
+        check_run_config(config, env_kwargs, sizes, 1 if mixed else len(devices))
+    except ValueError as e:
+        raise SystemExit(f"scenarios.train: {e}") from None
     if args.terrain != "flat" and env_kwargs["overrides"].get("model.sim.terrain_collider") == "mujoco":
         # MuJoCo Warp's heightfield collider throws teams through the terrain (docs/terrain-contacts.md)
         warnings.warn(f"--terrain {args.terrain} with MuJoCo Warp's heightfield collider: its contacts are unsound "
@@ -187,7 +206,6 @@ def main(argv=None):
         if changed:
             warnings.warn(f"resuming with scenario arguments that differ from the run's: {changed}")
     save_scenario(args.out, **env_kwargs)
-    devices = jax.devices()[: args.gpus] if args.gpus else jax.devices()
     if mixed:
         if args.gpus and args.gpus > 1:
             raise SystemExit(f"--gpus {args.gpus}: mixed-size training runs on one device (one MixedTeamSim)")

@@ -34,6 +34,9 @@ def test_bad_overrides_name_the_problem(path, value, message):
 @pytest.mark.parametrize("overrides, message", [
     ({"curriculum.initial_min_level": "2", "curriculum.initial_max_level": "1"}, "initial_min_level <= initial_max"),
     ({"terrain_edge_margin": "-1"}, "terrain_edge_margin must be >= 0"),
+    ({"rewards.tracking_sigma": "-1"}, "tracking_sigma must be > 0"),
+    ({"rewards.soft_torque_limit": "1.5"}, r"soft_torque_limit must be in \(0, 1\]"),
+    ({"rewards.feet_air_time_target": "-0.1"}, "feet_air_time_target must be >= 0"),
 ])
 def test_bad_environment_values_are_one_error(overrides, message):
     from newtoncarry.config import validate_env_config
@@ -87,3 +90,35 @@ def test_learning_curve_plots_the_terrain_level_per_tile_type_and_skips_flat_run
     out = tmp_path / "curve.png"  # a real run with a terrain curriculum draws the panel
     learning_curve.main(["policies/training/n4_rough/metrics.csv", "--out", str(out)])
     assert out.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"num_minibatches": "0"}, "num_minibatches must be >= 1"),
+    ({"learning_rate": "0"}, "learning_rate must be > 0"),
+    ({"gamma": "1.5"}, "need 0 < gamma <= 1"),
+    ({"lr_min": "0.1", "lr_max": "0.01"}, "need 0 < lr_min <= lr_max"),
+    ({"desired_kl": "-1"}, "desired_kl must be > 0"),
+    ({"conv_impl": "fft"}, "conv_impl must be one of"),
+    ({"num_minibatches": "5"}, r"T\*W = 24\*8 \(team size 2\) must split into 5 minibatches"),
+])
+def test_bad_ppo_values_are_one_error(overrides, message):
+    from algos.ppo import validate_ppo_config
+
+    with pytest.raises(ValueError, match=message):
+        validate_ppo_config(ppo_config(8, "per_robot", overrides), {2: 8})
+    validate_ppo_config(ppo_config(8, "per_robot", {}), {2: 8})  # the defaults pass
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--robots", "7"], "num_robots must be an integer in 2..6, got 7"),
+    (["--set", "rewards.tracking_sigma=-1"], "tracking_sigma must be > 0"),
+    (["--set", "rewards.nope=1"], "RewardConfig has no field 'nope'"),
+    (["--ppo-set", "num_minibatches=5"], "must split into 5 minibatches"),
+    (["--ppo-set", "learning_rate=-1"], "learning_rate must be > 0"),
+])
+def test_train_names_a_bad_configuration_in_one_line_before_building(argv, message, tmp_path):
+    from scenarios import train
+
+    with pytest.raises(SystemExit, match=rf"^scenarios.train: .*{message}"):
+        train.main([*argv, "--out", str(tmp_path / "run")])
+    assert not (tmp_path / "run").exists()  # refused before the run folder (or any model) is made

@@ -88,7 +88,7 @@ def test_a_per_robot_policy_refuses_several_team_sizes(toy, tmp_path):
     per_robot = tiny_config(num_envs=2 * W)
     with pytest.raises(ValueError, match="needs a team-size-agnostic policy_arch"):
         MixedSizeGroup(toy["env"], per_robot, ppo.make_networks_from_config(per_robot, 32), fast_jit)
-    with pytest.raises(SystemExit, match=r"^--robots: mixed-size training \(team sizes \[2, 3\]\) needs a team-size"):
+    with pytest.raises(SystemExit, match=r"^scenarios.train: --robots: mixed-size training \(team sizes \[2, 3\]\) needs a team-size"):
         train.main(["--robots", "2", "3", "--out", str(tmp_path / "run")])
     with pytest.raises(SystemExit, match="does not split evenly over the 2 team sizes"):
         train.main(["--policy-arch", "set", "--robots", "2", "3", "--envs", "3", "--out", str(tmp_path / "run")])

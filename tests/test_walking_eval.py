@@ -52,3 +52,6 @@ def test_play_writes_one_row_per_world_and_step_at_the_fixed_command(untrained_p
         play.main(["--policy", untrained_policy.directory, "--set", "model.team.num_robots=3", "--csv", str(out)])
     with pytest.raises(SystemExit, match="play: no policy folder"):
         play.main(["--policy", str(tmp_path / "missing")])
+    with pytest.raises(SystemExit, match=r"^play: -1.0 s is shorter than one control step \(0.02 s\)"):
+        play.main(["--policy", untrained_policy.directory, "--seconds", "-1", "--csv", str(tmp_path / "no.csv")])
+    assert not (tmp_path / "no.csv").exists()
