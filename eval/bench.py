@@ -389,7 +389,7 @@ def main(argv=None) -> dict:
 
     import warp as wp
 
-    from newtoncarry.config import EnvConfig, ModelConfig, SimConfig, TeamConfig, override
+    from newtoncarry.config import EnvConfig, ModelConfig, SimConfig, TeamConfig, override, validate_model_config
     from newtoncarry.env import TeamCarryEnv
     from newtoncarry.export_mjcf import export_team_mjcf
 
@@ -398,6 +398,10 @@ def main(argv=None) -> dict:
               if v is not None}
     model_cfg = ModelConfig(team=TeamConfig(num_robots=args.robots), num_worlds=args.worlds,
                             sim=SimConfig(device=device, **solver))
+    try:
+        validate_model_config(model_cfg)
+    except ValueError as e:
+        parser.error(str(e))
     results = {"command": " ".join([os.path.basename(sys.executable), "-m", "eval.bench", *sys.argv[1:]]) if argv is None
                else "python -m eval.bench " + " ".join(argv),
                "robots": args.robots, "worlds": args.worlds, "device": device_name(device), "versions": versions(),

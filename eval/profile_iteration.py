@@ -379,15 +379,27 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
         except PolicyFileError as e:
             p.error(str(e))
         env = SyntheticObsEnv(args.worlds, policy.meta["env"]["obs_shapes"], policy.meta["env"]["action_dim"])
-        config = ppo_config(args.worlds, "per_robot", overrides, base=policy.config)
+        try:
+            config = ppo_config(args.worlds, "per_robot", overrides, base=policy.config)
+            ppo.validate_ppo_config(config, {policy.num_robots: args.worlds})
+        except ValueError as e:
+            p.error(str(e))
         robots, device, graph_mode = policy.num_robots, jax.devices()[0].device_kind, None
     else:
         from eval.bench import device_name
         from newtoncarry.env import TeamCarryEnv
         from scenarios.teams import scenario
 
-        env = TeamCarryEnv(scenario(robots=args.robots, envs=args.worlds, device=args.device))
-        config = ppo_config(args.worlds, "per_robot", overrides)
+        from newtoncarry.config import validate_env_config
+
+        try:
+            env_cfg = scenario(robots=args.robots, envs=args.worlds, device=args.device)
+            validate_env_config(env_cfg)
+            config = ppo_config(args.worlds, "per_robot", overrides)
+            ppo.validate_ppo_config(config, {args.robots: args.worlds})
+        except ValueError as e:
+            p.error(str(e))
+        env = TeamCarryEnv(env_cfg)
         robots, device, graph_mode = args.robots, device_name(args.device), env.fns.graph_mode.name
     build_s = time.perf_counter() - t0
     networks = ppo.make_networks_from_config(config, env.action_dim)

@@ -96,6 +96,8 @@ def main(argv=None):
     p.add_argument("--out", default="paper_figs/learning_curve.png")
     p.add_argument("--title", default="")
     args = p.parse_args(argv)
+    if not os.path.isfile(args.metrics):
+        p.error(f"no metrics file {args.metrics!r}")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -104,6 +106,8 @@ def main(argv=None):
     cols = read_columns(args.metrics, COLUMNS + list(WALKING_METRICS))
     cols.update({k: rolling_median(cols[k]) for k in WALKING_METRICS})
     it = cols["step"]
+    if not it:
+        p.error(f"{args.metrics} has no iterations (no rows under its header)")
     fig, axes = plt.subplots(2, 2, figsize=(12, 7))
     # Walking in physical units: a team that stands still scores the dashed lines.
     ax = axes[0, 0]

@@ -70,7 +70,14 @@ def parse_args(argv=None):
     p.add_argument("--gpus", type=int, default=None,
                    help="data-parallel training over this many devices, one simulator of W/G worlds "
                         "each (default: all visible)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    for flag, value, least in (("--iterations", args.iterations, 0), ("--checkpoint-every", args.checkpoint_every, 1),
+                               ("--report-every", args.report_every, 1), ("--gpus", args.gpus, 1)):
+        if value is not None and value < least:
+            p.error(f"{flag} must be >= {least}, got {value}")
+    if args.time_budget is not None and args.time_budget <= 0:
+        p.error(f"--time-budget must be > 0 s, got {args.time_budget}")
+    return args
 
 
 def team_sizes(robots: list[int], envs: int) -> dict[int, int]:

@@ -45,3 +45,11 @@ def test_solver_load_shows_moving_teams_need_more_solver_iterations(tmp_path):
     assert r["standing"]["max_hinge_error_mm"] < 5.0
     assert r["random_targets"]["solver_iterations_mean"] > r["standing"]["solver_iterations_mean"]
     assert r["random_targets"]["ms_per_control_step"] > 0
+
+
+def test_a_bad_team_size_is_one_line(capsys):
+    import pytest
+
+    with pytest.raises(SystemExit):
+        bench.main(["--robots", "9", "--worlds", "2", "--device", "cpu"])
+    assert "num_robots must be an integer in 2..6, got 9" in capsys.readouterr().err

@@ -92,6 +92,19 @@ def test_learning_curve_plots_the_terrain_level_per_tile_type_and_skips_flat_run
     assert out.stat().st_size > 10_000
 
 
+def test_learning_curve_names_a_missing_or_empty_metrics_file(tmp_path, capsys):
+    from paper_figs import learning_curve
+
+    with pytest.raises(SystemExit):
+        learning_curve.main([str(tmp_path / "missing.csv"), "--out", str(tmp_path / "c.png")])
+    assert "no metrics file" in capsys.readouterr().err
+    (tmp_path / "empty.csv").write_text("step,tracking\n")
+    with pytest.raises(SystemExit):
+        learning_curve.main([str(tmp_path / "empty.csv"), "--out", str(tmp_path / "c.png")])
+    assert "has no iterations" in capsys.readouterr().err
+    assert not (tmp_path / "c.png").exists()
+
+
 @pytest.mark.parametrize("overrides, message", [
     ({"num_minibatches": "0"}, "num_minibatches must be >= 1"),
     ({"learning_rate": "0"}, "learning_rate must be > 0"),
@@ -122,3 +135,17 @@ def test_train_names_a_bad_configuration_in_one_line_before_building(argv, messa
     with pytest.raises(SystemExit, match=rf"^scenarios.train: .*{message}"):
         train.main([*argv, "--out", str(tmp_path / "run")])
     assert not (tmp_path / "run").exists()  # refused before the run folder (or any model) is made
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--checkpoint-every", "0"], "--checkpoint-every must be >= 1, got 0"),
+    (["--iterations", "-1"], "--iterations must be >= 0, got -1"),
+    (["--time-budget", "0"], "--time-budget must be > 0 s"),
+    (["--gpus", "0"], "--gpus must be >= 1"),
+])
+def test_train_flags_out_of_range_are_one_line(argv, message, capsys):
+    from scenarios.train import parse_args
+
+    with pytest.raises(SystemExit):
+        parse_args(argv)
+    assert message in capsys.readouterr().err

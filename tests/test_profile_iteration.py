@@ -83,3 +83,12 @@ def test_update_only_needs_a_readable_policy(tmp_path, capsys):
     with pytest.raises(SystemExit):
         profile_iteration.main(["--update-only"])
     assert "--update-only and --policy go together" in capsys.readouterr().err
+
+
+def test_a_bad_team_size_or_split_is_one_line_before_building(capsys):
+    with pytest.raises(SystemExit):
+        profile_iteration.main(["--robots", "9", "--worlds", "2", "--device", "cpu"])
+    assert "num_robots must be an integer in 2..6, got 9" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        profile_iteration.main(["--robots", "2", "--worlds", "2", "--device", "cpu", "--ppo-set", "num_minibatches=5"])
+    assert "must split into 5 minibatches" in capsys.readouterr().err
