@@ -17,6 +17,7 @@ env is reset on resume (training continues, but not bit-identically).
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 import warnings
@@ -199,7 +200,11 @@ def train(
             ppo.make_update(config, networks, mesh.axis_names[0]), mesh, compiler_options
         )
 
+    last_saved = start if latest is not None else None
+
     def save(ts, env_states, obs):
+        nonlocal last_saved
+        last_saved = int(ts.iteration)
         tree = {"train_state": ts, **_carry_tree(envs, env_states, obs)}
         meta = dict(run_info, iteration=int(ts.iteration), has_env_state="env_state" in tree)
         ckpt.save_checkpoint(ckpt_dir, int(ts.iteration), tree, meta, keep=keep_checkpoints)
@@ -237,6 +242,7 @@ def train(
             history.append({"iteration": it, **metrics})
             if (it - start) % log_every == 0:
                 logger.log(metrics, step=it)
+            check_finite(it, metrics, last_saved)
             bar.set_postfix(
                 reward=f"{metrics['rollout/reward_mean']:.3f}",
                 kl=f"{metrics['train/kl']:.4f}",
@@ -255,6 +261,20 @@ def train(
         logger.close()
         bar.close()
     return ts, history
+
+
+class TrainingDiverged(RuntimeError):
+    """The update produced non-finite parameters or losses; the run stopped without saving them."""
+
+
+def check_finite(iteration: int, metrics: dict, last_saved: Optional[int]) -> None:
+    """``TrainingDiverged`` when this iteration's update left a non-finite parameter or loss."""
+    bad = sorted(k for k in ("train/loss", "train/policy_loss", "train/value_loss") if not math.isfinite(metrics[k]))
+    if metrics[ppo.PARAMS_FINITE] < 1.0 or bad:
+        what = "non-finite parameters" if metrics[ppo.PARAMS_FINITE] < 1.0 else "a non-finite " + ", ".join(bad)
+        kept = f"checkpoint of iteration {last_saved} kept" if last_saved is not None else "no checkpoint was written"
+        raise TrainingDiverged(f"iteration {iteration}: the update gave {what}; training stopped ({kept}). "
+                               "A smaller --ppo-set learning_rate / lr_max or max_grad_norm usually helps.")
 
 
 def report_line(iteration: int, metrics: dict) -> str:

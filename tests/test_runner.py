@@ -4,6 +4,7 @@ import os
 import shutil
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -104,6 +105,28 @@ def test_time_budget_stops_early_with_a_checkpoint(tmp_path):
     _, more = runner.train(_env(), CONFIG, tmp_path, 2, seed=3, resume=True, progress=False,
                            compiler_options=MANY_ITERATIONS)
     assert [h["iteration"] for h in more] == [2, 3]
+
+
+class _NaNRewardEnv(ToyCarryEnv):
+    """The toy task whose reward turns NaN once its episodes pass step 4 (a blown-up reward term)."""
+
+    def step(self, state, action):
+        state, obs, reward, terminated, truncated, info = super().step(state, action)
+        return state, obs, jnp.where(state["t"] > 4, jnp.nan, reward), terminated, truncated, info
+
+
+def test_a_non_finite_update_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
+    # iteration 1 (steps 1-8 of each episode) already sees NaN rewards: nothing is saved
+    with pytest.raises(runner.TrainingDiverged, match=r"^iteration 1: the update gave .*no checkpoint was written"):
+        runner.train(_NaNRewardEnv(num_envs=W, num_robots=2), CONFIG, tmp_path / "nan", K, seed=3, progress=False,
+                     compiler_options=MANY_ITERATIONS)
+    assert ckpt.latest_checkpoint(tmp_path / "nan" / "checkpoints") is None
+    # a healthy run keeps its checkpoint and the diverging continuation leaves it alone
+    runner.train(_env(), CONFIG, tmp_path / "run", 1, seed=3, progress=False, compiler_options=MANY_ITERATIONS)
+    with pytest.raises(runner.TrainingDiverged, match="checkpoint of iteration 1 kept"):
+        runner.train(_NaNRewardEnv(num_envs=W, num_robots=2), CONFIG, tmp_path / "run", K, seed=3, resume=True,
+                     progress=False, compiler_options=MANY_ITERATIONS)
+    assert os.path.basename(ckpt.latest_checkpoint(tmp_path / "run" / "checkpoints")) == "ckpt_000000001.msgpack"
 
 
 def test_report_lines_stand_on_their_own_lines(tmp_path):
