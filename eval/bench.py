@@ -387,11 +387,7 @@ def main(argv=None) -> dict:
     if "env" in sections and "physics" in sections:
         sections.add("physics_after_env")
 
-    import warp as wp
-
     from newtoncarry.config import EnvConfig, ModelConfig, SimConfig, TeamConfig, override, validate_model_config
-    from newtoncarry.env import TeamCarryEnv
-    from newtoncarry.export_mjcf import export_team_mjcf
 
     device = {"cuda": "cuda:0", "cpu": "cpu", None: None}.get(args.device, args.device)
     solver = {k: v for k, v in (("iterations", args.solver_iterations), ("ls_iterations", args.ls_iterations))
@@ -402,6 +398,11 @@ def main(argv=None) -> dict:
         validate_model_config(model_cfg)
     except ValueError as e:
         parser.error(str(e))
+
+    import warp as wp
+
+    from newtoncarry.env import TeamCarryEnv
+    from newtoncarry.export_mjcf import export_team_mjcf
     results = {"command": " ".join([os.path.basename(sys.executable), "-m", "eval.bench", *sys.argv[1:]]) if argv is None
                else "python -m eval.bench " + " ".join(argv),
                "robots": args.robots, "worlds": args.worlds, "device": device_name(device), "versions": versions(),
