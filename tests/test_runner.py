@@ -116,14 +116,17 @@ class _NaNRewardEnv(ToyCarryEnv):
 
 
 def test_a_non_finite_update_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
-    # iteration 1 (steps 1-8 of each episode) already sees NaN rewards: nothing is saved
-    with pytest.raises(runner.TrainingDiverged, match=r"^iteration 1: the update gave .*no checkpoint was written"):
-        runner.train(_NaNRewardEnv(num_envs=W, num_robots=2), CONFIG, tmp_path / "nan", K, seed=3, progress=False,
-                     compiler_options=MANY_ITERATIONS)
-    assert ckpt.latest_checkpoint(tmp_path / "nan" / "checkpoints") is None
-    # a healthy run keeps its checkpoint and the diverging continuation leaves it alone
+    finite = {"train/loss": 1.0, "train/policy_loss": 0.1, "train/value_loss": 0.5, "train/params_finite": 1.0}
+    runner.check_finite(3, finite, None)
+    with pytest.raises(runner.TrainingDiverged, match=r"^iteration 3: the update gave non-finite parameters; "
+                                                      r"training stopped \(no checkpoint was written\)"):
+        runner.check_finite(3, finite | {"train/params_finite": 0.0}, None)
+    with pytest.raises(runner.TrainingDiverged, match="a non-finite train/value_loss"):
+        runner.check_finite(3, finite | {"train/value_loss": float("nan")}, 2)
+    # a healthy run keeps its checkpoint; the continuation whose rewards turn NaN (iteration 2,
+    # steps 1-8 of each episode) stops there and leaves it the newest
     runner.train(_env(), CONFIG, tmp_path / "run", 1, seed=3, progress=False, compiler_options=MANY_ITERATIONS)
-    with pytest.raises(runner.TrainingDiverged, match="checkpoint of iteration 1 kept"):
+    with pytest.raises(runner.TrainingDiverged, match="iteration 2: .*checkpoint of iteration 1 kept"):
         runner.train(_NaNRewardEnv(num_envs=W, num_robots=2), CONFIG, tmp_path / "run", K, seed=3, resume=True,
                      progress=False, compiler_options=MANY_ITERATIONS)
     assert os.path.basename(ckpt.latest_checkpoint(tmp_path / "run" / "checkpoints")) == "ckpt_000000001.msgpack"
