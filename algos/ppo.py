@@ -50,9 +50,6 @@ from newtoncarry import metrics as metric_names
 
 POLICY_ARCHS = ("per_robot",) + set_networks.SET_ARCHS
 
-PARAMS_FINITE = "train/params_finite"
-"""The update's metric that says whether the new parameters are all finite (1.0) or not (0.0)."""
-
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
@@ -614,9 +611,6 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
         for n, size_aux in aux_by_size.items():
             metrics.update({f"{metric_names.team_size_prefix(n)}train/{k}": jnp.mean(v) for k, v in size_aux.items()})
         metrics["train/learning_rate"] = lr
-        # 1.0 while every parameter is finite: the runner stops on 0 before a checkpoint keeps it
-        finite = jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)])
-        metrics[PARAMS_FINITE] = jnp.all(finite).astype(jnp.float32)
         metrics.update(value_stats)
         # Fold this rollout's raw observations into the stats used by the next rollout (every
         # size into the same statistics: the set archs' are per robot, so they fit every N).

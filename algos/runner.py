@@ -25,6 +25,7 @@ from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import serialization
 from tqdm.auto import tqdm
 
@@ -204,6 +205,9 @@ def train(
 
     def save(ts, env_states, obs):
         nonlocal last_saved
+        # on the host, once per checkpoint: a reduction inside the update would add to every compile
+        if not all(np.isfinite(x).all() for x in jax.tree.leaves(jax.device_get(ts.params))):
+            check_finite(int(ts.iteration), {}, last_saved, params_finite=False)
         last_saved = int(ts.iteration)
         tree = {"train_state": ts, **_carry_tree(envs, env_states, obs)}
         meta = dict(run_info, iteration=int(ts.iteration), has_env_state="env_state" in tree)
@@ -267,11 +271,13 @@ class TrainingDiverged(RuntimeError):
     """The update produced non-finite parameters or losses; the run stopped without saving them."""
 
 
-def check_finite(iteration: int, metrics: dict, last_saved: Optional[int]) -> None:
-    """``TrainingDiverged`` when this iteration's update left a non-finite parameter or loss."""
-    bad = sorted(k for k in ("train/loss", "train/policy_loss", "train/value_loss") if not math.isfinite(metrics[k]))
-    if metrics[ppo.PARAMS_FINITE] < 1.0 or bad:
-        what = "non-finite parameters" if metrics[ppo.PARAMS_FINITE] < 1.0 else "a non-finite " + ", ".join(bad)
+def check_finite(iteration: int, metrics: dict, last_saved: Optional[int], params_finite: bool = True) -> None:
+    """``TrainingDiverged`` when this iteration's update gave a non-finite loss (``metrics``) or
+    left non-finite parameters (``params_finite``, checked before every checkpoint)."""
+    bad = sorted(k for k in ("train/loss", "train/policy_loss", "train/value_loss")
+                 if not math.isfinite(metrics.get(k, 0.0)))
+    if not params_finite or bad:
+        what = "non-finite parameters" if not params_finite else "a non-finite " + ", ".join(bad)
         kept = f"checkpoint of iteration {last_saved} kept" if last_saved is not None else "no checkpoint was written"
         raise TrainingDiverged(f"iteration {iteration}: the update gave {what}; training stopped ({kept}). "
                                "A smaller --ppo-set learning_rate / lr_max or max_grad_norm usually helps.")

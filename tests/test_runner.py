@@ -116,11 +116,11 @@ class _NaNRewardEnv(ToyCarryEnv):
 
 
 def test_a_non_finite_update_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
-    finite = {"train/loss": 1.0, "train/policy_loss": 0.1, "train/value_loss": 0.5, "train/params_finite": 1.0}
+    finite = {"train/loss": 1.0, "train/policy_loss": 0.1, "train/value_loss": 0.5}
     runner.check_finite(3, finite, None)
     with pytest.raises(runner.TrainingDiverged, match=r"^iteration 3: the update gave non-finite parameters; "
                                                       r"training stopped \(no checkpoint was written\)"):
-        runner.check_finite(3, finite | {"train/params_finite": 0.0}, None)
+        runner.check_finite(3, finite, None, params_finite=False)
     with pytest.raises(runner.TrainingDiverged, match="a non-finite train/value_loss"):
         runner.check_finite(3, finite | {"train/value_loss": float("nan")}, 2)
     # a healthy run keeps its checkpoint; the continuation whose rewards turn NaN (iteration 2,
