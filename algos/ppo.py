@@ -447,10 +447,16 @@ def validate_ppo_config(config: PPOConfig, worlds_per_size=None, num_devices: in
         raise ValueError(f"desired_kl must be > 0 (or None for a fixed learning rate), got {c.desired_kl}")
     make_networks_from_config(c, 16)  # the network modules check their own options when built
     for n, worlds in (worlds_per_size or {}).items():
-        count = c.num_steps * worlds
-        if count % c.num_minibatches or (count // c.num_minibatches) % num_devices:
-            raise ValueError(f"T*W = {c.num_steps}*{worlds} (team size {n}) must split into {c.num_minibatches} "
-                             f"minibatches whose size is a multiple of the {num_devices} devices")
+        check_minibatch_split(c.num_steps * worlds, c.num_minibatches, num_devices,
+                              f"T*W = {c.num_steps}*{worlds} (team size {n})")
+
+
+def check_minibatch_split(count: int, num_minibatches: int, num_devices: int, what: str) -> None:
+    """``ValueError`` unless ``count`` samples split into ``num_minibatches`` minibatches whose
+    size is a multiple of ``num_devices``."""
+    if count % num_minibatches or (count // num_minibatches) % num_devices:
+        raise ValueError(f"{what} must split into {num_minibatches} minibatches whose size is a multiple "
+                         f"of the {num_devices} devices")
 
 
 def check_team_sizes(config: PPOConfig, sizes) -> None:
@@ -565,11 +571,7 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
             samples = jax.tree.map(lambda x: lax.all_gather(x, axis_name, axis=1, tiled=True), samples)
         num_samples = {n: s.ret.size for n, s in samples.items()}
         for n, count in num_samples.items():
-            if count % num_mb or (count // num_mb) % num_devices:
-                raise ValueError(
-                    f"T*W={count}{'' if n is None else f' (team size {n})'} must split into {num_mb} "
-                    f"minibatches whose size is a multiple of the {num_devices} devices"
-                )
+            check_minibatch_split(count, num_mb, num_devices, f"T*W={count}{'' if n is None else f' (team size {n})'}")
 
         def minibatch_step(carry, idx):
             params, opt_state, lr = carry
