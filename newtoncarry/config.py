@@ -21,6 +21,7 @@ TERRAIN_TYPES = ("flat", "rough", "stairs_up", "stairs_down")
 TERRAIN_CHOICES = ("flat", "rough", "stairs", "mixed")
 GRAPH_MODES = ("warp", "xla")
 TERRAIN_COLLIDERS = ("mujoco", "cells")
+TERRAIN_DISTANCES = ("along_command", "displacement")
 
 
 @dataclass(frozen=True)
@@ -384,6 +385,12 @@ class CurriculumConfig:
     """Promote to the next row when the distance travelled exceeds this fraction of the
     commanded distance (|v*| x episode time)."""
     terrain_demote: float = 0.5
+    terrain_distance: str = "along_command"
+    """What counts as travelled: ``"along_command"``, the distance covered along the commanded
+    direction in the payload frame (the walking metric ``progress_m``), or ``"displacement"``, the
+    straight line from the spawn point (legged_gym's measure). Yaw-rate commands curve the path
+    and the 20 s resample turns it, so a perfect tracker's displacement is a median 37 % of the
+    commanded distance and demotes it in 67 % of its episodes (``docs/design.md``)."""
     min_command_distance: float = 0.5
     """Episodes whose commanded distance is shorter than this [m] keep their level: the
     rule says nothing about standing still."""
@@ -472,6 +479,11 @@ def validate_env_config(cfg: EnvConfig) -> None:
     if cfg.rewards.vertical_motion_of not in ("payload", "base"):
         raise ValueError(f"vertical_motion_of must be 'payload' or 'base', got {cfg.rewards.vertical_motion_of!r}")
     cc = cfg.curriculum
+    if cc.terrain_distance not in TERRAIN_DISTANCES:
+        raise ValueError(f"curriculum.terrain_distance must be one of {TERRAIN_DISTANCES}, got {cc.terrain_distance!r}")
+    if not 0.0 <= cc.terrain_demote <= cc.terrain_promote:
+        raise ValueError(f"curriculum thresholds must satisfy 0 <= terrain_demote <= terrain_promote, got "
+                         f"{cc.terrain_demote} and {cc.terrain_promote}")
     if not 0 <= cc.initial_min_level <= cc.initial_max_level:
         raise ValueError(f"curriculum levels must satisfy 0 <= initial_min_level <= initial_max_level, got "
                          f"{cc.initial_min_level} and {cc.initial_max_level}")

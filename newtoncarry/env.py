@@ -285,8 +285,8 @@ class TeamCarryEnv:
             command_level = update_command_level(
                 command_level, curriculum_tracking(episode.tracking, t, self.max_steps, cfg.commands), done,
                 cfg.commands)
-        terrain_level = update_terrain_level(state.terrain_level, episode.travelled, episode.command_distance, done,
-                                             cfg.curriculum, self.num_levels)
+        terrain_level = update_terrain_level(state.terrain_level, terrain_curriculum_distance(episode, cfg.curriculum),
+                                             episode.command_distance, done, cfg.curriculum, self.num_levels)
         return command_level, terrain_level
 
     def step_info(self, state, q, terms, ro, ended, finite, t, done, episode, command_level, terrain_level) -> dict:
@@ -523,9 +523,16 @@ def column_level_weights(columns: tuple[str, ...], terrain_column: np.ndarray) -
     return {name: jnp.asarray(row / row.sum(), jnp.float32) for name, row in zip(columns, on_column) if row.any()}
 
 
+def terrain_curriculum_distance(episode: EpisodeStats, cfg) -> jnp.ndarray:
+    """[W] the distance the terrain curriculum judges (``cfg.terrain_distance``): covered along
+    the command, or the displacement from the spawn point."""
+    return episode.walk_sums["progress_m"] if cfg.terrain_distance == "along_command" else episode.travelled
+
+
 def update_terrain_level(level, travelled, command_distance, done, cfg, num_levels):
     """Next row when the payload travelled more than ``terrain_promote`` x the commanded
-    distance, previous row below ``terrain_demote``; short commanded distances keep the row."""
+    distance, previous row below ``terrain_demote``; short commanded distances keep the row.
+    ``travelled``: the distance that ``cfg.terrain_distance`` names."""
     judged = done & (command_distance >= cfg.min_command_distance)
     up = judged & (travelled > cfg.terrain_promote * command_distance)
     down = judged & (travelled < cfg.terrain_demote * command_distance)

@@ -33,6 +33,8 @@ def test_bad_overrides_name_the_problem(path, value, message):
 
 @pytest.mark.parametrize("overrides, message", [
     ({"curriculum.initial_min_level": "2", "curriculum.initial_max_level": "1"}, "initial_min_level <= initial_max"),
+    ({"curriculum.terrain_distance": "path"}, "terrain_distance must be one of"),
+    ({"curriculum.terrain_demote": "0.9"}, "terrain_demote <= terrain_promote"),
     ({"terrain_edge_margin": "-1"}, "terrain_edge_margin must be >= 0"),
     ({"rewards.tracking_sigma": "-1"}, "tracking_sigma must be > 0"),
     ({"rewards.soft_torque_limit": "1.5"}, r"soft_torque_limit must be in \(0, 1\]"),

@@ -11,8 +11,8 @@ import pytest
 from newtoncarry import rewards as rw
 from newtoncarry.config import CommandConfig, CurriculumConfig, RewardConfig
 from newtoncarry.frames import quat_rotate_inverse
-from newtoncarry.env import (column_level_weights, curriculum_tracking, total_reward, update_command_level,
-                             update_terrain_level)
+from newtoncarry.env import (EpisodeStats, column_level_weights, curriculum_tracking, terrain_curriculum_distance,
+                             total_reward, update_command_level, update_terrain_level, walking_increments)
 
 W, N = 1, 2
 CFG = RewardConfig()
@@ -153,6 +153,27 @@ def test_terrain_curriculum_promotes_and_demotes():
     new = update_terrain_level(level, travelled, commanded, done, cfg, num_levels=10)
     # 90 % -> up, 60 % -> stays, 40 % -> down, floor at 0, ceiling at 9, too short a command keeps
     assert new.tolist() == [4, 3, 2, 0, 9, 3]
+
+
+def test_a_perfect_tracker_on_a_curved_path_is_promoted_along_the_command_and_demoted_by_displacement():
+    # The payload follows the command (0.5 m/s forward, 0.5 rad/s) exactly for 20 s: a circle of
+    # radius 1 m, 10 m of path, but the straight line from the spawn point is 2 sin(5) = 1.9 m.
+    dt, steps, command = 0.02, 1000, jnp.array([[0.5, 0.0, 0.5]])
+    progress, pos, yaw = 0.0, np.zeros(2), 0.0
+    for _ in range(steps):
+        progress += float(walking_increments(command, command, command, dt)["progress_m"][0])
+        pos += dt * 0.5 * np.array([np.cos(yaw), np.sin(yaw)])
+        yaw += dt * 0.5
+    commanded = 0.5 * steps * dt
+    np.testing.assert_allclose(progress, commanded, rtol=1e-4)
+    assert np.linalg.norm(pos) < 0.2 * commanded
+    episode = EpisodeStats(reward_sums={}, tracking=jnp.zeros(1), command_distance=jnp.array([commanded]),
+                           walk_sums={"progress_m": jnp.array([progress])}, travelled=jnp.array([np.linalg.norm(pos)]))
+    level, done = jnp.array([3]), jnp.ones(1, bool)
+    for distance, expected in (("along_command", 4), ("displacement", 2)):
+        cfg = CurriculumConfig(terrain_distance=distance)
+        judged = terrain_curriculum_distance(episode, cfg)
+        assert update_terrain_level(level, judged, episode.command_distance, done, cfg, 10).tolist() == [expected]
 
 
 def test_the_curriculum_log_gives_each_tile_type_its_worlds_mean_level():
