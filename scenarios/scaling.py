@@ -119,7 +119,7 @@ def main(argv=None) -> dict:
     p.add_argument("--out", required=True)
     p.add_argument("--robots", type=int, nargs="+", default=[2, 3, 4, 5, 6])
     p.add_argument("--masses", type=float, nargs="+", default=[5.0, 15.0, 30.0, 45.0])
-    p.add_argument("--terrains", nargs="+", default=["flat"], choices=["flat", *C.GRID_FACTORS["terrain"]])
+    p.add_argument("--terrains", nargs="+", default=["flat"], choices=list(C.GRID_FACTORS["terrain"]))
     p.add_argument("--worlds", type=int, default=32)
     p.add_argument("--seconds", type=float, default=30.0)
     p.add_argument("--device", default=None)
