@@ -64,7 +64,8 @@ def parse_args(argv=None):
     p.add_argument("--init-from", default=None, metavar="POLICY_DIR",
                    help="start from a policy folder's parameters and normalizer (policies/<name>)")
     p.add_argument("--policy-out", default=None, metavar="DIR",
-                   help="where the compact policy is written at every checkpoint (default: OUT/policy)")
+                   help="also write the compact policy here at every checkpoint (OUT/policy always "
+                        "holds it)")
     p.add_argument("--report-every", type=int, default=None, metavar="K",
                    help="print a plain line of walking metrics every K iterations")
     p.add_argument("--gpus", type=int, default=None,
@@ -224,7 +225,8 @@ def main(argv=None):
     else:
         env, mesh = TeamCarryEnv(scenario(**env_kwargs)), None
     first_env = env[0] if isinstance(env, list) else next(iter(env.envs.values())) if mixed else env
-    policy_out = args.policy_out or os.path.join(args.out, "policy")
+    # the run folder always holds its policy (evaluations read it there); --policy-out adds a copy
+    policy_outs = [os.path.join(args.out, "policy")] + ([args.policy_out] if args.policy_out else [])
     # the shapes of what the policy reads (the env gives more views than one arch reads)
     reads = ppo.make_networks_from_config(config, first_env.action_dim).obs_keys
     obs_shapes = {k: first_env.observation_shapes[k] for k in reads}
@@ -236,9 +238,10 @@ def main(argv=None):
 
     def export_policy(ts):
         progress = training_progress(ts, config, started, before, init_policy, argv)
-        policy_file.save_policy(
-            policy_out, ts, config, runner.env_info(env if mixed else first_env), obs_shapes,
-            scenario=policy_scenario, progress=progress)
+        for policy_out in policy_outs:
+            policy_file.save_policy(
+                policy_out, ts, config, runner.env_info(env if mixed else first_env), obs_shapes,
+                scenario=policy_scenario, progress=progress)
         with open(os.path.join(args.out, PROGRESS_FILE), "w") as f:
             json.dump(progress, f, indent=1)
 

@@ -105,7 +105,8 @@ def mixed_run(tmp_path_factory):
 
     out = str(tmp_path_factory.mktemp("mixed") / "run")
     argv = ["--policy-arch", "decentralized", "--robots", "3", "2", "--envs", "2", "--iterations", "2", "--out", out,
-            "--checkpoint-every", "1", "--set", "randomization.payload_mass_range=5,45"]
+            "--checkpoint-every", "1", "--set", "randomization.payload_mass_range=5,45",
+            "--policy-out", out + "_policy_copy"]
     argv += [a for v in TINY_PPO for a in ("--ppo-set", v)]
     with pytest.MonkeyPatch.context() as mp:  # -O0 compiles: compile time dominates this test
         mp.setattr(runner, "train", functools.partial(runner.train, compiler_options=FAST_COMPILE, progress=False))
@@ -129,6 +130,8 @@ def test_the_training_cli_logs_every_size_and_records_them(mixed_run):
         assert name in columns, name
     meta = json.load(open(os.path.join(out, "policy", "policy.json")))
     assert meta["env"]["team_sizes"] == [2, 3] and meta["scenario"]["robots"] == 2
+    # --policy-out writes a copy; the run folder keeps its own
+    assert json.load(open(os.path.join(out + "_policy_copy", "policy.json"))) == meta
     assert meta["ppo"]["num_envs"] == 2 and meta["progress"]["samples"] == 2 * 4 * 2
     run = json.load(open(os.path.join(out, "config.json")))["env"]
     assert run["team_sizes"] == [2, 3] and run["envs_per_size"] == [1, 1]
