@@ -43,20 +43,29 @@ def cells(robots: list[int], masses: list[float], terrain: str) -> list[dict]:
     return out
 
 
-def samples_to_bar(metrics_csv: str, min_distance_ratio: float = 0.7, max_rmse_share: float = 0.5):
+def samples_to_bar(metrics_csv: str, samples_per_iteration: int, samples_total=None,
+                   min_distance_ratio: float = 0.7, max_rmse_share: float = 0.5):
     """Samples at the first training iteration whose last :data:`BAR_WINDOW` iterations clear
     ``eval.walking.walks``'s bar in median (distance ratio and xy RMSE against a motionless
-    team's; survival is not in the training log). ``None`` if never or no log."""
+    team's; survival is not in the training log). ``None`` if never or no log.
+
+    Counted from the start of the policy's whole chain: the log's rows are its iterations, and
+    ``samples_total`` (the policy file's) beyond them went to the policies it was initialised
+    from. (The log's own ``perf/total_samples`` restarts with every ``--init-from`` run.)"""
     from newtoncarry.metrics import DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS
     from paper_figs.learning_curve import read_columns, rolling_median
 
     if not os.path.exists(metrics_csv):
         return None
-    cols = read_columns(metrics_csv, ["perf/total_samples", XY_RMSE, XY_RMSE_MOTIONLESS, DISTANCE_RATIO])
+    cols = read_columns(metrics_csv, [XY_RMSE, XY_RMSE_MOTIONLESS, DISTANCE_RATIO])
     ratio, rmse, still = (rolling_median(cols[k], BAR_WINDOW) for k in (DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS))
     with np.errstate(invalid="ignore"):
         ok = np.flatnonzero((ratio >= min_distance_ratio) & (rmse <= max_rmse_share * still))
-    return float(cols["perf/total_samples"][ok[0]]) if ok.size else None
+    ok = ok[ok >= BAR_WINDOW - 1]  # full windows only: a log's first iterations end few episodes
+    if not ok.size:
+        return None
+    before = max((samples_total or 0) - len(ratio) * samples_per_iteration, 0)
+    return float(before + (ok[0] + 1) * samples_per_iteration)
 
 
 def study(policy_dirs: list[str], robots: list[int], masses: list[float], terrains: list[str], worlds: int,
@@ -84,7 +93,9 @@ def study(policy_dirs: list[str], robots: list[int], masses: list[float], terrai
                               "pairs": [["robots", "payload_mass_kg"]],
                               "nominal": {"robots": sizes[0], "payload_mass_kg": masses[0]}, "cells": results}
         out.append({"policy": directory, "arch": policy.config.network.policy_arch, "trained_sizes": sizes,
-                    "samples_to_bar": samples_to_bar(os.path.join(directory, "metrics.csv")),
+                    "samples_to_bar": samples_to_bar(os.path.join(directory, "metrics.csv"),
+                                                     policy.config.num_steps * policy.config.num_envs,
+                                                     policy.meta.get("progress", {}).get("samples_total")),
                     "samples_trained": policy.meta.get("progress", {}).get("samples_total"), "grids": grids})
     return {"condition": spec, "robots": robots, "masses": masses, "terrains": terrains, "worlds": worlds,
             "policies": out}

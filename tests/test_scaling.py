@@ -37,6 +37,7 @@ def test_samples_to_bar_is_the_first_window_whose_medians_clear_it(tmp_path):
     path = tmp_path / "metrics.csv"
     rows = [[i, 1000 * i, 0.6, 0.65, 0.1] for i in range(1, 21)]  # standing
     rows += [[i, 1000 * i, 0.2, 0.65, 0.9] for i in range(21, 51)]  # walking from iteration 21
+    rows[0][2:] = [0.02, 0.65, 0.9]  # the first iteration's few short episodes: no full window yet
     rows[30][2] = 1.0e4  # one blow-up does not hold the bar back
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -44,5 +45,7 @@ def test_samples_to_bar_is_the_first_window_whose_medians_clear_it(tmp_path):
                     "walk/distance_ratio"])
         w.writerows(rows)
     # the median of 15 iterations clears the bar once 8 of them walk: iteration 28
-    assert scaling.samples_to_bar(str(path)) == 28000.0
-    assert scaling.samples_to_bar(str(tmp_path / "none.csv")) is None
+    assert scaling.samples_to_bar(str(path), 1000) == 28000.0
+    # a policy initialised from another: the 30000 samples before this log's 50 iterations count
+    assert scaling.samples_to_bar(str(path), 1000, samples_total=80000) == 58000.0
+    assert scaling.samples_to_bar(str(tmp_path / "none.csv"), 1000) is None
