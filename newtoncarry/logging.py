@@ -102,3 +102,29 @@ class RunLogger:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def chain_csv(earlier: Optional[str], run: str, out: str) -> int:
+    """Write ``out``: the rows of ``earlier`` (the metrics of the runs a run continued, or
+    None / a missing file) followed by ``run``'s, whose steps are shifted past ``earlier``'s
+    last step, so that one file holds a policy's whole training. Columns are the union
+    (``earlier``'s first); the write is atomic. Returns the number of rows written."""
+    def read(path):
+        if path is None or not os.path.exists(path):
+            return [], []
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            return list(reader.fieldnames or []), [r for r in reader if r.get("step")]
+
+    fields, rows = read(earlier)
+    run_fields, run_rows = read(run)
+    offset = int(float(rows[-1]["step"])) if rows else 0
+    rows += [{**r, "step": str(int(float(r["step"])) + offset)} for r in run_rows]
+    fields = (fields or ["step"]) + [k for k in run_fields if k not in fields and k != "step"]
+    tmp = out + ".tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, restval="")
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, out)
+    return len(rows)

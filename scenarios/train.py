@@ -17,6 +17,10 @@ environment's arguments), ``config.json`` (PPO), ``metrics.csv`` and TensorBoard
 files, ``checkpoints/``, and ``policy/``, the compact policy file (``algos.policy_file``)
 rewritten at every checkpoint; ``--resume`` continues the run exactly, ``--init-from`` starts a
 new run from a policy folder (fresh optimizer and episodes, its PPO config unless overridden).
+Over such a chain of runs and calls the policy folder keeps the whole history: its
+``policy.json`` lists every call (``progress.calls``: iterations, samples, seconds, device,
+command) and its ``metrics.csv`` holds every run's rows, steps numbered on from the
+``--init-from`` policy's.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import sys
 import time
 import warnings
@@ -108,31 +113,58 @@ def ppo_config(envs: int, encoder: str, overrides: dict[str, str], base=None):
 PROGRESS_FILE = "progress.json"
 """The run folder's record of its training progress, so that ``--resume`` adds to it."""
 
+EARLIER_METRICS_FILE = "earlier_metrics.csv"
+"""The ``--init-from`` policy's ``metrics.csv``, kept in the run folder so that every export of
+the run's policy (``--resume`` calls included) writes the whole chain's metrics beside it."""
+
 
 def earlier_progress(out: str, resume: bool, init_policy) -> dict:
-    """Samples and wall seconds this run continues, not counted in its own iterations: on
-    ``--resume`` the time of the run's earlier calls (and whatever they continued), else the
-    ``--init-from`` policy's whole chain."""
+    """What this call continues and does not count in its own iterations: on ``--resume`` the
+    run's earlier calls (and whatever they continued), else the ``--init-from`` policy's whole
+    chain. ``calls`` lists those calls, ``first_iteration`` is this call's first."""
     path = os.path.join(out, PROGRESS_FILE)
     if resume and os.path.exists(path):
         with open(path) as f:
             saved = json.load(f)
-        return {"samples_total": saved["samples_total"] - saved["samples"], "wall_s_total": saved["wall_s_total"]}
+        return {"samples_total": saved["samples_total"] - saved["samples"], "wall_s_total": saved["wall_s_total"],
+                "calls": list(saved.get("calls", [])), "first_iteration": int(saved.get("iteration", 0)) + 1,
+                "resumed": True}
     before = init_policy.meta.get("progress", {}) if init_policy is not None else {}
     return {"samples_total": int(before.get("samples_total", 0)),
-            "wall_s_total": float(before.get("wall_s_total", 0.0))}
+            "wall_s_total": float(before.get("wall_s_total", 0.0)),
+            "calls": list(before.get("calls", [])), "first_iteration": 1, "resumed": False}
 
 
-def training_progress(ts, config, started: float, before: dict, init_policy, argv) -> dict:
+def training_progress(ts, config, started: float, before: dict, init_policy, argv, device: str,
+                      train_loop_s: float) -> dict:
     """What a policy file records of how it was trained: samples and wall seconds of this call
-    and, with ``before`` (:func:`earlier_progress`), of the calls and runs it continues."""
+    and, with ``before`` (:func:`earlier_progress`), of the calls and runs it continues; ``calls``
+    appends this call (``train_loop_s``: its iterations' rollout + update seconds) to theirs."""
     samples = int(ts.iteration) * config.num_steps * config.num_envs
     seconds = time.perf_counter() - started
+    command = "python -m scenarios.train " + " ".join(sys.argv[1:] if argv is None else argv)
+    init_from = init_policy.directory if init_policy is not None else None
+    first = int(before["first_iteration"])
+    call = {"iterations": [first, int(ts.iteration)], "command": command, "device": device,
+            "samples": (int(ts.iteration) - first + 1) * config.num_steps * config.num_envs,
+            "wall_s": round(seconds, 1), "train_loop_s": round(train_loop_s, 1),
+            **({"resumed": True} if before["resumed"] else {"init_from": init_from})}
     return {"iteration": int(ts.iteration), "samples": samples, "wall_s": round(seconds, 1),
             "samples_total": samples + int(before["samples_total"]),
             "wall_s_total": round(seconds + float(before["wall_s_total"]), 1),
-            "init_from": init_policy.directory if init_policy is not None else None,
-            "command": "python -m scenarios.train " + " ".join(sys.argv[1:] if argv is None else argv)}
+            "init_from": init_from, "command": command, "device": device,
+            "calls": before["calls"] + [call]}
+
+
+def loop_seconds(metrics_csv: str, first_iteration: int) -> float:
+    """Rollout + update seconds of the rows of ``metrics_csv`` from ``first_iteration`` on."""
+    import csv
+
+    if not os.path.exists(metrics_csv):
+        return 0.0
+    with open(metrics_csv, newline="") as f:
+        return sum(float(r.get("perf/rollout_time_s") or 0) + float(r.get("perf/update_time_s") or 0)
+                   for r in csv.DictReader(f) if r.get("step") and int(float(r["step"])) >= first_iteration)
 
 
 def warp_device_of(jax_device) -> str:
@@ -180,6 +212,7 @@ def main(argv=None):
 
     from algos import policy_file, ppo, runner
     from newtoncarry.env import MixedTeamEnv, TeamCarryEnv, make_device_envs
+    from newtoncarry.logging import chain_csv
 
     sizes = team_sizes(args.robots, args.envs)
     mixed = len(sizes) > 1
@@ -235,13 +268,25 @@ def main(argv=None):
     policy_scenario["robots"] = first_env.num_robots
 
     before = earlier_progress(args.out, args.resume, init_policy)
+    device = devices[0].device_kind
+    # the policy folder carries the metrics of its whole chain of runs, the --init-from ones first
+    earlier_metrics = os.path.join(args.out, EARLIER_METRICS_FILE)
+    if not before["resumed"]:
+        init_metrics = None if init_policy is None else os.path.join(init_policy.directory, "metrics.csv")
+        if init_metrics is not None and os.path.exists(init_metrics):
+            shutil.copyfile(init_metrics, earlier_metrics)
+        elif os.path.exists(earlier_metrics):
+            os.remove(earlier_metrics)
+    run_metrics = os.path.join(args.out, "metrics.csv")
 
     def export_policy(ts):
-        progress = training_progress(ts, config, started, before, init_policy, argv)
+        progress = training_progress(ts, config, started, before, init_policy, argv, device,
+                                     loop_seconds(run_metrics, before["first_iteration"]))
         for policy_out in policy_outs:
             policy_file.save_policy(
                 policy_out, ts, config, runner.env_info(env if mixed else first_env), obs_shapes,
                 scenario=policy_scenario, progress=progress)
+            chain_csv(earlier_metrics, run_metrics, os.path.join(policy_out, "metrics.csv"))
         with open(os.path.join(args.out, PROGRESS_FILE), "w") as f:
             json.dump(progress, f, indent=1)
 

@@ -3,6 +3,7 @@ run can start from a policy (fresh optimizer) only when the networks fit."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 
@@ -118,10 +119,56 @@ def test_progress_adds_up_over_resumed_calls_and_init_from_chains(tmp_path):
 
     out = tmp_path / "run"
     out.mkdir()
-    assert earlier_progress(str(out), True, None) == {"samples_total": 0, "wall_s_total": 0.0}
+    assert earlier_progress(str(out), True, None) == {"samples_total": 0, "wall_s_total": 0.0, "calls": [],
+                                                      "first_iteration": 1, "resumed": False}
     # a run that continued a 1000-sample policy, saved after 300 of its own samples and 50 s
-    (out / PROGRESS_FILE).write_text(json.dumps({"samples": 300, "samples_total": 1300, "wall_s_total": 50.0}))
-    assert earlier_progress(str(out), True, None) == {"samples_total": 1000, "wall_s_total": 50.0}
+    (out / PROGRESS_FILE).write_text(json.dumps({"samples": 300, "samples_total": 1300, "wall_s_total": 50.0,
+                                                 "iteration": 30}))
+    assert earlier_progress(str(out), True, None) == {"samples_total": 1000, "wall_s_total": 50.0, "calls": [],
+                                                      "first_iteration": 31, "resumed": True}
     # without --resume only the --init-from policy's chain counts
     path, _, _ = _save(tmp_path)
     assert earlier_progress(str(out), False, load_policy(path))["samples_total"] == 123
+
+
+def test_a_policy_records_every_call_of_its_chain(tmp_path):
+    """--init-from appends a call to the policy's list, --resume appends another to the run's."""
+    from types import SimpleNamespace
+
+    from scenarios.train import PROGRESS_FILE, earlier_progress, training_progress
+
+    config = SimpleNamespace(num_steps=4, num_envs=2)
+    init = SimpleNamespace(directory="policies/a", meta={"progress": {
+        "samples_total": 80, "wall_s_total": 10.0, "calls": [{"iterations": [1, 10], "samples": 80}]}})
+    out = tmp_path / "run"
+    out.mkdir()
+    before = earlier_progress(str(out), False, init)
+    first = training_progress(SimpleNamespace(iteration=5), config, 0.0, before, init, ["--init-from", "policies/a"],
+                              "cpu", 1.5)
+    assert first["samples"] == 40 and first["samples_total"] == 120 and len(first["calls"]) == 2
+    assert first["calls"][0] == {"iterations": [1, 10], "samples": 80}
+    call = first["calls"][1]
+    assert call["iterations"] == [1, 5] and call["init_from"] == "policies/a" and call["device"] == "cpu"
+    assert call["samples"] == 40 and call["train_loop_s"] == 1.5 and "--init-from" in call["command"]
+    (out / PROGRESS_FILE).write_text(json.dumps(first))
+    before = earlier_progress(str(out), True, None)
+    second = training_progress(SimpleNamespace(iteration=8), config, 0.0, before, None, ["--resume"], "cpu", 0.5)
+    assert [c.get("iterations") for c in second["calls"]] == [[1, 10], [1, 5], [6, 8]]
+    assert second["calls"][2]["resumed"] and second["samples"] == 64 and second["samples_total"] == 144
+    assert second["calls"][2]["samples"] == 24  # the call's own three iterations, not the run's eight
+
+
+def test_chained_metrics_number_steps_on_from_the_earlier_runs(tmp_path):
+    from newtoncarry.logging import chain_csv
+
+    earlier, run, out = (str(tmp_path / n) for n in ("earlier.csv", "run.csv", "out.csv"))
+    (tmp_path / "earlier.csv").write_text("step,a\n1,0.5\n2,0.6\n3,0.7\n")
+    (tmp_path / "run.csv").write_text("step,a,b\n1,0.8,1\n2,0.9,2\n")
+    assert chain_csv(earlier, run, out) == 5
+    with open(out) as f:
+        rows = list(csv.DictReader(f))
+    assert [r["step"] for r in rows] == ["1", "2", "3", "4", "5"]
+    assert [r["a"] for r in rows] == ["0.5", "0.6", "0.7", "0.8", "0.9"] and [r["b"] for r in rows] == ["", "", "", "1", "2"]
+    assert chain_csv(None, run, out) == 2  # no earlier runs: the run's own rows
+    with open(out) as f:
+        assert f.read() == (tmp_path / "run.csv").read_text()
