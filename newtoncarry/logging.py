@@ -57,12 +57,7 @@ class RunLogger:
         """(Re)write the CSV with the current header and ``rows``, then reopen for appending."""
         if getattr(self, "_file", None) is not None:
             self._file.close()
-        tmp = self.csv_path + ".tmp"
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self._fields, restval="")
-            w.writeheader()
-            w.writerows(rows)
-        os.replace(tmp, self.csv_path)
+        write_csv(self.csv_path, self._fields, rows)
         self._file = open(self.csv_path, "a", newline="")
         self._csv = csv.DictWriter(self._file, fieldnames=self._fields, restval="")
 
@@ -121,10 +116,16 @@ def chain_csv(earlier: Optional[str], run: str, out: str) -> int:
     offset = int(float(rows[-1]["step"])) if rows else 0
     rows += [{**r, "step": str(int(float(r["step"])) + offset)} for r in run_rows]
     fields = (fields or ["step"]) + [k for k in run_fields if k not in fields and k != "step"]
-    tmp = out + ".tmp"
+    write_csv(out, fields, rows)
+    return len(rows)
+
+
+def write_csv(path: str, fields: list[str], rows: list[dict]) -> None:
+    """Write ``rows`` under the header ``fields`` (missing cells empty) atomically: temp file +
+    ``os.replace``, so that a reader never sees half a file."""
+    tmp = path + ".tmp"
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, restval="")
         w.writeheader()
         w.writerows(rows)
-    os.replace(tmp, out)
-    return len(rows)
+    os.replace(tmp, path)

@@ -158,13 +158,16 @@ def training_progress(ts, config, started: float, before: dict, init_policy, arg
 
 def loop_seconds(metrics_csv: str, first_iteration: int) -> float:
     """Rollout + update seconds of the rows of ``metrics_csv`` from ``first_iteration`` on."""
-    import csv
+    import numpy as np
+
+    from paper_figs.learning_curve import read_columns
 
     if not os.path.exists(metrics_csv):
         return 0.0
-    with open(metrics_csv, newline="") as f:
-        return sum(float(r.get("perf/rollout_time_s") or 0) + float(r.get("perf/update_time_s") or 0)
-                   for r in csv.DictReader(f) if r.get("step") and int(float(r["step"])) >= first_iteration)
+    cols = {k: np.asarray(v) for k, v in read_columns(
+        metrics_csv, ["step", "perf/rollout_time_s", "perf/update_time_s"]).items()}
+    mine = cols["step"] >= first_iteration
+    return float(np.nansum(cols["perf/rollout_time_s"][mine]) + np.nansum(cols["perf/update_time_s"][mine]))
 
 
 def warp_device_of(jax_device) -> str:

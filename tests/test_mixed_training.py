@@ -136,8 +136,8 @@ def test_the_training_cli_logs_every_size_and_records_them(mixed_run):
     # the policy folder carries its metrics and its one call (no --init-from chain before it)
     [call] = meta["progress"]["calls"]
     assert call["iterations"] == [1, 2] and call["device"] == "cpu" and call["train_loop_s"] > 0
-    for policy_dir in ("policy", "../run_policy_copy"):
-        with open(os.path.join(out, policy_dir, "metrics.csv")) as f:
+    for policy_dir in (os.path.join(out, "policy"), out + "_policy_copy"):
+        with open(os.path.join(policy_dir, "metrics.csv")) as f:
             assert [r["step"] for r in csv.DictReader(f)] == ["1", "2"]
     run = json.load(open(os.path.join(out, "config.json")))["env"]
     assert run["team_sizes"] == [2, 3] and run["envs_per_size"] == [1, 1]

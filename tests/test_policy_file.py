@@ -170,5 +170,9 @@ def test_chained_metrics_number_steps_on_from_the_earlier_runs(tmp_path):
     assert [r["step"] for r in rows] == ["1", "2", "3", "4", "5"]
     assert [r["a"] for r in rows] == ["0.5", "0.6", "0.7", "0.8", "0.9"] and [r["b"] for r in rows] == ["", "", "", "1", "2"]
     assert chain_csv(None, run, out) == 2  # no earlier runs: the run's own rows
+    from scenarios.train import loop_seconds
+
+    (tmp_path / "times.csv").write_text("step,perf/rollout_time_s,perf/update_time_s\n1,1.0,0.5\n2,2.0,1.0\n3,4.0,\n")
+    assert loop_seconds(str(tmp_path / "times.csv"), 2) == 7.0  # a resumed call's rows only, blanks as 0
     with open(out) as f:
         assert f.read() == (tmp_path / "run.csv").read_text()
