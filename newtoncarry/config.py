@@ -18,7 +18,14 @@ from dataclasses import dataclass, field
 MIN_ROBOTS = 2
 MAX_ROBOTS = 6
 TERRAIN_TYPES = ("flat", "rough", "stairs_up", "stairs_down")
-TERRAIN_CHOICES = ("flat", "rough", "stairs", "mixed")
+TERRAIN_COLUMNS = {
+    "flat": ("flat",),
+    "rough": ("rough",),
+    "stairs": ("stairs_up", "stairs_down"),
+    "mixed": ("flat", "rough", "stairs_up", "stairs_down"),
+}
+"""Tile type of each column of the terrain grid, per ``TerrainConfig.kind``."""
+TERRAIN_CHOICES = tuple(TERRAIN_COLUMNS)
 GRAPH_MODES = ("warp", "xla")
 TERRAIN_COLLIDERS = ("mujoco", "cells")
 TERRAIN_DISTANCES = ("along_command", "displacement")
@@ -107,6 +114,10 @@ class TerrainConfig:
     """Flat border around the whole grid [m]."""
     seed: int = 0
     """Seed of the terrain heights."""
+    column_weights: tuple[float, ...] = ()
+    """Share of the worlds on each column (``TERRAIN_COLUMNS[kind]``: flat, rough, stairs up,
+    stairs down for 'mixed'), normalized; () puts equal shares on each (legged_gym's
+    ``terrain_proportions``)."""
 
 
 @dataclass(frozen=True)
@@ -208,6 +219,11 @@ def validate_model_config(cfg: ModelConfig) -> None:
         raise ValueError(f"hinge_axis must be 'x' or 'y', got {cfg.team.hinge_axis!r}")
     if cfg.terrain.kind not in TERRAIN_CHOICES:
         raise ValueError(f"unknown terrain {cfg.terrain.kind!r}; choose one of {TERRAIN_CHOICES}")
+    weights = cfg.terrain.column_weights
+    columns = TERRAIN_COLUMNS[cfg.terrain.kind]
+    if weights and (len(weights) != len(columns) or min(weights) < 0.0 or not sum(weights) > 0.0):
+        raise ValueError(f"terrain.column_weights needs {len(columns)} non-negative weights with a positive sum, "
+                         f"one per column {columns}, got {weights}")
     if cfg.terrain.num_levels < 1:
         raise ValueError(f"terrain.num_levels must be >= 1, got {cfg.terrain.num_levels}")
     if cfg.num_worlds < 1:

@@ -86,7 +86,7 @@ class TeamCarryEnv:
         grid = self.sim.terrain
         self.tile_centers = jnp.asarray(grid.tile_centers, dtype=jnp.float32)
         self.num_levels, self.num_columns = grid.tile_centers.shape[:2]
-        self.terrain_column = jnp.arange(W, dtype=jnp.int32) % self.num_columns
+        self.terrain_column = jnp.asarray(world_columns(W, self.num_columns, cfg.model.terrain.column_weights))
         self.column_level_weights = column_level_weights(grid.columns, np.asarray(self.terrain_column))
         #: xy box the payload and bases must stay in (``terrain_edge_margin``); None on a ground plane
         self.terrain_bounds = None if grid.is_flat else terrain_bounds(grid, cfg.terrain_edge_margin)
@@ -510,6 +510,18 @@ def update_command_level(level, mean_tracking, done, cfg):
     up = done & (mean_tracking > cfg.promote_threshold)
     down = done & (mean_tracking < cfg.demote_threshold)
     return jnp.clip(level + up.astype(jnp.int32) - down.astype(jnp.int32), 0, cfg.num_levels - 1)
+
+
+def world_columns(num_worlds: int, num_columns: int, weights: tuple[float, ...] = ()) -> np.ndarray:
+    """[W] int32 column of each world: shares as ``weights`` (equal when empty), interleaved so
+    that any run of consecutive worlds mixes the types; equal weights give ``i % num_columns``."""
+    share = np.full(num_columns, 1.0 / num_columns) if not weights else np.asarray(weights, float) / sum(weights)
+    counts = np.zeros(num_columns)
+    column = np.empty(num_worlds, np.int32)
+    for i in range(num_worlds):  # each world goes to the column furthest below its share so far
+        column[i] = np.argmax((i + 1) * share - counts)
+        counts[column[i]] += 1
+    return column
 
 
 def column_level_weights(columns: tuple[str, ...], terrain_column: np.ndarray) -> dict[str, jnp.ndarray]:

@@ -28,14 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import TERRAIN_CHOICES, TerrainConfig
+from .config import TERRAIN_CHOICES, TERRAIN_COLUMNS, TerrainConfig
 
-COLUMNS = {
-    "flat": ("flat",),
-    "rough": ("rough",),
-    "stairs": ("stairs_up", "stairs_down"),
-    "mixed": ("flat", "rough", "stairs_up", "stairs_down"),
-}
 SPAWN_PAD = 4.4
 """Edge of the flat pad at each tile centre [m]: a 6-robot team spans about 3.7 x 1.7 m."""
 
@@ -158,11 +152,11 @@ def make_tile(cfg: TerrainConfig, kind: str, d: float, rng: np.random.Generator)
 
 def build_terrain(cfg: TerrainConfig) -> TerrainGrid:
     """The whole grid: tiles side by side (levels along y, types along x) in a flat border."""
-    if cfg.kind not in COLUMNS:
+    if cfg.kind not in TERRAIN_COLUMNS:
         raise ValueError(f"unknown terrain {cfg.kind!r}; choose one of {TERRAIN_CHOICES}")
     if cfg.tile_size < SPAWN_PAD + 2 * cfg.stair_tread:
         raise ValueError(f"tile_size must be at least {SPAWN_PAD + 2 * cfg.stair_tread} m, got {cfg.tile_size}")
-    columns = COLUMNS[cfg.kind]
+    columns = TERRAIN_COLUMNS[cfg.kind]
     rng = np.random.default_rng(cfg.seed)
     spacing = cfg.cell_size / cfg.samples_per_cell
     n_tile = _cell_coords(cfg).size

@@ -129,6 +129,8 @@ def test_bad_ppo_values_are_one_error(overrides, message):
     (["--set", "rewards.tracking_sigma=-1"], "tracking_sigma must be > 0"),
     (["--set", "rewards.nope=1"], "RewardConfig has no field 'nope'"),
     (["--ppo-set", "num_minibatches=5"], "must split into 5 minibatches"),
+    (["--terrain", "mixed", "--set", "model.terrain.column_weights=1,3"], r"column_weights needs 4 non-negative"),
+    (["--terrain", "mixed", "--set", "model.terrain.column_weights=1,-1,1,1"], r"column_weights needs 4 non-negative"),
     (["--ppo-set", "learning_rate=-1"], "learning_rate must be > 0"),
 ])
 def test_train_names_a_bad_configuration_in_one_line_before_building(argv, message, tmp_path):

@@ -11,7 +11,7 @@ import pytest
 from newtoncarry import rewards as rw
 from newtoncarry.config import CommandConfig, CurriculumConfig, RewardConfig
 from newtoncarry.frames import quat_rotate_inverse
-from newtoncarry.env import (EpisodeStats, column_level_weights, curriculum_tracking, terrain_curriculum_distance,
+from newtoncarry.env import (EpisodeStats, column_level_weights, world_columns, curriculum_tracking, terrain_curriculum_distance,
                              total_reward, update_command_level, update_terrain_level, walking_increments)
 
 W, N = 1, 2
@@ -179,7 +179,7 @@ def test_a_perfect_tracker_on_a_curved_path_is_promoted_along_the_command_and_de
 def test_the_curriculum_log_gives_each_tile_type_its_worlds_mean_level():
     mixed = ("flat", "rough", "stairs_up", "stairs_down")
     level = jnp.array([1, 2, 3, 4, 5, 6], jnp.float32)
-    column = np.arange(6) % 4  # as the env assigns them
+    column = world_columns(6, 4)  # as the env assigns them
     got = {name: float(w @ level) for name, w in column_level_weights(mixed, column).items()}
     assert got == {"flat": 3.0, "rough": 4.0, "stairs_up": 3.0, "stairs_down": 4.0}
     assert list(column_level_weights(mixed, np.array([0, 1]))) == ["flat", "rough"]  # no world: left out
@@ -197,3 +197,12 @@ def test_motionless_tracking_baseline_matches_sampling():
         sampled = np.exp(-cmd ** 2 / sigma).mean()
         assert rw.motionless_tracking(level, cfg, sigma) == pytest.approx(sampled, abs=2e-3)
     assert rw.motionless_tracking(4, cfg, sigma) == pytest.approx(0.864, abs=1e-3)  # the widest range
+
+
+def test_column_weights_set_each_tile_types_share_of_the_worlds():
+    for columns in (1, 3, 4):  # no weights: world i on column i % C, as before the weights existed
+        assert world_columns(37, columns).tolist() == (np.arange(37) % columns).tolist()
+    column = world_columns(400, 4, (1.0, 3.0, 1.0, 1.0))
+    assert np.bincount(column, minlength=4).tolist() == [67, 200, 67, 66]
+    assert sorted(set(column[:6].tolist())) == [0, 1, 2, 3]  # interleaved: a few worlds still mix the types
+    assert np.bincount(world_columns(8, 4, (0.0, 1.0, 1.0, 0.0)), minlength=4).tolist() == [0, 4, 4, 0]
