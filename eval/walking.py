@@ -34,8 +34,10 @@ from newtoncarry.metrics import LEFT_TERRAIN, TERMINATION, WALK_SUMS
 ENDED_BY = "ended_by/"
 
 
-def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progress: bool = False) -> dict:
-    """The walking metrics of ``policy`` on ``env`` (see the module docstring)."""
+def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progress: bool = False,
+             on_step=None) -> dict:
+    """The walking metrics of ``policy`` on ``env`` (see the module docstring). ``on_step``, if
+    given, sees every step as ``scenarios.play.rollout``'s hook does, after the metrics'."""
     import jax
     import jax.numpy as jnp
 
@@ -70,12 +72,14 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
     carry = {"sums": sums, "alive": jnp.ones(W, dtype=bool)}
     bar = _progress(steps, progress)
 
-    def on_step(t, info, terminated, truncated):
+    def count(t, info, terminated, truncated):
         carry["sums"], carry["alive"] = accumulate(carry["sums"], carry["alive"], info, terminated, truncated)
         bar.update(1)
+        if on_step is not None:
+            on_step(t, info, terminated, truncated)
 
     started = time.perf_counter()
-    rollout(policy, env, steps, command_at, seed, on_step)
+    rollout(policy, env, steps, command_at, seed, count)
     bar.close()
     s = {k: np.asarray(v, dtype=np.float64) for k, v in jax.device_get(carry["sums"]).items()}
     n = max(s["steps"].sum(), 1.0)
