@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+import mujoco
 import newton
 
 from . import robot as rb
@@ -132,12 +133,13 @@ def _build_solver(cfg: ModelConfig, model: newton.Model, cell_contacts: bool) ->
     # With cell contacts the solver holds Newton's contacts for the other pairs plus the terrain's.
     nconmax = sim.nconmax(n) + (sim.terrain_contacts(n) if cell_contacts else 0)
     solver = newton.solvers.SolverMuJoCo(
-        model, solver=sim.solver, integrator=sim.integrator, cone=sim.cone, iterations=sim.iterations,
-        ls_iterations=sim.ls_iterations, impratio=sim.impratio, njmax=sim.njmax(n), nconmax=nconmax,
+        model, **sim.solver_options(), njmax=sim.njmax(n), nconmax=nconmax,
         kinematic_switchable_roots=False, use_mujoco_contacts=not cell_contacts,
     )
     mw = solver.mjw_model
     mw.opt.warn_overflow = 0  # reported per world through Readout.overflow
+    if not sim.warmstart:
+        mw.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
     if cfg.num_worlds > 1:
         for name in PER_WORLD_MODEL_FIELDS:
             arr = getattr(mw, name)

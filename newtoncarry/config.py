@@ -140,6 +140,14 @@ class SimConfig:
     MuJoCo's default of 1 the soft friction lets loaded feet creep: a standing N = 2
     team sinks several centimetres in 2 s; 10 keeps it within about 1 cm
     (``tests/test_model.py::test_default_impratio_stops_the_loaded_feet_from_creeping``)."""
+    tolerance: float | None = None
+    """Newton-solver convergence tolerance (None: SolverMuJoCo's 1e-6). A looser one ends the solver
+    loop sooner on the worlds that take longest (``eval.solver_load``)."""
+    ls_tolerance: float | None = None
+    """Line-search tolerance (None: SolverMuJoCo's 0.01)."""
+    warmstart: bool = True
+    """Start each step's solver from the previous step's accelerations (MuJoCo's warm start;
+    False sets ``mjDSBL_WARMSTART``)."""
     njmax_per_robot: int = 60
     """Constraint rows per robot (plus ``njmax_base``); the default njmax of
     MuJoCo Warp (64 per world) overflows and the team collapses."""
@@ -181,6 +189,13 @@ class SimConfig:
     Ignored on CPU."""
     device: str | None = None
     """Warp device ('cpu', 'cuda:0', ...); None picks Warp's default."""
+
+    def solver_options(self) -> dict:
+        """Keyword arguments of ``newton.solvers.SolverMuJoCo`` for the solver itself (the
+        simulator and the exported MJCF share them)."""
+        return {"solver": self.solver, "integrator": self.integrator, "cone": self.cone,
+                "iterations": self.iterations, "ls_iterations": self.ls_iterations, "impratio": self.impratio,
+                "tolerance": self.tolerance, "ls_tolerance": self.ls_tolerance}
 
     def njmax(self, num_robots: int) -> int:
         return self.njmax_per_robot * num_robots + self.njmax_base

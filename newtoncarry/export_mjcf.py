@@ -59,8 +59,7 @@ def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConf
         raw = os.path.join(tmp, "team.xml")
         # Newton's MuJoCo converter writes the MJCF of the model it builds (the simulator's own)
         newton.solvers.SolverMuJoCo(
-            model, use_mujoco_cpu=True, save_to_mjcf=raw, solver=sim.solver, integrator=sim.integrator,
-            cone=sim.cone, iterations=sim.iterations, ls_iterations=sim.ls_iterations, impratio=sim.impratio,
+            model, use_mujoco_cpu=True, save_to_mjcf=raw, **sim.solver_options(),
             njmax=sim.njmax(team.num_robots), nconmax=sim.nconmax(team.num_robots),
         )
         spec = mujoco.MjSpec.from_file(raw)
@@ -68,6 +67,8 @@ def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConf
         qpos = reference_qpos(model, spec.compile())
     spec.modelname = f"newtoncarry_team_{team.num_robots}"
     spec.option.timestep = sim.dt
+    if not sim.warmstart:
+        spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
     compiled = spec.compile()
     # Position actuators: ctrl is the joint target; at the stand pose the targets equal
     # the joint positions they act on.

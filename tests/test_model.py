@@ -266,6 +266,34 @@ def test_feet_stand_on_cells_and_steps_without_sinking(kind, column):
     assert r["hinge_error"].max() < 0.005
 
 
+def test_solver_settings_reach_mujoco_warp_and_the_exported_mjcf(tmp_path):
+    import mujoco
+
+    from newtoncarry.export_mjcf import export_team_mjcf
+
+    def solver_iterations(sim_cfg):  # mean solver iterations under random joint targets (seeded)
+        sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=4, sim=sim_cfg))
+        rng, counts = np.random.default_rng(0), []
+        for _ in range(15):
+            sim.set_inputs(targets=sim.default_q + 0.5 * rng.normal(size=(4, 2, 16)))
+            sim.step()
+            counts.append(float(sim.solver.mjw_data.solver_niter.numpy().mean()))
+        return sim.solver.mjw_model.opt, np.mean(counts)
+
+    opt, warm = solver_iterations(SimConfig())
+    assert not opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART
+    assert opt.tolerance.numpy()[0] == pytest.approx(1e-6)  # SolverMuJoCo's default
+    opt, cold = solver_iterations(SimConfig(warmstart=False))
+    assert opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART
+    assert cold != warm  # the solve starts elsewhere (from the unconstrained accelerations)
+    opt, loose = solver_iterations(SimConfig(tolerance=1e-2, ls_tolerance=0.1))
+    assert opt.tolerance.numpy()[0] == pytest.approx(1e-2) and opt.ls_tolerance.numpy()[0] == pytest.approx(0.1)
+    assert loose < warm  # the loop ends sooner
+    m = mujoco.MjModel.from_xml_path(export_team_mjcf(str(tmp_path / "team.xml"), team=TeamConfig(num_robots=2),
+                                                      sim=SimConfig(warmstart=False, tolerance=1e-4)))
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART and m.opt.tolerance == pytest.approx(1e-4)
+
+
 def test_exported_mjcf_holds_its_stand_keyframe(tmp_path):
     mujoco = pytest.importorskip("mujoco")
     from newtoncarry.export_mjcf import export_team_mjcf
