@@ -23,6 +23,7 @@ NOMINAL = {
     "randomization.friction_range": "0.8,0.8", "model.terrain.kind": "flat", "model.terrain.num_levels": "1",
     "curriculum.initial_max_level": "0", "randomization.push_speed_range": "0,0", "randomization.push_time": "15",
     "randomization.push_direction": "horizontal", "episode_length": "30",
+    "model.terrain.column_weights": "",  # a training mix of tile types does not fit one kind's columns
 }
 
 
@@ -44,8 +45,8 @@ TILE_SIZE = "model.terrain.tile_size"
 
 def terrain(kind: str, **fields) -> dict:
     """Two difficulty rows, every world on row 1 (full height) at reset."""
-    return {"model.terrain.kind": kind, "model.terrain.num_levels": "2", "curriculum.initial_max_level": "1",
-            "curriculum.initial_min_level": "1",
+    return {"model.terrain.kind": kind, "model.terrain.column_weights": "", "model.terrain.num_levels": "2",
+            "curriculum.initial_max_level": "1", "curriculum.initial_min_level": "1",
             TILE_SIZE: f"{EXPERIMENT_TILE_M:g}", **{f"model.terrain.{k}": f"{v:g}" for k, v in fields.items()}}
 
 

@@ -238,7 +238,7 @@ def validate_model_config(cfg: ModelConfig) -> None:
     columns = TERRAIN_COLUMNS[cfg.terrain.kind]
     if weights and (len(weights) != len(columns) or min(weights) < 0.0 or not sum(weights) > 0.0):
         raise ValueError(f"terrain.column_weights needs {len(columns)} non-negative weights with a positive sum, "
-                         f"one per column {columns}, got {weights}")
+                         f"one per column {columns}, got {weights} (empty for equal shares)")
     if cfg.terrain.num_levels < 1:
         raise ValueError(f"terrain.num_levels must be >= 1, got {cfg.terrain.num_levels}")
     if cfg.num_worlds < 1:

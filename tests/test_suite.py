@@ -165,3 +165,16 @@ def test_the_experiment_terrains_hold_the_tracking_run_and_quick_runs_keep_the_d
     assert float(full[C.TILE_SIZE]) / 2 + TerrainConfig().flat_border >= reach
     quick = suite.Suite(None, 4, "cpu", time_scale=C.QUICK["seconds"] / C.TRACKING["seconds"])
     assert C.TILE_SIZE not in quick.overrides(C.TRACKING["overrides"])
+
+
+def test_the_experiment_terrains_fit_a_policy_trained_on_a_weighted_mix_of_tile_types():
+    from eval import conditions as C
+    from newtoncarry.config import validate_model_config
+    from scenarios.teams import scenario
+
+    trained = {"model.terrain.column_weights": "1,3,1,1"}  # a mixed-terrain policy's own overrides
+    validate_model_config(scenario(robots=4, terrain="mixed", overrides=trained).model)
+    for condition in (C.NOMINAL, C.ROUGH_10CM, C.terrain("stairs", stair_max_height=0.1)):
+        cfg = scenario(robots=4, terrain="mixed", overrides=trained | condition)
+        validate_model_config(cfg.model)  # one column, equal shares: no error
+        assert cfg.model.terrain.column_weights == ()
