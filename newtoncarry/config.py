@@ -141,13 +141,14 @@ class SimConfig:
     team sinks several centimetres in 2 s; 10 keeps it within about 1 cm
     (``tests/test_model.py::test_default_impratio_stops_the_loaded_feet_from_creeping``)."""
     tolerance: float | None = None
-    """Newton-solver convergence tolerance (None: SolverMuJoCo's 1e-6). A looser one ends the solver
-    loop sooner on the worlds that take longest (``eval.solver_load``)."""
+    """Newton-solver convergence tolerance (None: SolverMuJoCo's 1e-6). 1e-3 barely shortens the
+    solves on a policy's states: the method converges quadratically at the end (``docs/design.md``)."""
     ls_tolerance: float | None = None
     """Line-search tolerance (None: SolverMuJoCo's 0.01)."""
     warmstart: bool = True
     """Start each step's solver from the previous step's accelerations (MuJoCo's warm start;
-    False sets ``mjDSBL_WARMSTART``)."""
+    False sets ``mjDSBL_WARMSTART``). Off, the slowest world needs fewer iterations on a policy's
+    states at the same hinge gaps (``docs/design.md``); kept on until a GPU A/B times it."""
     njmax_per_robot: int = 60
     """Constraint rows per robot (plus ``njmax_base``); the default njmax of
     MuJoCo Warp (64 per world) overflows and the team collapses."""
