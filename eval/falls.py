@@ -1,0 +1,281 @@
+"""How a policy's teams fall: per world of one deterministic rollout, its first termination
+(time, cause) and what led to it, to tell tripping on cell edges from a robot dragging its
+team down.
+
+    python -m eval.falls --policy policies/training/n4_rough [--worlds 16] [--seconds 30]
+        [--device cpu] [--set PATH=VALUE ...] [--json PATH]
+
+Reported (``eval.walking``'s settings and metrics, ``--set`` on top): counts and shares of
+each termination, time to the first one, for base-contact ends the robot(s) whose base touched
+and whether they had a hip/thigh/shank on the ground in the second before, how many bases were
+down at the end step, the payload tilt at the end and over the second before, the base height
+above the terrain over that second against the run's median, and each swing's largest foot
+clearance above the terrain, for surviving and falling worlds. A world counts until its
+episode first ends.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from eval.solver_load import percentiles
+
+LOOKBACK_S = 1.0
+"""The window before an end that the lead-up figures look at [s]."""
+WATCHED = ("base_contact", "leg_contact", "foot_force", "base_pose")
+"""Read-out fields kept from each step before the env resets its done worlds."""
+
+
+def distribution(values, scale: float = 1.0) -> dict:
+    """``percentiles`` plus p10 and the count."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    return {"count": int(v.size), "p10": float(np.percentile(scale * v, 10)) if v.size else None,
+            **percentiles(v, scale)}
+
+
+def keep_step_readout(env, keep) -> None:
+    """Make ``env``'s steps hand ``keep`` the WATCHED read-out fields of each physics step.
+    Why: ``TeamCarryEnv.step`` resets the done worlds in the simulator within the same step, so
+    ``env.sim.numpy_readout()`` in a hook already shows their new episode, not the end step."""
+    import jax
+
+    physics_step = env.fns.step
+
+    def step(targets, push):
+        ro = physics_step(targets, push)
+        jax.debug.callback(keep, {k: ro[k] for k in WATCHED})
+        return ro
+
+    env.fns.step = step  # before evaluate jits env.step, which traces through it
+
+
+def foot_points(sim) -> tuple[np.ndarray, np.ndarray]:
+    """``([N, 4] body index in world 0, [N, 4, 3] foot-sphere centre in that body's frame)``,
+    from the model's foot shapes (Newton lays the worlds' bodies out one after the other)."""
+    shape_body = sim.model.shape_body.numpy()
+    offsets = sim.model.shape_transform.numpy()[:, :3]
+    feet = np.array([r.feet for r in sim.team.robots])  # [N, 4] shapes, in world 0 of the model
+    return shape_body[feet], offsets[feet]
+
+
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate ``v`` [..., 3] by unit quaternions ``q`` [..., 4] (x, y, z, w, as Newton stores them)."""
+    xyz, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * np.cross(xyz, v)
+    return v + w * t + np.cross(xyz, t)
+
+
+class FallRecorder:
+    """``on_step`` hook for ``eval.walking.evaluate`` that records every world's lead-up to its
+    first episode end; :meth:`summary` turns it into the report."""
+
+    def __init__(self, env):
+        from newtoncarry.env import TERMINATIONS
+
+        self.env, self.sim, self.dt = env, env.sim, env.dt
+        self.causes = tuple(TERMINATIONS)
+        self.threshold = env.cfg.contact_threshold
+        W, N = env.num_envs, env.num_robots
+        self.alive = np.ones(W, dtype=bool)
+        self.end_step = np.full(W, -1)
+        self.end_causes: list[list[str]] = [[] for _ in range(W)]
+        self.down_at_end: list[np.ndarray] = [np.zeros(N, dtype=bool) for _ in range(W)]
+        self.base_height, self.base_down, self.leg_down, self.tilt = [], [], [], []  # per step
+        self.foot_body, self.foot_offset = foot_points(self.sim)
+        self.bodies_per_world = self.sim.layout.bodies_per_world
+        self.swing_max = np.full((W, N, 4), np.nan)  # largest clearance of each foot's open swing
+        self.swings: list[tuple[int, int, float]] = []  # (world, step it ended, largest clearance)
+        self.latest = None
+
+    def keep(self, ro) -> None:
+        self.latest = {k: np.array(v) for k, v in ro.items()}
+
+    def foot_clearance(self) -> np.ndarray:
+        """``[W, N, 4]`` lowest point of each foot sphere above the terrain under it [m]."""
+        from newtoncarry.robot import FOOT_RADIUS
+
+        world_body = self.foot_body[None] + self.bodies_per_world * np.arange(self.env.num_envs)[:, None, None]
+        pose = self.sim.state_0.body_q.numpy()[world_body]  # [W, N, 4, 7]
+        centre = pose[..., :3] + rotate(pose[..., 3:], np.broadcast_to(self.foot_offset, pose[..., :3].shape))
+        return centre[..., 2] - FOOT_RADIUS - self.sim.terrain.height_at(centre[..., 0], centre[..., 1])
+
+    def on_step(self, t, info, terminated, truncated) -> None:
+        import jax
+
+        from newtoncarry.metrics import TERMINATION
+
+        jax.effects_barrier()  # the step's read-out callback has run
+        ro = self.latest
+        ended = np.asarray(terminated) | np.asarray(truncated)
+        base = ro["base_pose"]
+        self.base_height.append(base[..., 2] - self.sim.terrain.height_at(base[..., 0], base[..., 1]))
+        self.base_down.append(ro["base_contact"] > self.threshold)
+        self.leg_down.append(ro["leg_contact"] > self.threshold)
+        self.tilt.append(np.asarray(info["payload_tilt_rad"]))
+        flags = {name: np.asarray(info[TERMINATION + name]) > 0 for name in self.causes}
+        for w in np.flatnonzero(self.alive & ended):
+            self.end_step[w] = t
+            self.end_causes[w] = [name for name in self.causes if flags[name][w]]
+            self.down_at_end[w] = self.base_down[-1][w]
+        # swings of the worlds still in their first episode; state_0 of an ended world is its reset
+        walking = self.alive & ~ended
+        clearance = self.foot_clearance()
+        stance = ro["foot_force"] > self.threshold
+        touchdown = stance & ~np.isnan(self.swing_max) & walking[:, None, None]
+        for w, r, k in zip(*np.nonzero(touchdown)):
+            self.swings.append((w, t, self.swing_max[w, r, k]))
+        swinging = ~stance & walking[:, None, None]
+        self.swing_max = np.where(swinging, np.fmax(self.swing_max, clearance), np.nan)
+        self.alive &= ~ended
+
+    def summary(self) -> dict:
+        W, dt = self.env.num_envs, self.dt
+        lookback = max(int(round(LOOKBACK_S / dt)), 1)
+        base_height, base_down, leg_down = np.array(self.base_height), np.array(self.base_down), np.array(self.leg_down)
+        tilt = np.array(self.tilt)
+        fell = np.array([bool(c) for c in self.end_causes])
+        by_cause = {name: int(sum(name in c for c in self.end_causes)) for name in self.causes}
+        end_s = (self.end_step[fell] + 1) * dt
+
+        base_ends, led_by_leg, lead_s, first_down, robots_down = [], [], [], [], []
+        tilt_end, tilt_before, height_median, height_last_min = [], [], [], []
+        for w in np.flatnonzero(fell):
+            e = self.end_step[w]
+            window = slice(max(e - lookback, 0), e)  # the second before the end step
+            tilt_end.append(tilt[e, w])
+            tilt_before.append(tilt[max(e - lookback, 0):e + 1, w].max())
+            down = self.down_at_end[w]
+            # the robot to follow: the one whose base touched, else the lowest base at the end
+            robot = np.flatnonzero(down) if down.any() else [int(np.argmin(base_height[e, w]))]
+            height_median.append(np.median(base_height[:e + 1, w][:, robot]))
+            height_last_min.append(base_height[max(e - lookback, 0):e + 1, w][:, robot].min())
+            if "base_contact" not in self.end_causes[w] or not down.any():
+                continue
+            base_ends.append(w)
+            robots_down.append(int(down.sum()))
+            first_down.extend(int(r) for r in robot)
+            legs = leg_down[window, w][:, robot]  # [steps, robots down]
+            led_by_leg.extend(legs.any(axis=0))
+            for j in range(legs.shape[1]):
+                if legs[:, j].any():
+                    lead_s.append((legs.shape[0] - np.argmax(legs[:, j])) * dt)  # first leg contact -> end
+        survivors = ~fell
+        counted = np.arange(len(self.tilt))[:, None] <= np.where(fell, self.end_step, len(self.tilt))[None, :]
+        swings = np.array(self.swings, dtype=np.float64).reshape(-1, 3)
+        swing_fell = fell[swings[:, 0].astype(int)]
+        swing_before_end = swing_fell & (swings[:, 1] >= self.end_step[swings[:, 0].astype(int)] - lookback)
+        deg = 180.0 / np.pi
+        return {
+            "ends": {
+                "terminated_worlds": int(fell.sum()), "share_terminated": float(fell.mean()),
+                "by_cause": {name: {"worlds": n, "share_of_worlds": n / W, "share_of_ends": n / max(int(fell.sum()), 1)}
+                             for name, n in by_cause.items()},
+                "note": "a world's first termination; several causes can end the same step",
+            },
+            "time_to_end_s": distribution(end_s),
+            "base_contact_ends": {
+                "worlds": len(base_ends),
+                "robots_down_at_end_step": {str(n): robots_down.count(n) for n in sorted(set(robots_down))},
+                "first_down_robot_counts": {str(r): first_down.count(r) for r in range(self.env.num_robots)},
+                "share_first_down_with_leg_contact_before": float(np.mean(led_by_leg)) if led_by_leg else None,
+                "leg_contact_lead_s": distribution(lead_s),
+                "note": f"leg contact: a hip, thigh or shank of the robot whose base touched, on the ground in "
+                        f"the {LOOKBACK_S:g} s before the end step; lead: its first such step to the end",
+            },
+            "payload_tilt_deg": {
+                "at_end": distribution(tilt_end, deg), "max_last_second": distribution(tilt_before, deg),
+                "surviving_worlds_max": distribution(tilt.max(axis=0)[survivors] if len(tilt) else [], deg),
+                "all_counted_steps": distribution(tilt[counted], deg) if len(tilt) else distribution([]),
+            },
+            "base_height_m": {
+                "ending_worlds_run_median": distribution(height_median),
+                "ending_worlds_last_second_min": distribution(height_last_min),
+                "ending_worlds_drop": distribution(np.array(height_median) - np.array(height_last_min)),
+                "surviving_worlds_median": distribution(
+                    [np.median(base_height[:, w]) for w in np.flatnonzero(survivors)] if len(tilt) else []),
+                "note": "base origin z minus the terrain height under it; ending worlds: the robot(s) whose "
+                        "base touched (else the lowest base), median over its run against the minimum over "
+                        f"the last {LOOKBACK_S:g} s",
+            },
+            "swing_clearance_m": {
+                "surviving_worlds": distribution(swings[~swing_fell, 2]),
+                "ending_worlds": distribution(swings[swing_fell, 2]),
+                "ending_worlds_last_second": distribution(swings[swing_before_end, 2]),
+                "note": "per completed swing (foot force at or under contact_threshold), its largest height of "
+                        "the foot sphere's lowest point above the terrain under the foot centre",
+            },
+        }
+
+
+def measure(policy, worlds: int, device, seconds: float, overrides: dict, seed: int = 0) -> dict:
+    from eval.walking import eval_overrides, evaluate
+    from scenarios.play import policy_env
+
+    env = policy_env(policy, worlds, device, eval_overrides(overrides))
+    recorder = FallRecorder(env)
+    keep_step_readout(env, recorder.keep)
+    walking = evaluate(policy, env, seconds, None, seed, on_step=recorder.on_step)
+    return {"walking": walking, **recorder.summary()}
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--policy", required=True)
+    p.add_argument("--worlds", type=int, default=16)
+    p.add_argument("--seconds", type=float, default=30.0)
+    p.add_argument("--device", default=None)
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
+                   help="override any EnvConfig field")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+
+    from algos.policy_file import PolicyFileError, load_policy
+    from eval.bench import device_name, versions, write_json
+    from scenarios.teams import parse_overrides
+
+    if args.seconds <= 0:
+        raise SystemExit(f"eval.falls: --seconds must be positive, got {args.seconds}")
+    overrides = parse_overrides(args.overrides)
+    try:
+        policy = load_policy(args.policy)
+        result = measure(policy, args.worlds, args.device, args.seconds, overrides, args.seed)
+    except (PolicyFileError, ValueError) as e:
+        raise SystemExit(f"eval.falls: {e}") from None
+    out = {"command": "python -m eval.falls " + " ".join(sys.argv[1:] if argv is None else argv),
+           "device": device_name(args.device), "versions": versions(), "policy": args.policy,
+           "worlds": args.worlds, "seconds": args.seconds, "overrides": overrides, **result}
+    print(human_summary(out))
+    if args.json:
+        write_json(args.json, out)
+    return out
+
+
+def human_summary(out: dict) -> str:
+    def fmt(d, key="p50", scale=1.0, unit=""):
+        return "-" if d[key] is None else f"{scale * d[key]:.2f}{unit}"
+
+    ends, base = out["ends"], out["base_contact_ends"]
+    causes = ", ".join(f"{n} {c['worlds']}" for n, c in ends["by_cause"].items() if c["worlds"])
+    t, tilt, h, c = out["time_to_end_s"], out["payload_tilt_deg"], out["base_height_m"], out["swing_clearance_m"]
+    led = base["share_first_down_with_leg_contact_before"]
+    return "\n".join([
+        f"survival {out['walking']['survival']:.2f}; ended {ends['terminated_worlds']}/{out['worlds']} ({causes or 'none'})",
+        f"time to end p10/p50/p90: {fmt(t, 'p10')}/{fmt(t)}/{fmt(t, 'p90')} s",
+        f"base-contact ends {base['worlds']}: robots down at the end {base['robots_down_at_end_step']}, "
+        f"leg contact in the second before: {'-' if led is None else f'{led:.2f}'}",
+        f"payload tilt at end p50 {fmt(tilt['at_end'])} deg, max in the second before p50 {fmt(tilt['max_last_second'])} deg",
+        f"base height: run median p50 {fmt(h['ending_worlds_run_median'])} m, last-second min p50 "
+        f"{fmt(h['ending_worlds_last_second_min'])} m",
+        f"swing clearance p10/p50/p90 [cm]: surviving {fmt(c['surviving_worlds'], 'p10', 100)}/"
+        f"{fmt(c['surviving_worlds'], 'p50', 100)}/{fmt(c['surviving_worlds'], 'p90', 100)}, ending "
+        f"{fmt(c['ending_worlds'], 'p10', 100)}/{fmt(c['ending_worlds'], 'p50', 100)}/{fmt(c['ending_worlds'], 'p90', 100)}",
+    ])
+
+
+if __name__ == "__main__":
+    main()
