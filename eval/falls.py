@@ -26,6 +26,9 @@ from eval.solver_load import percentiles
 
 LOOKBACK_S = 1.0
 """The window before an end that the lead-up figures look at [s]."""
+MIN_SWING_S = 0.1
+"""Shortest foot lift counted as a swing [s]: a loaded foot's force flickers through zero for
+a step or two, which is no swing."""
 WATCHED = ("base_contact", "leg_contact", "foot_force", "base_pose")
 """Read-out fields kept from each step before the env resets its done worlds."""
 
@@ -88,6 +91,7 @@ class FallRecorder:
         self.foot_body, self.foot_offset = foot_points(self.sim)
         self.bodies_per_world = self.sim.layout.bodies_per_world
         self.swing_max = np.full((W, N, 4), np.nan)  # largest clearance of each foot's open swing
+        self.swing_steps = np.zeros((W, N, 4), dtype=int)  # its length so far
         self.swings: list[tuple[int, int, float]] = []  # (world, step it ended, largest clearance)
         self.latest = None
 
@@ -126,10 +130,12 @@ class FallRecorder:
         clearance = self.foot_clearance()
         stance = ro["foot_force"] > self.threshold
         touchdown = stance & ~np.isnan(self.swing_max) & walking[:, None, None]
-        for w, r, k in zip(*np.nonzero(touchdown)):
+        long_enough = self.swing_steps * self.dt >= MIN_SWING_S
+        for w, r, k in zip(*np.nonzero(touchdown & long_enough)):
             self.swings.append((w, t, self.swing_max[w, r, k]))
         swinging = ~stance & walking[:, None, None]
         self.swing_max = np.where(swinging, np.fmax(self.swing_max, clearance), np.nan)
+        self.swing_steps = np.where(swinging, self.swing_steps + 1, 0)
         self.alive &= ~ended
 
     def summary(self) -> dict:
@@ -141,7 +147,7 @@ class FallRecorder:
         by_cause = {name: int(sum(name in c for c in self.end_causes)) for name in self.causes}
         end_s = (self.end_step[fell] + 1) * dt
 
-        base_ends, led_by_leg, lead_s, first_down, robots_down = [], [], [], [], []
+        base_ends, led_by_leg, lead_s, first_down, robots_down, leg_share_before = [], [], [], [], [], []
         tilt_end, tilt_before, height_median, height_last_min = [], [], [], []
         for w in np.flatnonzero(fell):
             e = self.end_step[w]
@@ -160,6 +166,7 @@ class FallRecorder:
             first_down.extend(int(r) for r in robot)
             legs = leg_down[window, w][:, robot]  # [steps, robots down]
             led_by_leg.extend(legs.any(axis=0))
+            leg_share_before.extend(legs.mean(axis=0))
             for j in range(legs.shape[1]):
                 if legs[:, j].any():
                     lead_s.append((legs.shape[0] - np.argmax(legs[:, j])) * dt)  # first leg contact -> end
@@ -183,6 +190,12 @@ class FallRecorder:
                 "first_down_robot_counts": {str(r): first_down.count(r) for r in range(self.env.num_robots)},
                 "share_first_down_with_leg_contact_before": float(np.mean(led_by_leg)) if led_by_leg else None,
                 "leg_contact_lead_s": distribution(lead_s),
+                # the baseline the lead-up is read against: how often a leg touches on a normal step
+                "leg_contact_share_of_steps": {
+                    "robot_down_last_second": float(np.mean(leg_share_before)) if leg_share_before else None,
+                    "surviving_worlds": float(leg_down[:, survivors].mean()) if len(leg_down) and survivors.any()
+                    else None,
+                },
                 "note": f"leg contact: a hip, thigh or shank of the robot whose base touched, on the ground in "
                         f"the {LOOKBACK_S:g} s before the end step; lead: its first such step to the end",
             },
@@ -205,8 +218,9 @@ class FallRecorder:
                 "surviving_worlds": distribution(swings[~swing_fell, 2]),
                 "ending_worlds": distribution(swings[swing_fell, 2]),
                 "ending_worlds_last_second": distribution(swings[swing_before_end, 2]),
-                "note": "per completed swing (foot force at or under contact_threshold), its largest height of "
-                        "the foot sphere's lowest point above the terrain under the foot centre",
+                "note": f"per completed swing (foot force at or under contact_threshold for at least "
+                        f"{MIN_SWING_S:g} s), its largest height of the foot sphere's lowest point above the "
+                        "terrain under the foot centre",
             },
         }
 
