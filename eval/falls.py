@@ -29,8 +29,6 @@ LOOKBACK_S = 1.0
 MIN_SWING_S = 0.1
 """Shortest foot lift counted as a swing [s]: a loaded foot's force flickers through zero for
 a step or two, which is no swing."""
-WATCHED = ("base_contact", "leg_contact", "foot_force", "base_pose")
-"""Read-out fields kept from each step before the env resets its done worlds."""
 
 
 def distribution(values, scale: float = 1.0) -> dict:
@@ -40,22 +38,6 @@ def distribution(values, scale: float = 1.0) -> dict:
             **percentiles(v, scale)}
 
 
-def keep_step_readout(env, keep) -> None:
-    """Make ``env``'s steps hand ``keep`` the WATCHED read-out fields of each physics step.
-    Why: ``TeamCarryEnv.step`` resets the done worlds in the simulator within the same step, so
-    ``env.sim.numpy_readout()`` in a hook already shows their new episode, not the end step."""
-    import jax
-
-    physics_step = env.fns.step
-
-    def step(targets, push):
-        ro = physics_step(targets, push)
-        jax.debug.callback(keep, {k: ro[k] for k in WATCHED})
-        return ro
-
-    env.fns.step = step  # before evaluate jits env.step, which traces through it
-
-
 def foot_points(sim) -> tuple[np.ndarray, np.ndarray]:
     """``([N, 4] body index in world 0, [N, 4, 3] foot-sphere centre in that body's frame)``,
     from the model's foot shapes (Newton lays the worlds' bodies out one after the other)."""
@@ -63,13 +45,6 @@ def foot_points(sim) -> tuple[np.ndarray, np.ndarray]:
     offsets = sim.model.shape_transform.numpy()[:, :3]
     feet = np.array([r.feet for r in sim.team.robots])  # [N, 4] shapes, in world 0 of the model
     return shape_body[feet], offsets[feet]
-
-
-def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate ``v`` [..., 3] by unit quaternions ``q`` [..., 4] (x, y, z, w, as Newton stores them)."""
-    xyz, w = q[..., :3], q[..., 3:4]
-    t = 2.0 * np.cross(xyz, v)
-    return v + w * t + np.cross(xyz, t)
 
 
 class FallRecorder:
@@ -93,27 +68,23 @@ class FallRecorder:
         self.swing_max = np.full((W, N, 4), np.nan)  # largest clearance of each foot's open swing
         self.swing_steps = np.zeros((W, N, 4), dtype=int)  # its length so far
         self.swings: list[tuple[int, int, float]] = []  # (world, step it ended, largest clearance)
-        self.latest = None
-
-    def keep(self, ro) -> None:
-        self.latest = {k: np.array(v) for k, v in ro.items()}
 
     def foot_clearance(self) -> np.ndarray:
         """``[W, N, 4]`` lowest point of each foot sphere above the terrain under it [m]."""
+        from newtoncarry.frames import quat_rotate
         from newtoncarry.robot import FOOT_RADIUS
 
         world_body = self.foot_body[None] + self.bodies_per_world * np.arange(self.env.num_envs)[:, None, None]
         pose = self.sim.state_0.body_q.numpy()[world_body]  # [W, N, 4, 7]
-        centre = pose[..., :3] + rotate(pose[..., 3:], np.broadcast_to(self.foot_offset, pose[..., :3].shape))
+        offset = np.broadcast_to(self.foot_offset, pose[..., :3].shape)
+        centre = pose[..., :3] + np.asarray(quat_rotate(pose[..., 3:], offset))
         return centre[..., 2] - FOOT_RADIUS - self.sim.terrain.height_at(centre[..., 0], centre[..., 1])
 
     def on_step(self, t, info, terminated, truncated) -> None:
-        import jax
+        from newtoncarry.metrics import ROBOTS, TERMINATION
 
-        from newtoncarry.metrics import TERMINATION
-
-        jax.effects_barrier()  # the step's read-out callback has run
-        ro = self.latest
+        # the step's own read-outs: env.sim already holds the done worlds' new episodes
+        ro = {k: np.asarray(v) for k, v in info[ROBOTS].items()}
         ended = np.asarray(terminated) | np.asarray(truncated)
         base = ro["base_pose"]
         self.base_height.append(base[..., 2] - self.sim.terrain.height_at(base[..., 0], base[..., 1]))
@@ -231,7 +202,6 @@ def measure(policy, worlds: int, device, seconds: float, overrides: dict, seed: 
 
     env = policy_env(policy, worlds, device, eval_overrides(overrides))
     recorder = FallRecorder(env)
-    keep_step_readout(env, recorder.keep)
     walking = evaluate(policy, env, seconds, None, seed, on_step=recorder.on_step)
     return {"walking": walking, **recorder.summary()}
 

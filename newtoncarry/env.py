@@ -235,6 +235,7 @@ class TeamCarryEnv:
         info = self.step_info(state, q, terms, ro, ended, finite, t, done, episode, command_level, terrain_level)
         info[metrics.LEFT_TERRAIN] = (off_grid & ~terminated).astype(jnp.float32)
         info[metrics.FINAL_OBS] = final_obs
+        info[metrics.ROBOTS] = {k: ro[k] for k in metrics.ROBOT_READOUTS}
         new_state = EnvState(
             key=key, t=jnp.where(done, 0, t), command=new_command, command_level=command_level,
             terrain_level=terrain_level, terrain_column=state.terrain_column,

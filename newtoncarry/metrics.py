@@ -27,6 +27,10 @@ LOG = "log"
 """``info`` entry of scalars that are logged as given."""
 FINAL_OBS = "final_obs"
 """``info`` entry of the observation before an auto-reset (for the time-out bootstrap)."""
+ROBOTS = "robots"
+"""``info`` entry of per-robot read-outs ``[W, N, ...]`` of the step, before the done worlds'
+reset (for evaluations; training never reads it, so jit drops it there)."""
+ROBOT_READOUTS = ("base_contact", "leg_contact", "foot_force", "base_pose")
 
 
 def team_size_prefix(n: int) -> str:

@@ -9,6 +9,7 @@ import pytest
 
 from newtoncarry.config import (EnvConfig, ModelConfig, RandomizationConfig, CommandConfig, TeamConfig, replace)
 from newtoncarry.env import MixedTeamEnv, TeamCarryEnv, observation_size
+from newtoncarry.metrics import ROBOTS
 from newtoncarry.team import team_layout
 
 
@@ -80,14 +81,21 @@ def test_commands_resample_and_push_changes_payload_velocity():
 
 def test_base_on_the_ground_terminates_that_world(env, step):
     state, _ = env.reset(jax.random.PRNGKey(2))
-    spawn = jnp.array([[0.0, 0.0, -0.3, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    # sunk 0.4 m: the bases meet the ground (at 0.3 m only the legs' contacts overflow the budget)
+    spawn = jnp.array([[0.0, 0.0, -0.4, 0.0], [0.0, 0.0, 0.0, 0.0]])
     env.fns.reset(jnp.array([1, 0], jnp.int32), spawn, jnp.ones(2), jnp.full(2, 15.0))
     state, obs, reward, terminated, truncated, info = step(state, jnp.zeros((2, 32)))
     assert terminated.tolist() == [True, False] and not bool(truncated.any())
+    assert info["termination/base_contact"].tolist() == [1.0, 0.0]
     assert float(info["reward/termination"][0]) < 0.0
     assert state.t.tolist() == [0, 1]  # world 0 starts a new episode
     # the standing world's hinges hold (logged per world so that training shows them)
     assert info["hinge_error_m"].shape == (2,) and 0.0 < float(info["hinge_error_m"][1]) < 0.005
+    # per-robot read-outs of the step itself: the sunk base on the ground, not the reset world after it
+    robots = info[ROBOTS]
+    assert robots["base_contact"].shape == (2, 2) and float(robots["base_contact"][0].max()) > env.cfg.contact_threshold
+    ended_z = float(robots["base_pose"][0, :, 2].mean())
+    assert ended_z < float(env.sim.readout.base_pose.numpy()[0, :, 2].mean()) - 0.2  # the reset respawned it
 
 
 def test_injected_nan_resets_only_that_world_and_is_counted(env, step):

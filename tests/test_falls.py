@@ -32,9 +32,11 @@ def test_a_pushed_team_falls_and_the_end_is_recorded(tiny_policy_dir, tmp_path):
     assert sum(c["worlds"] for c in ends["by_cause"].values()) >= 2
     assert t["count"] == 2 and 0.1 < t["p10"] <= t["max"] <= SECONDS  # not before the push
     base = out["base_contact_ends"]
-    if base["worlds"]:
-        assert sum(base["robots_down_at_end_step"].values()) == base["worlds"]
-        assert 0.0 <= base["share_first_down_with_leg_contact_before"] <= 1.0
+    # the pushed team's base contact is recorded with the robot that went down
+    assert base["worlds"] == ends["by_cause"]["base_contact"]["worlds"] >= 1
+    assert sum(base["robots_down_at_end_step"].values()) == base["worlds"]
+    assert 0.0 <= base["share_first_down_with_leg_contact_before"] <= 1.0
+    assert 0.0 <= base["leg_contact_share_of_steps"]["robot_down_last_second"] <= 1.0
     tilt = out["payload_tilt_deg"]
     assert tilt["at_end"]["count"] == 2 and 0.0 <= tilt["at_end"]["max"] <= tilt["max_last_second"]["max"] <= 180.0
     height = out["base_height_m"]
