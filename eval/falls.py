@@ -38,15 +38,6 @@ def distribution(values, scale: float = 1.0) -> dict:
             **percentiles(v, scale)}
 
 
-def foot_points(sim) -> tuple[np.ndarray, np.ndarray]:
-    """``([N, 4] body index in world 0, [N, 4, 3] foot-sphere centre in that body's frame)``,
-    from the model's foot shapes (Newton lays the worlds' bodies out one after the other)."""
-    shape_body = sim.model.shape_body.numpy()
-    offsets = sim.model.shape_transform.numpy()[:, :3]
-    feet = np.array([r.feet for r in sim.team.robots])  # [N, 4] shapes, in world 0 of the model
-    return shape_body[feet], offsets[feet]
-
-
 class FallRecorder:
     """``on_step`` hook for ``eval.walking.evaluate`` that records every world's lead-up to its
     first episode end; :meth:`summary` turns it into the report."""
@@ -63,22 +54,9 @@ class FallRecorder:
         self.end_causes: list[list[str]] = [[] for _ in range(W)]
         self.down_at_end: list[np.ndarray] = [np.zeros(N, dtype=bool) for _ in range(W)]
         self.base_height, self.base_down, self.leg_down, self.tilt = [], [], [], []  # per step
-        self.foot_body, self.foot_offset = foot_points(self.sim)
-        self.bodies_per_world = self.sim.layout.bodies_per_world
         self.swing_max = np.full((W, N, 4), np.nan)  # largest clearance of each foot's open swing
         self.swing_steps = np.zeros((W, N, 4), dtype=int)  # its length so far
         self.swings: list[tuple[int, int, float]] = []  # (world, step it ended, largest clearance)
-
-    def foot_clearance(self) -> np.ndarray:
-        """``[W, N, 4]`` lowest point of each foot sphere above the terrain under it [m]."""
-        from newtoncarry.frames import quat_rotate
-        from newtoncarry.robot import FOOT_RADIUS
-
-        world_body = self.foot_body[None] + self.bodies_per_world * np.arange(self.env.num_envs)[:, None, None]
-        pose = self.sim.state_0.body_q.numpy()[world_body]  # [W, N, 4, 7]
-        offset = np.broadcast_to(self.foot_offset, pose[..., :3].shape)
-        centre = pose[..., :3] + np.asarray(quat_rotate(pose[..., 3:], offset))
-        return centre[..., 2] - FOOT_RADIUS - self.sim.terrain.height_at(centre[..., 0], centre[..., 1])
 
     def on_step(self, t, info, terminated, truncated) -> None:
         from newtoncarry.metrics import ROBOTS, TERMINATION
@@ -96,9 +74,9 @@ class FallRecorder:
             self.end_step[w] = t
             self.end_causes[w] = [name for name in self.causes if flags[name][w]]
             self.down_at_end[w] = self.base_down[-1][w]
-        # swings of the worlds still in their first episode; state_0 of an ended world is its reset
+        # swings of the worlds still in their first episode
         walking = self.alive & ~ended
-        clearance = self.foot_clearance()
+        clearance = ro["foot_clearance"]
         stance = ro["foot_force"] > self.threshold
         touchdown = stance & ~np.isnan(self.swing_max) & walking[:, None, None]
         long_enough = self.swing_steps * self.dt >= MIN_SWING_S

@@ -61,6 +61,8 @@ class TeamLayout:
     base_local: wp.array  # [N] base body of each robot
     fore_local: wp.array  # [N] forearm body of each robot
     tip_local: wp.vec3  # arm tip in the forearm frame
+    foot_local: wp.array  # [N, 4] body of each foot sphere (the shank), LEG_NAMES order
+    foot_offset: wp.array  # [N, 4] vec3, foot-sphere centre in that body's frame
     anchors: wp.array  # [N] vec3, hinge anchors in the payload frame
     # MuJoCo Warp
     mj_dof: wp.array  # [N, 16] MuJoCo dof of each robot joint
@@ -183,6 +185,8 @@ def _build_layout(cfg: ModelConfig, tb: newton.ModelBuilder, h: TeamHandles, m: 
     poses = [wp.transform(wp.vec3(x, y, h.base_height), wp.quat_identity()) for x, y in h.layout]
     poses.append(wp.transform(wp.vec3(0.0, 0.0, h.payload_height), wp.quat_identity()))
     default_q = rb.default_joint_positions(cfg.robot)
+    feet = np.array([r.feet for r in h.robots])  # [N, 4] shapes of the template world
+    foot_offset = np.array([[tb.shape_transform[f][:3] for f in row] for row in feet], dtype=np.float32)
     return TeamLayout(
         num_worlds=W, num_robots=N, bodies_per_world=tb.body_count, coords_per_world=tb.joint_coord_count,
         dofs_per_world=tb.joint_dof_count,
@@ -190,7 +194,9 @@ def _build_layout(cfg: ModelConfig, tb: newton.ModelBuilder, h: TeamHandles, m: 
         root_coord_local=i32([qs[j] for j in roots]), root_dof_local=i32([ds[j] for j in roots]),
         payload_dof_local=ds[h.payload_joint], payload_body=h.payload,
         base_local=i32([r.base for r in h.robots]), fore_local=i32([r.fore for r in h.robots]),
-        tip_local=wp.vec3(*h.robots[0].tip_local), anchors=wp.array(h.anchors, dtype=wp.vec3, device=dev),
+        tip_local=wp.vec3(*h.robots[0].tip_local),
+        foot_local=i32(np.array([[tb.shape_body[f] for f in row] for row in feet])),
+        foot_offset=wp.array(foot_offset, dtype=wp.vec3, device=dev), anchors=wp.array(h.anchors, dtype=wp.vec3, device=dev),
         mj_dof=i32(np.vectorize(mj_dof_of_newton.__getitem__)(dof_local).astype(np.int32)),
         geom_category=i32(cat), geom_robot=i32(robot_of), geom_foot=i32(foot_of),
         geom_is_team=i32(((cat != rb.CAT_TERRAIN) & (cat != rb.CAT_NONE)).astype(np.int32)),

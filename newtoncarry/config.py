@@ -349,6 +349,10 @@ class RewardConfig:
     termination: float = -1.0
     feet_air_time: float = 1.0
     """Rudin et al.'s term; the paper adds it without a scale, legged_gym uses 1.0."""
+    feet_clearance: float = 0.0
+    """Not in Table III (off): |clearance - target| x sqrt(|v_xy|) summed over the feet, a moving
+    foot away from ``feet_clearance_target`` (MuJoCo Playground's Go1 and Go2 joystick envs). A
+    lever for the 10 cm cells, where swings lift 8.5 cm (``eval.falls``)."""
     tracking_sigma: float = 0.25
     """exp(-err^2 / sigma) for the tracking terms. Table III writes sigma = 1, under which perfect
     tracking beats standing by only ~16 % of the per-step reward; 0.25 as in legged_gym."""
@@ -363,6 +367,9 @@ class RewardConfig:
     feet_air_time_target: float = 0.2
     """Air time rewarded above this many seconds [s]. Rudin et al.'s 0.5 s charges every short
     early step, while feet that never lift cost nothing."""
+    feet_clearance_target: float = 0.1
+    """Height [m] of a moving foot's lowest point above the terrain under it that
+    ``feet_clearance`` asks for (Playground's Go2: 0.1 m above the floor)."""
     per_robot_reduction: str = "mean"
     """How per-robot penalties combine over the team: 'mean' keeps the balance against the
     team's tracking reward the same for every N; 'sum' is the table read literally."""

@@ -161,6 +161,8 @@ class TeamCarryEnv:
             leg_contact=ro["leg_contact"] > self.cfg.contact_threshold,
             first_contact=first_contact,
             air_time=air_time,
+            foot_clearance=ro["foot_clearance"],
+            foot_speed=ro["foot_speed"],
             terminated=terminated,
             dt=self.dt,
         )

@@ -13,6 +13,7 @@ import warp as wp
 
 from . import joints
 from . import robot as rb
+from .heightscan import bilinear_height
 
 NUM_JOINTS = wp.constant(joints.NUM_JOINTS)  # actuated joints per robot, as a kernel constant
 
@@ -174,6 +175,34 @@ def readout_kernel(
         for i in range(3):
             payload_force[w, i] = m * (vp[i] - prev_payload_vel[w, i]) / control_dt
         payload_force[w, 2] = payload_force[w, 2] + m * 9.81
+
+
+@wp.kernel
+def foot_readout_kernel(
+    body_q: wp.array[wp.transform],
+    body_qd: wp.array[wp.spatial_vector],
+    body_com: wp.array[wp.vec3],
+    bodies_per_world: int,
+    foot_local: wp.array2d[wp.int32],  # [N, 4] shank body of each foot
+    foot_offset: wp.array2d[wp.vec3],  # [N, 4] foot-sphere centre in that body's frame
+    foot_radius: float,
+    heights: wp.array2d[wp.float32],
+    origin: wp.vec2,
+    spacing: float,
+    # outputs
+    clearance: wp.array3d[wp.float32],
+    speed: wp.array3d[wp.float32],
+):
+    w, r, k = wp.tid()
+    b = w * bodies_per_world + foot_local[r, k]
+    x = body_q[b]
+    centre = wp.transform_point(x, foot_offset[r, k])
+    clearance[w, r, k] = centre[2] - foot_radius - bilinear_height(heights, origin, spacing, centre[0], centre[1])
+    # body_qd's linear part is the centre of mass's velocity
+    v = body_qd[b]
+    arm = centre - wp.transform_point(x, body_com[b])
+    vel = wp.spatial_top(v) + wp.cross(wp.spatial_bottom(v), arm)
+    speed[w, r, k] = wp.sqrt(vel[0] * vel[0] + vel[1] * vel[1])
 
 
 @wp.kernel

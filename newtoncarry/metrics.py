@@ -30,7 +30,7 @@ FINAL_OBS = "final_obs"
 ROBOTS = "robots"
 """``info`` entry of per-robot read-outs ``[W, N, ...]`` of the step, before the done worlds'
 reset (for evaluations; training never reads it, so jit drops it there)."""
-ROBOT_READOUTS = ("base_contact", "leg_contact", "foot_force", "base_pose")
+ROBOT_READOUTS = ("base_contact", "leg_contact", "foot_force", "foot_clearance", "base_pose")
 
 
 def team_size_prefix(n: int) -> str:

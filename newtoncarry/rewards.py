@@ -50,6 +50,8 @@ class TeamQuantities(NamedTuple):
     leg_contact: jnp.ndarray  # [W, N] bool: thigh/shank on the ground
     first_contact: jnp.ndarray  # [W, N, 4] bool: foot touched down this step
     air_time: jnp.ndarray  # [W, N, 4] seconds in the air before this touch-down
+    foot_clearance: jnp.ndarray  # [W, N, 4] lowest point of each foot above the terrain under it [m]
+    foot_speed: jnp.ndarray  # [W, N, 4] horizontal speed of each foot [m/s]
     terminated: jnp.ndarray  # [W] bool
     dt: float
 
@@ -141,10 +143,18 @@ def feet_air_time(q: TeamQuantities, cfg: RewardConfig):
     return steps * moving
 
 
+def feet_clearance(q: TeamQuantities, cfg: RewardConfig):
+    """|clearance - target| x sqrt(|v_xy|) per foot (Playground's Go1 ``_cost_feet_clearance``,
+    clearance over the terrain instead of world z): feet in stance cost nothing."""
+    miss = jnp.abs(q.foot_clearance - cfg.feet_clearance_target) * jnp.sqrt(q.foot_speed)
+    return _over_robots(jnp.sum(miss, axis=2), cfg)
+
+
 TERMS = {
     f.__name__: f
     for f in (lin_vel_xy, lin_vel_x, lin_vel_y, ang_vel_z, lin_vel_z, ang_vel_xy, payload_orientation, robot_orientation,
-              base_height, torques, dof_acc, torque_limits, action_rate, collision, termination, feet_air_time)
+              base_height, torques, dof_acc, torque_limits, action_rate, collision, termination, feet_air_time,
+              feet_clearance)
 }
 TRACKING_TERMS = ("lin_vel_xy", "lin_vel_x", "lin_vel_y", "ang_vel_z")
 

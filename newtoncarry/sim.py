@@ -49,6 +49,7 @@ from .builder import build_scene
 from .config import ModelConfig
 from .heightscan import SCAN_X, SCAN_Y, HeightScanner
 from .joints import NUM_JOINTS
+from .robot import FOOT_RADIUS
 from .terrain import TerrainGrid
 
 
@@ -68,6 +69,8 @@ class Readout:
     joint_qd: wp.array  # [W, N, 16]
     joint_tau: wp.array  # [W, N, 16] actuator torques of the last substep [N m]
     foot_force: wp.array  # [W, N, 4] normal ground force on each foot [N]
+    foot_clearance: wp.array  # [W, N, 4] lowest point of each foot sphere above the terrain under it [m]
+    foot_speed: wp.array  # [W, N, 4] horizontal speed of each foot-sphere centre [m/s]
     base_contact: wp.array  # [W, N] normal ground force on the base [N]
     leg_contact: wp.array  # [W, N] normal ground force on hips, thighs, shanks [N]
     payload_contact: wp.array  # [W] normal ground force on the payload [N]
@@ -82,7 +85,8 @@ class Readout:
         return Readout(
             payload_pose=z(W, 7), payload_vel=z(W, 6), payload_force=z(W, 3), payload_mass=z(W),
             base_pose=z(W, N, 7), base_vel=z(W, N, 6), joint_q=z(W, N, NUM_JOINTS), joint_qd=z(W, N, NUM_JOINTS),
-            joint_tau=z(W, N, NUM_JOINTS), foot_force=z(W, N, 4), base_contact=z(W, N), leg_contact=z(W, N),
+            joint_tau=z(W, N, NUM_JOINTS), foot_force=z(W, N, 4), foot_clearance=z(W, N, 4),
+            foot_speed=z(W, N, 4), base_contact=z(W, N), leg_contact=z(W, N),
             payload_contact=z(W), hinge_error=z(W, N), height_scan=z(W, N, SCAN_X, SCAN_Y),
             overflow=wp.zeros(W, dtype=wp.int32, device=device),
         )
@@ -227,6 +231,11 @@ class TeamSim:
         ], outputs=[ro.payload_pose, ro.payload_vel, ro.payload_force, ro.base_pose, ro.base_vel, ro.joint_q,
                     ro.joint_qd, ro.joint_tau, ro.hinge_error], device=dev)
         self._scanner.scan(ro.base_pose, ro.height_scan)
+        sc = self._scanner
+        wp.launch(kernels.foot_readout_kernel, dim=(W, N, 4), inputs=[
+            self.state_0.body_q, self.state_0.body_qd, self.model.body_com, L.bodies_per_world, L.foot_local,
+            L.foot_offset, FOOT_RADIUS, sc.heights, sc.origin, sc.spacing,
+        ], outputs=[ro.foot_clearance, ro.foot_speed], device=dev)
         if contacts:
             wp.launch(kernels.clear_contacts_kernel, dim=(W, N), inputs=[],
                       outputs=[ro.foot_force, ro.base_contact, ro.leg_contact, ro.payload_contact], device=dev)

@@ -241,6 +241,9 @@ def test_feet_stand_on_cells_and_steps_without_sinking(kind, column):
         for k, foot in enumerate(sim.team.robots[robot].feet):
             X = body_q[shape_body[foot]]
             p = np.array(wp.transform_point(wp.transform(wp.vec3(*X[:3]), wp.quat(*X[3:])), wp.vec3(*shape_xf[foot][:3])))
+            # the read-out's clearance: the same bilinear height under the foot centre
+            assert r["foot_clearance"][0, robot, k] == pytest.approx(p[2] - rb.FOOT_RADIUS - grid.height_at(p[0], p[1]),
+                                                                     abs=1e-5)
             if r["foot_force"][0, robot, k] > 20.0:  # stance feet
                 # A sphere on blocky cells or steps rests on the highest surface under its disc.
                 ang, rad = np.meshgrid(np.linspace(0, 2 * np.pi, 24), np.linspace(0, rb.FOOT_RADIUS, 6))
@@ -264,6 +267,20 @@ def test_feet_stand_on_cells_and_steps_without_sinking(kind, column):
     assert np.any(feet & terrain)
     assert -d.contact.dist.numpy()[:n][feet & terrain].min() < 0.004
     assert r["hinge_error"].max() < 0.005
+
+    # foot speeds: the foot centre's velocity v_com + w x (p - com), horizontal part, after a kick
+    sim.set_inputs(push=[[1.5, -1.0, 0.0]])
+    sim.step()
+    body_q, body_qd, com = sim.state_0.body_q.numpy(), sim.state_0.body_qd.numpy(), sim.model.body_com.numpy()
+    speeds = sim.numpy_readout()["foot_speed"][0]
+    for robot in range(2):
+        for k, foot in enumerate(sim.team.robots[robot].feet):
+            b = shape_body[foot]
+            X = wp.transform(wp.vec3(*body_q[b][:3]), wp.quat(*body_q[b][3:]))
+            arm = np.array(wp.transform_point(X, wp.vec3(*shape_xf[foot][:3]))) - np.array(wp.transform_point(X, wp.vec3(*com[b])))
+            v = body_qd[b][:3] + np.cross(body_qd[b][3:], arm)
+            assert speeds[robot, k] == pytest.approx(np.hypot(v[0], v[1]), abs=1e-4)
+    assert speeds.max() > 0.01  # the kick moves the feet (they slip a little under the load)
 
 
 def test_solver_settings_reach_mujoco_warp_and_the_exported_mjcf(tmp_path):

@@ -29,7 +29,8 @@ def quantities(**overrides) -> rw.TeamQuantities:
         joint_vel=jnp.zeros((W, N, 16)), prev_joint_vel=jnp.zeros((W, N, 16)), joint_tau=jnp.zeros((W, N, 16)),
         effort_limit=jnp.full(16, 80.0), actions=jnp.zeros((W, N, 16)), prev_actions=jnp.zeros((W, N, 16)),
         leg_contact=jnp.zeros((W, N), bool), first_contact=jnp.zeros((W, N, 4), bool),
-        air_time=jnp.zeros((W, N, 4)), terminated=jnp.zeros(W, bool), dt=0.02,
+        air_time=jnp.zeros((W, N, 4)), foot_clearance=jnp.zeros((W, N, 4)), foot_speed=jnp.zeros((W, N, 4)),
+        terminated=jnp.zeros(W, bool), dt=0.02,
     )
     base.update({k: jnp.asarray(v) for k, v in overrides.items()})
     return rw.TeamQuantities(**base)
@@ -107,6 +108,19 @@ def test_contact_termination_and_air_time_terms():
     moving = term("feet_air_time", SUM, first_contact=first, air_time=air, command=[[0.5, 0.0, 0.0]])
     assert moving == pytest.approx(2 * (0.7 - CFG.feet_air_time_target))
     assert term("feet_air_time", first_contact=first, air_time=air) == 0.0  # no command, no reward
+
+
+def test_feet_clearance_charges_moving_feet_away_from_the_target_height():
+    cfg = RewardConfig(feet_clearance=-1.0, per_robot_reduction="sum")
+    clearance = np.zeros((1, 2, 4))
+    speed = np.zeros((1, 2, 4))
+    assert term("feet_clearance", cfg, foot_clearance=clearance, foot_speed=speed) == 0.0  # stance: no cost
+    clearance[0, 0, 1], speed[0, 0, 1] = 0.04, 0.5  # one low swing
+    expected = abs(0.04 - cfg.feet_clearance_target) * math.sqrt(0.5)
+    assert term("feet_clearance", cfg, foot_clearance=clearance, foot_speed=speed) == pytest.approx(expected, rel=1e-5)
+    clearance[0, 0, 1] = cfg.feet_clearance_target  # at the target height: no cost
+    assert term("feet_clearance", cfg, foot_clearance=clearance, foot_speed=speed) == pytest.approx(0.0, abs=1e-9)
+    assert "feet_clearance" not in rw.active_terms(CFG)  # not in Table III: off by default
 
 
 def test_weights_and_dt_are_applied_once():
