@@ -58,6 +58,13 @@ class Policy:
         return [int(n) for n in self.meta["env"].get("team_sizes", [self.num_robots])]
 
     @property
+    def learning_rate(self) -> Optional[float]:
+        """The adaptive learning rate its training ended with (None for files written before
+        it was recorded)."""
+        lr = self.meta.get("learning_rate")
+        return float(lr) if lr is not None and lr > 0 else None
+
+    @property
     def scenario(self) -> dict:
         """Keyword arguments of ``scenarios.teams.scenario`` for its training environment."""
         return dict(self.meta.get("scenario", {}))
@@ -111,6 +118,8 @@ def save_policy(directory: str, train_state: ppo.TrainState, config: ppo.PPOConf
         "scenario": scenario or {},
         "progress": progress or {},
         "param_dtype": dtype,
+        # the adaptive rate it ended with: a run continuing from it starts there (scenarios.train)
+        "learning_rate": float(jax.device_get(train_state.lr)),
     }
     atomic_write(os.path.join(directory, META_FILE), json.dumps(meta, indent=2, sort_keys=True).encode())
     return directory

@@ -16,7 +16,8 @@ few minutes: the README's main job. The run folder gets ``scenario.json`` (the
 environment's arguments), ``config.json`` (PPO), ``metrics.csv`` and TensorBoard event
 files, ``checkpoints/``, and ``policy/``, the compact policy file (``algos.policy_file``)
 rewritten at every checkpoint; ``--resume`` continues the run exactly, ``--init-from`` starts a
-new run from a policy folder (fresh optimizer and episodes, its PPO config unless overridden).
+new run from a policy folder (fresh optimizer and episodes, its PPO config unless overridden,
+the learning rate its training ended with unless ``--ppo-set learning_rate`` says otherwise).
 Over such a chain of runs and calls the policy folder keeps the whole history: its
 ``policy.json`` lists every call (``progress.calls``: iterations, samples, seconds, device,
 command) and its ``metrics.csv`` holds every run's rows, steps numbered on from the
@@ -227,6 +228,10 @@ def main(argv=None):
             raise SystemExit(f"--init-from: {e}") from None
         check_init_policy(init_policy, sizes)
     ppo_overrides = parse_overrides(args.ppo_overrides, "--ppo-set")
+    if init_policy is not None and init_policy.learning_rate is not None:
+        # Start at the rate its training ended with: at the configured 1e-3 a fresh Adam's first
+        # steps moved a trained n4_rough policy by KL 13.6 (clip fraction 0.95) in one update.
+        ppo_overrides = {"learning_rate": init_policy.learning_rate, **ppo_overrides}
     if args.policy_arch is not None:
         ppo_overrides = {"network.policy_arch": args.policy_arch, **ppo_overrides}
     devices = jax.devices()[: args.gpus] if args.gpus else jax.devices()

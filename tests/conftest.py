@@ -29,10 +29,12 @@ import pytest  # noqa: E402
 TINY_NETWORKS = dict(hidden_sizes=(32, 32), latent_dim=8, conv_channels=(4, 4))
 
 
-def write_tiny_policy(directory, robots: int = 2, action_gain: float = 100.0, seed: int = 0, **config) -> str:
+def write_tiny_policy(directory, robots: int = 2, action_gain: float = 100.0, seed: int = 0,
+                      learning_rate: float = 1e-3, **config) -> str:
     """An untrained policy file with small networks (``config``: other PPOConfig fields). The
     normalizer has seen random data (so the normalization is not the identity) and the mean
-    head is scaled by ``action_gain`` so that the team visibly moves."""
+    head is scaled by ``action_gain`` so that the team visibly moves; ``learning_rate`` is the
+    adaptive rate it records as its training's last."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -54,7 +56,7 @@ def write_tiny_policy(directory, robots: int = 2, action_gain: float = 100.0, se
     head = params["actor"]["Dense_0"]
     params["actor"]["Dense_0"] = dict(head, kernel=head["kernel"] * action_gain)
     normalizer = update_normalizer(init_normalizer(obs, keys=config.normalize_keys), obs)
-    state = ppo.TrainState(params=params, opt_state=None, normalizer=normalizer, lr=jnp.zeros(()),
+    state = ppo.TrainState(params=params, opt_state=None, normalizer=normalizer, lr=jnp.float32(learning_rate),
                            key=key, iteration=jnp.zeros((), jnp.int32))
     return save_policy(str(directory), state, config, {"num_robots": robots, "action_dim": 16 * robots}, shapes,
                        scenario={"robots": robots, "terrain": "flat"})

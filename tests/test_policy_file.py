@@ -102,6 +102,21 @@ def test_init_from_takes_parameters_and_normalizer_with_a_fresh_optimizer(tmp_pa
     assert int(started.iteration) == int(fresh.iteration)
 
 
+def test_init_from_runs_start_at_the_policys_last_learning_rate(tmp_path):
+    from scenarios import train
+    from tests.conftest import write_tiny_policy
+
+    path = write_tiny_policy(tmp_path / "p", learning_rate=5e-5)
+    assert load_policy(path).learning_rate == pytest.approx(5e-5)
+    args = ["--init-from", path, "--iterations", "1", "--envs", "2", "--checkpoint-every", "1"]
+    train.main(args + ["--out", str(tmp_path / "continued")])
+    assert json.load(open(tmp_path / "continued" / "config.json"))["config"]["learning_rate"] == pytest.approx(5e-5)
+    continued = load_policy(tmp_path / "continued" / "policy")
+    assert 0.99e-5 <= continued.learning_rate <= 5e-5 * 1.5 ** 20  # adapted from there (float32), and recorded
+    train.main(args + ["--out", str(tmp_path / "chosen"), "--ppo-set", "learning_rate=3e-4"])  # the user's wins
+    assert json.load(open(tmp_path / "chosen" / "config.json"))["config"]["learning_rate"] == pytest.approx(3e-4)
+
+
 def test_train_cli_refuses_a_policy_for_another_team_size(tmp_path):
     from scenarios import train
 
