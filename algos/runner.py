@@ -289,6 +289,7 @@ def report_line(iteration: int, metrics: dict) -> str:
     return (f"it {iteration}: xy rmse {get('walk/xy_vel_rmse'):.3f} m/s (motionless "
             f"{get('walk/xy_vel_rmse_motionless'):.3f}), yaw rmse {get('walk/yaw_rate_rmse'):.3f} rad/s "
             f"({get('walk/yaw_rate_rmse_motionless'):.3f}), distance ratio {get('walk/distance_ratio'):.2f}, "
+            f"swing {100 * get('walk/swing_height_m'):.1f} cm, "
             f"episode {get('episode/length_s@done'):.1f} s, reward {get('rollout/reward_mean'):.4f}, "
             f"entropy {get('train/entropy'):.2f}, lr {get('train/learning_rate'):.1e}, "
             f"{get('perf/samples_per_s'):.0f} samples/s")

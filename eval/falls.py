@@ -23,12 +23,10 @@ import sys
 import numpy as np
 
 from eval.solver_load import percentiles
+from newtoncarry.metrics import MIN_SWING_S
 
 LOOKBACK_S = 1.0
 """The window before an end that the lead-up figures look at [s]."""
-MIN_SWING_S = 0.1
-"""Shortest foot lift counted as a swing [s]: a loaded foot's force flickers through zero for
-a step or two, which is no swing."""
 
 
 def distribution(values, scale: float = 1.0) -> dict:

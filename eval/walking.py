@@ -17,7 +17,9 @@ counted world-steps:
 - ``sim_failures``: share of worlds ended by the solver failing (``env.SIM_FAILURES``; they
   count against survival, and their failed step is left out of the RMSEs);
 - ``ended_by``: per termination (``env.TERMINATIONS``), the share of worlds it ended;
-- ``left_terrain``: share of worlds truncated at the terrain's edge (not a failure).
+- ``left_terrain``: share of worlds truncated at the terrain's edge (not a failure);
+- ``swing_height_m``: mean peak clearance of a foot's swing (of at least 0.1 s) above the
+  terrain under it, its sphere's lowest point (null without a swing).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import time
 
 import numpy as np
 
-from newtoncarry.metrics import LEFT_TERRAIN, TERMINATION, WALK_SUMS
+from newtoncarry.metrics import LEFT_TERRAIN, SWING_PEAK_SUM, SWINGS, TERMINATION, WALK_SUMS
 
 ENDED_BY = "ended_by/"
 
@@ -61,12 +63,14 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
             * env.dt * live,
             "terminated": sums["terminated"] + (terminated & alive).astype(jnp.float32),
             "sim_failures": sums["sim_failures"] + failed.astype(jnp.float32),
-            "left_terrain": sums["left_terrain"] + live * info[LEFT_TERRAIN]} | {
+            "left_terrain": sums["left_terrain"] + live * info[LEFT_TERRAIN],
+            SWINGS: sums[SWINGS] + counted * info[SWINGS],
+            SWING_PEAK_SUM: sums[SWING_PEAK_SUM] + counted * info[SWING_PEAK_SUM]} | {
             ENDED_BY + name: sums[ENDED_BY + name] + (alive & (info[TERMINATION + name] > 0)).astype(jnp.float32)
             for name in TERMINATIONS}
         return sums, alive & ~(terminated | truncated)
 
-    counters = ("steps", "command_distance_m", "terminated", "sim_failures", "left_terrain",
+    counters = ("steps", "command_distance_m", "terminated", "sim_failures", "left_terrain", SWINGS, SWING_PEAK_SUM,
                 *(ENDED_BY + n for n in TERMINATIONS))
     sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, *counters)}
     carry = {"sums": sums, "alive": jnp.ones(W, dtype=bool)}
@@ -98,6 +102,8 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         # share of the worlds each termination ended (several can end the same step)
         "ended_by": {name: float(s[ENDED_BY + name].mean()) for name in TERMINATIONS},
         "left_terrain": float(s["left_terrain"].mean()),
+        # mean peak clearance of the swings (at least metrics.MIN_SWING_S) of the episodes' steps
+        "swing_height_m": float(s[SWING_PEAK_SUM].sum() / s[SWINGS].sum()) if s[SWINGS].sum() > 0 else None,
         "mean_episode_s": float(s["steps"].mean() * env.dt),
         "wall_s": round(time.perf_counter() - started, 1),
     }

@@ -54,6 +54,7 @@ class EnvState(NamedTuple):
     actions: jnp.ndarray  # [W, N, 16] previous actions
     joint_vel: jnp.ndarray  # [W, N, 16] previous joint velocities
     air_time: jnp.ndarray  # [W, N, 4]
+    swing_peak: jnp.ndarray  # [W, N, 4] highest foot clearance of the swing so far [m]
     last_contact: jnp.ndarray  # [W, N, 4] bool
     episode_sums: dict  # name -> [W] weighted reward sums
     episode_tracking: jnp.ndarray  # [W] sum of tracking scores
@@ -190,7 +191,7 @@ class TeamCarryEnv:
             key=key, t=t0.astype(jnp.int32), command=self._sample_commands(k_cmd, command_level),
             command_level=command_level, terrain_level=terrain_level.astype(jnp.int32),
             terrain_column=self.terrain_column, spawn_xy=spawn[:, :2], push_velocity=self._sample_push(k_push),
-            actions=zeros, joint_vel=ro["joint_qd"], air_time=jnp.zeros((W, N, 4)),
+            actions=zeros, joint_vel=ro["joint_qd"], air_time=jnp.zeros((W, N, 4)), swing_peak=jnp.zeros((W, N, 4)),
             last_contact=jnp.zeros((W, N, 4), dtype=bool),
             episode_sums={name: jnp.zeros(W) for name in self.reward_names}, episode_tracking=jnp.zeros(W),
             command_distance=jnp.zeros(W), walk_sums={name: jnp.zeros(W) for name in WALK_SUMS},
@@ -216,6 +217,8 @@ class TeamCarryEnv:
         q = self.quantities(ro, state, actions, terminated, first_contact, air_time)
         terms = rw.weighted_terms(q, cfg.rewards)
         reward = total_reward(terms, cfg.rewards.only_positive_total)
+        swings, swing_peak = swing_peaks(state.swing_peak, ro["foot_clearance"], first_contact, air_time,
+                                         contact | state.last_contact)
         air_time = air_time * ~(contact | state.last_contact)  # feet on the ground start a new swing
 
         episode = self.accumulate_episode(state, q, terms, ro, sim_failure(ended))
@@ -238,13 +241,15 @@ class TeamCarryEnv:
         info[metrics.LEFT_TERRAIN] = (off_grid & ~terminated).astype(jnp.float32)
         info[metrics.FINAL_OBS] = final_obs
         info[metrics.ROBOTS] = {k: ro[k] for k in metrics.ROBOT_READOUTS}
+        info.update(swings)  # [W] swings that ended this step, the sum of their peaks (metrics.SWING_HEIGHT)
         new_state = EnvState(
             key=key, t=jnp.where(done, 0, t), command=new_command, command_level=command_level,
             terrain_level=terrain_level, terrain_column=state.terrain_column,
             spawn_xy=jnp.where(d1, spawn[:, :2], state.spawn_xy),
             push_velocity=jnp.where(d1, self._sample_push(k_push), state.push_velocity),
             actions=actions_kept, joint_vel=ro_obs["joint_qd"],
-            air_time=jnp.where(d3, 0.0, air_time), last_contact=jnp.where(d3, False, contact),
+            air_time=jnp.where(d3, 0.0, air_time), swing_peak=jnp.where(d3, 0.0, swing_peak),
+            last_contact=jnp.where(d3, False, contact),
             episode_sums={k: jnp.where(done, 0.0, v) for k, v in episode.reward_sums.items()},
             episode_tracking=jnp.where(done, 0.0, episode.tracking),
             command_distance=jnp.where(done, 0.0, episode.command_distance),
@@ -373,6 +378,18 @@ def guard_non_finite(ro: dict) -> tuple[dict, jnp.ndarray]:
         finite &= jnp.all(jnp.isfinite(ro[k].reshape(W, -1)), axis=1)
     return {k: jnp.where(finite.reshape((W,) + (1,) * (v.ndim - 1)), v, 0) if k in floats else v
             for k, v in ro.items()}, finite
+
+
+def swing_peaks(swing_peak, clearance, first_contact, air_time, on_ground):
+    """Each foot's highest clearance over its swing: ``(swings, swing_peak)``, where ``swings``
+    holds this step's :data:`metrics.SWINGS` and :data:`metrics.SWING_PEAK_SUM` ([W]) of the swings
+    of at least ``metrics.MIN_SWING_S`` that end in this step's touch-down (``air_time`` includes
+    the step, as :func:`feet_air_time` returns it), and feet ``on_ground`` start a new swing."""
+    peak = jnp.maximum(swing_peak, clearance)
+    landed = first_contact & (air_time >= metrics.MIN_SWING_S)
+    swings = {metrics.SWINGS: jnp.sum(landed, axis=(1, 2)).astype(jnp.float32),
+              metrics.SWING_PEAK_SUM: jnp.sum(jnp.where(landed, peak, 0.0), axis=(1, 2))}
+    return swings, jnp.where(on_ground, 0.0, peak)
 
 
 def feet_air_time(air_time, last_contact, foot_force, threshold: float, dt: float):

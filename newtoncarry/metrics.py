@@ -59,6 +59,16 @@ DISTANCE_RATIO = "walk/distance_ratio"
 
 WALKING_METRICS = (XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS, DISTANCE_RATIO)
 
+MIN_SWING_S = 0.1
+"""Shortest foot lift counted as a swing [s]: a loaded foot's force flickers through zero for
+a step or two, which is no swing."""
+SWINGS = "swings"
+"""``info`` entry [W]: swings (of at least ``MIN_SWING_S``) that ended with a touch-down this step."""
+SWING_PEAK_SUM = "swing_peak_sum_m"
+"""``info`` entry [W]: the sum of those swings' peak foot clearances above the terrain [m]."""
+SWING_HEIGHT = "walk/swing_height_m"
+"""Mean peak clearance of a swing, the foot sphere's lowest point above the terrain under it [m]."""
+
 
 def _sqrt(x: float) -> float:
     return math.sqrt(x) if x >= 0.0 else float("nan")
@@ -71,10 +81,13 @@ def walking_metrics(metrics: Mapping[str, float]) -> dict[str, float]:
     if episode_mean("xy_vel_mse") not in metrics:
         return {}
     distance = get("command_distance_m")
+    swings = float(metrics.get(SWINGS, 0.0))
     return {
         XY_RMSE: _sqrt(get("xy_vel_mse")),
         XY_RMSE_MOTIONLESS: _sqrt(get("xy_vel_mse_motionless")),
         YAW_RMSE: _sqrt(get("yaw_rate_mse")),
         YAW_RMSE_MOTIONLESS: _sqrt(get("yaw_rate_mse_motionless")),
         DISTANCE_RATIO: get("progress_m") / distance if distance > 0.0 else float("nan"),
+        # both are rollout means over the same world-steps, so their ratio pools every swing
+        SWING_HEIGHT: float(metrics.get(SWING_PEAK_SUM, 0.0)) / swings if swings > 0.0 else float("nan"),
     }

@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from newtoncarry.env import walking_episode_values, walking_increments
-from newtoncarry.metrics import (DISTANCE_RATIO, WALK_SUMS, XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE,
-                                 YAW_RMSE_MOTIONLESS, walking_metrics)
+from newtoncarry.env import feet_air_time, swing_peaks, walking_episode_values, walking_increments
+from newtoncarry.metrics import (DISTANCE_RATIO, SWING_HEIGHT, SWING_PEAK_SUM, SWINGS, WALK_SUMS, XY_RMSE,
+                                 XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS, walking_metrics)
 
 DT = 0.02
 
@@ -46,6 +46,31 @@ def test_logged_values_are_root_mean_squares_and_a_ratio_of_distances():
     assert m[XY_RMSE] == pytest.approx(0.3) and m[XY_RMSE_MOTIONLESS] == pytest.approx(0.65)
     assert m[YAW_RMSE] == pytest.approx(0.1) and m[YAW_RMSE_MOTIONLESS] == pytest.approx(math.sqrt(0.0833))
     assert m[DISTANCE_RATIO] == pytest.approx(0.75)
+    assert math.isnan(m[SWING_HEIGHT])  # no swing logged
+    # swing height: the two per-step means over the same world-steps give the pooled mean peak
+    assert walking_metrics(rollout | {SWINGS: 0.5, SWING_PEAK_SUM: 0.04})[SWING_HEIGHT] == pytest.approx(0.08)
     nothing_finished = {k: float("nan") for k in rollout}
     assert all(math.isnan(v) for v in walking_metrics(nothing_finished).values())
     assert walking_metrics({"rollout/reward_mean": 1.0}) == {}  # another env: nothing derived
+
+
+def test_swings_count_their_peak_clearance_at_touch_down_and_skip_force_flicker():
+    # one world, one robot; foot 0 lifts for 6 steps peaking at 8 cm, foot 1 for 3 steps (its
+    # force flickering through zero under load), feet 2 and 3 stand
+    lifted = {0: [0, 1, 1, 1, 1, 1, 1, 0, 0], 1: [0, 0, 0, 1, 1, 1, 0, 0, 0]}
+    height = [0.0, 0.02, 0.05, 0.08, 0.06, 0.03, 0.01, 0.0, 0.0]
+    air, last, peak = jnp.zeros((1, 1, 4)), jnp.zeros((1, 1, 4), bool), jnp.zeros((1, 1, 4))
+    swings, peaks = 0.0, 0.0
+    for t in range(len(height)):
+        force = np.full((1, 1, 4), 200.0)
+        clearance = np.zeros((1, 1, 4))
+        for k, up in lifted.items():
+            if up[t]:
+                force[0, 0, k], clearance[0, 0, k] = 0.0, height[t] if k == 0 else 0.004
+        contact, first, air = feet_air_time(air, last, jnp.asarray(force), 1.0, DT)
+        out, peak = swing_peaks(peak, jnp.asarray(clearance), first, air, contact | last)
+        air, last = air * ~(contact | last), contact
+        swings += float(out[SWINGS][0])
+        peaks += float(out[SWING_PEAK_SUM][0])
+    assert swings == 1.0  # foot 0's swing; foot 1's lift (0.06 s in the air) is under MIN_SWING_S
+    assert peaks == pytest.approx(0.08)
