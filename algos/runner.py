@@ -284,15 +284,19 @@ def check_finite(iteration: int, metrics: dict, last_saved: Optional[int], param
 
 
 def report_line(iteration: int, metrics: dict) -> str:
-    """One line of the walking metrics and throughput for a log file."""
-    get = lambda k: metrics.get(k, float("nan"))  # noqa: E731
-    return (f"it {iteration}: xy rmse {get('walk/xy_vel_rmse'):.3f} m/s (motionless "
-            f"{get('walk/xy_vel_rmse_motionless'):.3f}), yaw rmse {get('walk/yaw_rate_rmse'):.3f} rad/s "
-            f"({get('walk/yaw_rate_rmse_motionless'):.3f}), distance ratio {get('walk/distance_ratio'):.2f}, "
-            f"swing {100 * get('walk/swing_height_m'):.1f} cm, "
-            f"episode {get('episode/length_s@done'):.1f} s, reward {get('rollout/reward_mean'):.4f}, "
-            f"entropy {get('train/entropy'):.2f}, lr {get('train/learning_rate'):.1e}, "
-            f"{get('perf/samples_per_s'):.0f} samples/s")
+    """One line of the walking metrics and throughput for a log file ("-" for a value with no
+    data yet, such as the walking metrics before any episode ended)."""
+    def get(key: str, spec: str, scale: float = 1.0) -> str:
+        value = metrics.get(key, float("nan")) * scale
+        return format(value, spec) if math.isfinite(value) else "-"
+
+    return (f"it {iteration}: xy rmse {get('walk/xy_vel_rmse', '.3f')} m/s (motionless "
+            f"{get('walk/xy_vel_rmse_motionless', '.3f')}), yaw rmse {get('walk/yaw_rate_rmse', '.3f')} rad/s "
+            f"({get('walk/yaw_rate_rmse_motionless', '.3f')}), distance ratio {get('walk/distance_ratio', '.2f')}, "
+            f"swing {get('walk/swing_height_m', '.1f', 100.0)} cm, "
+            f"episode {get('episode/length_s@done', '.1f')} s, reward {get('rollout/reward_mean', '.4f')}, "
+            f"entropy {get('train/entropy', '.2f')}, lr {get('train/learning_rate', '.1e')}, "
+            f"{get('perf/samples_per_s', '.0f')} samples/s")
 
 
 def load_policy(

@@ -146,6 +146,13 @@ def test_report_lines_stand_on_their_own_lines(tmp_path):
     assert sum(line.startswith("it 2: ") for line in lines) == 1
 
 
+def test_a_report_line_shows_no_data_as_a_dash():
+    line = runner.report_line(3, {"walk/xy_vel_rmse": float("nan"), "walk/swing_height_m": 0.0375,
+                                  "perf/samples_per_s": 51234.4})
+    assert line.startswith("it 3: xy rmse - m/s") and "swing 3.8 cm" in line and "51234 samples/s" in line
+    assert "nan" not in line
+
+
 def test_logged_metrics(straight):
     out, _, history = straight
     keys = set(history[-1])
