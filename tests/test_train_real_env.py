@@ -39,3 +39,5 @@ def test_resume_on_the_team_environment_equals_a_straight_run(tmp_path):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     assert any(float(np.abs(np.asarray(x)).sum()) > 0 for x in a)
     assert ckpt.latest_checkpoint(tmp_path / "split" / "checkpoints")
+    # the team env's logs carry the swing height next to the walking metrics
+    assert "walk/swing_height_m" in history[-1] and history[-1]["swings"] >= 0.0
