@@ -369,7 +369,7 @@ class RewardConfig:
     early step, while feet that never lift cost nothing."""
     feet_clearance_target: float = 0.1
     """Height [m] of a moving foot's lowest point above the terrain under it that
-    ``feet_clearance`` asks for (Playground's Go2: 0.1 m above the floor)."""
+    ``feet_clearance`` asks for (Playground's Go1: 0.1 m above the floor, at a weight of -2)."""
     per_robot_reduction: str = "mean"
     """How per-robot penalties combine over the team: 'mean' keeps the balance against the
     team's tracking reward the same for every N; 'sum' is the table read literally."""
