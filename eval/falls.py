@@ -52,12 +52,10 @@ class FallRecorder:
         self.end_causes: list[list[str]] = [[] for _ in range(W)]
         self.down_at_end: list[np.ndarray] = [np.zeros(N, dtype=bool) for _ in range(W)]
         self.base_height, self.base_down, self.leg_down, self.tilt = [], [], [], []  # per step
-        self.swing_max = np.full((W, N, 4), np.nan)  # largest clearance of each foot's open swing
-        self.swing_steps = np.zeros((W, N, 4), dtype=int)  # its length so far
-        self.swings: list[tuple[int, int, float]] = []  # (world, step it ended, largest clearance)
+        self.swings: list[np.ndarray] = []  # per step, [swings, 3]: world, step it ended, peak clearance
 
     def on_step(self, t, info, terminated, truncated) -> None:
-        from newtoncarry.metrics import ROBOTS, TERMINATION
+        from newtoncarry.metrics import ROBOTS, SWING_LANDED, SWING_PEAK, TERMINATION
 
         # the step's own read-outs: env.sim already holds the done worlds' new episodes
         ro = {k: np.asarray(v) for k, v in info[ROBOTS].items()}
@@ -72,17 +70,11 @@ class FallRecorder:
             self.end_step[w] = t
             self.end_causes[w] = [name for name in self.causes if flags[name][w]]
             self.down_at_end[w] = self.base_down[-1][w]
-        # swings of the worlds still in their first episode
-        walking = self.alive & ~ended
-        clearance = ro["foot_clearance"]
-        stance = ro["foot_force"] > self.threshold
-        touchdown = stance & ~np.isnan(self.swing_max) & walking[:, None, None]
-        long_enough = self.swing_steps * self.dt >= MIN_SWING_S
-        for w, r, k in zip(*np.nonzero(touchdown & long_enough)):
-            self.swings.append((w, t, self.swing_max[w, r, k]))
-        swinging = ~stance & walking[:, None, None]
-        self.swing_max = np.where(swinging, np.fmax(self.swing_max, clearance), np.nan)
-        self.swing_steps = np.where(swinging, self.swing_steps + 1, 0)
+        # the env's swings (as training logs them) in the steps eval.walking counts
+        counted = self.alive & (np.asarray(info["sim_failure"]) == 0)
+        landed = ro[SWING_LANDED] & counted[:, None, None]
+        w = np.nonzero(landed)[0]
+        self.swings.append(np.stack([w, np.full(w.size, t), ro[SWING_PEAK][landed]], axis=1))
         self.alive &= ~ended
 
     def summary(self) -> dict:
@@ -119,7 +111,7 @@ class FallRecorder:
                     lead_s.append((legs.shape[0] - np.argmax(legs[:, j])) * dt)  # first leg contact -> end
         survivors = ~fell
         counted = np.arange(len(self.tilt))[:, None] <= np.where(fell, self.end_step, len(self.tilt))[None, :]
-        swings = np.array(self.swings, dtype=np.float64).reshape(-1, 3)
+        swings = np.concatenate(self.swings, dtype=np.float64) if self.swings else np.zeros((0, 3))
         swing_fell = fell[swings[:, 0].astype(int)]
         swing_before_end = swing_fell & (swings[:, 1] >= self.end_step[swings[:, 0].astype(int)] - lookback)
         deg = 180.0 / np.pi
@@ -165,9 +157,9 @@ class FallRecorder:
                 "surviving_worlds": distribution(swings[~swing_fell, 2]),
                 "ending_worlds": distribution(swings[swing_fell, 2]),
                 "ending_worlds_last_second": distribution(swings[swing_before_end, 2]),
-                "note": f"per completed swing (foot force at or under contact_threshold for at least "
-                        f"{MIN_SWING_S:g} s), its largest height of the foot sphere's lowest point above the "
-                        "terrain under the foot centre",
+                "note": f"per swing of at least {MIN_SWING_S:g} s ending in a touch-down (the env's, as "
+                        "walk/swing_height_m counts them), its largest height of the foot sphere's lowest "
+                        "point above the terrain under the foot centre",
             },
         }
 

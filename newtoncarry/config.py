@@ -352,7 +352,7 @@ class RewardConfig:
     feet_clearance: float = 0.0
     """Not in Table III (off): |clearance - target| x sqrt(|v_xy|) summed over the feet, a moving
     foot away from ``feet_clearance_target`` (MuJoCo Playground's Go1 and Go2 joystick envs). A
-    lever for the 10 cm cells, where swings lift 8.5 cm (``eval.falls``)."""
+    lever for the 10 cm cells, where swings lift 9.5 cm (``eval.falls``)."""
     tracking_sigma: float = 0.25
     """exp(-err^2 / sigma) for the tracking terms. Table III writes sigma = 1, under which perfect
     tracking beats standing by only ~16 % of the per-step reward; 0.25 as in legged_gym."""

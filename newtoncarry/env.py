@@ -217,8 +217,8 @@ class TeamCarryEnv:
         q = self.quantities(ro, state, actions, terminated, first_contact, air_time)
         terms = rw.weighted_terms(q, cfg.rewards)
         reward = total_reward(terms, cfg.rewards.only_positive_total)
-        swings, swing_peak = swing_peaks(state.swing_peak, ro["foot_clearance"], first_contact, air_time,
-                                         contact | state.last_contact)
+        landed, landed_peak, swing_peak = swing_peaks(state.swing_peak, ro["foot_clearance"], first_contact,
+                                                      air_time, contact | state.last_contact)
         air_time = air_time * ~(contact | state.last_contact)  # feet on the ground start a new swing
 
         episode = self.accumulate_episode(state, q, terms, ro, sim_failure(ended))
@@ -240,8 +240,11 @@ class TeamCarryEnv:
         info = self.step_info(state, q, terms, ro, ended, finite, t, done, episode, command_level, terrain_level)
         info[metrics.LEFT_TERRAIN] = (off_grid & ~terminated).astype(jnp.float32)
         info[metrics.FINAL_OBS] = final_obs
-        info[metrics.ROBOTS] = {k: ro[k] for k in metrics.ROBOT_READOUTS}
-        info.update(swings)  # [W] swings that ended this step, the sum of their peaks (metrics.SWING_HEIGHT)
+        info[metrics.ROBOTS] = {k: ro[k] for k in metrics.ROBOT_READOUTS} | {
+            metrics.SWING_LANDED: landed, metrics.SWING_PEAK: landed_peak}
+        # [W] swings that ended this step and the sum of their peaks (metrics.SWING_HEIGHT)
+        info[metrics.SWINGS] = jnp.sum(landed, axis=(1, 2)).astype(jnp.float32)
+        info[metrics.SWING_PEAK_SUM] = jnp.sum(landed_peak, axis=(1, 2))
         new_state = EnvState(
             key=key, t=jnp.where(done, 0, t), command=new_command, command_level=command_level,
             terrain_level=terrain_level, terrain_column=state.terrain_column,
@@ -381,15 +384,14 @@ def guard_non_finite(ro: dict) -> tuple[dict, jnp.ndarray]:
 
 
 def swing_peaks(swing_peak, clearance, first_contact, air_time, on_ground):
-    """Each foot's highest clearance over its swing: ``(swings, swing_peak)``, where ``swings``
-    holds this step's :data:`metrics.SWINGS` and :data:`metrics.SWING_PEAK_SUM` ([W]) of the swings
-    of at least ``metrics.MIN_SWING_S`` that end in this step's touch-down (``air_time`` includes
-    the step, as :func:`feet_air_time` returns it), and feet ``on_ground`` start a new swing."""
+    """Each foot's highest clearance over its swing: ``(landed, landed_peak, swing_peak)``
+    ([W, N, 4] each): the feet whose swing of at least ``metrics.MIN_SWING_S`` ends in this
+    step's touch-down (``air_time`` includes the step, as :func:`feet_air_time` returns it), that
+    swing's peak clearance (0 for other feet), and the peaks carried on (feet ``on_ground`` start
+    a new swing)."""
     peak = jnp.maximum(swing_peak, clearance)
     landed = first_contact & (air_time >= metrics.MIN_SWING_S)
-    swings = {metrics.SWINGS: jnp.sum(landed, axis=(1, 2)).astype(jnp.float32),
-              metrics.SWING_PEAK_SUM: jnp.sum(jnp.where(landed, peak, 0.0), axis=(1, 2))}
-    return swings, jnp.where(on_ground, 0.0, peak)
+    return landed, jnp.where(landed, peak, 0.0), jnp.where(on_ground, 0.0, peak)
 
 
 def feet_air_time(air_time, last_contact, foot_force, threshold: float, dt: float):

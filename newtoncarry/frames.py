@@ -8,13 +8,6 @@ GRAVITY = jnp.array([0.0, 0.0, -1.0])
 """Unit gravity in the world frame."""
 
 
-def quat_rotate(q, v):
-    """Rotate vectors ``v`` [..., 3] given in the frame of unit quaternions ``q`` [..., 4] into the world."""
-    xyz, w = q[..., :3], q[..., 3:4]
-    t = 2.0 * jnp.cross(xyz, v)
-    return v + w * t + jnp.cross(xyz, t)
-
-
 def quat_rotate_inverse(q, v):
     """Rotate world vectors ``v`` [..., 3] into the frame of unit quaternions ``q`` [..., 4] (x, y, z, w)."""
     xyz, w = q[..., :3], q[..., 3:4]

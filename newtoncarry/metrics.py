@@ -29,8 +29,9 @@ FINAL_OBS = "final_obs"
 """``info`` entry of the observation before an auto-reset (for the time-out bootstrap)."""
 ROBOTS = "robots"
 """``info`` entry of per-robot read-outs ``[W, N, ...]`` of the step, before the done worlds'
-reset (for evaluations; training never reads it, so jit drops it there)."""
-ROBOT_READOUTS = ("base_contact", "leg_contact", "foot_force", "foot_clearance", "base_pose")
+reset, and the feet's swings that ended in it (for evaluations; training never reads it, so
+jit drops it there)."""
+ROBOT_READOUTS = ("base_contact", "leg_contact", "base_pose")
 
 
 def team_size_prefix(n: int) -> str:
@@ -66,6 +67,10 @@ SWINGS = "swings"
 """``info`` entry [W]: swings (of at least ``MIN_SWING_S``) that ended with a touch-down this step."""
 SWING_PEAK_SUM = "swing_peak_sum_m"
 """``info`` entry [W]: the sum of those swings' peak foot clearances above the terrain [m]."""
+SWING_LANDED = "swing_landed"
+"""``info[ROBOTS]`` entry [W, N, 4] bool: the feet whose swing ended this step (as ``SWINGS`` counts)."""
+SWING_PEAK = "swing_peak_m"
+"""``info[ROBOTS]`` entry [W, N, 4]: that swing's peak clearance [m], 0 for the other feet."""
 SWING_HEIGHT = "walk/swing_height_m"
 """Mean peak clearance of a swing, the foot sphere's lowest point above the terrain under it [m]."""
 

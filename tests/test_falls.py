@@ -39,6 +39,10 @@ def test_a_pushed_team_falls_and_the_end_is_recorded(tiny_policy_dir, tmp_path):
     assert 0.0 <= base["leg_contact_share_of_steps"]["robot_down_last_second"] <= 1.0
     tilt = out["payload_tilt_deg"]
     assert tilt["at_end"]["count"] == 2 and 0.0 <= tilt["at_end"]["max"] <= tilt["max_last_second"]["max"] <= 180.0
+    # every swing of the counted steps, the same ones eval.walking's swing height averages
+    swings = out["swing_clearance_m"]
+    assert swings["surviving_worlds"]["count"] == 0 and swings["ending_worlds"]["count"] > 0  # both worlds fell
+    assert swings["ending_worlds"]["mean"] == pytest.approx(out["walking"]["swing_height_m"], rel=1e-6)
     height = out["base_height_m"]
     assert height["ending_worlds_run_median"]["count"] == 2 and -0.5 < height["ending_worlds_run_median"]["p50"] < 1.0
 

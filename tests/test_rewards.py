@@ -10,7 +10,7 @@ import pytest
 
 from newtoncarry import rewards as rw
 from newtoncarry.config import CommandConfig, CurriculumConfig, RewardConfig
-from newtoncarry.frames import quat_rotate, quat_rotate_inverse
+from newtoncarry.frames import quat_rotate_inverse
 from newtoncarry.env import (EpisodeStats, column_level_weights, world_columns, curriculum_tracking, terrain_curriculum_distance,
                              total_reward, update_command_level, update_terrain_level, walking_increments)
 
@@ -220,11 +220,3 @@ def test_column_weights_set_each_tile_types_share_of_the_worlds():
     assert np.bincount(column, minlength=4).tolist() == [67, 200, 67, 66]
     assert sorted(set(column[:6].tolist())) == [0, 1, 2, 3]  # interleaved: a few worlds still mix the types
     assert np.bincount(world_columns(8, 4, (0.0, 1.0, 1.0, 0.0)), minlength=4).tolist() == [0, 4, 4, 0]
-
-
-def test_quat_rotate_turns_body_vectors_into_the_world_and_back():
-    yaw90 = jnp.array([0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)])  # x, y, z, w
-    np.testing.assert_allclose(quat_rotate(yaw90, jnp.array([1.0, 0.0, 0.0])), [0.0, 1.0, 0.0], atol=1e-6)
-    q = jnp.array([0.1, -0.3, 0.5, 0.8]) / jnp.linalg.norm(jnp.array([0.1, -0.3, 0.5, 0.8]))
-    v = jnp.array([0.3, -1.2, 0.7])
-    np.testing.assert_allclose(quat_rotate_inverse(q, quat_rotate(q, v)), v, atol=1e-6)

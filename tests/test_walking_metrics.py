@@ -68,9 +68,9 @@ def test_swings_count_their_peak_clearance_at_touch_down_and_skip_force_flicker(
             if up[t]:
                 force[0, 0, k], clearance[0, 0, k] = 0.0, height[t] if k == 0 else 0.004
         contact, first, air = feet_air_time(air, last, jnp.asarray(force), 1.0, DT)
-        out, peak = swing_peaks(peak, jnp.asarray(clearance), first, air, contact | last)
+        landed, landed_peak, peak = swing_peaks(peak, jnp.asarray(clearance), first, air, contact | last)
         air, last = air * ~(contact | last), contact
-        swings += float(out[SWINGS][0])
-        peaks += float(out[SWING_PEAK_SUM][0])
+        swings += float(landed.sum())
+        peaks += float(landed_peak.sum())
     assert swings == 1.0  # foot 0's swing; foot 1's lift (0.06 s in the air) is under MIN_SWING_S
     assert peaks == pytest.approx(0.08)
