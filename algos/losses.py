@@ -101,11 +101,13 @@ def normalize_advantages(
 def clipped_policy_loss(
     log_prob: jax.Array, old_log_prob: jax.Array, advantages: jax.Array, clip_eps: float
 ) -> tuple[jax.Array, jax.Array]:
-    """PPO clipped surrogate (to minimize) and clip fraction, inputs ``[B]``.
+    """PPO clipped surrogate (to minimize) and clip fraction; ``advantages`` ``[B]``, log-probs
+    ``[B]`` or ``[B, K]``: one ratio per factor of the action (a robot's joints), each clipped.
 
     ρ = exp(log π - log π_old);  L = mean( max( -A ρ, -A clip(ρ, 1-ε, 1+ε) ) ).
     """
     ratio = jnp.exp(log_prob - old_log_prob)
+    advantages = advantages.reshape(advantages.shape + (1,) * (ratio.ndim - advantages.ndim))
     surrogate = -advantages * ratio
     surrogate_clipped = -advantages * jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
     loss = jnp.mean(jnp.maximum(surrogate, surrogate_clipped))

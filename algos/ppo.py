@@ -47,6 +47,7 @@ from algos import set_networks
 from algos.networks import NetworkConfig, Networks, make_networks
 from algos.normalizer import NormalizerState, init_normalizer, normalize, update_normalizer
 from newtoncarry import metrics as metric_names
+from newtoncarry.joints import NUM_JOINTS
 
 POLICY_ARCHS = ("per_robot",) + set_networks.SET_ARCHS
 
@@ -69,6 +70,10 @@ class PPOConfig:
     """GAE λ."""
     clip_eps: float = 0.2
     """PPO ratio clip ε."""
+    ratio_per_robot: bool = False
+    """Clip one probability ratio per robot (its 16 joints, MAPPO's per-agent ratio) instead of
+    one for the team's 16 N: the team's log-ratio is the sum of N robots', about sqrt(N) times as
+    wide, so it leaves the clip range sooner (clip fraction 0.22 at KL 0.015 for N = 4)."""
     clip_value_loss: bool = True
     """Use the rsl_rl clipped value loss (else plain squared error)."""
     value_clip_eps: float = 0.2
@@ -395,9 +400,18 @@ def make_loss(config: PPOConfig, networks: Networks) -> Callable:
         mean, log_std = networks.actor(params, net_obs)
         value = networks.critic(params, net_obs)
         log_std = jnp.broadcast_to(log_std, mean.shape)
-        log_prob = losses.gaussian_log_prob(mb.action, mean, log_std)
+        if config.ratio_per_robot:
+            per_robot = lambda x: x.reshape(*x.shape[:-1], -1, NUM_JOINTS)  # [B, 16N] -> [B, N, 16]
+            action = per_robot(mb.action)
+            log_prob = losses.gaussian_log_prob(action, per_robot(mean), per_robot(log_std))
+            old_log_prob = losses.gaussian_log_prob(
+                action, per_robot(mb.action_mean), per_robot(mb.action_log_std)
+            )
+        else:
+            log_prob = losses.gaussian_log_prob(mb.action, mean, log_std)
+            old_log_prob = mb.log_prob
         policy_loss, clip_frac = losses.clipped_policy_loss(
-            log_prob, mb.log_prob, advantage, config.clip_eps
+            log_prob, old_log_prob, advantage, config.clip_eps
         )
         if config.clip_value_loss:
             value_loss = losses.clipped_value_loss(value, mb.value, mb.ret, config.value_clip_eps)

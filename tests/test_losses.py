@@ -56,6 +56,19 @@ def test_clipped_policy_loss_by_hand():
     np.testing.assert_allclose(clip_frac, 3 / 4)
 
 
+def test_clipped_policy_loss_one_ratio_per_factor():
+    # Two samples, two robots each: ratios [[1.5, 1.0], [1.0, 0.9]], A = [1, -1], ε = 0.2.
+    logp = jnp.log(jnp.array([[1.5, 1.0], [1.0, 0.9]]))
+    adv = jnp.array([1.0, -1.0])
+    loss, clip_frac = losses.clipped_policy_loss(logp, jnp.zeros((2, 2)), adv, 0.2)
+    # Each robot's ratio clipped alone: max(-1.5, -1.2) = -1.2, -1, 1, max(0.9, 0.9) = 0.9.
+    np.testing.assert_allclose(loss, (-1.2 - 1.0 + 1.0 + 0.9) / 4, rtol=1e-6)
+    np.testing.assert_allclose(clip_frac, 1 / 4)
+    # The team's ratios (1.5, 0.9) give another loss: only the first sample is clipped.
+    team, _ = losses.clipped_policy_loss(logp.sum(-1), jnp.zeros(2), adv, 0.2)
+    np.testing.assert_allclose(team, (-1.2 + 0.9) / 2, rtol=1e-6)
+
+
 def test_clipped_value_loss_by_hand():
     values = jnp.array([1.0, 0.0, 2.0])
     old = jnp.array([0.5, 0.0, 1.0])

@@ -135,3 +135,38 @@ def test_deterministic_policy_is_mean(setup):
         ts.params, ts.normalizer, obs, jax.random.PRNGKey(3)
     )
     assert not np.allclose(sto, det)
+
+
+def test_ratio_per_robot_clips_each_robots_joints(setup):
+    """``ratio_per_robot``: one ratio per robot's 16 actions. Old means moved on robot 0's joints
+    only clip robot 0's ratio (clip fraction 1/N); at the behaviour policy its gradient is the
+    team ratio's divided by N (the mean of N ratios, each d rho_k = d log pi_k)."""
+    import dataclasses
+    from algos import losses
+    config, nets, ts = setup["config"], setup["nets"], setup["ts_after"]
+    per_robot = dataclasses.replace(config, ratio_per_robot=True)
+    n = setup["env"].num_robots
+    samples = ppo.gae_samples(config, setup["batch"])
+    mean, log_std = nets.actor(ts.params, ppo.network_inputs(config, nets, ts.normalizer, samples.obs))
+    log_std = jnp.broadcast_to(log_std, mean.shape)
+    at_policy = samples.replace(action=mean, action_mean=mean, action_log_std=log_std,
+                                log_prob=losses.gaussian_log_prob(mean, mean, log_std))
+    shifted = at_policy.replace(action_mean=at_policy.action_mean.at[..., :16].add(3.0 * jnp.exp(log_std[..., :16])))
+    adv = losses.normalize_advantages(samples.advantage, None)
+
+    def loss_and_aux(cfg, mb):
+        return ppo.make_loss(cfg, nets)(ts.params, ts.normalizer, mb, adv)
+
+    _, aux = loss_and_aux(per_robot, shifted)
+    np.testing.assert_allclose(aux["clip_frac"], 1.0 / n, rtol=1e-6)
+    _, aux_team = loss_and_aux(config, shifted.replace(log_prob=losses.gaussian_log_prob(
+        shifted.action, shifted.action_mean, shifted.action_log_std)))
+    np.testing.assert_allclose(aux_team["clip_frac"], 1.0, rtol=1e-6)  # the team's ratio leaves with it
+
+    def policy_grad(cfg):
+        g = jax.grad(lambda p: ppo.make_loss(cfg, nets)(p, ts.normalizer, at_policy, adv)[1]["policy_loss"])(ts.params)
+        return jnp.concatenate([x.ravel() for x in jax.tree.leaves(g)])
+
+    g_team, g_robot = policy_grad(config), policy_grad(per_robot)
+    assert float(jnp.linalg.norm(g_team)) > 0
+    np.testing.assert_allclose(g_robot, g_team / n, rtol=1e-4, atol=1e-6 * float(jnp.max(jnp.abs(g_team))))
