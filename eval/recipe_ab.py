@@ -1,17 +1,19 @@
 """Side-by-side training recipes on one card: the A/B runs behind the defaults.
 
     python -m eval.recipe_ab --arms recipe table3 --robots 2 --envs 2048 --budget 420 \
-        --out runs/ab --export DIR [--eval-worlds 256] [--json eval/results/recipe/ab.json]
+        --out runs/ab --export DIR [--eval-worlds 256] [--json eval/results/recipe/ab.json] \
+        [--init-from POLICY] [--set PATH=VALUE] [--ppo-set PATH=VALUE] [--eval-set PATH=VALUE]
 
 Each arm is one ``scenarios.train`` process with its own ``--set`` / ``--ppo-set`` changes
-(:data:`ARMS`), all started together from the same seed on the same device, each stopping
-after ``--budget`` seconds. Every minute each arm's compact policy, metrics and log are packed
-into ``--export/<arm>.tgz`` (so a run cut off still returns them). The table gives each arm's
-walking metrics over its last ``--tail`` training iterations (stochastic policy, training
-commands) and, unless ``--eval-worlds 0``, the deterministic evaluation of ``eval.walking``
-(top-level commands, 30 s); it is written as JSON and markdown. ``--from-runs DIR`` skips
-the training and builds the table from the arms' folders there (the unpacked ``.tgz`` files),
-for example to evaluate GPU-trained arms on the CPU.
+(:data:`ARMS`) after those given for every arm, all started together from the same seed on the
+same device, each stopping after ``--budget`` seconds. Every minute each arm's compact policy,
+metrics and log are packed into ``--export/<arm>.tgz`` (so a run cut off still returns them).
+The table gives each arm's walking metrics over its last ``--tail`` training iterations
+(stochastic policy, training commands) and, unless ``--eval-worlds 0``, the deterministic
+evaluation of ``eval.walking`` (top-level commands, 30 s, on the policy's terrain with the
+``--eval-set`` changes); it is written as JSON and markdown. ``--from-runs DIR`` skips the
+training and builds the table from the arms' folders there (the unpacked ``.tgz`` files), for
+example to evaluate GPU-trained arms on the CPU.
 """
 
 from __future__ import annotations
@@ -40,6 +42,9 @@ ARMS: dict[str, tuple[dict, dict]] = {
     "sigma1": ({"rewards.tracking_sigma": 1}, {}),
     "curriculum": ({"commands.curriculum": "true"}, {}),
     "iters10": ({"model.sim.iterations": 10}, {}),
+    # levers for the 10 cm cells and for N = 4 (eval/results/recipe/README.md, "Levers not tried")
+    "feet_clearance": ({"rewards.feet_clearance": -2}, {}),
+    "ratio_per_robot": ({}, {"ratio_per_robot": "true"}),
 }
 
 
@@ -53,11 +58,35 @@ def train_command(arm: str, args, out: str) -> list[str]:
         cmd += ["--device", args.device]
     if args.init_from:
         cmd += ["--init-from", args.init_from]
+    # the changes common to every arm first: train applies them in order, so the arm's own win
+    for item in args.overrides:
+        cmd += ["--set", item]
+    for item in args.ppo_overrides:
+        cmd += ["--ppo-set", item]
     for k, v in env_set.items():
         cmd += ["--set", f"{k}={v}"]
     for k, v in ppo_set.items():
         cmd += ["--ppo-set", f"{k}={v}"]
     return cmd
+
+
+def check_arms(args) -> None:
+    """Every arm's changes, and the evaluation's, name real config fields: one ``SystemExit``
+    line before any training starts, instead of each arm's process failing on its own."""
+    from scenarios.teams import parse_overrides, scenario
+    from scenarios.train import ppo_config
+
+    common_env = parse_overrides(args.overrides)
+    common_ppo = parse_overrides(args.ppo_overrides, "--ppo-set")
+    try:
+        scenario(robots=args.robots, terrain=args.terrain, overrides=args.eval_conditions)
+        for arm in args.arms:
+            env_set, ppo_set = ARMS[arm]
+            scenario(robots=args.robots, terrain=args.terrain,
+                     overrides=common_env | {k: str(v) for k, v in env_set.items()})
+            ppo_config(args.envs, "per_robot", common_ppo | {k: str(v) for k, v in ppo_set.items()})
+    except ValueError as e:
+        raise SystemExit(f"eval.recipe_ab: {e}") from None
 
 
 def pack(arm: str, run_dir: str, export: str) -> None:
@@ -128,7 +157,7 @@ def arm_row(arm: str, run_dir: str, returncode, args) -> dict:
     try:
         if args.eval_worlds > 0:
             policy = load_policy(os.path.join(run_dir, "policy"))
-            eval_env = policy_env(policy, args.eval_worlds, args.device, eval_overrides({}))
+            eval_env = policy_env(policy, args.eval_worlds, args.device, eval_overrides(args.eval_conditions))
             row["eval"] = evaluate(policy, eval_env, 30.0, seed=args.seed)
     except (PolicyFileError, ValueError) as e:
         row["error"] = str(e)
@@ -164,6 +193,12 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--init-from", default=None)
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
+                   help="an EnvConfig change for every arm (before the arm's own)")
+    p.add_argument("--ppo-set", action="append", default=[], metavar="PATH=VALUE", dest="ppo_overrides",
+                   help="a PPOConfig change for every arm (before the arm's own)")
+    p.add_argument("--eval-set", action="append", default=[], metavar="PATH=VALUE", dest="eval_overrides",
+                   help="an EnvConfig change for the deterministic evaluation (e.g. the bar's terrain)")
     p.add_argument("--out", default="runs/ab")
     p.add_argument("--export", default=None, help="folder for the packed arms and the table (e.g. $OUT)")
     p.add_argument("--eval-worlds", type=int, default=256, help="0: no deterministic evaluation")
@@ -174,6 +209,11 @@ def main(argv=None) -> dict:
                    help="no training: the table from DIR/<arm>/ (an earlier --out, or the unpacked --export files)")
     p.add_argument("--training-device", default=None, help="recorded with --from-runs: where the arms trained")
     args = p.parse_args(argv)
+    from scenarios.teams import parse_overrides
+
+    args.eval_conditions = parse_overrides(args.eval_overrides, "--eval-set")
+    if not args.from_runs:
+        check_arms(args)
     export = args.export or args.out
     os.makedirs(export, exist_ok=True)
 

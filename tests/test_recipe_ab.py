@@ -38,11 +38,33 @@ def test_the_table_of_earlier_runs_needs_no_training(tmp_path):
     assert result["training_device"] == "NVIDIA H100" and (tmp_path / "x" / "ab.md").exists()
 
 
-def test_each_arm_is_one_train_command_with_its_overrides():
-    class Args:
-        robots, terrain, envs, budget, seed, checkpoint_every, device, init_from = 2, "flat", 64, 60, 0, 50, None, None
+class Args:
+    robots, terrain, envs, budget, seed, checkpoint_every, device, init_from = 2, "flat", 64, 60, 0, 50, None, None
+    overrides, ppo_overrides = [], []
 
+
+def test_each_arm_is_one_train_command_with_its_overrides():
     cmd = train_command("table3", Args, "runs/x")
     assert cmd[1:3] == ["-m", "scenarios.train"] and "rewards.tracking_sigma=1" in cmd
     assert any(c.startswith("init_log_std=") for c in cmd) and train_command("recipe", Args, "r").count("--set") == 0
-    assert set(ARMS) >= {"recipe", "table3"}
+    assert set(ARMS) >= {"recipe", "table3", "ratio_per_robot", "feet_clearance"}
+
+
+def test_changes_for_every_arm_come_before_the_arms_own():
+    class Common(Args):
+        overrides, ppo_overrides = ["rewards.tracking_sigma=0.5", "model.sim.warmstart=false"], ["clip_eps=0.1"]
+
+    sigma = [c for c in train_command("sigma1", Common, "r") if c.startswith("rewards.tracking_sigma=")]
+    assert sigma == ["rewards.tracking_sigma=0.5", "rewards.tracking_sigma=1"]  # train applies the last
+    cmd = train_command("ratio_per_robot", Common, "r")
+    assert cmd.index("clip_eps=0.1") < cmd.index("ratio_per_robot=true") and "model.sim.warmstart=false" in cmd
+
+
+@pytest.mark.parametrize("flag, item", [("--set", "rewards.no_such_term=1"), ("--ppo-set", "no_such_field=1"),
+                                        ("--eval-set", "model.terrain.no_such=1"), ("--eval-set", "no_equals")])
+def test_a_bad_change_is_one_line_before_any_training(tmp_path, flag, item):
+    from eval.recipe_ab import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--arms", "recipe", "--envs", "4", "--out", str(tmp_path / "runs"), flag, item])
+    assert item.partition("=")[0].split(".")[-1] in str(e.value) and not (tmp_path / "runs" / "recipe").exists()
