@@ -73,7 +73,7 @@ class PPOConfig:
     ratio_per_robot: bool = False
     """Clip one probability ratio per robot (its 16 joints, MAPPO's per-agent ratio) instead of
     one for the team's 16 N: the team's log-ratio is the sum of N robots', about sqrt(N) times as
-    wide, so it leaves the clip range sooner (clip fraction 0.22 at KL 0.015 for N = 4)."""
+    wide, so it leaves the clip range sooner (n4_rough: clip fraction 0.23 at KL 0.015)."""
     clip_value_loss: bool = True
     """Use the rsl_rl clipped value loss (else plain squared error)."""
     value_clip_eps: float = 0.2
