@@ -143,6 +143,7 @@ def test_ratio_per_robot_clips_each_robots_joints(setup):
     team ratio's divided by N (the mean of N ratios, each d rho_k = d log pi_k)."""
     import dataclasses
     from algos import losses
+    from newtoncarry.joints import NUM_JOINTS
     config, nets, ts = setup["config"], setup["nets"], setup["ts_after"]
     per_robot = dataclasses.replace(config, ratio_per_robot=True)
     n = setup["env"].num_robots
@@ -151,7 +152,8 @@ def test_ratio_per_robot_clips_each_robots_joints(setup):
     log_std = jnp.broadcast_to(log_std, mean.shape)
     at_policy = samples.replace(action=mean, action_mean=mean, action_log_std=log_std,
                                 log_prob=losses.gaussian_log_prob(mean, mean, log_std))
-    shifted = at_policy.replace(action_mean=at_policy.action_mean.at[..., :16].add(3.0 * jnp.exp(log_std[..., :16])))
+    shifted = at_policy.replace(action_mean=at_policy.action_mean.at[..., :NUM_JOINTS].add(
+        3.0 * jnp.exp(log_std[..., :NUM_JOINTS])))  # robot 0's joints only
     adv = losses.normalize_advantages(samples.advantage, None)
 
     def loss_and_aux(cfg, mb):
