@@ -19,8 +19,11 @@ call that compiles and warms it up. A piece is timed for one iteration's worth o
                actor + critic on a [W] batch, T times; ``action_sampling``: Gaussian draw and
                log-prob, T times;
 ``update``     ``gae``; ``minibatch_grad``: the loss's ``value_and_grad`` on one minibatch (an
-               update runs E x M); ``optimizer_step``: clip + Adam, one of E x M steps run in a
-               scan; ``normalizer_update``;
+               update runs E x M), with XLA's cost analysis of its compiled program
+               (``minibatch_grad_flops``, ``minibatch_grad_bytes``: what the compiler counts on
+               this device, so the rate a gradient reaches can be set against the device's peak);
+               ``optimizer_step``: clip + Adam, one of E x M steps run in a scan;
+               ``normalizer_update``;
 ``shares``     each piece over its whole (the ``iteration`` medians).
 
 ``--update-only --policy DIR`` times the update alone, with no simulator (it runs where Warp is
@@ -243,6 +246,12 @@ def profile_rollout(env, config, networks, state: dict, repeats: int, jit: Calla
     }
 
 
+def compiled_cost(jitted: Callable, *args) -> dict:
+    """XLA's cost analysis (``flops``, ``bytes accessed``) of ``jitted``'s program for ``args``."""
+    cost = jitted.lower(*args).compile().cost_analysis()
+    return cost[0] if isinstance(cost, list) else cost  # older jax: one dict per device program
+
+
 def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -> dict:
     """The update's pieces: GAE, one minibatch gradient, one optimizer step, the normalizer (the
     whole is timed by ``profile_iterations``)."""
@@ -265,6 +274,7 @@ def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -
 
     minibatch, advantage = jit(first_minibatch)(gae(batch))
     grad = jit(jax.value_and_grad(ppo.make_loss(config, networks), has_aux=True))
+    cost = compiled_cost(grad, ts.params, ts.normalizer, minibatch, advantage)
     _, grads = grad(ts.params, ts.normalizer, minibatch, advantage)
     tx = ppo.make_optimizer(config)
 
@@ -280,6 +290,8 @@ def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -
         "minibatches": steps,
         "gae_s": median_seconds(gae, batch, repeats=repeats),
         "minibatch_grad_s": median_seconds(grad, ts.params, ts.normalizer, minibatch, advantage, repeats=repeats),
+        "minibatch_grad_flops": cost["flops"],
+        "minibatch_grad_bytes": cost["bytes accessed"],
         "optimizer_step_s": median_seconds(jit(optimizer_steps), ts.params, ts.opt_state, grads,
                                            repeats=repeats) / steps,
         "normalizer_update_s": median_seconds(jit(update_normalizer), ts.normalizer, batch.obs, repeats=repeats),
@@ -325,7 +337,8 @@ def table(out: dict) -> str:
          "" if roll is None else f"{sh['update_of_rollout_and_update']:.1%} of rollout + update"),
         ("    GAE", upd["gae_s"], f"{sh['gae_of_update']:.1%} of update"),
         (f"    minibatch grad (x {n})", n * upd["minibatch_grad_s"],
-         f"{sh['minibatch_grads_of_update']:.1%} of update"),
+         f"{sh['minibatch_grads_of_update']:.1%} of update, "
+         f"{upd['minibatch_grad_flops'] / upd['minibatch_grad_s'] / 1e12:.2f} TFLOP/s"),
         (f"    optimizer step (x {n})", n * upd["optimizer_step_s"],
          f"{sh['optimizer_steps_of_update']:.1%} of update"),
         ("    normalizer update", upd["normalizer_update_s"], f"{sh['normalizer_update_of_update']:.1%} of update"),

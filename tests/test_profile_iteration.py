@@ -26,6 +26,12 @@ def test_compilation_counter_sees_a_new_program_and_not_a_cached_one():
     assert counts == {"backend_compiles": 1, "jaxpr_traces": 1}
 
 
+def test_compiled_cost_counts_a_matmuls_flops_and_bytes():
+    a, b = np.ones((8, 16), np.float32), np.ones((16, 4), np.float32)
+    cost = profile_iteration.compiled_cost(jax.jit(lambda a, b: a @ b), a, b)
+    assert cost["flops"] == 2 * 8 * 16 * 4 and cost["bytes accessed"] == 4 * (8 * 16 + 16 * 4 + 8 * 4)
+
+
 def test_profile_json_has_every_piece_positive_and_no_steady_state_compilation(tmp_path):
     path = tmp_path / "profile.json"
     argv = ["--robots", "2", "--worlds", "2", "--device", "cpu", "--repeats", "1", "--json", str(path)]
@@ -72,6 +78,9 @@ def test_update_only_times_the_update_without_the_simulator(tmp_path):
     for key, value in out["update"].items():
         assert value > 0, (key, value)
     assert out["update"]["minibatches"] == 4 and out["iteration"]["samples_per_iteration"] == 4 * 2
+    # a minibatch (8 samples / 2) of N = 2 teams is 8 scans; one forward pass of the tiny convs
+    # ([24, 12, 4] outputs x 9 MACs, [12, 6, 8] x 36) bounds the gradient's flops from below
+    assert out["update"]["minibatch_grad_flops"] > 2 * 8 * (24 * 12 * 4 * 9 + 12 * 6 * 8 * 36)
     assert out["shares"]["minibatch_grads_of_update"] > 0.1
     assert "physics_of_rollout" not in out["shares"]
 
