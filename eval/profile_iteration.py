@@ -246,9 +246,9 @@ def profile_rollout(env, config, networks, state: dict, repeats: int, jit: Calla
     }
 
 
-def compiled_cost(jitted: Callable, *args) -> dict:
-    """XLA's cost analysis (``flops``, ``bytes accessed``) of ``jitted``'s program for ``args``."""
-    cost = jitted.lower(*args).compile().cost_analysis()
+def cost_analysis(compiled) -> dict:
+    """XLA's cost analysis (``flops``, ``bytes accessed``) of a compiled program."""
+    cost = compiled.cost_analysis()
     return cost[0] if isinstance(cost, list) else cost  # older jax: one dict per device program
 
 
@@ -273,8 +273,10 @@ def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -
         return mb, losses.normalize_advantages(mb.advantage, None) if config.normalize_advantage else mb.advantage
 
     minibatch, advantage = jit(first_minibatch)(gae(batch))
-    grad = jit(jax.value_and_grad(ppo.make_loss(config, networks), has_aux=True))
-    cost = compiled_cost(grad, ts.params, ts.normalizer, minibatch, advantage)
+    # compiled ahead once: the same executable is timed and cost-analysed
+    grad = jit(jax.value_and_grad(ppo.make_loss(config, networks), has_aux=True)).lower(
+        ts.params, ts.normalizer, minibatch, advantage).compile()
+    cost = cost_analysis(grad)
     _, grads = grad(ts.params, ts.normalizer, minibatch, advantage)
     tx = ppo.make_optimizer(config)
 

@@ -26,9 +26,9 @@ def test_compilation_counter_sees_a_new_program_and_not_a_cached_one():
     assert counts == {"backend_compiles": 1, "jaxpr_traces": 1}
 
 
-def test_compiled_cost_counts_a_matmuls_flops_and_bytes():
+def test_cost_analysis_counts_a_matmuls_flops_and_bytes():
     a, b = np.ones((8, 16), np.float32), np.ones((16, 4), np.float32)
-    cost = profile_iteration.compiled_cost(jax.jit(lambda a, b: a @ b), a, b)
+    cost = profile_iteration.cost_analysis(jax.jit(lambda a, b: a @ b).lower(a, b).compile())
     assert cost["flops"] == 2 * 8 * 16 * 4 and cost["bytes accessed"] == 4 * (8 * 16 + 16 * 4 + 8 * 4)
 
 
