@@ -177,10 +177,14 @@ def train(
     if init_policy is not None and latest is None:
         ts = init_from(ts, init_policy, config)
     if resume and latest is None:
-        warnings.warn(f"resume requested but no checkpoint in {ckpt_dir}: starting fresh")
+        start_from = "the initial policy" if init_policy is not None else "fresh"
+        warnings.warn(f"resume requested but no checkpoint in {ckpt_dir}: starting from {start_from}")
     if latest is not None:
         ts, env_states, obs, meta = _restore(latest, envs, ts, env_states, obs)
         diff = config_diff(meta.get("config", {}), config.to_dict())
+        # The restored train state carries the rate the run had reached; the config's is only a
+        # starting rate (an --init-from run saves its policy's), so a difference there is no news.
+        diff.pop("learning_rate", None)
         if diff:
             warnings.warn(f"resuming with a config that differs from the checkpoint: {diff}")
     env_states, obs = group.place(env_states, obs)

@@ -2,7 +2,7 @@
 
     python -m eval.recipe_ab --arms recipe table3 --robots 2 --envs 2048 --budget 420 \
         --out runs/ab --export DIR [--eval-worlds 256] [--json eval/results/recipe/ab.json] \
-        [--init-from POLICY] [--set PATH=VALUE] [--ppo-set PATH=VALUE] [--eval-set PATH=VALUE]
+        [--init-from POLICY] [--resume] [--set PATH=VALUE] [--ppo-set PATH=VALUE] [--eval-set PATH=VALUE]
 
 Each arm is one ``scenarios.train`` process with its own ``--set`` / ``--ppo-set`` changes
 (:data:`ARMS`) after those given for every arm, all started together from the same seed on the
@@ -11,7 +11,9 @@ metrics and log are packed into ``--export/<arm>.tgz`` (so a run cut off still r
 The table gives each arm's walking metrics over its last ``--tail`` training iterations
 (stochastic policy, training commands) and, unless ``--eval-worlds 0``, the deterministic
 evaluation of ``eval.walking`` (top-level commands, 30 s, on the policy's terrain with the
-``--eval-set`` changes); it is written as JSON and markdown. ``--from-runs DIR`` skips the
+``--eval-set`` changes); it is written as JSON and markdown. ``--resume`` continues each arm from
+the last checkpoint in its ``--out`` folder (a second call on the same warm machine: an A/B longer
+than one call; an arm without one starts from ``--init-from``). ``--from-runs DIR`` skips the
 training and builds the table from the arms' folders there (the unpacked ``.tgz`` files), for
 example to evaluate GPU-trained arms on the CPU.
 """
@@ -45,6 +47,9 @@ ARMS: dict[str, tuple[dict, dict]] = {
     # levers for the 10 cm cells and for N = 4 (eval/results/recipe/README.md, "Levers not tried")
     "feet_clearance": ({"rewards.feet_clearance": -2}, {}),
     "ratio_per_robot": ({}, {"ratio_per_robot": "true"}),
+    # n4_rough runs 3-7: the entropy rose from 53 to 63 nats (the action std's geometric mean
+    # 0.55 -> 0.65) while the bar stood still; with a quarter of rsl_rl's bonus, does the noise fall?
+    "ent_coef0.0025": ({}, {"ent_coef": 0.0025}),
 }
 
 
@@ -58,6 +63,8 @@ def train_command(arm: str, args, out: str) -> list[str]:
         cmd += ["--device", args.device]
     if args.init_from:
         cmd += ["--init-from", args.init_from]
+    if args.resume:
+        cmd += ["--resume"]
     # the changes common to every arm first: train applies them in order, so the arm's own win
     for item in args.overrides:
         cmd += ["--set", item]
@@ -128,7 +135,7 @@ def train_arms(args, run_dirs: dict, export: str) -> dict:
     procs = {}
     for arm, run_dir in run_dirs.items():
         os.makedirs(run_dir, exist_ok=True)
-        log = open(os.path.join(run_dir, "train.log"), "w")
+        log = open(os.path.join(run_dir, "train.log"), "a" if args.resume else "w")
         procs[arm] = (subprocess.Popen(train_command(arm, args, run_dir), stdout=log, stderr=subprocess.STDOUT,
                                        env=env), log)
     started = time.time()
@@ -193,6 +200,7 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--init-from", default=None)
+    p.add_argument("--resume", action="store_true", help="continue each arm from its last checkpoint in --out")
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
                    help="an EnvConfig change for every arm (before the arm's own)")
     p.add_argument("--ppo-set", action="append", default=[], metavar="PATH=VALUE", dest="ppo_overrides",

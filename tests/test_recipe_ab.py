@@ -40,7 +40,7 @@ def test_the_table_of_earlier_runs_needs_no_training(tmp_path):
 
 class Args:
     robots, terrain, envs, budget, seed, checkpoint_every, device, init_from = 2, "flat", 64, 60, 0, 50, None, None
-    overrides, ppo_overrides = [], []
+    overrides, ppo_overrides, resume = [], [], False
 
 
 def test_each_arm_is_one_train_command_with_its_overrides():
@@ -48,6 +48,17 @@ def test_each_arm_is_one_train_command_with_its_overrides():
     assert cmd[1:3] == ["-m", "scenarios.train"] and "rewards.tracking_sigma=1" in cmd
     assert any(c.startswith("init_log_std=") for c in cmd) and train_command("recipe", Args, "r").count("--set") == 0
     assert set(ARMS) >= {"recipe", "table3", "ratio_per_robot", "feet_clearance"}
+
+
+def test_a_resumed_ab_continues_each_arm_in_its_own_folder():
+    class Resumed(Args):
+        init_from, resume = "policies/n2_flat", True
+
+    cmd = train_command("ent_coef0.0025", Resumed, "runs/ab/ent_coef0.0025")
+    # train resumes from the arm's checkpoint and falls back to --init-from where it has none
+    assert "--resume" in cmd and cmd[cmd.index("--init-from") + 1] == "policies/n2_flat"
+    assert cmd[cmd.index("--out") + 1] == "runs/ab/ent_coef0.0025" and "ent_coef=0.0025" in cmd
+    assert "--resume" not in train_command("recipe", Args, "r")
 
 
 def test_changes_for_every_arm_come_before_the_arms_own():

@@ -1,7 +1,9 @@
 import csv
+import dataclasses
 import json
 import os
 import shutil
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -93,6 +95,24 @@ def test_resume_matches_straight_run(straight, tmp_path):
     with open(tmp_path / "config.json") as f:
         saved = json.load(f)
     assert saved["config"]["num_envs"] == W and saved["env"]["num_robots"] == 2
+
+
+def test_resume_keeps_the_checkpoints_learning_rate_and_warns_only_of_real_changes(straight, tmp_path):
+    out, _, hist_straight = straight
+    shutil.copytree(out, tmp_path, dirs_exist_ok=True)
+    os.remove(ckpt.checkpoint_path(tmp_path / "checkpoints", K))
+    resume = lambda config: runner.train(  # noqa: E731
+        _env(), config, tmp_path, 1, seed=3, resume=True, checkpoint_every=K, progress=False,
+        compiler_options=MANY_ITERATIONS)
+    # Another starting rate (as a resume without the --init-from of the run's first call builds):
+    # no warning, and the rate the run had reached continues.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, hist = resume(dataclasses.replace(CONFIG, learning_rate=CONFIG.learning_rate * 7))
+    assert hist[0]["train/learning_rate"] == pytest.approx(hist_straight[K // 2]["train/learning_rate"], rel=1e-6)
+    os.remove(ckpt.checkpoint_path(tmp_path / "checkpoints", K // 2 + 1))
+    with pytest.warns(UserWarning, match="ent_coef"):
+        resume(dataclasses.replace(CONFIG, ent_coef=CONFIG.ent_coef + 0.01))
 
 
 def test_time_budget_stops_early_with_a_checkpoint(tmp_path):
