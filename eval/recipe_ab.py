@@ -50,6 +50,9 @@ ARMS: dict[str, tuple[dict, dict]] = {
     # n4_rough runs 3-7: the entropy rose from 53 to 63 nats (the action std's geometric mean
     # 0.55 -> 0.65) while the bar stood still; with a quarter of rsl_rl's bonus, does the noise fall?
     "ent_coef0.0025": ({}, {"ent_coef": 0.0025}),
+    # n4_rough run 7 on the bar's cells: 0.210 of its 0.231 m/s xy RMSE is along the command (too
+    # slow); at sigma 0.25 closing that gap is worth 16 % of the tracking reward, at 0.1 it is 36 %
+    "sigma0.1": ({"rewards.tracking_sigma": 0.1}, {}),
 }
 
 
@@ -175,8 +178,9 @@ def arm_row(arm: str, run_dir: str, returncode, args) -> dict:
 def markdown_table(rows: list[dict]) -> str:
     nan = float("nan")
     head = ("| arm | iterations | samples | train xy RMSE [m/s] | motionless | train yaw RMSE [rad/s] | motionless "
-            "| distance ratio | episode [s] | eval xy RMSE | eval motionless | eval survival |\n"
-            "|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+            "| distance ratio | episode [s] | eval xy RMSE | of it along the command | eval motionless | eval yaw RMSE "
+            "| eval survival |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     lines = []
     for r in rows:
         t, e = r.get("train", {}), r.get("eval", {})
@@ -185,7 +189,8 @@ def markdown_table(rows: list[dict]) -> str:
             f"| {t.get('walk/xy_vel_rmse', nan):.3f} | {t.get('walk/xy_vel_rmse_motionless', nan):.3f} "
             f"| {t.get('walk/yaw_rate_rmse', nan):.3f} | {t.get('walk/yaw_rate_rmse_motionless', nan):.3f} "
             f"| {t.get('walk/distance_ratio', nan):.2f} | {t.get('episode/length_s@done', nan):.1f} "
-            f"| {e.get('xy_vel_rmse', nan):.3f} | {e.get('xy_vel_rmse_motionless', nan):.3f} "
+            f"| {e.get('xy_vel_rmse', nan):.3f} | {e.get('xy_vel_rmse_along', nan):.3f} "
+            f"| {e.get('xy_vel_rmse_motionless', nan):.3f} | {e.get('yaw_rate_rmse', nan):.3f} "
             f"| {e.get('survival', nan):.3f} |\n")
     return head + "".join(lines)
 

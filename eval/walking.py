@@ -12,6 +12,9 @@ counted world-steps:
 
 - ``xy_vel_rmse`` [m/s] and ``yaw_rate_rmse`` [rad/s] of the payload against the command,
   and the same for a motionless team (``*_motionless``: the RMS of the command itself);
+- ``xy_vel_rmse_along`` and ``xy_vel_rmse_across`` [m/s]: ``xy_vel_rmse`` split along the
+  commanded direction (too slow or too fast) and across it (drifting sideways); their squares
+  add up to its square;
 - ``distance_ratio``: distance covered along the commanded direction / commanded distance;
 - ``survival``: share of worlds whose episode ended without a termination;
 - ``sim_failures``: share of worlds ended by the solver failing (``env.SIM_FAILURES``; they
@@ -43,7 +46,7 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
     import jax
     import jax.numpy as jnp
 
-    from newtoncarry.env import TERMINATIONS, walking_increments
+    from newtoncarry.env import TERMINATIONS, along_command_sq_err, walking_increments
     from scenarios.play import control_steps, rollout
 
     W, steps = env.num_envs, control_steps(seconds, env.dt)
@@ -59,6 +62,8 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         counted = live * (1.0 - failed)  # a diverged read-out is not a state of the team
         sums = {k: sums[k] + inc[k] * counted for k in WALK_SUMS} | {
             "steps": sums["steps"] + counted,
+            "xy_sq_err_along": sums["xy_sq_err_along"]
+            + along_command_sq_err(info["command"], info["payload_lin_vel"]) * counted,
             "command_distance_m": sums["command_distance_m"] + jnp.linalg.norm(info["command"][:, :2], axis=1)
             * env.dt * live,
             "terminated": sums["terminated"] + (terminated & alive).astype(jnp.float32),
@@ -70,8 +75,8 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
             for name in TERMINATIONS}
         return sums, alive & ~(terminated | truncated)
 
-    counters = ("steps", "command_distance_m", "terminated", "sim_failures", "left_terrain", SWINGS, SWING_PEAK_SUM,
-                *(ENDED_BY + n for n in TERMINATIONS))
+    counters = ("steps", "xy_sq_err_along", "command_distance_m", "terminated", "sim_failures", "left_terrain",
+                SWINGS, SWING_PEAK_SUM, *(ENDED_BY + n for n in TERMINATIONS))
     sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, *counters)}
     carry = {"sums": sums, "alive": jnp.ones(W, dtype=bool)}
     bar = _progress(steps, progress)
@@ -92,6 +97,8 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         "worlds": W, "seconds": seconds, "robots": env.num_robots,
         "xy_vel_rmse": float(np.sqrt(s["xy_sq_err"].sum() / n)),
         "xy_vel_rmse_motionless": float(np.sqrt(s["xy_sq_motionless"].sum() / n)),
+        "xy_vel_rmse_along": float(np.sqrt(s["xy_sq_err_along"].sum() / n)),
+        "xy_vel_rmse_across": float(np.sqrt(max(s["xy_sq_err"].sum() - s["xy_sq_err_along"].sum(), 0.0) / n)),
         "yaw_rate_rmse": float(np.sqrt(s["yaw_sq_err"].sum() / n)),
         "yaw_rate_rmse_motionless": float(np.sqrt(s["yaw_sq_motionless"].sum() / n)),
         "distance_ratio": float(s["progress_m"].sum() / distance) if distance > 0 else float("nan"),

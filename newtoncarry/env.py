@@ -489,14 +489,20 @@ def total_reward(terms: dict, only_positive: bool):
 
 
 # ---------------------------------------------------------------------------- walking metrics
+def _speed_and_along(command, payload_lin_vel):
+    """The commanded xy speed and the payload's xy velocity along the commanded direction ([W] each)."""
+    cmd_xy = command[:, :2]
+    speed = jnp.linalg.norm(cmd_xy, axis=1)
+    return speed, jnp.sum(payload_lin_vel[:, :2] * cmd_xy, axis=1) / jnp.maximum(speed, 1e-6)
+
+
 def walking_increments(command, payload_lin_vel, payload_ang_vel, dt: float) -> dict:
     """This step's contribution to each of ``metrics.WALK_SUMS`` ([W] each) from the command and
     the payload's velocity (payload frame): squared errors, the same for a motionless team (the
     command itself), and the distance covered along the commanded direction [m] (in the payload
     frame, so that turning does not shorten it)."""
     cmd_xy, vel_xy = command[:, :2], payload_lin_vel[:, :2]
-    speed = jnp.linalg.norm(cmd_xy, axis=1)
-    along = jnp.sum(vel_xy * cmd_xy, axis=1) / jnp.maximum(speed, 1e-6)
+    speed, along = _speed_and_along(command, payload_lin_vel)
     return {
         "xy_sq_err": jnp.sum(jnp.square(cmd_xy - vel_xy), axis=1),
         "yaw_sq_err": jnp.square(command[:, 2] - payload_ang_vel[:, 2]),
@@ -504,6 +510,14 @@ def walking_increments(command, payload_lin_vel, payload_ang_vel, dt: float) -> 
         "yaw_sq_motionless": jnp.square(command[:, 2]),
         "progress_m": jnp.where(speed > 0.0, along, 0.0) * dt,
     }
+
+
+def along_command_sq_err(command, payload_lin_vel):
+    """The part of this step's ``xy_sq_err`` ([W]) along the command's direction, (|v*| - v . v*/|v*|)^2:
+    walking too slow (or too fast) on the commanded line; the rest is sideways drift (all of it
+    for a zero command)."""
+    speed, along = _speed_and_along(command, payload_lin_vel)
+    return jnp.where(speed > 0.0, jnp.square(speed - along), 0.0)
 
 
 def walking_episode_values(walk_sums: dict, steps) -> dict:

@@ -19,6 +19,11 @@ def test_training_tail_takes_medians_of_the_last_iterations_and_skips_gaps(tmp_p
     assert tail["walk/xy_vel_rmse_motionless"] == pytest.approx(0.625)
     table = markdown_table([{"arm": "recipe", "train": tail}])
     assert "| recipe | 4 | 0.0 M | 0.400 | 0.625 |" in table
+    evaluated = markdown_table([{"arm": "x", "eval": {"xy_vel_rmse": 0.23, "xy_vel_rmse_along": 0.18,
+                                                      "xy_vel_rmse_motionless": 0.64, "yaw_rate_rmse": 0.14,
+                                                      "survival": 0.92}}])
+    assert evaluated.endswith("| 0.230 | 0.180 | 0.640 | 0.140 | 0.920 |\n")
+    assert len(evaluated.splitlines()[0].split("|")) == len(evaluated.splitlines()[2].split("|"))
     # one world's solver blow-up in one iteration does not move the row
     with open(path, "a", newline="") as f:
         csv.writer(f).writerows([[5, 500, 2.0e4, 0.6], [6, 600, 0.35, 0.6]])

@@ -25,6 +25,10 @@ def test_an_untrained_team_does_not_walk_the_commanded_distance(untrained_policy
     assert result["xy_vel_rmse_motionless"] == pytest.approx(((0.25 + 0.09) / 2) ** 0.5, rel=0.02)
     assert result["commanded_distance_m"] == pytest.approx(0.8, rel=0.03)
     assert result["distance_ratio"] < 0.3 and result["survival"] == 1.0
+    # a team that barely moves is short of the command along its direction, not beside it
+    assert result["xy_vel_rmse_along"] ** 2 + result["xy_vel_rmse_across"] ** 2 == pytest.approx(
+        result["xy_vel_rmse"] ** 2, rel=1e-4)
+    assert result["xy_vel_rmse_along"] > 2 * result["xy_vel_rmse_across"]
     from newtoncarry.env import TERMINATIONS
 
     assert result["ended_by"] == {name: 0.0 for name in TERMINATIONS}  # every cause reported, none hit

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from newtoncarry.env import feet_air_time, swing_peaks, walking_episode_values, walking_increments
+from newtoncarry.env import (along_command_sq_err, feet_air_time, swing_peaks, walking_episode_values,
+                             walking_increments)
 from newtoncarry.metrics import (DISTANCE_RATIO, SWING_HEIGHT, SWING_PEAK_SUM, SWINGS, WALK_SUMS, XY_RMSE,
                                  XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS, walking_metrics)
 
@@ -29,6 +30,17 @@ def test_increments_compare_the_payload_with_the_command_and_with_standing_still
     # along the command only: the sideways 0.2 m/s of world 0 does not count; no command, no progress;
     # twice the commanded speed along its direction counts twice
     np.testing.assert_allclose(inc["progress_m"], [0.5 * DT, 0.0, 1.0 * DT], rtol=1e-6)
+
+
+def test_the_error_along_the_command_is_the_speed_lag_and_the_rest_is_sideways():
+    command = jnp.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.3, 0.4, 0.0], [0.0, -0.5, 0.0]])
+    lin = jnp.array([[0.7, 0.2, 0.0], [0.1, 0.0, 0.0], [0.6, 0.8, 0.0], [0.3, -0.5, 0.0]])
+    along = np.asarray(along_command_sq_err(command, lin))
+    # 0.3 m/s short of 1 m/s (the sideways 0.2 is not along); no command: all of it sideways;
+    # twice the commanded speed: 0.5 m/s too fast; on speed but drifting 0.3 m/s: nothing along
+    np.testing.assert_allclose(along, [0.09, 0.0, 0.25, 0.0], atol=1e-7)
+    total = np.asarray(walking_increments(command, lin, lin, DT)["xy_sq_err"])
+    np.testing.assert_allclose(total - along, [0.04, 0.01, 0.0, 0.09], atol=1e-7)
 
 
 def test_episode_values_are_means_over_the_steps_run():
