@@ -48,7 +48,8 @@ ARMS: dict[str, tuple[dict, dict]] = {
     "feet_clearance": ({"rewards.feet_clearance": -2}, {}),
     "ratio_per_robot": ({}, {"ratio_per_robot": "true"}),
     # n4_rough runs 3-7: the entropy rose from 53 to 63 nats (the action std's geometric mean
-    # 0.55 -> 0.65) while the bar stood still; with a quarter of rsl_rl's bonus, does the noise fall?
+    # 0.55 -> 0.65) while the bar stood still, and on the cells run 7's sampled actions leave 42 % of
+    # the steps with a clipped (zero) total against 10 % for its mean (eval.reward_signal --policy)
     "ent_coef0.0025": ({}, {"ent_coef": 0.0025}),
     # n4_rough run 7 on the bar's cells: 0.210 of its 0.231 m/s xy RMSE is along the command (too
     # slow); at sigma 0.25 closing that gap is worth 16 % of the tracking reward, at 0.1 it is 36 %
