@@ -33,6 +33,7 @@ from algos import checkpoint as ckpt
 from algos import ppo
 from algos.policy_file import Policy, init_from
 from algos.rollout_group import MixedSizeGroup, RolloutGroup
+from newtoncarry.device_memory import peak_memory_gb
 from newtoncarry.logging import RunLogger
 from newtoncarry.metrics import walking_metrics
 
@@ -247,6 +248,9 @@ def train(
                     "perf/total_samples": float(it * samples_per_iter),
                 }
             )
+            memory_gb = peak_memory_gb()  # GPU only: what a run of this size needs on a card
+            if memory_gb is not None:
+                metrics["perf/peak_memory_gb"] = memory_gb
             history.append({"iteration": it, **metrics})
             if (it - start) % log_every == 0:
                 logger.log(metrics, step=it)

@@ -335,26 +335,6 @@ def device_name(device) -> str:
     return d.name if d.is_cuda else f"cpu ({platform.processor() or platform.machine()})"
 
 
-def peak_memory() -> dict:
-    import jax
-
-    out = {}
-    try:
-        stats = jax.devices()[0].memory_stats() or {}
-        out["jax_peak_bytes"] = int(stats.get("peak_bytes_in_use", 0))
-    except Exception:  # noqa: BLE001 - CPU backends may not report memory
-        pass
-    try:
-        import warp as wp  # absent from a JAX-only run (eval.profile_iteration --update-only)
-
-        dev = wp.get_cuda_device() if wp.is_cuda_available() else None
-        if dev is not None and wp.is_mempool_enabled(dev):
-            out["warp_peak_bytes"] = int(wp.get_mempool_used_mem_high(dev))
-    except Exception:  # noqa: BLE001
-        pass
-    return out
-
-
 def write_json(path: str, results: dict) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = path + ".tmp"
@@ -452,6 +432,8 @@ def main(argv=None) -> dict:
         run("env_bare_xla", lambda: bench_env_bare(xla_env(), few))
         run("mjx", bench_mjx, xml, args.worlds, model_cfg.sim.substeps, few,
             None if args.mjx_all_contacts else model_cfg.sim.nconmax(args.robots))
+    from newtoncarry.device_memory import peak_memory
+
     results["memory"] = peak_memory()
 
     phys = results.get("physics", {}).get("world_steps_per_s")

@@ -377,7 +377,8 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
     import jax
 
     from algos import ppo
-    from eval.bench import peak_memory, versions, write_json
+    from eval.bench import versions, write_json
+    from newtoncarry.device_memory import peak_memory
     from scenarios.train import parse_overrides, ppo_config
 
     def jit(f):

@@ -2,13 +2,13 @@
 
     python -m eval.recipe_ab --arms recipe table3 --robots 2 --envs 2048 --budget 420 \
         --out runs/ab --export DIR [--eval-worlds 256] [--json eval/results/recipe/ab.json] \
-        [--init-from POLICY] [--resume] [--set PATH=VALUE] [--ppo-set PATH=VALUE] [--eval-set PATH=VALUE]
+        [--parallel K] [--init-from POLICY] [--resume] [--set PATH=VALUE] [--ppo-set PATH=VALUE] [--eval-set PATH=VALUE]
 
 Each arm is one ``scenarios.train`` process with its own ``--set`` / ``--ppo-set`` changes
-(:data:`ARMS`) after those given for every arm, all started together from the same seed on the
-same device, each stopping after ``--budget`` seconds. Every minute each arm's compact policy,
-metrics and log are packed into ``--export/<arm>.tgz`` (so a run cut off still returns them).
-The table gives each arm's walking metrics over its last ``--tail`` training iterations
+(:data:`ARMS`) after those given for every arm, started together (at most ``--parallel`` at once)
+from the same seed on the same device, each stopping after ``--budget`` seconds. Every minute
+each arm's compact policy, metrics and log are packed into ``--export/<arm>.tgz`` (so a run cut
+off still returns them); a failed arm's row names the error at the end of its log. The table gives each arm's walking metrics over its last ``--tail`` training iterations
 (stochastic policy, training commands) and, unless ``--eval-worlds 0``, the deterministic
 evaluation of ``eval.walking`` (top-level commands, 30 s, on the policy's terrain with the
 ``--eval-set`` changes); it is written as JSON and markdown. ``--resume`` continues each arm from
@@ -119,7 +119,8 @@ def training_tail(metrics_csv: str, tail: int) -> dict:
     from newtoncarry.metrics import WALKING_METRICS
     from paper_figs.learning_curve import read_columns
 
-    keys = (*WALKING_METRICS, "episode/length_s@done", "train/entropy", "perf/samples_per_s")
+    keys = (*WALKING_METRICS, "episode/length_s@done", "train/entropy", "perf/samples_per_s",
+            "perf/peak_memory_gb")
     cols = read_columns(metrics_csv, ["step", "perf/total_samples", *keys])
     if not cols["step"]:
         return {}
@@ -132,27 +133,48 @@ def training_tail(metrics_csv: str, tail: int) -> dict:
             **{k: median(k) for k in keys}}
 
 
-def train_arms(args, run_dirs: dict, export: str) -> dict:
-    """Train every arm as its own process on one device, all at once; pack each into ``export``
-    every minute and at the end. Returns each arm's exit code."""
+def train_arms(args, run_dirs: dict, export: str, command=train_command) -> dict:
+    """Train every arm as its own process on one device, at most ``args.parallel`` at once (the
+    next starts when one ends); pack each into ``export`` every minute and at the end. Returns
+    each arm's exit code."""
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
-    procs = {}
-    for arm, run_dir in run_dirs.items():
-        os.makedirs(run_dir, exist_ok=True)
-        log = open(os.path.join(run_dir, "train.log"), "a" if args.resume else "w")
-        procs[arm] = (subprocess.Popen(train_command(arm, args, run_dir), stdout=log, stderr=subprocess.STDOUT,
-                                       env=env), log)
-    started = time.time()
-    while any(proc.poll() is None for proc, _ in procs.values()):
-        time.sleep(5)
-        if time.time() - started > 60:
-            started = time.time()
-            for arm, run_dir in run_dirs.items():
-                pack(arm, run_dir, export)
-    for arm, (_, log) in procs.items():
-        log.close()
-        pack(arm, run_dirs[arm], export)
-    return {arm: proc.returncode for arm, (proc, _) in procs.items()}
+    waiting, running, returncodes = list(run_dirs), {}, {}
+    packed = time.time()
+    while waiting or running:
+        while waiting and len(running) < (args.parallel or len(run_dirs)):
+            arm = waiting.pop(0)
+            os.makedirs(run_dirs[arm], exist_ok=True)
+            log = open(os.path.join(run_dirs[arm], "train.log"), "a" if args.resume else "w")
+            running[arm] = (subprocess.Popen(command(arm, args, run_dirs[arm]), stdout=log,
+                                             stderr=subprocess.STDOUT, env=env), log)
+        time.sleep(0.5)
+        for arm, (proc, log) in list(running.items()):
+            if proc.poll() is not None:
+                log.close()
+                pack(arm, run_dirs[arm], export)
+                returncodes[arm] = proc.returncode
+                del running[arm]
+        if time.time() - packed > 60:
+            packed = time.time()
+            for arm in running:
+                pack(arm, run_dirs[arm], export)
+    return returncodes
+
+
+def failure_line(log_path: str) -> str:
+    """The last line of a failed arm's log that names an error (a traceback's last line), with a
+    hint when the arms did not fit on the device together."""
+    try:
+        with open(log_path, errors="replace") as f:
+            lines = [ln.strip() for ln in f.read().replace("\r", "\n").splitlines() if ln.strip()]
+    except OSError:
+        return "no train.log"
+    errors = [ln for ln in lines if "Error" in ln or "Exception" in ln or ln.startswith("eval.") or
+              ln.startswith("scenarios.")]
+    line = (errors or lines or ["empty train.log"])[-1][:300]
+    if "RESOURCE_EXHAUSTED" in line or "Out of memory" in line:
+        line += " (the arms did not fit on the device at once: --parallel K trains at most K together)"
+    return line
 
 
 def arm_row(arm: str, run_dir: str, returncode, args) -> dict:
@@ -163,6 +185,8 @@ def arm_row(arm: str, run_dir: str, returncode, args) -> dict:
     from scenarios.play import policy_env
 
     row = {"arm": arm, "set": ARMS[arm][0], "ppo_set": ARMS[arm][1], "returncode": returncode}
+    if returncode:
+        row["failed"] = failure_line(os.path.join(run_dir, "train.log"))
     metrics_csv = os.path.join(run_dir, "metrics.csv")
     row["train"] = training_tail(metrics_csv, args.tail) if os.path.exists(metrics_csv) else {}
     try:
@@ -193,7 +217,8 @@ def markdown_table(rows: list[dict]) -> str:
             f"| {e.get('xy_vel_rmse', nan):.3f} | {e.get('xy_vel_rmse_along', nan):.3f} "
             f"| {e.get('xy_vel_rmse_motionless', nan):.3f} | {e.get('yaw_rate_rmse', nan):.3f} "
             f"| {e.get('survival', nan):.3f} |\n")
-    return head + "".join(lines)
+    failed = [f"\n{r['arm']} failed: {r['failed']}\n" for r in rows if r.get("failed")]
+    return head + "".join(lines) + "".join(failed)
 
 
 def main(argv=None) -> dict:
@@ -203,6 +228,9 @@ def main(argv=None) -> dict:
     p.add_argument("--terrain", default="flat")
     p.add_argument("--envs", type=int, default=2048)
     p.add_argument("--budget", type=float, default=420.0, help="[s] training time of each arm")
+    p.add_argument("--parallel", type=int, default=None, metavar="K",
+                   help="train at most K arms at once (default: all; four N = 4 arms of 2048 worlds do not "
+                        "fit on one 80 GB H100; the call then takes ceil(arms / K) budgets)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--init-from", default=None)
@@ -223,6 +251,8 @@ def main(argv=None) -> dict:
                    help="no training: the table from DIR/<arm>/ (an earlier --out, or the unpacked --export files)")
     p.add_argument("--training-device", default=None, help="recorded with --from-runs: where the arms trained")
     args = p.parse_args(argv)
+    if args.parallel is not None and args.parallel < 1:
+        raise SystemExit(f"eval.recipe_ab: --parallel {args.parallel}: at least 1 arm at once")
     from scenarios.teams import parse_overrides
 
     args.eval_conditions = parse_overrides(args.eval_overrides, "--eval-set")

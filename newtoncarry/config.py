@@ -145,10 +145,11 @@ class SimConfig:
     solves on a policy's states: the method converges quadratically at the end (``docs/design.md``)."""
     ls_tolerance: float | None = None
     """Line-search tolerance (None: SolverMuJoCo's 0.01)."""
-    warmstart: bool = True
+    warmstart: bool = False
     """Start each step's solver from the previous step's accelerations (MuJoCo's warm start;
-    False sets ``mjDSBL_WARMSTART``). Off, the slowest world needs fewer iterations on a policy's
-    states at the same hinge gaps (``docs/design.md``); kept on until a GPU A/B times it."""
+    False sets ``mjDSBL_WARMSTART``). Off: on a trained N = 4 policy's states on the H100 the solver
+    needs 4.4 instead of 5.7 iterations (a mean), 4 % less time a control step, at the same hinge
+    gaps and walking, and n4_rough's runs 3-8 trained with it off (``docs/design.md``)."""
     njmax_per_robot: int = 60
     """Constraint rows per robot (plus ``njmax_base``); the default njmax of
     MuJoCo Warp (64 per world) overflows and the team collapses."""

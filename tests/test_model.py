@@ -297,13 +297,13 @@ def test_solver_settings_reach_mujoco_warp_and_the_exported_mjcf(tmp_path):
             counts.append(float(sim.solver.mjw_data.solver_niter.numpy().mean()))
         return sim.solver.mjw_model.opt, np.mean(counts)
 
-    opt, warm = solver_iterations(SimConfig())
+    opt, warm = solver_iterations(SimConfig(warmstart=True))
     assert not opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART
     assert opt.tolerance.numpy()[0] == pytest.approx(1e-6)  # SolverMuJoCo's default
-    opt, cold = solver_iterations(SimConfig(warmstart=False))
+    opt, cold = solver_iterations(SimConfig())  # the default: no warm start
     assert opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART
     assert cold != warm  # the solve starts elsewhere (from the unconstrained accelerations)
-    opt, loose = solver_iterations(SimConfig(tolerance=1e-2, ls_tolerance=0.1))
+    opt, loose = solver_iterations(SimConfig(warmstart=True, tolerance=1e-2, ls_tolerance=0.1))
     assert opt.tolerance.numpy()[0] == pytest.approx(1e-2) and opt.ls_tolerance.numpy()[0] == pytest.approx(0.1)
     assert loose < warm  # the loop ends sooner
     m = mujoco.MjModel.from_xml_path(export_team_mjcf(str(tmp_path / "team.xml"), team=TeamConfig(num_robots=2),

@@ -84,3 +84,41 @@ def test_a_bad_change_is_one_line_before_any_training(tmp_path, flag, item):
     with pytest.raises(SystemExit) as e:
         main(["--arms", "recipe", "--envs", "4", "--out", str(tmp_path / "runs"), flag, item])
     assert item.partition("=")[0].split(".")[-1] in str(e.value) and not (tmp_path / "runs" / "recipe").exists()
+
+
+def test_at_most_parallel_arms_train_at_once_and_a_failed_arm_names_its_error(tmp_path):
+    """Four N = 4 arms of 2048 worlds ran out of the H100's memory together, and the table showed
+    only their exit codes: ``--parallel`` queues the arms, and a failed row quotes its log."""
+    import sys
+    import time as _time
+
+    from eval.recipe_ab import failure_line, train_arms
+
+    def command(arm, args, out):  # a stand-in for scenarios.train: logs its start and end times
+        fail = "raise RuntimeError('RESOURCE_EXHAUSTED: Out of memory while trying to allocate 8.80GiB')"
+        body = (f"import time; open({out!r} + '/span', 'w').write(str(time.time()) + ' '); time.sleep(0.6); "
+                f"open({out!r} + '/span', 'a').write(str(time.time()))" + (f"; {fail}" if arm == "b" else ""))
+        return [sys.executable, "-c", body]
+
+    class Queued:
+        parallel, resume = 2, False
+
+    run_dirs = {arm: str(tmp_path / arm) for arm in ("a", "b", "c")}
+    codes = train_arms(Queued, run_dirs, str(tmp_path), command=command)
+    assert codes["a"] == 0 and codes["c"] == 0 and codes["b"] == 1
+    spans = {arm: [float(t) for t in open(tmp_path / arm / "span").read().split()] for arm in run_dirs}
+    assert spans["c"][0] >= min(spans["a"][1], spans["b"][1])  # the third waited for a free slot
+    assert spans["b"][0] < spans["a"][1]  # the first two ran together
+    assert all((tmp_path / f"{arm}.tgz").exists() for arm in run_dirs)
+    line = failure_line(str(tmp_path / "b" / "train.log"))
+    assert line.startswith("RuntimeError: RESOURCE_EXHAUSTED") and "--parallel" in line
+    table = markdown_table([{"arm": "b", "failed": line}])
+    assert "b failed: RuntimeError: RESOURCE_EXHAUSTED" in table
+    assert failure_line(str(tmp_path / "none" / "train.log")) == "no train.log"
+
+
+def test_parallel_below_one_is_one_line(capsys):
+    from eval.recipe_ab import main
+
+    with pytest.raises(SystemExit, match="--parallel 0: at least 1"):
+        main(["--parallel", "0", "--eval-worlds", "0"])

@@ -219,3 +219,24 @@ def test_an_observation_added_after_the_checkpoint_keeps_its_fresh_value():
     restored = runner._restore_obs(fresh, saved)
     np.testing.assert_array_equal(restored["proprio"], saved["proprio"])
     np.testing.assert_array_equal(restored["robot_anchor"], fresh["robot_anchor"])
+
+
+def test_peak_device_memory_is_logged_where_the_backend_reports_it(tmp_path, monkeypatch):
+    """On a GPU each iteration's row carries the run's peak memory (JAX's allocator plus Warp's
+    pool), which is what says how many arms or worlds fit on one card; the CPU reports none."""
+    from newtoncarry import device_memory
+
+    assert device_memory.peak_memory_gb() is None  # this CPU backend reports nothing
+
+    class Card:
+        def memory_stats(self):
+            return {"peak_bytes_in_use": 6_000_000_000, "bytes_in_use": 1}
+
+    with monkeypatch.context() as patched:
+        patched.setattr(jax, "devices", lambda *backend: [Card()])
+        assert device_memory.peak_memory() == {"jax_peak_bytes": 6_000_000_000}
+        assert device_memory.peak_memory_gb() == pytest.approx(6.0)
+    monkeypatch.setattr(runner, "peak_memory_gb", lambda: 6.0)  # the runner's reading, as on a card
+    _, history = runner.train(_env(), CONFIG, tmp_path, 2, seed=3, progress=False, compiler_options=FAST_COMPILE)
+    assert all(row["perf/peak_memory_gb"] == pytest.approx(6.0) for row in history)
+    assert float(_csv_rows(tmp_path / "metrics.csv")[-1]["perf/peak_memory_gb"]) == pytest.approx(6.0)
