@@ -8,8 +8,9 @@ Each arm is one ``scenarios.train`` process with its own ``--set`` / ``--ppo-set
 (:data:`ARMS`) after those given for every arm, started together (at most ``--parallel`` at once)
 from the same seed on the same device, each stopping after ``--budget`` seconds. Every minute
 each arm's compact policy, metrics and log are packed into ``--export/<arm>.tgz`` (so a run cut
-off still returns them); a failed arm's row names the error at the end of its log. The table gives each arm's walking metrics over its last ``--tail`` training iterations
-(stochastic policy, training commands) and, unless ``--eval-worlds 0``, the deterministic
+off still returns them); a failed arm's row names the error at the end of its log. The table
+gives each arm's walking metrics over its last ``--tail`` training iterations (stochastic
+policy, training commands) and, unless ``--eval-worlds 0``, the deterministic
 evaluation of ``eval.walking`` (top-level commands, 30 s, on the policy's terrain with the
 ``--eval-set`` changes); it is written as JSON and markdown. ``--resume`` continues each arm from
 the last checkpoint in its ``--out`` folder (a second call on the same warm machine: an A/B longer

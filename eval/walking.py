@@ -22,7 +22,12 @@ counted world-steps:
 - ``ended_by``: per termination (``env.TERMINATIONS``), the share of worlds it ended;
 - ``left_terrain``: share of worlds truncated at the terrain's edge (not a failure);
 - ``swing_height_m``: mean peak clearance of a foot's swing (of at least 0.1 s) above the
-  terrain under it, its sphere's lowest point (null without a swing).
+  terrain under it, its sphere's lowest point (null without a swing);
+- ``by_command``: the same steps split by the commanded xy speed (``SPEED_EDGES``) and by its
+  direction in the payload frame (forward, sideways or backward, 45 degrees either side of an
+  axis): each class's share of the steps, its xy RMSE (and the part along the command), and its
+  ``speed_ratio``, the payload's mean velocity along the command over the mean commanded speed.
+  It tells a team that is slow at every command from one that cannot go fast, or sideways.
 """
 
 from __future__ import annotations
@@ -37,6 +42,24 @@ import numpy as np
 from newtoncarry.metrics import LEFT_TERRAIN, SWING_PEAK_SUM, SWINGS, TERMINATION, WALK_SUMS
 
 ENDED_BY = "ended_by/"
+#: [m/s] edges of the commanded-speed classes of ``by_command`` (the top level reaches 1.12)
+SPEED_EDGES = (0.25, 0.5, 0.75)
+DIRECTIONS = ("forward", "sideways", "backward")
+
+
+def command_classes(command):
+    """One-hot ``[W, len(SPEED_EDGES) + 1]`` speed classes and ``[W, 3]`` direction classes
+    (``DIRECTIONS``; all zero for a zero xy command) of the commands ``[W, 3]``."""
+    import jax
+    import jax.numpy as jnp
+
+    cmd_xy = command[:, :2]
+    speed = jnp.linalg.norm(cmd_xy, axis=1)
+    by_speed = jax.nn.one_hot(jnp.searchsorted(jnp.asarray(SPEED_EDGES), speed, side="right"), len(SPEED_EDGES) + 1)
+    forward, moving = jnp.abs(cmd_xy[:, 0]) >= jnp.abs(cmd_xy[:, 1]), speed > 0
+    by_direction = jnp.stack([forward & (cmd_xy[:, 0] > 0), ~forward, forward & (cmd_xy[:, 0] < 0)], axis=1)
+    by_direction = by_direction & moving[:, None]
+    return by_speed, by_direction.astype(jnp.float32)
 
 
 def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progress: bool = False,
@@ -46,7 +69,7 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
     import jax
     import jax.numpy as jnp
 
-    from newtoncarry.env import TERMINATIONS, along_command_sq_err, walking_increments
+    from newtoncarry.env import TERMINATIONS, along_command_sq_err, speed_and_along, walking_increments
     from scenarios.play import control_steps, rollout
 
     W, steps = env.num_envs, control_steps(seconds, env.dt)
@@ -60,10 +83,15 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         live = alive.astype(jnp.float32)
         failed = alive & (info["sim_failure"] > 0)
         counted = live * (1.0 - failed)  # a diverged read-out is not a state of the team
-        sums = {k: sums[k] + inc[k] * counted for k in WALK_SUMS} | {
+        along_sq = along_command_sq_err(info["command"], info["payload_lin_vel"])
+        speed, along = speed_and_along(info["command"], info["payload_lin_vel"])
+        per_step = jnp.stack([jnp.ones_like(speed), inc["xy_sq_err"], along_sq, speed,
+                              jnp.where(speed > 0, along, 0.0)], axis=1) * counted[:, None]  # [W, len(CLASS_SUMS)]
+        by_class = {"by_" + name: sums["by_" + name] + jnp.einsum("wk,ws->wks", classes, per_step)
+                    for name, classes in zip(("speed", "direction"), command_classes(info["command"]))}
+        sums = by_class | {k: sums[k] + inc[k] * counted for k in WALK_SUMS} | {
             "steps": sums["steps"] + counted,
-            "xy_sq_err_along": sums["xy_sq_err_along"]
-            + along_command_sq_err(info["command"], info["payload_lin_vel"]) * counted,
+            "xy_sq_err_along": sums["xy_sq_err_along"] + along_sq * counted,
             "command_distance_m": sums["command_distance_m"] + jnp.linalg.norm(info["command"][:, :2], axis=1)
             * env.dt * live,
             "terminated": sums["terminated"] + (terminated & alive).astype(jnp.float32),
@@ -77,7 +105,9 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
 
     counters = ("steps", "xy_sq_err_along", "command_distance_m", "terminated", "sim_failures", "left_terrain",
                 SWINGS, SWING_PEAK_SUM, *(ENDED_BY + n for n in TERMINATIONS))
-    sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, *counters)}
+    sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, *counters)} | {
+        "by_speed": jnp.zeros((W, len(SPEED_EDGES) + 1, len(CLASS_SUMS))),
+        "by_direction": jnp.zeros((W, len(DIRECTIONS), len(CLASS_SUMS)))}
     carry = {"sums": sums, "alive": jnp.ones(W, dtype=bool)}
     bar = _progress(steps, progress)
 
@@ -112,8 +142,28 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         # mean peak clearance of the swings (at least metrics.MIN_SWING_S) of the episodes' steps
         "swing_height_m": float(s[SWING_PEAK_SUM].sum() / s[SWINGS].sum()) if s[SWINGS].sum() > 0 else None,
         "mean_episode_s": float(s["steps"].mean() * env.dt),
+        "by_command": {
+            "speed": [{"speed_m_s": [lo, hi], **class_metrics(c, n)} for (lo, hi), c in
+                      zip(zip((0.0, *SPEED_EDGES), (*SPEED_EDGES, None)), s["by_speed"].sum(axis=0))],
+            "direction": [{"direction": d, **class_metrics(c, n)} for d, c in
+                          zip(DIRECTIONS, s["by_direction"].sum(axis=0))]},
         "wall_s": round(time.perf_counter() - started, 1),
     }
+
+
+#: the per-class sums of ``by_command``, in the order of ``evaluate``'s stack
+CLASS_SUMS = ("steps", "xy_sq_err", "xy_sq_err_along", "speed", "along")
+
+
+def class_metrics(sums, total_steps: float) -> dict:
+    """One command class's share of the counted steps, xy RMSE (and its part along the command)
+    and speed ratio, from its ``CLASS_SUMS`` (None where it has no steps)."""
+    c = dict(zip(CLASS_SUMS, (float(x) for x in sums)))
+    if c["steps"] == 0:
+        return {"share": 0.0, "xy_vel_rmse": None, "xy_vel_rmse_along": None, "speed_ratio": None}
+    return {"share": c["steps"] / total_steps, "xy_vel_rmse": (c["xy_sq_err"] / c["steps"]) ** 0.5,
+            "xy_vel_rmse_along": (c["xy_sq_err_along"] / c["steps"]) ** 0.5,
+            "speed_ratio": c["along"] / c["speed"] if c["speed"] > 0 else None}
 
 
 def walks(result: dict, min_distance_ratio: float = 0.7, max_rmse_share: float = 0.5) -> bool:

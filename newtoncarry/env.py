@@ -489,7 +489,7 @@ def total_reward(terms: dict, only_positive: bool):
 
 
 # ---------------------------------------------------------------------------- walking metrics
-def _speed_and_along(command, payload_lin_vel):
+def speed_and_along(command, payload_lin_vel):
     """The commanded xy speed and the payload's xy velocity along the commanded direction ([W] each)."""
     cmd_xy = command[:, :2]
     speed = jnp.linalg.norm(cmd_xy, axis=1)
@@ -502,7 +502,7 @@ def walking_increments(command, payload_lin_vel, payload_ang_vel, dt: float) -> 
     command itself), and the distance covered along the commanded direction [m] (in the payload
     frame, so that turning does not shorten it)."""
     cmd_xy, vel_xy = command[:, :2], payload_lin_vel[:, :2]
-    speed, along = _speed_and_along(command, payload_lin_vel)
+    speed, along = speed_and_along(command, payload_lin_vel)
     return {
         "xy_sq_err": jnp.sum(jnp.square(cmd_xy - vel_xy), axis=1),
         "yaw_sq_err": jnp.square(command[:, 2] - payload_ang_vel[:, 2]),
@@ -516,7 +516,7 @@ def along_command_sq_err(command, payload_lin_vel):
     """The part of this step's ``xy_sq_err`` ([W]) along the command's direction, (|v*| - v . v*/|v*|)^2:
     walking too slow (or too fast) on the commanded line; the rest is sideways drift (all of it
     for a zero command)."""
-    speed, along = _speed_and_along(command, payload_lin_vel)
+    speed, along = speed_and_along(command, payload_lin_vel)
     return jnp.where(speed > 0.0, jnp.square(speed - along), 0.0)
 
 

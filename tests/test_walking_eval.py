@@ -59,3 +59,39 @@ def test_play_writes_one_row_per_world_and_step_at_the_fixed_command(untrained_p
     with pytest.raises(SystemExit, match=r"^play: -1.0 s is shorter than one control step \(0.02 s\)"):
         play.main(["--policy", untrained_policy.directory, "--seconds", "-1", "--csv", str(tmp_path / "no.csv")])
     assert not (tmp_path / "no.csv").exists()
+
+
+def test_the_error_splits_by_commanded_speed_and_direction(untrained_policy):
+    """A team that barely moves: 1 s of 0.6 m/s forward, then 1 s of 0.3 m/s sideways. Each phase
+    lands in its own speed and direction class with its own RMSE (about the command itself), and
+    the classes' shares and squared errors add up to the pooled ones."""
+    env = policy_env(untrained_policy, 2, overrides=eval_overrides({}))
+    result = evaluate(untrained_policy, env, 2.0, schedule([0.6, 0.0, 0.0], [0.0, -0.3, 0.0], 1.0, env.dt))
+    by_speed = {tuple(c["speed_m_s"]): c for c in result["by_command"]["speed"]}
+    by_direction = {c["direction"]: c for c in result["by_command"]["direction"]}
+    assert by_speed[(0.25, 0.5)]["share"] == pytest.approx(0.5, abs=0.02)
+    assert by_speed[(0.5, 0.75)]["share"] == pytest.approx(0.5, abs=0.02)
+    assert by_speed[(0.0, 0.25)]["share"] == 0.0 and by_speed[(0.0, 0.25)]["xy_vel_rmse"] is None
+    assert by_speed[(0.5, 0.75)]["xy_vel_rmse"] == pytest.approx(0.6, rel=0.2)
+    assert by_speed[(0.25, 0.5)]["xy_vel_rmse"] == pytest.approx(0.3, rel=0.2)
+    assert by_direction["forward"]["xy_vel_rmse"] == by_speed[(0.5, 0.75)]["xy_vel_rmse"]
+    assert by_direction["sideways"]["share"] == pytest.approx(0.5, abs=0.02) and by_direction["backward"]["share"] == 0
+    assert all(abs(c["speed_ratio"]) < 0.3 for c in (by_direction["forward"], by_direction["sideways"]))
+    for classes in result["by_command"].values():
+        assert sum(c["share"] for c in classes) == pytest.approx(1.0)
+        assert sum(c["share"] * (c["xy_vel_rmse"] or 0) ** 2 for c in classes) == pytest.approx(
+            result["xy_vel_rmse"] ** 2, rel=1e-4)
+        assert sum(c["share"] * (c["xy_vel_rmse_along"] or 0) ** 2 for c in classes) == pytest.approx(
+            result["xy_vel_rmse_along"] ** 2, rel=1e-4)
+
+
+def test_command_classes_follow_speed_edges_and_the_45_degree_sectors():
+    import jax.numpy as jnp
+    import numpy as np
+
+    from eval.walking import command_classes
+
+    command = jnp.array([[0.0, 0.0, 0.3], [0.2, 0.0, 0], [-0.6, 0.1, 0], [0.3, 0.4, 0], [0.9, -0.3, 0], [0.1, -0.8, 0]])
+    by_speed, by_direction = (np.asarray(a) for a in command_classes(command))
+    assert by_speed.argmax(axis=1).tolist() == [0, 0, 2, 2, 3, 3]  # |v| 0, 0.2, 0.61, 0.5 (edge: up), 0.95, 0.81
+    assert by_direction.tolist() == [[0, 0, 0], [1, 0, 0], [0, 0, 1], [0, 1, 0], [1, 0, 0], [0, 1, 0]]
