@@ -21,7 +21,8 @@ call that compiles and warms it up. A piece is timed for one iteration's worth o
 ``update``     ``gae``; ``minibatch_grad``: the loss's ``value_and_grad`` on one minibatch (an
                update runs E x M), with XLA's cost analysis of its compiled program
                (``minibatch_grad_flops``, ``minibatch_grad_bytes``: what the compiler counts on
-               this device, so the rate a gradient reaches can be set against the device's peak);
+               this device, so the rate a gradient reaches can be set against the device's peak),
+               and the part of that count in the height-scan CNNs (``scan_encoders_grad_*``);
                ``optimizer_step``: clip + Adam, one of E x M steps run in a scan;
                ``normalizer_update``;
 ``shares``     each piece over its whole (the ``iteration`` medians).
@@ -252,6 +253,31 @@ def cost_analysis(compiled) -> dict:
     return cost[0] if isinstance(cost, list) else cost  # older jax: one dict per device program
 
 
+def scan_encoders_cost(config, scans, jit: Callable) -> dict:
+    """XLA's count (flops, bytes) of the height-scan CNNs' share of a minibatch gradient: the
+    forward and backward pass of the paper network's scan encoders on ``scans`` (one set each in
+    the actor and the critic, so twice one set's), against a random cotangent so that nothing
+    folds away. Empty for the set architectures, whose encoder is not this module."""
+    import jax
+
+    from algos.networks import ScanEncoders
+
+    net = config.network
+    if net.policy_arch != "per_robot":
+        return {}
+    encoders = ScanEncoders(net.encoder_mode, tuple(net.conv_channels), net.latent_dim, net.conv_impl,
+                            net.matmul_dtype)
+    params = encoders.init(jax.random.PRNGKey(0), scans[:1])
+    latents = jax.eval_shape(encoders.apply, params, scans)
+    cotangent = jax.random.normal(jax.random.PRNGKey(1), latents.shape, latents.dtype)
+
+    def params_grad(params, scans, cotangent):
+        return jax.vjp(lambda p: encoders.apply(p, scans), params)[1](cotangent)
+
+    cost = cost_analysis(jit(params_grad).lower(params, scans, cotangent).compile())
+    return {"scan_encoders_grad_flops": 2 * cost["flops"], "scan_encoders_grad_bytes": 2 * cost["bytes accessed"]}
+
+
 def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -> dict:
     """The update's pieces: GAE, one minibatch gradient, one optimizer step, the normalizer (the
     whole is timed by ``profile_iterations``)."""
@@ -277,6 +303,7 @@ def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -
     grad = jit(jax.value_and_grad(ppo.make_loss(config, networks), has_aux=True)).lower(
         ts.params, ts.normalizer, minibatch, advantage).compile()
     cost = cost_analysis(grad)
+    encoders = scan_encoders_cost(config, minibatch.obs["height_scan"], jit)
     _, grads = grad(ts.params, ts.normalizer, minibatch, advantage)
     tx = ppo.make_optimizer(config)
 
@@ -294,6 +321,7 @@ def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -
         "minibatch_grad_s": median_seconds(grad, ts.params, ts.normalizer, minibatch, advantage, repeats=repeats),
         "minibatch_grad_flops": cost["flops"],
         "minibatch_grad_bytes": cost["bytes accessed"],
+        **encoders,
         "optimizer_step_s": median_seconds(jit(optimizer_steps), ts.params, ts.opt_state, grads,
                                            repeats=repeats) / steps,
         "normalizer_update_s": median_seconds(jit(update_normalizer), ts.normalizer, batch.obs, repeats=repeats),
@@ -316,6 +344,9 @@ def shares(it: dict, roll: dict | None, upd: dict) -> dict:
         "minibatch_grads_of_update": n * upd["minibatch_grad_s"] / update_s,
         "optimizer_steps_of_update": n * upd["optimizer_step_s"] / update_s,
         "normalizer_update_of_update": upd["normalizer_update_s"] / update_s,
+        **({"scan_encoders_of_grad_bytes": upd["scan_encoders_grad_bytes"] / upd["minibatch_grad_bytes"],
+            "scan_encoders_of_grad_flops": upd["scan_encoders_grad_flops"] / upd["minibatch_grad_flops"]}
+           if "scan_encoders_grad_bytes" in upd else {}),
     }
 
 
@@ -341,13 +372,18 @@ def table(out: dict) -> str:
         (f"    minibatch grad (x {n})", n * upd["minibatch_grad_s"],
          f"{sh['minibatch_grads_of_update']:.1%} of update, "
          f"{upd['minibatch_grad_flops'] / upd['minibatch_grad_s'] / 1e12:.2f} TFLOP/s"),
+        *([] if "scan_encoders_of_grad_bytes" not in sh else [(
+            "      of it: the height-scan CNNs", None,
+            f"{sh['scan_encoders_of_grad_bytes']:.0%} of its bytes, {sh['scan_encoders_of_grad_flops']:.0%} "
+            f"of its flops (XLA's count)")]),
         (f"    optimizer step (x {n})", n * upd["optimizer_step_s"],
          f"{sh['optimizer_steps_of_update']:.1%} of update"),
         ("    normalizer update", upd["normalizer_update_s"], f"{sh['normalizer_update_of_update']:.1%} of update"),
         (f"  host reads ({hs['transfers_per_iteration']} transfers, {hs['arrays_per_iteration']} arrays)",
          it["host_reads_s"], f"{sh['host_reads_of_iteration']:.1%} of iteration"),
     ]
-    lines = [f"{'piece':<40} {'ms':>10}  share"] + [f"{name:<40} {1e3 * s:>10.2f}  {share}" for name, s, share in rows]
+    lines = [f"{'piece':<40} {'ms':>10}  share"] + [
+        f"{name:<40} {'' if s is None else f'{1e3 * s:.2f}':>10}  {share}" for name, s, share in rows]
     rc = out["recompilations"]
     speed = (f"update of {it['samples_per_iteration']} samples" if roll is None
              else f"{it['samples_per_s']:.0f} samples/s")

@@ -101,3 +101,24 @@ def test_a_bad_team_size_or_split_is_one_line_before_building(capsys):
     with pytest.raises(SystemExit):
         profile_iteration.main(["--robots", "2", "--worlds", "2", "--device", "cpu", "--ppo-set", "num_minibatches=5"])
     assert "must split into 5 minibatches" in capsys.readouterr().err
+
+
+def test_the_scan_cnns_share_of_the_gradient_is_their_forward_and_backward_pass():
+    """N = 4, the paper's CNN (24 x 12 scans, 16 then 32 channels, a 64-wide latent): the count is
+    two networks' encoders, each a forward pass plus the weight and input gradients that the
+    parameters need (no gradient into the scans themselves)."""
+    import jax.numpy as jnp
+
+    from scenarios.train import ppo_config
+
+    config = ppo_config(64, "per_robot", {})
+    B, N = 64, 4
+    out = profile_iteration.scan_encoders_cost(config, jnp.ones((B, N, 24, 12)), jax.jit)
+    conv1, conv2, dense = 24 * 12 * 16 * 9, 12 * 6 * 32 * 16 * 9, 12 * 6 * 32 * 64  # multiply-adds
+    forward = 2 * (conv1 + conv2 + dense)
+    backward = 2 * (conv1 + 2 * conv2 + 2 * dense)  # weight gradients, and input gradients above conv1
+    expected = 2 * B * N * (forward + backward)
+    assert out["scan_encoders_grad_flops"] == pytest.approx(expected, rel=0.15)
+    assert out["scan_encoders_grad_bytes"] > 2 * B * N * 4 * (24 * 12 * 16 + 12 * 6 * 32 * 9)  # the activations
+    set_config = ppo_config(64, "per_robot", {"policy_arch": "set"})
+    assert profile_iteration.scan_encoders_cost(set_config, jnp.ones((B, N, 24, 12)), jax.jit) == {}
