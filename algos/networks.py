@@ -64,10 +64,16 @@ OBS_KEYS: tuple[str, str] = ("proprio", "height_scan")
 
 ENCODER_MODES = ("per_robot", "shared")
 CONV_IMPLS = ("im2col", "xla")
+CRITIC_SCANS = ("own", "actor")
 MATMUL_DTYPES = ("float32", "bfloat16")
 
 Params = Any  # nested dict of arrays: {"actor": {...}, "critic": {...}}
 Obs = Mapping[str, jax.Array]
+
+#: the critic's input under ``critic_scan="actor"``: the actor's scan latents, ``[..., N, latent]``
+SCAN_LATENTS = "scan_latents"
+#: where linen puts the actor's scan encoders in its parameters (the modules' default names)
+ACTOR_ENCODER_PATH = ("Trunk_0", "ScanEncoders_0")
 
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
@@ -103,6 +109,10 @@ class NetworkConfig:
     matmul_dtype: str = "float32"
     """Dense / im2col-conv matmuls of actor and critic: ``"float32"`` or ``"bfloat16"`` (bf16
     operands, float32 parameters, accumulation and outputs)."""
+    critic_scan: str = "own"
+    """Height-scan latents of the per_robot arch's critic: ``"own"`` (its own CNNs, the paper's
+    identical networks) or ``"actor"`` (the actor's latents, with no gradient from the value loss:
+    the CNNs are the update's cost, so half the CNN work; ``eval/results/README.md``)."""
 
 
 def _same_padding(size: int, stride: int, k: int = 3) -> tuple[tuple[int, int], int]:
@@ -265,17 +275,21 @@ class Trunk(nn.Module):
     hidden_sizes: tuple[int, ...] = (512, 256, 128)
     conv_impl: str = "im2col"
     matmul_dtype: str = "float32"
+    encode_scans: bool = True
+    """False: read the latents ``obs[SCAN_LATENTS]`` ``[..., N, latent_dim]`` (another trunk's)."""
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
-        proprio, scans = obs["proprio"], obs["height_scan"]
+        proprio = obs["proprio"]
         batch_shape = proprio.shape[:-1]
         # Flatten arbitrary leading batch dims ([W] in rollouts, [T, W] in evaluation, ...).
         proprio = proprio.reshape(-1, proprio.shape[-1])
-        scans = scans.reshape(-1, *scans.shape[-3:])
-        latents = ScanEncoders(
-            self.encoder_mode, self.conv_channels, self.latent_dim, self.conv_impl, self.matmul_dtype
-        )(scans)
+        if self.encode_scans:
+            latents = ScanEncoders(
+                self.encoder_mode, self.conv_channels, self.latent_dim, self.conv_impl, self.matmul_dtype
+            )(obs["height_scan"].reshape(-1, *obs["height_scan"].shape[-3:]))
+        else:
+            latents = obs[SCAN_LATENTS].reshape(proprio.shape[0], -1)
         x = jnp.concatenate([proprio, latents.reshape(latents.shape[0], -1)], axis=-1)
         for size in self.hidden_sizes:
             x = nn.elu(dense(size, self.matmul_dtype)(x))
@@ -292,10 +306,11 @@ class _Head(nn.Module):
     hidden_sizes: tuple[int, ...] = (512, 256, 128)
     conv_impl: str = "im2col"
     matmul_dtype: str = "float32"
+    encode_scans: bool = True
 
     def features(self, obs: Obs) -> jax.Array:
         return Trunk(self.encoder_mode, self.conv_channels, self.latent_dim, self.hidden_sizes, self.conv_impl,
-                     self.matmul_dtype)(obs)
+                     self.matmul_dtype, self.encode_scans)(obs)
 
 
 class Actor(_Head):
@@ -359,8 +374,11 @@ def make_networks(
     conv_channels: Sequence[int] = (16, 32),
     conv_impl: str = "im2col",
     matmul_dtype: str = "float32",
+    critic_scan: str = "own",
 ) -> Networks:
     """Build the actor-critic. ``action_dim`` is ``16*N`` for the real env."""
+    if critic_scan not in CRITIC_SCANS:
+        raise ValueError(f"critic_scan must be one of {CRITIC_SCANS}, got {critic_scan!r}")
     if encoder_mode not in ENCODER_MODES:
         raise ValueError(f"encoder_mode must be one of {ENCODER_MODES}, got {encoder_mode!r}")
     if matmul_dtype not in MATMUL_DTYPES:
@@ -376,8 +394,32 @@ def make_networks(
         matmul_dtype=matmul_dtype,
     )
     actor = Actor(action_dim=action_dim, init_log_std=init_log_std, **trunk_kw)
-    critic = Critic(**trunk_kw)
-    return Networks(*actor_critic_functions(actor, critic, OBS_KEYS), action_dim, encoder_mode)
+    critic = Critic(encode_scans=critic_scan == "own", **trunk_kw)
+    functions = actor_critic_functions(actor, critic, OBS_KEYS)
+    if critic_scan == "actor":
+        encoders = ScanEncoders(encoder_mode, tuple(conv_channels), latent_dim, conv_impl, matmul_dtype)
+        functions = critic_on_actor_latents(*functions, encoders)
+    return Networks(*functions, action_dim, encoder_mode)
+
+
+def critic_on_actor_latents(init, actor_apply, critic_apply, encoders: "ScanEncoders"):
+    """``(init, actor_apply, critic_apply)`` whose critic reads the actor's scan latents,
+    recomputed from its parameters (one jitted loss computes them once: XLA merges the two
+    identical forward passes) and held out of the value loss's gradient by ``stop_gradient``."""
+
+    def latents(params: Params, obs: Obs) -> jax.Array:
+        scans = obs["height_scan"]
+        encoder_params = functools.reduce(lambda tree, name: tree[name], ACTOR_ENCODER_PATH, params["actor"])
+        flat = encoders.apply({"params": encoder_params}, scans.reshape(-1, *scans.shape[-3:]))
+        return lax.stop_gradient(flat.reshape(*scans.shape[:-2], -1))
+
+    def init_with_latents(key: jax.Array, obs: Obs) -> Params:
+        return init(key, {**obs, SCAN_LATENTS: jnp.zeros((*obs["height_scan"].shape[:-2], encoders.latent_dim))})
+
+    def critic_on_latents(params: Params, obs: Obs) -> jax.Array:
+        return critic_apply(params, {**obs, SCAN_LATENTS: latents(params, obs)})
+
+    return init_with_latents, actor_apply, critic_on_latents
 
 
 def actor_critic_functions(actor: nn.Module, critic: nn.Module, obs_keys: Sequence[str]):
@@ -385,7 +427,7 @@ def actor_critic_functions(actor: nn.Module, critic: nn.Module, obs_keys: Sequen
     each take the observation dict; ``init`` reads only ``obs_keys``."""
 
     def init(key: jax.Array, obs: Obs) -> Params:
-        obs = {k: obs[k] for k in obs_keys}
+        obs = {k: obs[k] for k in obs_keys} | ({SCAN_LATENTS: obs[SCAN_LATENTS]} if SCAN_LATENTS in obs else {})
         k_actor, k_critic = jax.random.split(key)
         return {
             "actor": actor.init(k_actor, obs)["params"],

@@ -256,8 +256,8 @@ def cost_analysis(compiled) -> dict:
 def scan_encoders_cost(config, scans, jit: Callable) -> dict:
     """XLA's count (flops, bytes) of the height-scan CNNs' share of a minibatch gradient: the
     forward and backward pass of the paper network's scan encoders on ``scans`` (one set each in
-    the actor and the critic, so twice one set's), against a random cotangent so that nothing
-    folds away. Empty for the set architectures, whose encoder is not this module."""
+    the actor and the critic, so twice one set's, unless the critic reads the actor's latents),
+    against a random cotangent so that nothing folds away. Empty for the set architectures, whose encoder is not this module."""
     import jax
 
     from algos.networks import ScanEncoders
@@ -275,7 +275,8 @@ def scan_encoders_cost(config, scans, jit: Callable) -> dict:
         return jax.vjp(lambda p: encoders.apply(p, scans), params)[1](cotangent)
 
     cost = cost_analysis(jit(params_grad).lower(params, scans, cotangent).compile())
-    return {"scan_encoders_grad_flops": 2 * cost["flops"], "scan_encoders_grad_bytes": 2 * cost["bytes accessed"]}
+    sets = 2 if net.critic_scan == "own" else 1  # the critic's own, or the actor's latents only
+    return {"scan_encoders_grad_flops": sets * cost["flops"], "scan_encoders_grad_bytes": sets * cost["bytes accessed"]}
 
 
 def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -> dict:

@@ -115,3 +115,35 @@ def test_uses_only_proprio_and_scan_and_log_std_init():
     # Arbitrary leading batch dims ([T, W, ...]) are supported.
     obs_tw = jax.tree.map(lambda x: np.stack([x, x]), obs)
     assert critic(params, obs_tw).shape == (2, 3)
+
+
+def test_a_critic_on_the_actors_scan_latents_has_no_cnn_and_leaves_the_actor_as_it_is():
+    """``critic_scan="actor"``: the actor (parameters and outputs) is the paper's; the critic has
+    no CNN of its own, reads the actor's latents (its value moves when they do), and its value
+    loss sends no gradient into the actor; one gradient of both counts about half the bytes."""
+    import jax.numpy as jnp
+
+    N = 3
+    obs = _obs(N, batch=16, seed=4)
+    own, on_actor = make_networks(16 * N), make_networks(16 * N, critic_scan="actor")
+    p, q = own.init(jax.random.PRNGKey(0), obs), on_actor.init(jax.random.PRNGKey(0), obs)
+    assert "ScanEncoders_0" in p["critic"]["Trunk_0"] and "ScanEncoders_0" not in q["critic"]["Trunk_0"]
+    assert jax.tree.structure(p["actor"]) == jax.tree.structure(q["actor"])
+    np.testing.assert_allclose(on_actor.actor(q, obs)[0], own.actor(q, obs)[0], rtol=1e-6)
+    # leading batch dims as the rollout and the evaluation pass them
+    assert on_actor.critic(q, {k: x.reshape(4, 4, *x.shape[1:]) for k, x in obs.items()}).shape == (4, 4)
+    nudged = jax.tree.map(lambda x: x * 1.5, q["actor"]["Trunk_0"]["ScanEncoders_0"])
+    q2 = {**q, "actor": {**q["actor"], "Trunk_0": {**q["actor"]["Trunk_0"], "ScanEncoders_0": nudged}}}
+    assert not np.allclose(on_actor.critic(q2, obs), on_actor.critic(q, obs))
+    grads = jax.grad(lambda q: on_actor.critic(q, obs).sum())(q)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads["actor"]))
+    assert any(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(grads["critic"]))
+
+    def grad_bytes(nets, params):
+        loss = lambda params: nets.actor(params, obs)[0].sum() + nets.critic(params, obs).sum()  # noqa: E731
+        cost = jax.jit(jax.grad(loss)).lower(params).compile().cost_analysis()
+        return (cost[0] if isinstance(cost, list) else cost)["bytes accessed"]
+
+    assert grad_bytes(on_actor, q) < 0.6 * grad_bytes(own, p)
+    with pytest.raises(ValueError, match="critic_scan"):
+        make_networks(16 * N, critic_scan="mine")
