@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import warnings
 from typing import Any, Callable, Optional
 
 import jax
@@ -169,16 +170,22 @@ def _check_shapes(template, tree) -> None:
 
 def init_from(train_state: ppo.TrainState, policy: Policy, config: ppo.PPOConfig) -> ppo.TrainState:
     """``train_state`` with the policy's parameters and normalizer and a fresh optimizer (the
-    train state's key and iteration count are kept). Raises :class:`PolicyFileError` when the
-    networks do not match."""
+    train state's key and iteration count are kept). A run that changes ``network.critic_scan``
+    takes the policy's actor and keeps its own fresh critic (a warning says so). Raises
+    :class:`PolicyFileError` when the networks do not match."""
+    params = policy.params
+    if policy.config.network.critic_scan != config.network.critic_scan:
+        params = {**policy.params, "critic": train_state.params["critic"]}
+        warnings.warn(f"--init-from: the critic starts fresh (critic_scan {policy.config.network.critic_scan!r} "
+                      f"-> {config.network.critic_scan!r}); the actor and normalizer are {policy.directory}'s")
     try:
-        _check_shapes(train_state.params, policy.params)
-        if jax.tree.structure(train_state.params) != jax.tree.structure(policy.params):
+        _check_shapes(train_state.params, params)
+        if jax.tree.structure(train_state.params) != jax.tree.structure(params):
             raise ValueError("the network layout differs")
         if jax.tree.structure(train_state.normalizer) != jax.tree.structure(policy.normalizer):
             raise ValueError("the normalized observations differ (ppo normalize_keys)")
         _check_shapes(train_state.normalizer, policy.normalizer)
     except ValueError as e:
         raise PolicyFileError(f"{policy.directory} does not fit this training run's networks: {e}") from None
-    return train_state.replace(params=policy.params, normalizer=policy.normalizer,
-                               opt_state=ppo.make_optimizer(config).init(policy.params))
+    return train_state.replace(params=params, normalizer=policy.normalizer,
+                               opt_state=ppo.make_optimizer(config).init(params))

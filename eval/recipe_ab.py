@@ -55,6 +55,9 @@ ARMS: dict[str, tuple[dict, dict]] = {
     # n4_rough run 7 on the bar's cells: 0.210 of its 0.231 m/s xy RMSE is along the command (too
     # slow); at sigma 0.25 closing that gap is worth 16 % of the tracking reward, at 0.1 it is 36 %
     "sigma0.1": ({"rewards.tracking_sigma": 0.1}, {}),
+    # the critic on the actor's scan latents: half the update's CNN work (docs/design.md,
+    # "Networks"); from a policy with its own critic CNNs the critic starts fresh
+    "critic_on_actor": ({}, {"critic_scan": "actor"}),
 }
 
 

@@ -209,9 +209,15 @@ def check_run_config(config, env_kwargs: dict, sizes: dict[int, int], num_device
         validate_env_config(scenario(**dict(env_kwargs, robots=n, envs=worlds)))
 
 
+def one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """A warning as the CLI's user reads it: ``warning: <message>`` (no source path and line)."""
+    return f"warning: {message}\n"
+
+
 def main(argv=None):
     started = time.perf_counter()
     args = parse_args(argv)
+    warnings.formatwarning = one_line_warning
     import jax
 
     from algos import policy_file, ppo, runner

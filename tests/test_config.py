@@ -153,3 +153,13 @@ def test_train_flags_out_of_range_are_one_line(argv, message, capsys):
     with pytest.raises(SystemExit):
         parse_args(argv)
     assert message in capsys.readouterr().err
+
+
+def test_the_training_cli_shows_a_warning_as_one_line():
+    import warnings
+
+    from scenarios.train import one_line_warning
+
+    message = warnings.WarningMessage(UserWarning("the critic starts fresh"), UserWarning, "/x/algos/policy_file.py", 9)
+    shown = one_line_warning(message.message, message.category, message.filename, message.lineno)
+    assert shown == "warning: the critic starts fresh\n"

@@ -102,6 +102,22 @@ def test_init_from_takes_parameters_and_normalizer_with_a_fresh_optimizer(tmp_pa
     assert int(started.iteration) == int(fresh.iteration)
 
 
+def test_init_from_with_another_critic_scan_keeps_the_actor_and_starts_the_critic_fresh(tmp_path):
+    """A run that moves the critic onto the actor's scan latents continues the policy's actor
+    (a policy trained with its own critic CNNs, as every committed one is) and says so."""
+    path, _, _ = _save(tmp_path)
+    policy = load_policy(path)
+    on_actor = tiny_config(num_envs=4, critic_scan="actor")
+    _, _, fresh, _ = _train_state(seed=7, config=on_actor)
+    with pytest.warns(UserWarning, match="the critic starts fresh"):
+        started = init_from(fresh, policy, on_actor)
+    for a, b in zip(jax.tree.leaves(started.params["actor"]), jax.tree.leaves(policy.params["actor"])):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree.leaves(started.params["critic"]), jax.tree.leaves(fresh.params["critic"])):
+        np.testing.assert_array_equal(a, b)
+    assert "ScanEncoders_0" not in started.params["critic"]["Trunk_0"]
+
+
 def test_init_from_runs_start_at_the_policys_last_learning_rate(tmp_path):
     from scenarios import train
     from tests.conftest import write_tiny_policy
