@@ -29,7 +29,8 @@ Heads:
     - actor:  ``Dense(action_dim)`` means + a state-independent learned ``log_std[action_dim]``
       (initialized to ``init_log_std``); the mean layer uses orthogonal(0.01) init so the
       initial policy mean is ~0,
-    - critic: ``Dense(1)`` value (orthogonal(1.0) init).
+    - critic: ``Dense(1)`` value (orthogonal(1.0) init); with ``critic_scan="actor"`` its trunk
+      has no CNNs and reads the actor's latents (``critic_on_actor_latents``).
 Other layers use Flax defaults (LeCun-normal kernels, zero biases).
 
 The 3x3 convolutions are computed as im2col (shifted slices) @ kernel by default
