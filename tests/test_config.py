@@ -155,11 +155,15 @@ def test_train_flags_out_of_range_are_one_line(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
-def test_the_training_cli_shows_a_warning_as_one_line():
+def test_the_training_cli_shows_a_warning_as_one_line(tmp_path, monkeypatch):
+    """``scenarios.train`` installs the one-line format before its first warning can come (a bad
+    --init-from stops it right after)."""
     import warnings
 
-    from scenarios.train import one_line_warning
+    from scenarios import train
 
-    message = warnings.WarningMessage(UserWarning("the critic starts fresh"), UserWarning, "/x/algos/policy_file.py", 9)
-    shown = one_line_warning(message.message, message.category, message.filename, message.lineno)
+    monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)  # restored after the test
+    with pytest.raises(SystemExit, match="--init-from"):
+        train.main(["--init-from", str(tmp_path / "missing"), "--out", str(tmp_path / "run")])
+    shown = warnings.formatwarning(UserWarning("the critic starts fresh"), UserWarning, "/x/policy_file.py", 9)
     assert shown == "warning: the critic starts fresh\n"
