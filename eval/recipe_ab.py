@@ -2,7 +2,8 @@
 
     python -m eval.recipe_ab --arms recipe table3 --robots 2 --envs 2048 --budget 420 \
         --out runs/ab --export DIR [--eval-worlds 256] [--json eval/results/recipe/ab.json] \
-        [--parallel K] [--init-from POLICY] [--resume] [--set PATH=VALUE] [--ppo-set PATH=VALUE] [--eval-set PATH=VALUE]
+        [--parallel K] [--init-from POLICY] [--init-from ARM=POLICY] [--resume] [--set PATH=VALUE] \
+        [--ppo-set PATH=VALUE] [--eval-set PATH=VALUE]
 
 Each arm is one ``scenarios.train`` process with its own ``--set`` / ``--ppo-set`` changes
 (:data:`ARMS`) after those given for every arm, started together (at most ``--parallel`` at once)
@@ -14,7 +15,9 @@ policy, training commands) and, unless ``--eval-worlds 0``, the deterministic
 evaluation of ``eval.walking`` (top-level commands, 30 s, on the policy's terrain with the
 ``--eval-set`` changes); it is written as JSON and markdown. ``--resume`` continues each arm from
 the last checkpoint in its ``--out`` folder (a second call on the same warm machine: an A/B longer
-than one call; an arm without one starts from ``--init-from``). ``--from-runs DIR`` skips the
+than one call; an arm without one starts from ``--init-from``). ``--init-from ARM=POLICY`` starts that
+arm from its own policy (a line of its own continued across sessions), the others from the plain
+``--init-from POLICY``. ``--from-runs DIR`` skips the
 training and builds the table from the arms' folders there (the unpacked ``.tgz`` files), for
 example to evaluate GPU-trained arms on the CPU.
 """
@@ -55,6 +58,11 @@ ARMS: dict[str, tuple[dict, dict]] = {
     # n4_rough run 7 on the bar's cells: 0.210 of its 0.231 m/s xy RMSE is along the command (too
     # slow); at sigma 0.25 closing that gap is worth 16 % of the tracking reward, at 0.1 it is 36 %
     "sigma0.1": ({"rewards.tracking_sigma": 0.1}, {}),
+    # the H200 A/B from run 8 (eval/results/recipe/README.md, "Run 9"): sigma 0.1 tracks 0.023 m/s
+    # better than the control but falls twice as often (base contact 0.070 against 0.031); a fall
+    # costs -1 x dt = -0.02 against a value of about 2 for staying up, so it is nearly free
+    "sigma0.15": ({"rewards.tracking_sigma": 0.15}, {}),
+    "sigma0.1_termination100": ({"rewards.tracking_sigma": 0.1, "rewards.termination": -100}, {}),
     # the critic on the actor's scan latents: half the update's CNN work (docs/design.md,
     # "Networks"); from a policy with its own critic CNNs the critic starts fresh
     "critic_on_actor": ({}, {"critic_scan": "actor"}),
@@ -69,8 +77,8 @@ def train_command(arm: str, args, out: str) -> list[str]:
            "--report-every", "10"]
     if args.device:
         cmd += ["--device", args.device]
-    if args.init_from:
-        cmd += ["--init-from", args.init_from]
+    if args.init_from_of.get(arm):
+        cmd += ["--init-from", args.init_from_of[arm]]
     if args.resume:
         cmd += ["--resume"]
     # the changes common to every arm first: train applies them in order, so the arm's own win
@@ -86,11 +94,22 @@ def train_command(arm: str, args, out: str) -> list[str]:
 
 
 def check_arms(args) -> None:
-    """Every arm's changes, and the evaluation's, name real config fields: one ``SystemExit``
-    line before any training starts, instead of each arm's process failing on its own."""
+    """Every arm's changes, and the evaluation's, name real config fields, and every ``--init-from``
+    policy is one this team size can start from: one ``SystemExit`` line before any training
+    starts, instead of each arm's process failing on its own."""
     from scenarios.teams import parse_overrides, scenario
     from scenarios.train import ppo_config
 
+    from algos.policy_file import PolicyFileError, load_policy
+    from scenarios.train import check_init_policy
+
+    for path in sorted({p for p in args.init_from_of.values() if p}):
+        try:  # a policy for another N fails in its arm's process only after the arms before it trained
+            check_init_policy(load_policy(path), [args.robots])
+        except PolicyFileError as e:
+            raise SystemExit(f"eval.recipe_ab: --init-from: {e}") from None
+        except SystemExit as e:
+            raise SystemExit(f"eval.recipe_ab: {e}") from None
     common_env = parse_overrides(args.overrides)
     common_ppo = parse_overrides(args.ppo_overrides, "--ppo-set")
     try:
@@ -135,6 +154,24 @@ def training_tail(metrics_csv: str, tail: int) -> dict:
 
     return {"iterations": int(cols["step"][-1]), "samples": cols["perf/total_samples"][-1],
             **{k: median(k) for k in keys}}
+
+
+def init_from_of(items: list[str], arms: list[str]) -> dict:
+    """``--init-from`` items -> the policy each arm starts from: ``ARM=POLICY`` for that arm, a
+    plain ``POLICY`` for every other (at most one); an arm with neither starts fresh."""
+    default, own = None, {}
+    for item in items:
+        arm, sep, path = item.partition("=")
+        if sep and arm in ARMS:
+            if arm not in arms:
+                raise SystemExit(f"eval.recipe_ab: --init-from {item}: {arm} is not one of --arms ({' '.join(arms)})")
+            own[arm] = path
+        elif default is None:
+            default = item
+        else:
+            raise SystemExit(f"eval.recipe_ab: --init-from {item}: a second policy for every arm "
+                             f"(after {default}); name its arm: --init-from ARM={item}")
+    return {arm: own.get(arm, default) for arm in arms}
 
 
 def train_arms(args, run_dirs: dict, export: str, command=train_command) -> dict:
@@ -189,6 +226,8 @@ def arm_row(arm: str, run_dir: str, returncode, args) -> dict:
     from scenarios.play import policy_env
 
     row = {"arm": arm, "set": ARMS[arm][0], "ppo_set": ARMS[arm][1], "returncode": returncode}
+    if args.init_from_of.get(arm):
+        row["init_from"] = args.init_from_of[arm]
     if returncode:
         row["failed"] = failure_line(os.path.join(run_dir, "train.log"))
     metrics_csv = os.path.join(run_dir, "metrics.csv")
@@ -237,7 +276,8 @@ def main(argv=None) -> dict:
                         "fit on one 80 GB H100; the call then takes ceil(arms / K) budgets)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=50)
-    p.add_argument("--init-from", default=None)
+    p.add_argument("--init-from", action="append", default=[], metavar="[ARM=]POLICY",
+                   help="the policy every arm starts from; ARM=POLICY: that arm's own (repeatable)")
     p.add_argument("--resume", action="store_true", help="continue each arm from its last checkpoint in --out")
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
                    help="an EnvConfig change for every arm (before the arm's own)")
@@ -260,6 +300,7 @@ def main(argv=None) -> dict:
     from scenarios.teams import parse_overrides
 
     args.eval_conditions = parse_overrides(args.eval_overrides, "--eval-set")
+    args.init_from_of = init_from_of(args.init_from, args.arms)
     if not args.from_runs:
         check_arms(args)
     export = args.export or args.out

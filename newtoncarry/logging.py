@@ -3,7 +3,8 @@
 CSV policy: columns are the union of all keys logged so far, ``step`` first, then keys in
 order of first appearance. When a row brings new keys the file is rewritten once with the
 widened header (atomically: temp file + ``os.replace``); earlier rows get empty cells for
-columns they did not have. Rows are flushed as they are written.
+columns they did not have. Rows are flushed as they are written; values are written by
+:func:`csv_value` (six significant digits).
 
 Resume: ``RunLogger(out_dir, resume_step=k)`` keeps the existing CSV rows with ``step <= k``
 (dropping rows a crashed run logged after its last checkpoint), appends after them without a
@@ -72,7 +73,7 @@ class RunLogger:
                 old_rows = list(csv.DictReader(f))
             self._fields = self._fields + new_keys
             self._rewrite(old_rows)
-        self._csv.writerow({"step": int(step), **{k: repr(v) for k, v in values.items()}})
+        self._csv.writerow({"step": int(step), **{k: csv_value(v) for k, v in values.items()}})
         self._file.flush()
         if self._writer is not None:
             for k, v in values.items():
@@ -97,6 +98,15 @@ class RunLogger:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def csv_value(v: float) -> str:
+    """A logged scalar as text: whole numbers (steps, sample counts) in full, the rest to six
+    significant digits (a log, not a checkpoint: half the bytes of ``repr``, and a policy folder
+    carries its whole training's log)."""
+    if math.isfinite(v) and v == int(v) and abs(v) < 1e15:
+        return str(int(v))
+    return format(v, ".6g")
 
 
 def chain_csv(earlier: Optional[str], run: str, out: str) -> int:

@@ -44,7 +44,7 @@ def test_the_table_of_earlier_runs_needs_no_training(tmp_path):
 
 
 class Args:
-    robots, terrain, envs, budget, seed, checkpoint_every, device, init_from = 2, "flat", 64, 60, 0, 50, None, None
+    robots, terrain, envs, budget, seed, checkpoint_every, device, init_from_of = 2, "flat", 64, 60, 0, 50, None, {}
     overrides, ppo_overrides, resume = [], [], False
 
 
@@ -57,13 +57,46 @@ def test_each_arm_is_one_train_command_with_its_overrides():
 
 def test_a_resumed_ab_continues_each_arm_in_its_own_folder():
     class Resumed(Args):
-        init_from, resume = "policies/n2_flat", True
+        init_from_of, resume = {"ent_coef0.0025": "policies/n2_flat"}, True
 
     cmd = train_command("ent_coef0.0025", Resumed, "runs/ab/ent_coef0.0025")
     # train resumes from the arm's checkpoint and falls back to --init-from where it has none
     assert "--resume" in cmd and cmd[cmd.index("--init-from") + 1] == "policies/n2_flat"
     assert cmd[cmd.index("--out") + 1] == "runs/ab/ent_coef0.0025" and "ent_coef=0.0025" in cmd
     assert "--resume" not in train_command("recipe", Args, "r")
+
+
+def test_an_arm_can_continue_its_own_line_while_the_others_start_from_the_common_policy(tmp_path):
+    from eval.recipe_ab import init_from_of
+
+    for name in ("common", "own"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "policy.json").write_text("{}")
+    common, own = str(tmp_path / "common"), str(tmp_path / "own")
+    starts = init_from_of([common, f"sigma0.1={own}"], ["recipe", "sigma0.1", "sigma0.1_termination100"])
+    assert starts == {"recipe": common, "sigma0.1": own, "sigma0.1_termination100": common}
+    assert init_from_of([f"sigma0.1={own}"], ["recipe", "sigma0.1"]) == {"recipe": None, "sigma0.1": own}
+
+    class Own(Args):
+        init_from_of = starts
+
+    cmd = train_command("sigma0.1", Own, "r")
+    assert cmd[cmd.index("--init-from") + 1] == own and "rewards.tracking_sigma=0.1" in cmd
+    with pytest.raises(SystemExit, match="table3 is not one of --arms"):
+        init_from_of([f"table3={own}"], ["recipe"])
+    with pytest.raises(SystemExit, match="a second policy for every arm"):
+        init_from_of([common, own], ["recipe"])
+
+
+@pytest.mark.parametrize("policy, message", [("policies/training/n4_rough_sigma0.1", "is a policy for N = 4 robots"),
+                                             ("no/such/policy", "no policy folder")])
+def test_an_init_policy_that_cannot_start_an_arm_is_one_line_before_any_training(tmp_path, policy, message):
+    from eval.recipe_ab import main
+
+    with pytest.raises(SystemExit, match=message) as e:
+        main(["--arms", "recipe", "sigma0.1", "--robots", "2", "--envs", "4", "--out", str(tmp_path / "runs"),
+              "--init-from", "policies/n2_flat", "--init-from", f"sigma0.1={policy}"])
+    assert str(e.value).startswith("eval.recipe_ab: ") and not (tmp_path / "runs").exists()
 
 
 def test_changes_for_every_arm_come_before_the_arms_own():

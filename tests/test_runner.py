@@ -198,18 +198,30 @@ def test_run_logger_new_keys_and_resume(tmp_path):
         log.log({"a": 3.0, "b": 6.0}, step=3)
     rows = _csv_rows(tmp_path / "metrics.csv")
     assert list(rows[0]) == ["step", "a", "b"]
-    assert [(r["step"], r["a"], r["b"]) for r in rows] == [("1", "1.0", ""), ("2", "2.0", "5.0"),
-                                                           ("3", "3.0", "6.0")]
+    assert [(r["step"], r["a"], r["b"]) for r in rows] == [("1", "1", ""), ("2", "2", "5"), ("3", "3", "6")]
     # Resume from a checkpoint at step 2: the stale row 3 goes, numbering continues, no 2nd header.
     with RunLogger(tmp_path, resume_step=2) as log:
         log.log({"a": 30.0, "b": 60.0}, step=3)
         log.log({"a": 40.0, "b": 70.0}, step=4)
     rows = _csv_rows(tmp_path / "metrics.csv")
-    assert [(r["step"], r["a"]) for r in rows] == [("1", "1.0"), ("2", "2.0"), ("3", "30.0"), ("4", "40.0")]
+    assert [(r["step"], r["a"]) for r in rows] == [("1", "1"), ("2", "2"), ("3", "30"), ("4", "40")]
     # A fresh (non-resume) logger starts a new file.
     with RunLogger(tmp_path, tensorboard=False) as log:
         log.log({"c": 1.0}, step=1)
     assert [list(r) for r in _csv_rows(tmp_path / "metrics.csv")] == [["step", "c"]]
+
+
+def test_logged_values_keep_whole_counts_exact_and_six_digits_of_the_rest(tmp_path):
+    values = {"perf/total_samples": 178372608.0, "lr": 7.593750342493877e-05, "loss": -0.123456789,
+              "nan": float("nan"), "big": 1.234567891e20}
+    with RunLogger(tmp_path, tensorboard=False) as log:
+        log.log(values, step=7)
+    row = _csv_rows(tmp_path / "metrics.csv")[0]
+    assert row["perf/total_samples"] == "178372608" and row["lr"] == "7.59375e-05" and row["loss"] == "-0.123457"
+    assert row["nan"] == "nan" and row["big"] == "1.23457e+20"
+    for k, v in values.items():
+        if k != "nan":
+            assert float(row[k]) == pytest.approx(v, rel=5e-6)
 
 
 def test_an_observation_added_after_the_checkpoint_keeps_its_fresh_value():
