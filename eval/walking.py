@@ -26,8 +26,9 @@ counted world-steps:
 - ``by_command``: the same steps split by the commanded xy speed (``SPEED_EDGES``) and by its
   direction in the payload frame (forward, sideways or backward, 45 degrees either side of an
   axis): each class's share of the steps, its xy RMSE (and the part along the command), and its
-  ``speed_ratio``, the payload's mean velocity along the command over the mean commanded speed.
-  It tells a team that is slow at every command from one that cannot go fast, or sideways.
+  ``speed_ratio``, the payload's mean velocity along the command over the mean commanded speed,
+  and its episode ends (``ends``, ``ends_per_min`` of the class's steps). It tells a team that is
+  slow at every command from one that cannot go fast, or sideways, and where the teams fall.
 """
 
 from __future__ import annotations
@@ -86,7 +87,9 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         along_sq = along_command_sq_err(info["command"], info["payload_lin_vel"])
         speed, along = speed_and_along(info["command"], info["payload_lin_vel"])
         per_step = jnp.stack([jnp.ones_like(speed), inc["xy_sq_err"], along_sq, speed,
-                              jnp.where(speed > 0, along, 0.0)], axis=1) * counted[:, None]  # [W, len(CLASS_SUMS)]
+                              jnp.where(speed > 0, along, 0.0)], axis=1) * counted[:, None]
+        ends = (terminated & alive).astype(jnp.float32)  # a sim failure's end counts too, as in survival
+        per_step = jnp.concatenate([per_step, ends[:, None]], axis=1)  # [W, len(CLASS_SUMS)]
         by_class = {"by_" + name: sums["by_" + name] + jnp.einsum("wk,ws->wks", classes, per_step)
                     for name, classes in zip(("speed", "direction"), command_classes(info["command"]))}
         sums = by_class | {k: sums[k] + inc[k] * counted for k in WALK_SUMS} | {
@@ -143,27 +146,30 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         "swing_height_m": float(s[SWING_PEAK_SUM].sum() / s[SWINGS].sum()) if s[SWINGS].sum() > 0 else None,
         "mean_episode_s": float(s["steps"].mean() * env.dt),
         "by_command": {
-            "speed": [{"speed_m_s": [lo, hi], **class_metrics(c, n)} for (lo, hi), c in
+            "speed": [{"speed_m_s": [lo, hi], **class_metrics(c, n, env.dt)} for (lo, hi), c in
                       zip(zip((0.0, *SPEED_EDGES), (*SPEED_EDGES, None)), s["by_speed"].sum(axis=0))],
-            "direction": [{"direction": d, **class_metrics(c, n)} for d, c in
+            "direction": [{"direction": d, **class_metrics(c, n, env.dt)} for d, c in
                           zip(DIRECTIONS, s["by_direction"].sum(axis=0))]},
         "wall_s": round(time.perf_counter() - started, 1),
     }
 
 
 #: the per-class sums of ``by_command``, in the order of ``evaluate``'s stack
-CLASS_SUMS = ("steps", "xy_sq_err", "xy_sq_err_along", "speed", "along")
+CLASS_SUMS = ("steps", "xy_sq_err", "xy_sq_err_along", "speed", "along", "ends")
 
 
-def class_metrics(sums, total_steps: float) -> dict:
-    """One command class's share of the counted steps, xy RMSE (and its part along the command)
-    and speed ratio, from its ``CLASS_SUMS`` (None where it has no steps)."""
+def class_metrics(sums, total_steps: float, dt: float) -> dict:
+    """One command class's share of the counted steps, xy RMSE (and its part along the command),
+    speed ratio, and its episode ends (terminations: falls, torn hinges, sim failures) with their
+    rate per minute of the class's steps, from its ``CLASS_SUMS`` (None where it has no steps)."""
     c = dict(zip(CLASS_SUMS, (float(x) for x in sums)))
     if c["steps"] == 0:
-        return {"share": 0.0, "xy_vel_rmse": None, "xy_vel_rmse_along": None, "speed_ratio": None}
+        return {"share": 0.0, "xy_vel_rmse": None, "xy_vel_rmse_along": None, "speed_ratio": None,
+                "ends": c["ends"], "ends_per_min": None}
     return {"share": c["steps"] / total_steps, "xy_vel_rmse": (c["xy_sq_err"] / c["steps"]) ** 0.5,
             "xy_vel_rmse_along": (c["xy_sq_err_along"] / c["steps"]) ** 0.5,
-            "speed_ratio": c["along"] / c["speed"] if c["speed"] > 0 else None}
+            "speed_ratio": c["along"] / c["speed"] if c["speed"] > 0 else None,
+            "ends": c["ends"], "ends_per_min": c["ends"] / (c["steps"] * dt / 60.0)}
 
 
 def walks(result: dict, min_distance_ratio: float = 0.7, max_rmse_share: float = 0.5) -> bool:

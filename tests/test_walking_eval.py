@@ -85,6 +85,20 @@ def test_the_error_splits_by_commanded_speed_and_direction(untrained_policy):
             result["xy_vel_rmse_along"] ** 2, rel=1e-4)
 
 
+def test_each_end_is_counted_in_the_class_of_the_command_it_happened_under(untrained_policy):
+    """A hinge tolerance of 1 nm tears every team's hinge at once: one counted step and one end
+    per world, all under the first command (0.6 m/s forward), none under the second."""
+    env = policy_env(untrained_policy, 3, overrides=eval_overrides({"hinge_break_distance": "1e-9"}))
+    result = evaluate(untrained_policy, env, 1.0, schedule([0.6, 0.0, 0.0], [0.0, -0.3, 0.0], 0.5, env.dt))
+    assert result["survival"] == 0.0 and result["ended_by"]["hinge_torn"] == 1.0
+    by_speed = {tuple(c["speed_m_s"]): c for c in result["by_command"]["speed"]}
+    by_direction = {c["direction"]: c for c in result["by_command"]["direction"]}
+    assert by_speed[(0.5, 0.75)]["ends"] == 3 and by_direction["forward"]["ends"] == 3
+    assert by_speed[(0.5, 0.75)]["ends_per_min"] == pytest.approx(60 / env.dt)  # one end per counted step
+    assert by_speed[(0.25, 0.5)]["ends"] == 0 and by_speed[(0.25, 0.5)]["ends_per_min"] is None
+    assert sum(c["ends"] for c in result["by_command"]["speed"]) == 3
+
+
 def test_command_classes_follow_speed_edges_and_the_45_degree_sectors():
     import jax.numpy as jnp
     import numpy as np
