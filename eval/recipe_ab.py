@@ -97,11 +97,9 @@ def check_arms(args) -> None:
     """Every arm's changes, and the evaluation's, name real config fields, and every ``--init-from``
     policy is one this team size can start from: one ``SystemExit`` line before any training
     starts, instead of each arm's process failing on its own."""
-    from scenarios.teams import parse_overrides, scenario
-    from scenarios.train import ppo_config
-
     from algos.policy_file import PolicyFileError, load_policy
-    from scenarios.train import check_init_policy
+    from scenarios.teams import parse_overrides, scenario
+    from scenarios.train import check_init_policy, ppo_config
 
     for path in sorted({p for p in args.init_from_of.values() if p}):
         try:  # a policy for another N fails in its arm's process only after the arms before it trained
