@@ -96,12 +96,20 @@ class SimFunctions:
         self.readout_names = names
         self._output_dims = {name: arr.shape for name, arr in sim.readout.items()}
         self.arena = ScratchArena.for_device(sim.device) if scratch_arena else None
-        arena_scope = (lambda: self.arena.installed(sim.device)) if self.arena else contextlib.nullcontext
+        # Warp keeps every registered callable for the life of the process, so the bodies reach the
+        # simulation only through ``self.sim``: ``release`` drops it, and its memory with it.
+        device = sim.device
+
+        def current() -> TeamSim:
+            if self.sim is None:
+                raise RuntimeError("this simulation was released (SimFunctions.release); build a new one")
+            return self.sim
 
         @contextlib.contextmanager
         def scope():
             """This object's settings, for exactly the simulation work it runs."""
-            with arena_scope(), sim.solver_loop(conditional=conditional_loop):
+            arena = self.arena.installed(device) if self.arena else contextlib.nullcontext()
+            with arena, current().solver_loop(conditional=conditional_loop):
                 yield
 
         # Compile every kernel eagerly (nothing may compile inside a graph capture) and, with
@@ -110,35 +118,32 @@ class SimFunctions:
             sim.warmup()
         # Inside a capture (Warp's or XLA's) run the plain bodies; otherwise replay the
         # simulation's own pre-captured Warp graph.
-        step_body = sim.step_body if warp_captures else sim.step
-        reset_body = sim.reset_body if warp_captures else sim.reset
+        step_body = "step_body" if warp_captures else "step"
+        reset_body = "reset_body" if warp_captures else "reset"
 
-        def run_step():
+        def run(body: str):
             self.python_calls += 1
             with scope():
-                step_body()
-
-        def run_reset():
-            self.python_calls += 1
-            with scope():
-                reset_body()
+                getattr(current(), body)()
 
         def copy_out(outs):
-            for dst, (_, src) in zip(outs, sim.readout.items()):
+            for dst, (_, src) in zip(outs, current().readout.items()):
                 wp.copy(dst, src)
 
         def step(targets, push, *outs):
+            sim = current()
             wp.copy(sim.targets, targets)
             wp.copy(sim.push, push)
-            run_step()
+            run(step_body)
             copy_out(outs)
 
         def reset(mask, spawn, friction, payload_mass, *outs):
+            sim = current()
             wp.copy(sim.reset_mask, mask)
             wp.copy(sim.spawn, spawn)
             wp.copy(sim.friction, friction)
             wp.copy(sim.payload_mass, payload_mass)
-            run_reset()
+            run(reset_body)
             copy_out(outs)
 
         step_in = [(f"in_{n}", _annotation(getattr(sim, n))) for n in ("targets", "push")]
@@ -150,6 +155,11 @@ class SimFunctions:
         )
         self._step = make(step, step_in)
         self._reset = make(reset, reset_in)
+
+    def release(self) -> None:
+        """Let the simulation go (a process that builds many, such as the evaluation suite, would
+        otherwise keep every one: about 2 GB each for N = 4 on the CPU); later calls raise."""
+        self.sim, self.arena = None, None
 
     def step(self, targets: jax.Array, push: jax.Array) -> dict[str, jax.Array]:
         """targets ``[W, N, 16]`` f32, push ``[W, 3]`` f32 -> read-out dict."""

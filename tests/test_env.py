@@ -213,3 +213,20 @@ def test_a_team_past_the_terrain_edge_is_truncated_not_terminated(env):
     assert truncated.tolist() == [True] * W and terminated.tolist() == [False] * W
     assert info[LEFT_TERRAIN].tolist() == [1.0] * W and state.t.tolist() == [0] * W
     assert env.terrain_bounds is None  # the default flat grid is a ground plane
+
+
+def test_a_closed_env_frees_its_simulation_and_refuses_to_step():
+    """Warp keeps every registered JAX callable for the life of the process; a tool that builds
+    env after env (the evaluation suite: one per condition) must not keep every simulation."""
+    import gc
+    import weakref
+
+    env = TeamCarryEnv(env_config(worlds=1))
+    state, _ = env.reset(jax.random.PRNGKey(0))
+    sim = weakref.ref(env.sim)
+    fns = env.fns
+    env.close()
+    gc.collect()
+    assert sim() is None
+    with pytest.raises(Exception, match="released"):
+        jax.block_until_ready(fns.step(jnp.zeros((1, 2, 16), jnp.float32), jnp.zeros((1, 3), jnp.float32)))
