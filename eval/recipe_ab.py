@@ -235,7 +235,6 @@ def arm_row(arm: str, run_dir: str, returncode, args) -> dict:
             policy = load_policy(os.path.join(run_dir, "policy"))
             eval_env = policy_env(policy, args.eval_worlds, args.device, eval_overrides(args.eval_conditions))
             row["eval"] = evaluate(policy, eval_env, 30.0, seed=args.seed)
-            eval_env.close()  # one simulation per arm: the next arm's does not sit beside it
     except (PolicyFileError, ValueError) as e:
         row["error"] = str(e)
     print(json.dumps(row), flush=True)

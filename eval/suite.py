@@ -41,8 +41,7 @@ EXPERIMENTS = ("tracking", "disturbance", "generalization")
 
 
 class Suite:
-    """Runs conditions of one policy: ``run`` gives a rollout's :class:`eval.trace.Trace` arrays
-    and its env, closed (its ``dt`` and ``push_step`` remain)."""
+    """Runs conditions of one policy: ``run`` gives a rollout's :class:`eval.trace.Trace` arrays."""
 
     def __init__(self, policy, worlds: int, device, seed: int = 0, time_scale: float = 1.0, progress: bool = True):
         self.policy, self.worlds, self.device, self.seed = policy, worlds, device, seed
@@ -78,7 +77,6 @@ class Suite:
 
         rollout(self.policy, env, steps, schedule(command, then, at, env.dt), self.seed, on_step)
         bar.close()
-        env.close()  # a suite builds one env per condition: each frees its simulation when done
         return env, trace.arrays()
 
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+import weakref
 
 import jax
 import numpy as np
@@ -59,7 +60,8 @@ def _with_signature(func, params: list[tuple[str, object]]):
 
 
 class SimFunctions:
-    """JAX entry points of one :class:`TeamSim`. Create once per simulation."""
+    """JAX entry points of one :class:`TeamSim`. Create once per simulation; the caller keeps the
+    simulation alive (these hold it weakly)."""
 
     def __init__(self, sim: TeamSim, graph_mode: str | wp.JaxCallableGraphMode | None = None,
                  scratch_arena: bool | None = None, conditional_loop: bool | None = None):
@@ -69,7 +71,7 @@ class SimFunctions:
         scratch between steps so that no capture allocates.
         ``conditional_loop`` (default: on, except for ``JAX`` on CUDA) is MuJoCo Warp's
         early-exit solver loop for this object's calls only (``TeamSim.solver_loop``)."""
-        self.sim = sim
+        self._sim = weakref.ref(sim)
         on_cuda = sim.device.is_cuda
         if graph_mode is None:
             graph_mode = sim.cfg.sim.graph_mode
@@ -96,14 +98,16 @@ class SimFunctions:
         self.readout_names = names
         self._output_dims = {name: arr.shape for name, arr in sim.readout.items()}
         self.arena = ScratchArena.for_device(sim.device) if scratch_arena else None
-        # Warp keeps every registered callable for the life of the process, so the bodies reach the
-        # simulation only through ``self.sim``: ``release`` drops it, and its memory with it.
+        # Warp keeps every registered callable for the life of the process, so the bodies hold the
+        # simulation weakly: whoever owns it (the env) frees it, instead of every one ever built staying.
         device = sim.device
 
         def current() -> TeamSim:
-            if self.sim is None:
-                raise RuntimeError("this simulation was released (SimFunctions.release); build a new one")
-            return self.sim
+            live = self._sim()
+            if live is None:
+                raise RuntimeError("the simulation of these JAX entry points was freed: keep its TeamSim "
+                                   "(or the env that owns it) alive while they run")
+            return live
 
         @contextlib.contextmanager
         def scope():
@@ -155,11 +159,6 @@ class SimFunctions:
         )
         self._step = make(step, step_in)
         self._reset = make(reset, reset_in)
-
-    def release(self) -> None:
-        """Let the simulation go (a process that builds many, such as the evaluation suite, would
-        otherwise keep every one: about 2 GB each for N = 4 on the CPU); later calls raise."""
-        self.sim, self.arena = None, None
 
     def step(self, targets: jax.Array, push: jax.Array) -> dict[str, jax.Array]:
         """targets ``[W, N, 16]`` f32, push ``[W, 3]`` f32 -> read-out dict."""

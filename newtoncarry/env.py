@@ -350,12 +350,6 @@ class TeamCarryEnv:
         obs = dict(obs, proprio=obs["proprio"].at[:, :3].set(scaled), payload=obs["payload"].at[:, :3].set(scaled))
         return state._replace(command=command), obs
 
-    def close(self) -> None:
-        """Free the simulation (its JAX entry points stay registered for the process's life, so
-        a tool that builds env after env frees each when done); the env cannot step after it."""
-        self.fns.release()
-        self.sim = None
-
     # Exact resume: the JAX state plus a snapshot of the simulator's buffers.
     def save_state(self, state: EnvState) -> dict:
         return {"env": jax.tree_util.tree_map(np.asarray, state), "sim": self.sim.snapshot()}

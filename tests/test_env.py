@@ -215,7 +215,7 @@ def test_a_team_past_the_terrain_edge_is_truncated_not_terminated(env):
     assert env.terrain_bounds is None  # the default flat grid is a ground plane
 
 
-def test_a_closed_env_frees_its_simulation_and_refuses_to_step():
+def test_a_dropped_env_frees_its_simulation():
     """Warp keeps every registered JAX callable for the life of the process; a tool that builds
     env after env (the evaluation suite: one per condition) must not keep every simulation."""
     import gc
@@ -223,10 +223,9 @@ def test_a_closed_env_frees_its_simulation_and_refuses_to_step():
 
     env = TeamCarryEnv(env_config(worlds=1))
     state, _ = env.reset(jax.random.PRNGKey(0))
-    sim = weakref.ref(env.sim)
-    fns = env.fns
-    env.close()
+    sim, fns = weakref.ref(env.sim), env.fns
+    del env, state
     gc.collect()
     assert sim() is None
-    with pytest.raises(Exception, match="released"):
+    with pytest.raises(Exception, match="simulation of these JAX entry points was freed"):
         jax.block_until_ready(fns.step(jnp.zeros((1, 2, 16), jnp.float32), jnp.zeros((1, 3), jnp.float32)))
