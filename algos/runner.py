@@ -27,14 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import serialization
-from tqdm.auto import tqdm
 
 from algos import checkpoint as ckpt
 from algos import ppo
 from algos.policy_file import Policy, init_from
 from algos.rollout_group import MixedSizeGroup, RolloutGroup
 from newtoncarry.device_memory import peak_memory_gb
-from newtoncarry.logging import RunLogger
+from newtoncarry.logging import RunLogger, progress_bar
 from newtoncarry.metrics import walking_metrics
 
 
@@ -223,7 +222,7 @@ def train(
     samples_per_iter = config.num_steps * total_envs
     history: list[dict] = []
     logger = RunLogger(out_dir, resume_step=start if latest is not None else None)
-    bar = tqdm(range(start, start + iterations), disable=not progress, desc="ppo", unit="it")
+    bar = progress_bar(range(start, start + iterations), desc="ppo", unit="it", enabled=progress)
     t_start = time.perf_counter()
     try:
         for _ in bar:

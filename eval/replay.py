@@ -15,6 +15,8 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
+from newtoncarry.logging import progress_bar
+
 #: info entries the tools read (the rest, e.g. ``final_obs``, stays on the device)
 INFO_KEYS = ("command", "payload_lin_vel", "payload_ang_vel", "payload_force", "tracking", "done")
 
@@ -74,11 +76,10 @@ def replay(policy, env, steps: int, on_step: Callable[[int, dict, np.ndarray], N
     ``on_step(t, info, poses)``: world 0's :data:`INFO_KEYS` and ``reward/<term>`` entries as
     numpy, and :func:`body_poses` after the step (a world that ended is already reset there)."""
     import jax
-    from tqdm.auto import tqdm
 
     from scenarios.play import rollout
 
-    bar = tqdm(total=steps, desc=desc, unit="step", disable=not progress, leave=False)
+    bar = progress_bar(total=steps, desc=desc, unit="step", enabled=progress, leave=False)
 
     def step(t, info, terminated, truncated):
         wanted = {k: v for k, v in info.items() if k in INFO_KEYS or k.startswith("reward/")}

@@ -33,6 +33,7 @@ import sys
 import numpy as np
 
 from eval import conditions as C
+from newtoncarry.logging import progress_bar
 from eval.trace import (Trace, cost_of_transport, masked_max, rms, settle_summary, sim_failures, survival,
                         time_to_track, world_series)
 
@@ -60,7 +61,6 @@ class Suite:
         return eval_overrides(merged)
 
     def run(self, name: str, condition_overrides: list[dict], seconds: float, command, then=None, then_at=None):
-        from tqdm.auto import tqdm
 
         from eval.walking import schedule
         from scenarios.play import policy_env, rollout
@@ -69,7 +69,7 @@ class Suite:
         steps = int(round(seconds * self.time_scale / env.dt))
         at = (then_at or 0.0) * self.time_scale
         trace = Trace(env)
-        bar = tqdm(total=steps, desc=name, unit="step", leave=False, disable=not self.progress)
+        bar = progress_bar(total=steps, desc=name, unit="step", enabled=self.progress, leave=False)
 
         def on_step(t, info, terminated, truncated):
             trace(t, info, terminated, truncated)

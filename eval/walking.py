@@ -40,6 +40,7 @@ import time
 
 import numpy as np
 
+from newtoncarry.logging import progress_bar
 from newtoncarry.metrics import LEFT_TERRAIN, SWING_PEAK_SUM, SWINGS, TERMINATION, WALK_SUMS
 
 ENDED_BY = "ended_by/"
@@ -181,9 +182,7 @@ def walks(result: dict, min_distance_ratio: float = 0.7, max_rmse_share: float =
 
 
 def _progress(total: int, enabled: bool):
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, disable=not enabled, desc="eval", unit="step", leave=False)
+    return progress_bar(total=total, desc="eval", unit="step", enabled=enabled, leave=False)
 
 
 def schedule(first, then=None, then_at: float = 20.0, dt: float = 0.02):

@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import sys
 from typing import Mapping, Optional
 
 try:
@@ -98,6 +99,19 @@ class RunLogger:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def progress_bar(iterable=None, *, total=None, desc: str, unit: str, enabled: bool = True,
+                 leave: bool = True, stream=None):
+    """A tqdm bar for long work. Written to a file or pipe (a GPU call's log) instead of a
+    terminal, it redraws once every 30 s instead of ten times a second, so the log stays
+    readable."""
+    from tqdm.auto import tqdm
+
+    stream = sys.stderr if stream is None else stream
+    terminal = hasattr(stream, "isatty") and stream.isatty()
+    return tqdm(iterable, total=total, desc=desc, unit=unit, leave=leave, disable=not enabled,
+                file=stream, mininterval=0.1 if terminal else 30.0)
 
 
 def csv_value(v: float) -> str:

@@ -12,7 +12,7 @@ import pytest
 
 from algos import checkpoint as ckpt
 from algos import runner
-from newtoncarry.logging import RunLogger
+from newtoncarry.logging import RunLogger, progress_bar
 from tests.toy_env import FAST_COMPILE, MANY_ITERATIONS, ToyCarryEnv, fast_jit, tiny_config
 
 W, K = 32, 16  # envs, iterations of the straight run
@@ -222,6 +222,26 @@ def test_logged_values_keep_whole_counts_exact_and_six_digits_of_the_rest(tmp_pa
     for k, v in values.items():
         if k != "nan":
             assert float(row[k]) == pytest.approx(v, rel=5e-6)
+
+
+def test_a_progress_bar_written_to_a_log_file_redraws_rarely():
+    import io
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    def draws(stream):
+        bar = progress_bar(total=200, desc="eval", unit="step", stream=stream)
+        for _ in range(200):
+            bar.update(1)
+            bar.last_print_t -= 1.0  # as if a second had passed between steps
+        bar.close()
+        return stream.getvalue().count("\r")
+
+    # over 200 (simulated) seconds, a log gets a line each 30 s, a terminal a redraw each second
+    assert draws(io.StringIO()) <= 200 // 30 + 2
+    assert draws(Terminal()) > 100
 
 
 def test_an_observation_added_after_the_checkpoint_keeps_its_fresh_value():
