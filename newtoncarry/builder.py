@@ -99,8 +99,8 @@ def build_scene(cfg: ModelConfig, friction_floor: float = 0.5) -> Scene:
     device = wp.get_device(cfg.sim.device)
     team_builder, team = build_team(cfg.robot, cfg.team, gap=cfg.sim.contact_gap, device=device)
     terrain = build_terrain(cfg.terrain)
-    model = _build_model(cfg, team_builder, terrain, friction_floor, device)
     cells = not terrain.is_flat and cfg.sim.terrain_collider == "cells"
+    model = _build_model(cfg, team_builder, terrain, friction_floor, device, stand_in_heights=cells)
     solver = _build_solver(cfg, model, cells)
     layout = _build_layout(cfg, team_builder, team, model, solver)
     collider = None
@@ -112,7 +112,11 @@ def build_scene(cfg: ModelConfig, friction_floor: float = 0.5) -> Scene:
 
 
 def _build_model(cfg: ModelConfig, team_builder: newton.ModelBuilder, grid: TerrainGrid, friction_floor: float,
-                 device) -> newton.Model:
+                 device, stand_in_heights: bool = False) -> newton.Model:
+    """``stand_in_heights``: the terrain's geom is a 2 x 2 heightfield over the grid's extent and
+    height range. With the cell collider no solver reads the geom's samples, and Newton turns
+    every heightfield into a triangle mesh with a BVH (2 GB for the 6.9 M samples of the mixed
+    grid)."""
     scene = newton.ModelBuilder()
     newton.solvers.SolverMuJoCo.register_custom_attributes(scene)
     scene.replicate(team_builder, cfg.num_worlds)
@@ -124,7 +128,9 @@ def _build_model(cfg: ModelConfig, team_builder: newton.ModelBuilder, grid: Terr
         ny, nx = grid.heights.shape
         hx, hy = (nx - 1) * grid.spacing / 2, (ny - 1) * grid.spacing / 2
         lo, hi = float(grid.heights.min()), float(grid.heights.max())
-        hf = newton.Heightfield(data=grid.heights, nrow=ny, ncol=nx, hx=hx, hy=hy, min_z=lo, max_z=max(hi, lo + 1e-3))
+        data = np.array([[lo, hi], [hi, lo]], dtype=np.float32) if stand_in_heights else grid.heights
+        hf = newton.Heightfield(data=data, nrow=data.shape[0], ncol=data.shape[1], hx=hx, hy=hy, min_z=lo,
+                                max_z=max(hi, lo + 1e-3))
         center = wp.vec3(grid.origin[0] + hx, grid.origin[1] + hy, 0.0)
         scene.add_shape_heightfield(xform=wp.transform(center, wp.quat_identity()), heightfield=hf, cfg=ground)
     return scene.finalize(device=device)

@@ -200,6 +200,8 @@ def test_a_standing_team_holds_the_same_height_on_flat_cells_as_on_the_plane():
     cells, on_cells, cells_overflow = stand("rough")
     plane, on_plane, _ = stand("flat")
     assert cells.solver.mjw_model.opt.run_collision_detection is False  # MuJoCo's heightfield collider is off
+    # so the terrain's geom is a 2 x 2 stand-in: Newton meshes no 6.9 M-sample grid that nothing reads
+    assert [m.points.shape[0] for m in cells.model.heightfield_meshes] == [8]
     np.testing.assert_allclose(on_cells["base_pose"][..., 2], on_plane["base_pose"][..., 2], atol=0.003)
     np.testing.assert_allclose(on_cells["payload_pose"][:, 2], on_plane["payload_pose"][:, 2], atol=0.003)
     # the contacts keep MuJoCo geom ids: the read-out finds the feet carrying the team, nothing else
@@ -207,3 +209,14 @@ def test_a_standing_team_holds_the_same_height_on_flat_cells_as_on_the_plane():
     assert on_cells["base_contact"].max() == 0.0 and on_cells["leg_contact"].max() == 0.0
     assert on_cells["hinge_error"].max() < 0.005
     assert cells_overflow & 0b111111 == 0  # no dropped contacts or constraint rows
+
+
+def test_mujocos_heightfield_collider_gets_every_terrain_sample():
+    from newtoncarry.builder import build_scene
+
+    cfg = ModelConfig(team=TeamConfig(num_robots=2), num_worlds=1,
+                      terrain=TerrainConfig(kind="rough", num_levels=2, tile_size=6.0),
+                      sim=SimConfig(terrain_collider="mujoco"))
+    scene = build_scene(cfg)
+    ny, nx = scene.terrain.heights.shape
+    assert tuple(scene.solver.mj_model.hfield_nrow) == (ny,) and tuple(scene.solver.mj_model.hfield_ncol) == (nx,)
