@@ -33,9 +33,9 @@ import sys
 import numpy as np
 
 from eval import conditions as C
-from newtoncarry.logging import progress_bar
 from eval.trace import (Trace, cost_of_transport, masked_max, rms, settle_summary, sim_failures, survival,
                         time_to_track, world_series)
+from newtoncarry.logging import progress_bar
 
 TIMED_OVERRIDES = ("randomization.push_time", "episode_length")
 EXPERIMENTS = ("tracking", "disturbance", "generalization")
@@ -61,7 +61,6 @@ class Suite:
         return eval_overrides(merged)
 
     def run(self, name: str, condition_overrides: list[dict], seconds: float, command, then=None, then_at=None):
-
         from eval.walking import schedule
         from scenarios.play import policy_env, rollout
 
