@@ -258,6 +258,7 @@ def train(
                 reward=f"{metrics['rollout/reward_mean']:.3f}",
                 kl=f"{metrics['train/kl']:.4f}",
                 lr=f"{metrics['train/learning_rate']:.1e}",
+                refresh=False,  # shown at the bar's next redraw, so a log gets no line per iteration
             )
             if report_every and it % report_every == 0:
                 bar.write(report_line(it, metrics))  # its own line, not glued to the bar's

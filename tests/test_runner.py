@@ -166,6 +166,17 @@ def test_report_lines_stand_on_their_own_lines(tmp_path):
     assert sum(line.startswith("it 2: ") for line in lines) == 1
 
 
+def test_training_into_a_log_draws_its_bar_only_at_the_start_and_the_end(tmp_path):
+    import contextlib
+    import io
+
+    log = io.StringIO()
+    with contextlib.redirect_stderr(log):
+        runner.train(_env(), CONFIG, tmp_path, 6, seed=3, progress=True, compiler_options=MANY_ITERATIONS)
+    draws = [line for line in log.getvalue().replace("\r", "\n").splitlines() if line.startswith("ppo:")]
+    assert len(draws) == 2 and "6/6" in draws[-1], draws
+
+
 def test_a_report_line_shows_no_data_as_a_dash():
     line = runner.report_line(3, {"walk/xy_vel_rmse": float("nan"), "walk/swing_height_m": 0.0375,
                                   "perf/samples_per_s": 51234.4})
