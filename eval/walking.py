@@ -113,7 +113,7 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
         "by_speed": jnp.zeros((W, len(SPEED_EDGES) + 1, len(CLASS_SUMS))),
         "by_direction": jnp.zeros((W, len(DIRECTIONS), len(CLASS_SUMS)))}
     carry = {"sums": sums, "alive": jnp.ones(W, dtype=bool)}
-    bar = _progress(steps, progress)
+    bar = progress_bar(total=steps, desc="eval", unit="step", enabled=progress, leave=False)
 
     def count(t, info, terminated, truncated):
         carry["sums"], carry["alive"] = accumulate(carry["sums"], carry["alive"], info, terminated, truncated)
@@ -179,10 +179,6 @@ def walks(result: dict, min_distance_ratio: float = 0.7, max_rmse_share: float =
     ``max_rmse_share`` of a motionless team's, and no episode terminates."""
     return (result["distance_ratio"] >= min_distance_ratio and result["survival"] == 1.0
             and result["xy_vel_rmse"] <= max_rmse_share * result["xy_vel_rmse_motionless"])
-
-
-def _progress(total: int, enabled: bool):
-    return progress_bar(total=total, desc="eval", unit="step", enabled=enabled, leave=False)
 
 
 def schedule(first, then=None, then_at: float = 20.0, dt: float = 0.02):
