@@ -331,6 +331,9 @@ def versions() -> dict:
 def device_name(device) -> str:
     import warp as wp
 
+    from newtoncarry import warp_setup
+
+    warp_setup.init()  # else get_device initialises Warp with its banner before any simulation is built
     d = wp.get_device(device)
     return d.name if d.is_cuda else f"cpu ({platform.processor() or platform.machine()})"
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 from eval import bench
 from tests.toy_env import TINY_PPO_SET
@@ -53,3 +54,14 @@ def test_a_bad_team_size_is_one_line(capsys):
     with pytest.raises(SystemExit):
         bench.main(["--robots", "9", "--worlds", "2", "--device", "cpu"])
     assert "num_robots must be an integer in 2..6, got 9" in capsys.readouterr().err
+
+
+def test_naming_the_device_initialises_warp_quietly():
+    # a fresh interpreter: Warp prints its banner once, on whichever call initialises it first
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", "from eval.bench import device_name; print(device_name('cpu'))"],
+                         capture_output=True, text=True, check=True, env={**os.environ, "NEWTONCARRY_VERBOSE": "0"})
+    assert out.stdout.startswith("cpu (")
+    assert "initialized" not in out.stdout + out.stderr
