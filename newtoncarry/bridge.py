@@ -60,8 +60,8 @@ def _with_signature(func, params: list[tuple[str, object]]):
 
 
 class SimFunctions:
-    """JAX entry points of one :class:`TeamSim`. Create once per simulation; the caller keeps the
-    simulation alive (these hold it weakly)."""
+    """JAX entry points of one :class:`TeamSim`. Create once per simulation; the caller keeps this
+    object and the simulation alive (the registered callables hold both weakly)."""
 
     def __init__(self, sim: TeamSim, graph_mode: str | wp.JaxCallableGraphMode | None = None,
                  scratch_arena: bool | None = None, conditional_loop: bool | None = None):
@@ -98,12 +98,15 @@ class SimFunctions:
         self.readout_names = names
         self._output_dims = {name: arr.shape for name, arr in sim.readout.items()}
         self.arena = ScratchArena.for_device(sim.device) if scratch_arena else None
-        # Warp keeps every registered callable for the life of the process, so the bodies hold the
-        # simulation weakly: whoever owns it (the env) frees it, instead of every one ever built staying.
+        # Warp keeps every registered callable for the life of the process, so the bodies hold this
+        # object and the simulation weakly: whoever owns them (the env) frees both, the arena's
+        # scratch with them, instead of every one ever built staying.
         device = sim.device
+        this = weakref.ref(self)
 
         def current() -> TeamSim:
-            live = self._sim()
+            fns = this()
+            live = fns._sim() if fns is not None else None
             if live is None:
                 raise RuntimeError("the simulation of these JAX entry points was freed: keep its TeamSim "
                                    "(or the env that owns it) alive while they run")
@@ -112,8 +115,10 @@ class SimFunctions:
         @contextlib.contextmanager
         def scope():
             """This object's settings, for exactly the simulation work it runs."""
-            arena = self.arena.installed(device) if self.arena else contextlib.nullcontext()
-            with arena, current().solver_loop(conditional=conditional_loop):
+            live = current()  # first: a freed simulation is its one clear error
+            kept = this().arena
+            arena = kept.installed(device) if kept else contextlib.nullcontext()
+            with arena, live.solver_loop(conditional=conditional_loop):
                 yield
 
         # Compile every kernel eagerly (nothing may compile inside a graph capture) and, with
@@ -126,9 +131,10 @@ class SimFunctions:
         reset_body = "reset_body" if warp_captures else "reset"
 
         def run(body: str):
-            self.python_calls += 1
+            live = current()
+            this().python_calls += 1
             with scope():
-                getattr(current(), body)()
+                getattr(live, body)()
 
         def copy_out(outs):
             for dst, (_, src) in zip(outs, current().readout.items()):

@@ -229,3 +229,8 @@ def test_a_dropped_env_frees_its_simulation():
     assert sim() is None
     with pytest.raises(Exception, match="simulation of these JAX entry points was freed"):
         jax.block_until_ready(fns.step(jnp.zeros((1, 2, 16), jnp.float32), jnp.zeros((1, 3), jnp.float32)))
+    # nor do the callables Warp keeps hold the entry points (with the GPU's scratch arena, its blocks)
+    entry_points = weakref.ref(fns)
+    del fns
+    gc.collect()
+    assert entry_points() is None
