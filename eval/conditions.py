@@ -21,7 +21,9 @@ import math
 NOMINAL = {
     "model.team.payload_mass": "15", "randomization.payload_mass_range": "15,15",
     "randomization.friction_range": "0.8,0.8", "model.terrain.kind": "flat", "model.terrain.num_levels": "1",
-    "curriculum.initial_max_level": "0", "randomization.push_speed_range": "0,0", "randomization.push_time": "15",
+    # row 0 for every world, also for a policy whose own scenario starts its worlds higher
+    "curriculum.initial_max_level": "0", "curriculum.initial_min_level": "0",
+    "randomization.push_speed_range": "0,0", "randomization.push_time": "15",
     "randomization.push_direction": "horizontal", "episode_length": "30",
     "model.terrain.column_weights": "",  # a training mix of tile types does not fit one kind's columns
 }

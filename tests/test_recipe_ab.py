@@ -88,7 +88,7 @@ def test_an_arm_can_continue_its_own_line_while_the_others_start_from_the_common
         init_from_of([common, own], ["recipe"])
 
 
-@pytest.mark.parametrize("policy, message", [("policies/training/n4_rough_sigma0.1", "is a policy for N = 4 robots"),
+@pytest.mark.parametrize("policy, message", [("policies/n4_rough", "is a policy for N = 4 robots"),
                                              ("no/such/policy", "no policy folder")])
 def test_an_init_policy_that_cannot_start_an_arm_is_one_line_before_any_training(tmp_path, policy, message):
     from eval.recipe_ab import main

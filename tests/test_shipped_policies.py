@@ -18,7 +18,7 @@ SHIPPED = sorted(d for d in os.listdir(POLICIES_DIR) if os.path.exists(os.path.j
 
 
 def test_the_walking_policies_of_the_readme_are_committed():
-    assert "n2_flat" in SHIPPED
+    assert {"n2_flat", "n4_rough"} <= set(SHIPPED)
 
 
 @pytest.mark.parametrize("name", SHIPPED)

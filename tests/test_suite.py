@@ -167,14 +167,17 @@ def test_the_experiment_terrains_hold_the_tracking_run_and_quick_runs_keep_the_d
     assert C.TILE_SIZE not in quick.overrides(C.TRACKING["overrides"])
 
 
-def test_the_experiment_terrains_fit_a_policy_trained_on_a_weighted_mix_of_tile_types():
+def test_the_experiment_terrains_fit_a_policy_trained_on_a_weighted_mix_of_tile_types_and_high_rows():
     from eval import conditions as C
-    from newtoncarry.config import validate_model_config
+    from newtoncarry.config import validate_env_config
     from scenarios.teams import scenario
 
-    trained = {"model.terrain.column_weights": "1,3,1,1"}  # a mixed-terrain policy's own overrides
-    validate_model_config(scenario(robots=4, terrain="mixed", overrides=trained).model)
+    # policies/n4_rough's own overrides: a weighted mix of tile types, worlds started on rows 5-9
+    trained = {"model.terrain.column_weights": "1,3,1,1", "curriculum.initial_min_level": "5",
+               "curriculum.initial_max_level": "9"}
+    validate_env_config(scenario(robots=4, terrain="mixed", overrides=trained))
     for condition in (C.NOMINAL, C.ROUGH_10CM, C.terrain("stairs", stair_max_height=0.1)):
         cfg = scenario(robots=4, terrain="mixed", overrides=trained | condition)
-        validate_model_config(cfg.model)  # one column, equal shares: no error
+        validate_env_config(cfg)  # one column, equal shares, one start row: no error
         assert cfg.model.terrain.column_weights == ()
+        assert cfg.curriculum.initial_min_level == cfg.curriculum.initial_max_level
