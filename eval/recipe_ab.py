@@ -97,10 +97,12 @@ def train_command(arm: str, args, out: str) -> list[str]:
 
 
 def check_arms(args) -> None:
-    """Every arm's changes, and the evaluation's, name real config fields, and every ``--init-from``
+    """Every arm's changes, and the evaluation's, name real config fields with values they take
+    (the PPO side validated as ``scenarios.train`` validates it), and every ``--init-from``
     policy is one this team size can start from: one ``SystemExit`` line before any training
     starts, instead of each arm's process failing on its own."""
     from algos.policy_file import PolicyFileError, load_policy
+    from algos.ppo import validate_ppo_config
     from scenarios.teams import parse_overrides, scenario
     from scenarios.train import check_init_policy, ppo_config
 
@@ -119,7 +121,7 @@ def check_arms(args) -> None:
             env_set, ppo_set = ARMS[arm]
             scenario(robots=args.robots, terrain=args.terrain,
                      overrides=common_env | {k: str(v) for k, v in env_set.items()})
-            ppo_config(args.envs, "per_robot", common_ppo | {k: str(v) for k, v in ppo_set.items()})
+            validate_ppo_config(ppo_config(args.envs, "per_robot", common_ppo | {k: str(v) for k, v in ppo_set.items()}))
     except ValueError as e:
         raise SystemExit(f"eval.recipe_ab: {e}") from None
 

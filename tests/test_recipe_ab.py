@@ -55,6 +55,16 @@ def test_each_arm_is_one_train_command_with_its_overrides():
     assert set(ARMS) >= {"recipe", "table3", "ratio_per_robot", "feet_clearance"}
 
 
+def test_every_arm_names_real_config_fields_with_values_they_take(monkeypatch):
+    from eval.recipe_ab import check_arms
+
+    check_arms(type("Every", (Args,), {"arms": list(ARMS), "eval_conditions": {}}))  # no SystemExit
+    for change, message in (({"matmul_dtyp": "bfloat16"}, "matmul_dtyp"), ({"matmul_dtype": "bfloat61"}, "bfloat61")):
+        monkeypatch.setitem(ARMS, "typo", ({}, change))
+        with pytest.raises(SystemExit, match=message):
+            check_arms(type("Typo", (Args,), {"arms": ["typo"], "eval_conditions": {}}))
+
+
 def test_a_resumed_ab_continues_each_arm_in_its_own_folder():
     class Resumed(Args):
         init_from_of, resume = {"ent_coef0.0025": "policies/n2_flat"}, True
