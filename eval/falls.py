@@ -170,7 +170,7 @@ def measure(policy, worlds: int, device, seconds: float, overrides: dict, seed: 
 
     env = policy_env(policy, worlds, device, eval_overrides(overrides))
     recorder = FallRecorder(env)
-    walking = evaluate(policy, env, seconds, None, seed, on_step=recorder.on_step)
+    walking = evaluate(policy, env, seconds, None, seed, progress=True, on_step=recorder.on_step)  # minutes on a CPU
     return {"walking": walking, **recorder.summary()}
 
 

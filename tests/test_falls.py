@@ -13,10 +13,11 @@ SECONDS = 1.5
 KNOCKDOWN = ["--set", "randomization.push_speed_range=8,8", "--set", "randomization.push_time=0.1"]
 
 
-def test_a_pushed_team_falls_and_the_end_is_recorded(tiny_policy_dir, tmp_path):
+def test_a_pushed_team_falls_and_the_end_is_recorded(tiny_policy_dir, tmp_path, capsys):
     path = tmp_path / "falls.json"
     out = falls.main(["--policy", tiny_policy_dir, "--worlds", "2", "--seconds", str(SECONDS), "--device", "cpu",
                       *KNOCKDOWN, "--json", str(path)])
+    assert "eval:" in capsys.readouterr().err  # the rollout's progress bar (minutes at 64 worlds on a CPU)
     assert json.loads(path.read_text())["ends"] == out["ends"]
     for section in ("walking", "ends", "time_to_end_s", "base_contact_ends", "payload_tilt_deg", "base_height_m",
                     "swing_clearance_m", "device", "versions", "command"):
