@@ -30,7 +30,7 @@ call that compiles and warms it up. A piece is timed for one iteration's worth o
 ``--update-only --policy DIR`` times the update alone, with no simulator (it runs where Warp is
 absent): the rollout is ``SyntheticObsEnv``'s random observations shaped like DIR's policy, so
 only the ``update`` pieces and its memory mean anything; the PPO config is the policy's, then
-``--ppo-set``.
+``--ppo-set``. A set or decentralized policy is timed at any ``--robots N`` (default: its own).
 
 The fixed actions are N(0, std) draws at the policy's initial std, so the physics meets the
 load an untrained policy gives it (a standing team takes far fewer solver iterations, see
@@ -90,6 +90,14 @@ class SyntheticObsEnv:
         obs, end = self._obs(obs_key), jax.random.uniform(end_key, (self.num_envs,))
         reward = jax.random.normal(reward_key, (self.num_envs,))
         return key, obs, reward, end < 0.008, (end >= 0.008) & (end < 0.01), {"final_obs": obs}
+
+
+def team_shapes(env_info: dict, robots: int) -> tuple[dict, int]:
+    """A policy file's observation shapes and action width for a team of ``robots``: its
+    per-robot views (``[N, ...]``) and actions scale with N, the team-wide ones stay."""
+    n = int(env_info["num_robots"])
+    shapes = {k: (robots, *s[1:]) if len(s) >= 2 and s[0] == n else tuple(s) for k, s in env_info["obs_shapes"].items()}
+    return shapes, int(env_info["action_dim"]) // n * robots
 
 
 def median_seconds(fn: Callable, *args, repeats: int, before: Callable | None = None) -> float:
@@ -396,7 +404,9 @@ def table(out: dict) -> str:
 def main(argv=None, compiler_options: dict | None = None) -> dict:
     """``compiler_options`` go to every ``jax.jit`` (the tests cut CPU compile time with them)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--robots", type=int, default=4)
+    p.add_argument("--robots", type=int, default=None,
+                   help="team size N (default 4; with --update-only the policy's, another N for a set or "
+                   "decentralized policy)")
     p.add_argument("--worlds", type=int, default=2048)
     p.add_argument("--device", default=None, help="Warp device (cpu, cuda:0); default: Warp's default")
     p.add_argument("--repeats", type=int, default=5)
@@ -431,13 +441,17 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
             policy = load_policy(args.policy)
         except PolicyFileError as e:
             p.error(str(e))
-        env = SyntheticObsEnv(args.worlds, policy.meta["env"]["obs_shapes"], policy.meta["env"]["action_dim"])
+        robots = policy.num_robots if args.robots is None else args.robots
+        if robots != policy.num_robots and policy.config.network.policy_arch == "per_robot":
+            p.error(f"--robots {robots}: {args.policy} is the paper's network for N = {policy.num_robots} "
+                    "(another N needs a set or decentralized policy)")
+        env = SyntheticObsEnv(args.worlds, *team_shapes(policy.meta["env"], robots))
         try:
             config = ppo_config(args.worlds, "per_robot", overrides, base=policy.config)
-            ppo.validate_ppo_config(config, {policy.num_robots: args.worlds})
+            ppo.validate_ppo_config(config, {robots: args.worlds})
         except ValueError as e:
             p.error(str(e))
-        robots, device, graph_mode = policy.num_robots, jax.devices()[0].device_kind, None
+        device, graph_mode = jax.devices()[0].device_kind, None
     else:
         from eval.bench import device_name
         from newtoncarry.env import TeamCarryEnv
@@ -445,6 +459,7 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
 
         from newtoncarry.config import validate_env_config
 
+        args.robots = 4 if args.robots is None else args.robots
         try:
             env_cfg = scenario(robots=args.robots, envs=args.worlds, device=args.device)
             validate_env_config(env_cfg)

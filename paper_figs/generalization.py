@@ -15,6 +15,8 @@ import numpy as np
 from paper_figs.results_file import read_results, save_figure
 
 METRICS = (("survival", "survival", "RdYlGn", (0.0, 1.0)), ("xy_vel_rmse", "xy velocity RMSE [m/s]", "viridis", None))
+"""(cell key, panel title, colour map, colour limits or None) of each panel."""
+COST_OF_TRANSPORT = ("cost_of_transport", "cost of transport", "magma_r", None)
 
 
 def axis_values(grid: dict, factor: str, cells: list) -> list:
@@ -41,17 +43,18 @@ def pair_table(grid: dict, a: str, b: str, metric: str):
     return va, vb, table
 
 
-def plot_heatmaps(grid: dict, out_dir: str) -> list[str]:
+def plot_heatmaps(grid: dict, out_dir: str, metrics: tuple = METRICS) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patheffects import withStroke
 
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     for a, b in grid["pairs"]:
-        fig, axes = plt.subplots(1, len(METRICS), figsize=(5.5 * len(METRICS), 4))
-        for ax, (metric, title, cmap, limits) in zip(np.atleast_1d(axes), METRICS):
+        fig, axes = plt.subplots(1, len(metrics), figsize=(5.5 * len(metrics), 4))
+        for ax, (metric, title, cmap, limits) in zip(np.atleast_1d(axes), metrics):
             va, vb, table = pair_table(grid, a, b, metric)
             vmin, vmax = limits if limits else (None, None)
             image = ax.imshow(table, cmap=cmap, vmin=vmin, vmax=vmax, origin="lower", aspect="auto")
@@ -59,7 +62,7 @@ def plot_heatmaps(grid: dict, out_dir: str) -> list[str]:
                    yticklabels=[str(v) for v in va], xlabel=b, ylabel=a, title=title)
             for i, j in np.ndindex(table.shape):
                 ax.text(j, i, "-" if np.isnan(table[i, j]) else f"{table[i, j]:.2f}", ha="center", va="center",
-                        fontsize=8)
+                        fontsize=8, path_effects=[withStroke(linewidth=2, foreground="w")])  # legible on dark cells
             fig.colorbar(image, ax=ax)
         paths.append(save_figure(fig, os.path.join(out_dir, f"heatmap_{a}_x_{b}.png")))
     return paths

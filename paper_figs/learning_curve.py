@@ -19,12 +19,13 @@ import argparse
 import csv
 import math
 import os
+import re
 
 import numpy as np
 
 from newtoncarry.config import EnvConfig
 from newtoncarry.metrics import (DISTANCE_RATIO, WALKING_METRICS, XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE,
-                                 YAW_RMSE_MOTIONLESS)
+                                 YAW_RMSE_MOTIONLESS, team_size_prefix)
 from newtoncarry.rewards import motionless_tracking
 from scenarios.teams import SCENARIO_FILE, load_scenario
 
@@ -65,6 +66,24 @@ def terrain_level_series(path: str) -> dict[str, list[float]]:
     if not any(np.nan_to_num(v).any() for v in cols.values()):
         return {}
     return {("all tiles" if n == TERRAIN_LEVEL else n[len(TERRAIN_LEVEL) + 1:]): v for n, v in cols.items()}
+
+
+def team_size_series(path: str, metric: str) -> dict[int, list[float]]:
+    """``{N: per-iteration metric}`` for each team size of a mixed-size run (its
+    ``n<N>/<metric>`` columns); empty for a run of one size."""
+    with open(path) as f:
+        names = csv.DictReader(f).fieldnames or []
+    sizes = sorted(int(n[1:].split("/", 1)[0]) for n in names
+                   if re.fullmatch(r"n\d+/" + re.escape(metric), n))
+    cols = read_columns(path, [team_size_prefix(n) + metric for n in sizes])
+    return {n: cols[team_size_prefix(n) + metric] for n in sizes}
+
+
+def size_color(n: int):
+    """One colour per team size 2..6, apart from the pooled lines' blue, green and purple."""
+    import matplotlib
+
+    return matplotlib.colormaps["autumn"]((n - 2) / 5)
 
 
 def plot_defined(ax, x, y, *args, **kwargs):
@@ -115,6 +134,8 @@ def main(argv=None):
     plot_defined(ax, it, cols[XY_RMSE_MOTIONLESS], "--", color="tab:blue", lw=1, label="motionless team, xy")
     plot_defined(ax, it, cols[YAW_RMSE], color="tab:green", label="yaw-rate RMSE [rad/s]")
     plot_defined(ax, it, cols[YAW_RMSE_MOTIONLESS], "--", color="tab:green", lw=1, label="motionless team, yaw")
+    for n, rmse in team_size_series(args.metrics, XY_RMSE).items():  # a mixed-size run: each size's own
+        plot_defined(ax, it, rolling_median(rmse), ":", lw=1.2, color=size_color(n), label=f"xy, N = {n}")
     # log scale: a solver blow-up in one world (runs before the ``diverged`` termination) puts
     # an iteration at up to 10^9 m/s; the walking range stays readable under it
     ax.set_yscale("log")
@@ -122,7 +143,12 @@ def main(argv=None):
            title="velocity tracking error (finished episodes, median of 15 it.)")
     ax.legend(loc="upper right", fontsize=8)
     ax = axes[0, 1]
-    plot_defined(ax, it, cols[DISTANCE_RATIO], color="tab:purple")
+    plot_defined(ax, it, cols[DISTANCE_RATIO], color="tab:purple", label="all worlds")
+    sizes = team_size_series(args.metrics, DISTANCE_RATIO)
+    for n, ratio in sizes.items():
+        plot_defined(ax, it, rolling_median(ratio), ":", lw=1.2, color=size_color(n), label=f"N = {n}")
+    if sizes:
+        ax.legend(loc="upper left", fontsize=7)
     ax.axhline(1.0, color="k", ls=":", lw=1)
     ax.set(xlabel="PPO iteration", ylabel="distance along the command / commanded", ylim=(-0.1, 1.2),
            title="distance travelled against commanded (median of 15 it.)")

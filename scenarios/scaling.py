@@ -13,8 +13,9 @@ own N; the other cells say so. Sizes a policy did not train on are marked held o
 Per policy it also reports the samples its training took to reach the walking bar
 (``samples_to_bar``, from the ``metrics.csv`` beside the policy, where there is one).
 
-Writes ``scaling.json``, ``summary.md`` and per policy and terrain a heat map of survival and
-xy RMSE over N x payload mass (``<policy>_<terrain>/heatmap_robots_x_payload_mass_kg.png``).
+Writes ``scaling.json``, ``summary.md`` and per policy and terrain a heat map of survival, xy
+RMSE and cost of transport over N x payload mass (``paper_figs.scaling``, which redraws them from
+``scaling.json``: ``<policy>_<terrain>/heatmap_robots_x_payload_mass_kg.png``).
 """
 
 from __future__ import annotations
@@ -138,7 +139,7 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     from algos.policy_file import MAX_ROBOTS, MIN_ROBOTS, PolicyFileError
     from eval.bench import device_name, versions, write_json
-    from paper_figs.generalization import plot_heatmaps
+    from paper_figs.scaling import plot_scaling
 
     bad = [n for n in args.robots if not MIN_ROBOTS <= n <= MAX_ROBOTS] + [m for m in args.masses if m <= 0]
     if bad or args.worlds < 1 or args.seconds <= 0:
@@ -155,10 +156,7 @@ def main(argv=None) -> dict:
     write_json(os.path.join(args.out, "scaling.json"), result)
     with open(os.path.join(args.out, "summary.md"), "w") as f:
         f.write(summary_markdown(result))
-    for entry in result["policies"]:
-        for terrain, grid in entry["grids"].items():
-            name = os.path.basename(os.path.normpath(entry["policy"]))
-            plot_heatmaps(grid, os.path.join(args.out, f"{name}_{terrain}"))
+    plot_scaling(result, args.out)
     print(f"wrote {args.out}: scaling.json, summary.md, heat maps", file=sys.stderr)
     return result
 

@@ -94,6 +94,20 @@ def test_learning_curve_plots_the_terrain_level_per_tile_type_and_skips_flat_run
     assert out.stat().st_size > 10_000
 
 
+def test_learning_curve_draws_each_team_size_of_a_mixed_run(tmp_path):
+    from paper_figs import learning_curve
+
+    mixed = tmp_path / "metrics.csv"  # n2/walk/xy_vel_rmse_motionless must not count as a size's rmse
+    mixed.write_text("step,walk/xy_vel_rmse,n2/walk/xy_vel_rmse,n2/walk/xy_vel_rmse_motionless,n6/walk/xy_vel_rmse\n"
+                     "1,0.4,0.5,0.6,0.3\n2,0.2,0.25,0.6,\n")
+    series = learning_curve.team_size_series(str(mixed), "walk/xy_vel_rmse")
+    assert list(series) == [2, 6] and series[2] == [0.5, 0.25]
+    assert series[6][0] == 0.3 and series[6][1] != series[6][1]  # an iteration without episodes: NaN
+    one_size = tmp_path / "one.csv"
+    one_size.write_text("step,walk/xy_vel_rmse\n1,0.4\n")
+    assert learning_curve.team_size_series(str(one_size), "walk/xy_vel_rmse") == {}
+
+
 def test_learning_curve_names_a_missing_or_empty_metrics_file(tmp_path, capsys):
     from paper_figs import learning_curve
 

@@ -94,6 +94,21 @@ def test_update_only_needs_a_readable_policy(tmp_path, capsys):
     assert "--update-only and --policy go together" in capsys.readouterr().err
 
 
+def test_update_only_shapes_a_set_policys_batch_for_another_team_size(capsys):
+    """A set policy's update is timed at any N (its per-robot views and actions scale with N, the
+    payload's stays); the paper's network only at its own N, said in one line."""
+    from algos.policy_file import load_policy
+
+    env_info = load_policy("policies/training/set_mixed").meta["env"]  # trained on 2, 4, 6; N = 2 by default
+    shapes, action_dim = profile_iteration.team_shapes(env_info, 6)
+    assert shapes == {"height_scan": (6, 24, 12), "payload": (6,), "robot_anchor": (6, 3), "robots": (6, 58)}
+    assert action_dim == 6 * 16
+    assert profile_iteration.team_shapes(env_info, 2) == ({k: tuple(v) for k, v in env_info["obs_shapes"].items()}, 32)
+    with pytest.raises(SystemExit):
+        profile_iteration.main(["--update-only", "--policy", "policies/n2_flat", "--robots", "4"])
+    assert "--robots 4: policies/n2_flat is the paper's network for N = 2" in capsys.readouterr().err
+
+
 def test_a_bad_team_size_or_split_is_one_line_before_building(capsys):
     with pytest.raises(SystemExit):
         profile_iteration.main(["--robots", "9", "--worlds", "2", "--device", "cpu"])

@@ -49,3 +49,26 @@ def test_samples_to_bar_is_the_first_window_whose_medians_clear_it(tmp_path):
     # a policy initialised from another: the 30000 samples before this log's 50 iterations count
     assert scaling.samples_to_bar(str(path), 1000, samples_total=80000) == 58000.0
     assert scaling.samples_to_bar(str(tmp_path / "none.csv"), 1000) is None
+
+
+def test_the_figure_script_redraws_every_policys_heat_maps_with_cost_of_transport(tmp_path):
+    """``paper_figs.scaling`` reads only ``scaling.json``: one figure per policy and terrain, with a
+    third panel (cost of transport) next to the suite's survival and xy RMSE."""
+    import struct
+    from pathlib import Path
+
+    from paper_figs import scaling as figures
+
+    paths = figures.main(["eval/results/scaling_set_mixed_cpu_w8/scaling.json", "--out", str(tmp_path)])
+    assert sorted(Path(p).relative_to(tmp_path).parts[0] for p in paths) == [
+        "n2_flat_flat", "n4_rough_flat", "set_mixed_flat"]
+
+    def png_width(path):
+        with open(path, "rb") as f:
+            return struct.unpack(">I", f.read(24)[16:20])[0]
+
+    from paper_figs.generalization import plot_heatmaps
+
+    result = json.loads(open("eval/results/scaling_set_mixed_cpu_w8/scaling.json").read())
+    (two_panels,) = plot_heatmaps(result["policies"][0]["grids"]["flat"], str(tmp_path / "suite_style"))
+    assert png_width(paths[0]) > 1.4 * png_width(two_panels)  # three panels of the same width against two

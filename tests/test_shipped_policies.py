@@ -28,3 +28,16 @@ def test_a_shipped_policy_tracks_a_fixed_command_on_the_cpu(name):
     result = evaluate(policy, env, seconds=12.0, command_at=schedule((0.5, 0.0, 0.0), (0.0, 0.3, 0.0), 6.0, env.dt))
     assert walks(result), result
     assert result["sim_failures"] == 0.0
+
+
+def test_the_set_policy_in_training_walks_at_a_team_size_it_never_saw():
+    """``policies/training/set_mixed`` trained on N = 2, 4 and 6 (not yet past its own bar, so it
+    is not under ``policies/``); the same parameters carry three robots' team, a size it never
+    saw, through the same fixed command."""
+    policy = load_policy(os.path.join(POLICIES_DIR, "training", "set_mixed"))
+    assert policy.team_sizes == [2, 4, 6]
+    env = policy_env(policy, envs=4, device="cpu", overrides=eval_overrides({}), robots=3)
+    assert env.num_robots == 3 and env.action_dim == 3 * 16
+    result = evaluate(policy, env, seconds=12.0, command_at=schedule((0.5, 0.0, 0.0), (0.0, 0.3, 0.0), 6.0, env.dt))
+    assert walks(result), result
+    assert result["sim_failures"] == 0.0

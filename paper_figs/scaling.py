@@ -1,0 +1,36 @@
+"""Heat maps of the scaling study from ``scenarios.scaling``'s ``scaling.json``: per policy and
+terrain, survival, xy velocity RMSE and cost of transport over team size x payload mass.
+
+    python -m paper_figs.scaling eval/results/scaling_set_mixed_cpu_w8/scaling.json \
+        --out eval/results/scaling_set_mixed_cpu_w8
+
+Writes ``<policy>_<terrain>/heatmap_robots_x_payload_mass_kg.png`` (a cell a policy cannot run,
+another N for the paper's one-N network, shows "-").
+"""
+
+from __future__ import annotations
+
+import os
+
+from paper_figs.generalization import COST_OF_TRANSPORT, METRICS, plot_heatmaps
+from paper_figs.results_file import read_results
+
+
+def plot_scaling(result: dict, out_dir: str) -> list[str]:
+    paths = []
+    for entry in result["policies"]:
+        name = os.path.basename(os.path.normpath(entry["policy"]))
+        for terrain, grid in entry["grids"].items():
+            paths += plot_heatmaps(grid, os.path.join(out_dir, f"{name}_{terrain}"), METRICS + (COST_OF_TRANSPORT,))
+    return paths
+
+
+def main(argv=None) -> list[str]:
+    result, out = read_results(argv, __doc__, "scaling.json")
+    paths = plot_scaling(result, out)
+    print("wrote " + ", ".join(paths))
+    return paths
+
+
+if __name__ == "__main__":
+    main()
