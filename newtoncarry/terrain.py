@@ -65,9 +65,11 @@ class TerrainGrid:
         return (nx - 1) * self.spacing, (ny - 1) * self.spacing
 
     def height_at(self, x, y) -> np.ndarray:
-        """Bilinear height at world points (numpy; the device version is the height scan)."""
-        fx = np.clip((np.asarray(x) - self.origin[0]) / self.spacing, 0.0, self.heights.shape[1] - 1.000001)
-        fy = np.clip((np.asarray(y) - self.origin[1]) / self.spacing, 0.0, self.heights.shape[0] - 1.000001)
+        """Bilinear height at world points (numpy; the device version is the height scan); points
+        off the grid take its edge's height."""
+        # float64: in float32 the clip's bound rounds up to the last sample, one past the last cell
+        fx = np.clip((np.asarray(x, np.float64) - self.origin[0]) / self.spacing, 0.0, self.heights.shape[1] - 1.000001)
+        fy = np.clip((np.asarray(y, np.float64) - self.origin[1]) / self.spacing, 0.0, self.heights.shape[0] - 1.000001)
         i, j = np.floor(fy).astype(int), np.floor(fx).astype(int)
         ty, tx = fy - i, fx - j
         h = self.heights

@@ -76,6 +76,18 @@ def test_default_impratio_stops_the_loaded_feet_from_creeping():
     assert soft > 0.03 and stiff < 0.015  # MuJoCo's default lets the team sink several cm in 2 s
 
 
+def test_the_height_off_the_grid_is_its_edges_also_for_float32_points():
+    """A team that walks off the terrain reads the edge's height (eval.falls reads float32
+    positions from the device; in float32 the edge clip rounded onto the last sample and indexed
+    one past the grid)."""
+    grid = build_terrain(TerrainConfig(kind="rough", num_levels=2, tile_size=6.0, seed=1))
+    width, depth = grid.extent
+    far = np.array([grid.origin[0] + width + 50.0], np.float32), np.array([grid.origin[1] + depth + 50.0], np.float32)
+    assert grid.height_at(*far) == pytest.approx(grid.heights[-1, -1], abs=1e-6)
+    assert grid.height_at(np.float32(grid.origin[0] - 9.0), np.float32(grid.origin[1] - 9.0)) == pytest.approx(
+        grid.heights[0, 0], abs=1e-6)
+
+
 def test_terrain_tiles_have_specified_statistics():
     cfg = TerrainConfig(kind="mixed", num_levels=3, tile_size=6.0, seed=1)
     grid = build_terrain(cfg)
