@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 
-from paper_figs.results_file import live_series, read_results, save_figure
+from paper_figs.results_file import draw_from_results, live_series, save_figure
 
 
 def plot_push(run: dict, path: str) -> str:
@@ -37,11 +37,12 @@ def plot_push(run: dict, path: str) -> str:
     return save_figure(fig, path)
 
 
+def plot_pushes(results: dict, out_dir: str) -> list[str]:
+    return [plot_push(r, os.path.join(out_dir, f"fig7_8_{r['name']}.png")) for r in results["runs"]]
+
+
 def main(argv=None) -> list[str]:
-    results, out = read_results(argv, __doc__, "disturbance.json")
-    paths = [plot_push(r, os.path.join(out, f"fig7_8_{r['name']}.png")) for r in results["runs"]]
-    print("wrote " + ", ".join(paths))
-    return paths
+    return draw_from_results(argv, __doc__, "disturbance.json", plot_pushes)
 
 
 if __name__ == "__main__":

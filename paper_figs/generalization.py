@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from paper_figs.results_file import read_results, save_figure
+from paper_figs.results_file import draw_from_results, save_figure
 
 METRICS = (("survival", "survival", "RdYlGn", (0.0, 1.0)), ("xy_vel_rmse", "xy velocity RMSE [m/s]", "viridis", None))
 """(cell key, panel title, colour map, colour limits or None) of each panel."""
@@ -69,10 +69,7 @@ def plot_heatmaps(grid: dict, out_dir: str, metrics: tuple = METRICS) -> list[st
 
 
 def main(argv=None) -> list[str]:
-    results, out = read_results(argv, __doc__, "generalization.json")
-    paths = plot_heatmaps(results, out)
-    print("wrote " + ", ".join(paths))
-    return paths
+    return draw_from_results(argv, __doc__, "generalization.json", plot_heatmaps)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,15 @@ def read_results(argv, doc: str, name: str) -> tuple[dict, str]:
         return json.load(f), args.out
 
 
+def draw_from_results(argv, doc: str, name: str, draw) -> list[str]:
+    """A figure script's main: ``draw(results, out folder)`` on the results file named on the
+    command line; prints and returns the figures' paths."""
+    results, out = read_results(argv, doc, name)
+    paths = draw(results, out)
+    print("wrote " + ", ".join(paths))
+    return paths
+
+
 def save_figure(fig, path: str) -> str:
     import matplotlib.pyplot as plt
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 
 from paper_figs.generalization import COST_OF_TRANSPORT, METRICS, plot_heatmaps
-from paper_figs.results_file import read_results
+from paper_figs.results_file import draw_from_results
 
 
 def plot_scaling(result: dict, out_dir: str) -> list[str]:
@@ -26,10 +26,7 @@ def plot_scaling(result: dict, out_dir: str) -> list[str]:
 
 
 def main(argv=None) -> list[str]:
-    result, out = read_results(argv, __doc__, "scaling.json")
-    paths = plot_scaling(result, out)
-    print("wrote " + ", ".join(paths))
-    return paths
+    return draw_from_results(argv, __doc__, "scaling.json", plot_scaling)
 
 
 if __name__ == "__main__":
