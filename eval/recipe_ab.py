@@ -137,16 +137,18 @@ def pack(arm: str, run_dir: str, export: str) -> None:
     os.replace(tmp, os.path.join(export, f"{arm}.tgz"))
 
 
-def training_tail(metrics_csv: str, tail: int) -> dict:
+def training_tail(metrics_csv: str, tail: int, prefix: str = "") -> dict:
     """Median of the walking metrics (and episode length, entropy, throughput) over the last
-    ``tail`` logged iterations, with the iteration and sample counts reached."""
+    ``tail`` logged iterations, with the iteration and sample counts reached. ``prefix``: one
+    team size's own walking, episode and entropy columns of a mixed-size run
+    (``newtoncarry.metrics.team_size_prefix``); the throughput stays pooled."""
     import numpy as np
 
     from newtoncarry.metrics import WALKING_METRICS
     from paper_figs.learning_curve import read_columns
 
-    keys = (*WALKING_METRICS, "episode/length_s@done", "train/entropy", "perf/samples_per_s",
-            "perf/peak_memory_gb")
+    keys = (*(prefix + k for k in (*WALKING_METRICS, "episode/length_s@done", "train/entropy")),
+            "perf/samples_per_s", "perf/rollout_time_s", "perf/update_time_s", "perf/peak_memory_gb")
     cols = read_columns(metrics_csv, ["step", "perf/total_samples", *keys])
     if not cols["step"]:
         return {}
