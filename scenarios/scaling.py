@@ -11,7 +11,9 @@ error, tilt, cost of transport), with the team size as one more ``EnvConfig`` ov
 own N; the other cells say so. Sizes a policy did not train on are marked held out.
 
 Per policy it also reports the samples its training took to reach the walking bar
-(``samples_to_bar``, from the ``metrics.csv`` beside the policy, where there is one).
+(``samples_to_bar``, from the ``metrics.csv`` beside the policy, where there is one), and for
+each decentralized policy the cost of decentralization: its xy RMSE and survival in every cell
+against the best centralized policy's in the same cell (``decentralization_cost``).
 
 Writes ``scaling.json``, ``summary.md`` and per policy and terrain a heat map of survival, xy
 RMSE and cost of transport over N x payload mass (``paper_figs.scaling``, which redraws them from
@@ -98,8 +100,32 @@ def study(policy_dirs: list[str], robots: list[int], masses: list[float], terrai
                                                      policy.config.num_steps * policy.config.num_envs,
                                                      policy.meta.get("progress", {}).get("samples_total")),
                     "samples_trained": policy.meta.get("progress", {}).get("samples_total"), "grids": grids})
-    return {"condition": spec, "robots": robots, "masses": masses, "terrains": terrains, "worlds": worlds,
-            "policies": out}
+    result = {"condition": spec, "robots": robots, "masses": masses, "terrains": terrains, "worlds": worlds,
+              "policies": out}
+    return result | {"decentralization_cost": decentralization_cost(result)}
+
+
+def decentralization_cost(result: dict) -> list[dict]:
+    """Every cell a decentralized policy ran in, against the centralized policy with the lowest
+    xy RMSE in that cell (same terrain, N and payload mass, same worlds and seed): positive
+    ``xy_rmse_cost`` and negative ``survival_cost`` mean decentralization costs."""
+    def measured(p):
+        return {(t, c["factors"]["robots"], c["factors"]["payload_mass_kg"]): c
+                for t, g in p["grids"].items() for c in g["cells"] if "unsupported" not in c}
+
+    central = [(p["policy"], measured(p)) for p in result["policies"] if p["arch"] != "decentralized"]
+    rows = []
+    for p in (p for p in result["policies"] if p["arch"] == "decentralized"):
+        for key, cell in measured(p).items():
+            rivals = [(c[key]["xy_vel_rmse"], name, c[key]) for name, c in central if key in c]
+            if not rivals:
+                continue
+            rmse, name, best = min(rivals, key=lambda r: r[0])
+            rows.append({"policy": p["policy"], "against": name, "terrain": key[0], "robots": key[1],
+                         "payload_mass_kg": key[2], "xy_vel_rmse": cell["xy_vel_rmse"], "against_xy_vel_rmse": rmse,
+                         "xy_rmse_cost": cell["xy_vel_rmse"] - rmse, "survival": cell["survival"],
+                         "against_survival": best["survival"], "survival_cost": cell["survival"] - best["survival"]})
+    return rows
 
 
 def summary_markdown(result: dict) -> str:
@@ -122,6 +148,14 @@ def summary_markdown(result: dict) -> str:
                 lines.append(f"| {p['policy']} | {terrain} | {n} | {f['payload_mass_kg']:g} | {fmt(c['survival'])} "
                              f"| {fmt(c['xy_vel_rmse'])} | {fmt(c['xy_vel_rmse_motionless'])} "
                              f"| {fmt(c['cost_of_transport'])} |")
+    if result.get("decentralization_cost"):
+        lines += ["", "Cost of decentralization: each decentralized policy against the best centralized one "
+                  "in the same cell.", "", "| policy | against | terrain | N | payload [kg] | xy RMSE [m/s] "
+                  "| against | difference | survival | against | difference |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['policy']} | {r['against']} | {r['terrain']} | {r['robots']} | {r['payload_mass_kg']:g} "
+                  f"| {fmt(r['xy_vel_rmse'])} | {fmt(r['against_xy_vel_rmse'])} | {r['xy_rmse_cost']:+.3f} "
+                  f"| {fmt(r['survival'])} | {fmt(r['against_survival'])} | {r['survival_cost']:+.2f} |"
+                  for r in result["decentralization_cost"]]
     return "\n".join(lines) + "\n"
 
 

@@ -72,3 +72,31 @@ def test_the_figure_script_redraws_every_policys_heat_maps_with_cost_of_transpor
     result = json.loads(open("eval/results/scaling_set_mixed_cpu_w8/scaling.json").read())
     (two_panels,) = plot_heatmaps(result["policies"][0]["grids"]["flat"], str(tmp_path / "suite_style"))
     assert png_width(paths[0]) > 1.4 * png_width(two_panels)  # three panels of the same width against two
+
+
+def test_the_cost_of_decentralization_is_against_the_best_centralized_policy_per_cell():
+    def cell(n, kg, rmse, survival):
+        return {"factors": {"robots": n, "payload_mass_kg": kg, "terrain": "flat"}, "xy_vel_rmse": rmse,
+                "survival": survival, "held_out": n != 4, "xy_vel_rmse_motionless": 0.5, "cost_of_transport": 1.0}
+
+    def policy(name, arch, cells):
+        return {"policy": name, "arch": arch, "trained_sizes": [4], "samples_to_bar": None, "samples_trained": None,
+                "grids": {"flat": {"cells": cells}}}
+
+    unsupported = {"factors": {"robots": 3, "payload_mass_kg": 5.0, "terrain": "flat"}, "unsupported": "N = 4 only",
+                   "held_out": True}
+    result = {"policies": [
+        policy("set", "set", [cell(4, 5.0, 0.15, 0.9), cell(3, 5.0, 0.20, 0.8)]),
+        policy("per_n", "per_robot", [cell(4, 5.0, 0.12, 1.0), unsupported]),
+        policy("dec", "decentralized", [cell(4, 5.0, 0.18, 0.75), cell(3, 5.0, 0.17, 0.85),
+                                        cell(6, 5.0, 0.3, 0.5)]),  # N = 6: no centralized cell, no row
+    ]}
+    rows = {r["robots"]: r for r in scaling.decentralization_cost(result)}
+    assert sorted(rows) == [3, 4]
+    assert rows[4]["against"] == "per_n" and rows[4]["xy_rmse_cost"] == pytest.approx(0.06)
+    assert rows[4]["survival_cost"] == pytest.approx(-0.25)
+    # at N = 3 the one-N policy declined, so the set policy is the centralized reference
+    assert rows[3]["against"] == "set" and rows[3]["xy_rmse_cost"] == pytest.approx(-0.03)
+    result["decentralization_cost"] = list(rows.values())
+    assert "| dec | per_n | flat | 4 | 5 | 0.18 | 0.12 | +0.060 | 0.75 | 1 | -0.25 |" in scaling.summary_markdown(
+        result)
