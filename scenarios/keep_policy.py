@@ -2,7 +2,7 @@
 --policy-out``), copied with a compact ``metrics.csv``, its ``scenario.json`` and its learning
 curve, and the training's last iterations printed per team size.
 
-    python -m scenarios.keep_policy /work/.device/4/set_mixed policies/training/set_mixed \
+    python -m scenarios.keep_policy /work/.device/7/set_mixed policies/set_mixed \
         [--title "..."] [--tail 20]
 
 A mixed-size run logs every term under each size's prefix (408 columns for N = 2, 4, 6); the

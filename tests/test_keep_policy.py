@@ -21,19 +21,19 @@ def test_a_sizes_reward_terms_go_and_its_walking_columns_and_every_pooled_one_st
 
 def test_keeping_the_set_policy_rebuilds_its_committed_folder(tmp_path, capsys):
     dest = tmp_path / "set_mixed"
-    out = keep_policy.main(["policies/training/set_mixed", str(dest)])
-    with open("policies/training/set_mixed/metrics.csv") as f:
+    out = keep_policy.main(["policies/set_mixed", str(dest)])
+    with open("policies/set_mixed/metrics.csv") as f:
         committed = list(csv.reader(f))
     with open(dest / "metrics.csv") as f:
         assert list(csv.reader(f)) == committed  # already compact: nothing more goes
     assert out["columns"] == len(committed[0])
     assert json.loads((dest / "scenario.json").read_text())["robots"] == [2, 4, 6]  # not the policy's default N
     assert (dest / "learning_curve.png").stat().st_size > 10_000
-    assert (dest / "policy.msgpack").read_bytes() == open("policies/training/set_mixed/policy.msgpack", "rb").read()
-    # the training table of eval/results/recipe/README.md, "The set policy's first run"
-    assert out["tails"]["N = 2"]["n2/walk/xy_vel_rmse"] == pytest.approx(0.169, abs=5e-4)
-    assert out["tails"]["N = 6"]["n6/walk/distance_ratio"] == pytest.approx(0.912, abs=5e-4)
-    assert "N = 4: walk/xy_vel_rmse 0.137" in capsys.readouterr().out
+    assert (dest / "policy.msgpack").read_bytes() == open("policies/set_mixed/policy.msgpack", "rb").read()
+    # the training table of eval/results/recipe/README.md, "Run 2 of the set policy"
+    assert out["tails"]["N = 2"]["n2/walk/xy_vel_rmse"] == pytest.approx(0.163, abs=5e-4)
+    assert out["tails"]["N = 6"]["n6/walk/distance_ratio"] == pytest.approx(0.914, abs=5e-4)
+    assert "N = 4: walk/xy_vel_rmse 0.130" in capsys.readouterr().out
 
 
 def test_a_one_size_policy_keeps_its_own_scenario_and_a_missing_log_is_one_line(tmp_path, capsys):

@@ -99,7 +99,7 @@ def test_update_only_shapes_a_set_policys_batch_for_another_team_size(capsys):
     payload's stays); the paper's network only at its own N, said in one line."""
     from algos.policy_file import load_policy
 
-    env_info = load_policy("policies/training/set_mixed").meta["env"]  # trained on 2, 4, 6; N = 2 by default
+    env_info = load_policy("policies/set_mixed").meta["env"]  # trained on 2, 4, 6; N = 2 by default
     shapes, action_dim = profile_iteration.team_shapes(env_info, 6)
     assert shapes == {"height_scan": (6, 24, 12), "payload": (6,), "robot_anchor": (6, 3), "robots": (6, 58)}
     assert action_dim == 6 * 16

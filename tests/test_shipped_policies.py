@@ -1,5 +1,5 @@
 """The committed policies walk: each one directly under ``policies/`` (``policies/training/``
-holds warm starts that do not walk yet), loaded on the CPU, carries the payload at a fixed
+holds runs short of their bars), loaded on the CPU, carries the payload at a fixed
 command (0.5 m/s forward, then 0.3 m/s sideways) and clears ``eval.walking.walks``'s bar. An
 untrained policy fails the same bar (``tests/test_walking_eval.py``)."""
 
@@ -18,7 +18,7 @@ SHIPPED = sorted(d for d in os.listdir(POLICIES_DIR) if os.path.exists(os.path.j
 
 
 def test_the_walking_policies_of_the_readme_are_committed():
-    assert {"n2_flat", "n4_rough"} <= set(SHIPPED)
+    assert {"n2_flat", "n4_rough", "set_mixed", "decentralized_n4"} <= set(SHIPPED)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -30,11 +30,11 @@ def test_a_shipped_policy_tracks_a_fixed_command_on_the_cpu(name):
     assert result["sim_failures"] == 0.0
 
 
-def test_the_set_policy_in_training_walks_at_a_team_size_it_never_saw():
-    """``policies/training/set_mixed`` trained on N = 2, 4 and 6 (not yet past its own bar, so it
-    is not under ``policies/``); the same parameters carry three robots' team, a size it never
-    saw, through the same fixed command."""
-    policy = load_policy(os.path.join(POLICIES_DIR, "training", "set_mixed"))
+def test_the_set_policy_walks_at_a_team_size_it_never_saw():
+    """``policies/set_mixed`` trained on N = 2, 4 and 6 (the test above plays it at N = 2); the
+    same parameters carry three robots' team, a size it never saw, through the same fixed
+    command."""
+    policy = load_policy(os.path.join(POLICIES_DIR, "set_mixed"))
     assert policy.team_sizes == [2, 4, 6]
     env = policy_env(policy, envs=4, device="cpu", overrides=eval_overrides({}), robots=3)
     assert env.num_robots == 3 and env.action_dim == 3 * 16
