@@ -111,7 +111,7 @@ class NetworkConfig:
     """Dense / im2col-conv matmuls of actor and critic: ``"float32"`` or ``"bfloat16"`` (bf16
     operands, float32 parameters, accumulation and outputs)."""
     critic_scan: str = "own"
-    """Height-scan latents of the per_robot arch's critic: ``"own"`` (its own CNNs, the paper's
+    """Height-scan latents of the critic (every arch): ``"own"`` (its own CNNs, the paper's
     identical networks) or ``"actor"`` (the actor's latents, with no gradient from the value loss:
     the CNNs are the update's cost, so half the CNN work; ``eval/results/README.md``)."""
 
@@ -403,14 +403,16 @@ def make_networks(
     return Networks(*functions, action_dim, encoder_mode)
 
 
-def critic_on_actor_latents(init, actor_apply, critic_apply, encoders: "ScanEncoders"):
+def critic_on_actor_latents(init, actor_apply, critic_apply, encoders: "ScanEncoders",
+                            encoder_path: tuple[str, ...] = ACTOR_ENCODER_PATH):
     """``(init, actor_apply, critic_apply)`` whose critic reads the actor's scan latents,
-    recomputed from its parameters (one jitted loss computes them once: XLA merges the two
-    identical forward passes) and held out of the value loss's gradient by ``stop_gradient``."""
+    recomputed from its parameters at ``encoder_path`` (one jitted loss computes them once: XLA
+    merges the two identical forward passes) and held out of the value loss's gradient by
+    ``stop_gradient``."""
 
     def latents(params: Params, obs: Obs) -> jax.Array:
         scans = obs["height_scan"]
-        encoder_params = functools.reduce(lambda tree, name: tree[name], ACTOR_ENCODER_PATH, params["actor"])
+        encoder_params = functools.reduce(lambda tree, name: tree[name], encoder_path, params["actor"])
         flat = encoders.apply({"params": encoder_params}, scans.reshape(-1, *scans.shape[-3:]))
         return lax.stop_gradient(flat.reshape(*scans.shape[:-2], -1))
 

@@ -181,10 +181,8 @@ def make_networks_from_config(config: PPOConfig, action_dim: int) -> Networks:
     sizes = dict(init_log_std=net.init_log_std, hidden_sizes=net.hidden_sizes, latent_dim=net.latent_dim,
                  conv_channels=net.conv_channels, conv_impl=net.conv_impl, matmul_dtype=net.matmul_dtype)
     if net.policy_arch in set_networks.SET_ARCHS:
-        if net.critic_scan != "own":
-            raise ValueError(f"critic_scan={net.critic_scan!r} is built for the per_robot network only")
         return set_networks.make_set_networks(action_dim, net.policy_arch, net.set_mixing, net.set_layers,
-                                              net.set_heads, **sizes)
+                                              net.set_heads, critic_scan=net.critic_scan, **sizes)
     if net.policy_arch != "per_robot":
         raise ValueError(f"policy_arch must be one of {POLICY_ARCHS}, got {net.policy_arch!r}")
     return make_networks(action_dim, encoder_mode=net.encoder_mode, critic_scan=net.critic_scan, **sizes)

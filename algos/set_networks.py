@@ -39,7 +39,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from algos.networks import Networks, Obs, ScanEncoders, actor_critic_functions
+from algos.networks import (CRITIC_SCANS, SCAN_LATENTS, Networks, Obs, ScanEncoders, actor_critic_functions,
+                            critic_on_actor_latents)
 from newtoncarry.joints import NUM_JOINTS
 
 SET_ARCHS = ("set", "decentralized")
@@ -69,10 +70,11 @@ def team_inputs(obs: Obs) -> tuple[tuple[int, ...], dict, jax.Array]:
     """``(batch_shape, inputs, mask)``: every input with its batch dims flattened to one
     (``[B, ...]``), the absent robots' inputs zeroed, and the mask ``[B, N]`` bool."""
     batch_shape = obs["payload"].shape[:-1]
-    flat = {k: obs[k].reshape(-1, *obs[k].shape[len(batch_shape):]) for k in OBS_KEYS}
+    latents = (SCAN_LATENTS,) if SCAN_LATENTS in obs else ()  # the actor's, for a critic_scan="actor" critic
+    flat = {k: obs[k].reshape(-1, *obs[k].shape[len(batch_shape):]) for k in OBS_KEYS + latents}
     b, n = flat["robots"].shape[:2]
     mask = obs[MASK_KEY].reshape(b, n).astype(bool) if MASK_KEY in obs else jnp.ones((b, n), bool)
-    for k in ROBOT_INPUTS:
+    for k in ROBOT_INPUTS + latents:
         # Whatever a padding slot holds (even NaN) must not reach a present robot.
         x = flat[k]
         flat[k] = jnp.where(mask.reshape(b, n, *(1,) * (x.ndim - 2)), x, 0.0)
@@ -112,12 +114,17 @@ class _TeamHead(nn.Module):
     mixing: str = "attention"
     mixing_layers: int = 2
     num_heads: int = 4
+    encode_scans: bool = True
+    """False: no CNN of its own; the scan latents come in as ``obs[SCAN_LATENTS]`` (``critic_scan="actor"``)."""
 
     def tokens(self, obs: Obs) -> tuple[tuple[int, ...], jax.Array, jax.Array]:
         """``(batch_shape, tokens [B, N, d], mask [B, N])``: one encoder for every robot, then mixing."""
         batch_shape, inputs, mask = team_inputs(obs)
         robots, payload = inputs["robots"], inputs["payload"]
-        latents = ScanEncoders("shared", self.conv_channels, self.latent_dim, self.conv_impl)(inputs["height_scan"])
+        if self.encode_scans:
+            latents = scan_encoders(self.conv_channels, self.latent_dim, self.conv_impl)(inputs["height_scan"])
+        else:
+            latents = inputs[SCAN_LATENTS]
         shared = jnp.broadcast_to(payload[:, None, :], (*robots.shape[:2], payload.shape[-1]))
         x = jnp.concatenate([robots, latents, inputs["robot_anchor"], shared], axis=-1)
         for size in self.hidden_sizes:
@@ -125,6 +132,15 @@ class _TeamHead(nn.Module):
         for _ in range(self.mixing_layers):
             x = MixingBlock(self.mixing, self.num_heads)(x, mask)
         return batch_shape, nn.LayerNorm()(x), mask
+
+
+def scan_encoders(conv_channels, latent_dim: int, conv_impl: str) -> ScanEncoders:
+    """The one CNN every robot's scan goes through (the actor's, and the critic's unless it reads the actor's)."""
+    return ScanEncoders("shared", tuple(conv_channels), latent_dim, conv_impl)
+
+
+#: where linen puts the actor's CNN in its parameters (``critic_scan="actor"`` reads it there)
+ACTOR_ENCODER_PATH = ("ScanEncoders_0",)
 
 
 class SetActor(_TeamHead):
@@ -160,15 +176,20 @@ def make_set_networks(
     set_layers: int = 2,
     set_heads: int = 4,
     init_log_std: float = 0.0,
+    critic_scan: str = "own",
     **sizes,
 ) -> Networks:
     """Build a set or decentralized actor-critic. ``action_dim`` (``16 N`` of the training team)
-    is recorded only: the same parameters act for any N. ``sizes``: ``hidden_sizes``,
-    ``latent_dim``, ``conv_channels``, ``conv_impl`` as for ``networks.make_networks``."""
+    is recorded only: the same parameters act for any N. ``critic_scan``: as for
+    ``networks.make_networks`` (``"actor"``: the critic reads the actor's scan latents, held out
+    of the value loss's gradient). ``sizes``: ``hidden_sizes``, ``latent_dim``,
+    ``conv_channels``, ``conv_impl`` as for ``networks.make_networks``."""
     if policy_arch not in SET_ARCHS:
         raise ValueError(f"policy_arch must be one of {SET_ARCHS}, got {policy_arch!r}")
     if set_mixing not in SET_MIXINGS:
         raise ValueError(f"set_mixing must be one of {SET_MIXINGS}, got {set_mixing!r}")
+    if critic_scan not in CRITIC_SCANS:
+        raise ValueError(f"critic_scan must be one of {CRITIC_SCANS}, got {critic_scan!r}")
     if action_dim % ROBOT_ACTIONS:
         raise ValueError(f"action_dim must be {ROBOT_ACTIONS} per robot, got {action_dim}")
     if sizes.pop("matmul_dtype", "float32") != "float32":
@@ -179,6 +200,10 @@ def make_set_networks(
     # Decentralized: no mixing block in the actor, so no path from a teammate's inputs to an action.
     actor_layers = set_layers if policy_arch == "set" else 0
     actor = SetActor(init_log_std=init_log_std, **dict(head_kw, mixing_layers=actor_layers))
-    critic = SetCritic(**head_kw)
-    return Networks(*actor_critic_functions(actor, critic, OBS_KEYS), action_dim, "shared", obs_keys=OBS_KEYS,
-                    optional_obs_keys=(MASK_KEY,), per_robot_keys=PER_ROBOT_KEYS)
+    critic = SetCritic(**dict(head_kw, encode_scans=critic_scan == "own"))
+    functions = actor_critic_functions(actor, critic, OBS_KEYS)
+    if critic_scan == "actor":
+        encoders = scan_encoders(actor.conv_channels, actor.latent_dim, actor.conv_impl)
+        functions = critic_on_actor_latents(*functions, encoders, ACTOR_ENCODER_PATH)
+    return Networks(*functions, action_dim, "shared", obs_keys=OBS_KEYS, optional_obs_keys=(MASK_KEY,),
+                    per_robot_keys=PER_ROBOT_KEYS)

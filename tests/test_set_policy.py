@@ -141,3 +141,31 @@ def test_a_set_policy_file_saved_for_two_robots_acts_for_three_and_six(trained, 
         policy.check_observations(_obs(7))
     with pytest.raises(PolicyFileError, match="expects robot_anchor of shape"):
         policy.check_observations(dict(_obs(3), robot_anchor=np.zeros((2, 3, 2))))
+
+
+@pytest.mark.parametrize("arch", ["set", "decentralized"])
+def test_a_set_critic_on_the_actors_scan_latents_has_no_cnn_and_leaves_the_actor_as_it_is(arch):
+    """``critic_scan="actor"`` for the set archs: the actor is unchanged, the critic has no CNN,
+    reads the actor's latents (its value moves when they do) under the same masking and
+    permutation rules, and sends no value gradient into the actor."""
+    import jax.numpy as jnp
+
+    own, on_actor = (ppo.make_networks_from_config(tiny_config(policy_arch=arch, critic_scan=c), 32)
+                     for c in ("own", "actor"))
+    p, q = (fast_jit(nets.init)(jax.random.PRNGKey(0), _obs(2)) for nets in (own, on_actor))
+    assert "ScanEncoders_0" in p["critic"] and "ScanEncoders_0" not in q["critic"]
+    assert jax.tree.structure(p["actor"]) == jax.tree.structure(q["actor"])
+    obs = _obs(3, seed=5)
+    np.testing.assert_array_equal(on_actor.actor(q, obs)[0], own.actor(q, obs)[0])
+    critic = fast_jit(on_actor.critic)
+    value = np.asarray(critic(q, obs))
+    nudged = {**q, "actor": {**q["actor"], "ScanEncoders_0": jax.tree.map(lambda x: 1.5 * x, q["actor"]["ScanEncoders_0"])}}
+    assert not np.allclose(critic(nudged, obs), value)
+    perm = np.array([2, 0, 1])
+    np.testing.assert_allclose(critic(q, dict(obs, **{k: obs[k][:, perm] for k in ROBOT_INPUTS})), value,
+                               rtol=1e-5, atol=1e-6)
+    padded = np.asarray(critic(q, _padded({3: obs}, 5, np.nan)))  # NaN scans in the padding stay out
+    np.testing.assert_allclose(padded, value, rtol=1e-5, atol=1e-6)
+    grads = fast_jit(jax.grad(lambda q: on_actor.critic(q, obs).sum()))(q)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads["actor"]))
+    assert any(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(grads["critic"]))
