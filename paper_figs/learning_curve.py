@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gzip
 import math
 import os
 import re
@@ -45,7 +46,8 @@ COLUMNS = ["step", "tracking", "rollout/reward_mean", "curriculum/command_level"
 
 def read_columns(path: str, names: list[str]) -> dict[str, list[float]]:
     out = {n: [] for n in names}
-    with open(path) as f:
+    # results committed beside a run's evaluation keep its log gzipped (metrics.csv.gz)
+    with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
         for row in csv.DictReader(f):
             for n in names:
                 value = row.get(n, "")

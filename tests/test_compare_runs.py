@@ -1,0 +1,94 @@
+"""paper_figs.compare_runs on two tiny synthetic metrics files (no simulation)."""
+
+from __future__ import annotations
+
+import csv
+import gzip
+
+import numpy as np
+import pytest
+
+from paper_figs.compare_runs import main, samples_axis
+
+ITERATIONS = 30
+LAST = 20  # the table's medians are over the last 20 iterations
+
+
+def last_twenty(early: float, median: float, outlier: float) -> list[float]:
+    """10 early values, then 20 whose median is ``median`` (11 at it, 9 outliers above), so a
+    median over the wrong rows gives another number."""
+    return [early] * (ITERATIONS - LAST) + [median] * 11 + [outlier] * 9
+
+
+def write_metrics(path, columns: dict[str, list[float]]):
+    rows = [{"step": i + 1, "perf/total_samples": 1000 * (i + 1)} | {k: v[i] for k, v in columns.items()}
+            for i in range(ITERATIONS)]
+    opener = gzip.open if str(path).endswith(".gz") else open
+    with opener(path, "wt", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return str(path)
+
+
+@pytest.fixture
+def two_runs(tmp_path):
+    plain = write_metrics(tmp_path / "plain.csv", {
+        "walk/xy_vel_rmse": last_twenty(0.5, 0.123, 0.4), "walk/xy_vel_rmse_motionless": [0.6] * ITERATIONS,
+        "walk/yaw_rate_rmse": last_twenty(0.3, 0.087, 0.2), "walk/yaw_rate_rmse_motionless": [0.25] * ITERATIONS,
+        "episode/length_s@done": last_twenty(10.0, 27.5, 29.0), "train/value_loss": [1e-3] * ITERATIONS,
+        "train/entropy": np.linspace(70, 72, ITERATIONS).tolist(), "train/clip_frac": [0.2] * ITERATIONS,
+        "perf/update_time_s": last_twenty(2.0, 1.111, 1.5), "perf/samples_per_s": last_twenty(900, 4321, 5000),
+        "curriculum/terrain_level": np.linspace(3, 4, ITERATIONS).tolist()})
+    # the gzipped one logs neither yaw-rate RMSE nor terrain levels: those curves are skipped
+    gzipped = write_metrics(tmp_path / "fast.csv.gz", {
+        "walk/xy_vel_rmse": last_twenty(0.5, 0.234, 0.4), "walk/xy_vel_rmse_motionless": [0.6] * ITERATIONS,
+        "episode/length_s@done": last_twenty(10.0, 26.5, 29.0), "train/value_loss": [2e-3] * ITERATIONS,
+        "train/entropy": [71.0] * ITERATIONS, "train/clip_frac": [0.1] * ITERATIONS,
+        "perf/update_time_s": last_twenty(2.0, 0.777, 0.9), "perf/samples_per_s": last_twenty(900, 8765, 9000)})
+    return plain, gzipped
+
+
+def table_row(stdout: str, label: str) -> list[str]:
+    return next(line.split() for line in stdout.splitlines() if line.split()[:1] == [label])
+
+
+def test_figure_and_table(two_runs, tmp_path, capsys):
+    plain, gzipped = two_runs
+    out = tmp_path / "figs" / "curves.png"
+    main([f"recipe={plain}", f"bf16={gzipped}", "--out", str(out), "--title", "test", "--window", "5"])
+    assert out.stat().st_size > 10_000
+    stdout = capsys.readouterr().out
+    # arm, iterations, samples [M], xy, xy still, yaw, yaw still, length, update, samples/s, terrain
+    assert table_row(stdout, "recipe") == ["recipe", "30", "0.03", "0.123", "0.600", "0.087", "0.250", "27.5",
+                                           "1.111", "4321", "3.67"]
+    assert table_row(stdout, "bf16") == ["bf16", "30", "0.03", "0.234", "0.600", "-", "-", "26.5", "0.777",
+                                         "8765", "-"]
+
+
+def test_resumed_logs_count_from_their_first_row():
+    fresh = {"perf/total_samples": np.array([10.0, 20.0, 30.0]) * 1e6}
+    resumed = {"perf/total_samples": np.array([500.0, 510.0, 520.0]) * 1e6}
+    x, label = samples_axis({"fresh": fresh, "resumed": resumed})
+    assert x["resumed"].tolist() == [0.0, 10.0, 20.0] and x["fresh"].tolist() == [0.0, 10.0, 20.0]
+    assert "since" in label
+    x, label = samples_axis({"fresh": fresh})
+    assert x["fresh"].tolist() == [10.0, 20.0, 30.0] and label == "samples [M]"
+
+
+@pytest.mark.parametrize("case", ["no_equals", "missing_file", "no_columns", "duplicate_label", "not_gzip"])
+def test_bad_input_is_one_line_and_exit_2(case, two_runs, tmp_path, capsys):
+    plain, _ = two_runs
+    unrelated = tmp_path / "other.csv"
+    unrelated.write_text("foo,bar\n1,2\n")
+    fake_gz = tmp_path / "plain_text.csv.gz"
+    fake_gz.write_text("step,perf/total_samples\n1,2\n")
+    runs = {"no_equals": [plain], "missing_file": ["a=" + str(tmp_path / "nowhere.csv")],
+            "no_columns": [f"a={plain}", f"b={unrelated}"], "duplicate_label": [f"a={plain}", f"a={plain}"],
+            "not_gzip": [f"a={fake_gz}"]}[case]
+    with pytest.raises(SystemExit) as e:
+        main(runs + ["--out", str(tmp_path / "x.png")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "error" in err
+    assert not (tmp_path / "x.png").exists()
