@@ -64,6 +64,10 @@ class PPOConfig:
     """Minibatches per epoch; T * W must be divisible by it (and by it * devices)."""
     update_epochs: int = 5
     """Passes over the rollout batch per iteration."""
+    gradient_chunks: int = 1
+    """Split each minibatch's gradient into this many equal sequential chunks whose gradients are
+    averaged: the same update for less peak memory at large W (the activations of one chunk
+    live at a time); 1 = off. Every size's per-device minibatch must divide by it."""
     gamma: float = 0.99
     """Discount factor γ."""
     gae_lambda: float = 0.95
@@ -445,9 +449,10 @@ def make_loss(config: PPOConfig, networks: Networks) -> Callable:
 def validate_ppo_config(config: PPOConfig, worlds_per_size=None, num_devices: int = 1) -> None:
     """One clear ``ValueError`` for a PPO config that cannot train: a count or rate out of range,
     unknown network options, or (with ``worlds_per_size``, ``{N: W_N}``) a rollout batch
-    ``T * W_N`` that does not split into the minibatches over ``num_devices``."""
+    ``T * W_N`` that does not split into the minibatches over ``num_devices`` and their
+    ``gradient_chunks``."""
     c = config
-    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs"):
+    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "gradient_chunks"):
         if getattr(c, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
     if not (0.0 < c.gamma <= 1.0 and 0.0 <= c.gae_lambda <= 1.0):
@@ -462,15 +467,20 @@ def validate_ppo_config(config: PPOConfig, worlds_per_size=None, num_devices: in
     make_networks_from_config(c, 16)  # the network modules check their own options when built
     for n, worlds in (worlds_per_size or {}).items():
         check_minibatch_split(c.num_steps * worlds, c.num_minibatches, num_devices,
-                              f"T*W = {c.num_steps}*{worlds} (team size {n})")
+                              f"T*W = {c.num_steps}*{worlds} (team size {n})", c.gradient_chunks)
 
 
-def check_minibatch_split(count: int, num_minibatches: int, num_devices: int, what: str) -> None:
+def check_minibatch_split(count: int, num_minibatches: int, num_devices: int, what: str,
+                          gradient_chunks: int = 1) -> None:
     """``ValueError`` unless ``count`` samples split into ``num_minibatches`` minibatches whose
-    size is a multiple of ``num_devices``."""
+    size is a multiple of ``num_devices``, and each device's share into ``gradient_chunks``."""
     if count % num_minibatches or (count // num_minibatches) % num_devices:
         raise ValueError(f"{what} must split into {num_minibatches} minibatches whose size is a multiple "
                          f"of the {num_devices} devices")
+    per_device = count // num_minibatches // num_devices
+    if per_device % gradient_chunks:
+        raise ValueError(f"{what}: a minibatch of {per_device} samples per device does not split into "
+                         f"gradient_chunks={gradient_chunks} equal chunks")
 
 
 def check_team_sizes(config: PPOConfig, sizes) -> None:
@@ -566,10 +576,32 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
 
     With ``axis_name`` the function must run under ``shard_map`` with ``batch`` sharded along W
     (see ``shard_update``); ``W`` is then the per-device env count.
+
+    ``config.gradient_chunks`` K > 1 takes each minibatch's gradient (a device's share of it) as
+    the mean over K equal chunks in a ``lax.scan``, after its advantages are normalized: the same
+    step with one chunk's activations in memory; K = 1 is the plain gradient, no scan.
     """
     tx = make_optimizer(config)
-    num_mb = config.num_minibatches
+    num_mb, num_chunks = config.num_minibatches, config.gradient_chunks
     grad_fn = jax.value_and_grad(make_pooled_loss(config, networks), has_aux=True)
+
+    def minibatch_grad(params, normalizer, minibatches: dict, advantages: dict):
+        """``grad_fn`` on the minibatch, or the mean of its values and gradients over
+        ``gradient_chunks`` equal chunks run one after the other: every loss and aux term is a
+        mean over samples (each size chunked alike, so the pooled weights B_N / B stay), so the
+        mean over chunks is the minibatch's, with one chunk's activations alive at a time."""
+        if num_chunks == 1:
+            return grad_fn(params, normalizer, minibatches, advantages)
+        chunks = jax.tree.map(lambda x: x.reshape(num_chunks, x.shape[0] // num_chunks, *x.shape[1:]),
+                              (minibatches, advantages))
+
+        def add_chunk(total, chunk):
+            return jax.tree.map(jnp.add, total, grad_fn(params, normalizer, *chunk)), None
+
+        shapes = jax.eval_shape(grad_fn, params, normalizer, *jax.tree.map(lambda x: x[0], chunks))
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        total, _ = lax.scan(add_chunk, zeros, chunks)
+        return jax.tree.map(lambda x: x / num_chunks, total)
 
     def update(ts: TrainState, batch):
         batches = batch if isinstance(batch, dict) else {None: batch}
@@ -585,7 +617,8 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
             samples = jax.tree.map(lambda x: lax.all_gather(x, axis_name, axis=1, tiled=True), samples)
         num_samples = {n: s.ret.size for n, s in samples.items()}
         for n, count in num_samples.items():
-            check_minibatch_split(count, num_mb, num_devices, f"T*W={count}{'' if n is None else f' (team size {n})'}")
+            check_minibatch_split(count, num_mb, num_devices, f"T*W={count}{'' if n is None else f' (team size {n})'}",
+                                  num_chunks)
 
         def minibatch_step(carry, idx):
             params, opt_state, lr = carry
@@ -598,7 +631,7 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
                 # Per size: team returns differ in scale between team sizes, pooled moments would
                 # shift gradient weight to the size with the wider spread beyond its sample share.
                 advantages[n] = losses.normalize_advantages(adv, axis_name) if config.normalize_advantage else adv
-            (_, (aux, aux_by_size)), grads = grad_fn(params, ts.normalizer, minibatches, advantages)
+            (_, (aux, aux_by_size)), grads = minibatch_grad(params, ts.normalizer, minibatches, advantages)
             if axis_name is not None:
                 # Equal shard sizes: mean of per-device mean-loss gradients = full-minibatch gradient.
                 grads = lax.pmean(grads, axis_name)

@@ -16,9 +16,11 @@ env is reset on resume (training continues, but not bit-identically).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import re
 import time
 import warnings
 from typing import Callable, Optional
@@ -198,6 +200,8 @@ def train(
     with open(os.path.join(out_dir, "config.json"), "w") as f:
         json.dump(run_info, f, indent=2, sort_keys=True)
 
+    robots = list(sizes) if sizes is not None else envs[0].num_robots
+    out_of_memory_in = lambda stage: one_line_out_of_memory(stage, config, robots)  # noqa: E731
     if mesh is None:
         update = jit(ppo.make_update(config, networks))
     else:
@@ -227,11 +231,13 @@ def train(
     try:
         for _ in bar:
             t0 = time.perf_counter()
-            ts, env_states, obs, batch, rollout_metrics = group.rollout(ts, env_states, obs)
-            jax.block_until_ready(batch)
+            with out_of_memory_in("rollout"):
+                ts, env_states, obs, batch, rollout_metrics = group.rollout(ts, env_states, obs)
+                jax.block_until_ready(batch)
             t1 = time.perf_counter()
-            ts, update_metrics = update(ts, batch)
-            jax.block_until_ready(ts)
+            with out_of_memory_in("PPO update"):
+                ts, update_metrics = update(ts, batch)
+                jax.block_until_ready(ts)
             t2 = time.perf_counter()
 
             it = int(ts.iteration)
@@ -277,6 +283,41 @@ def train(
 
 class TrainingDiverged(RuntimeError):
     """The update produced non-finite parameters or losses; the run stopped without saving them."""
+
+
+class OutOfDeviceMemory(RuntimeError):
+    """JAX ran out of device memory in the rollout or the update; the message is one line that
+    says where, at what size, and what to try (``out_of_memory_line``)."""
+
+
+def out_of_memory_line(exc: BaseException, stage: str, worlds: int, robots, gradient_chunks: int = 1,
+                       worlds_flag: str = "--envs") -> Optional[str]:
+    """One line for an XLA ``RESOURCE_EXHAUSTED`` error in ``stage`` ("rollout", "PPO update"), None
+    for any other error. ``robots``: N, or the team sizes of a mixed run. Only the update's
+    activations shrink with ``gradient_chunks`` and bf16 matmuls, so the rollout's line offers
+    fewer worlds alone. It starts with XLA's "Out of memory", which log readers look for
+    (``eval.recipe_ab.failure_line``), and fits the sweep table's 200 characters."""
+    message = str(exc)
+    if "RESOURCE_EXHAUSTED" not in message:
+        return None
+    size = re.search(r"allocate (\d[\d.]*\s*[KMGT]?i?B)", message)
+    teams = ",".join(map(str, robots)) if isinstance(robots, (list, tuple)) else robots
+    levers = "" if stage == "rollout" else (f"--ppo-set gradient_chunks={2 * gradient_chunks} (same update, less "
+                                             "memory), network.matmul_dtype=bfloat16, or ")
+    return (f"Out of memory in the {stage} at W={worlds}, N={teams}"
+            f"{f' (allocating {size.group(1)})' if size else ''}: try {levers}fewer worlds ({worlds_flag})")
+
+
+@contextlib.contextmanager
+def one_line_out_of_memory(stage: str, config: ppo.PPOConfig, robots):
+    """Re-raise XLA's out-of-memory error inside the block as ``OutOfDeviceMemory`` (one line)."""
+    try:
+        yield
+    except jax.errors.JaxRuntimeError as e:
+        line = out_of_memory_line(e, stage, config.num_envs, robots, config.gradient_chunks)
+        if line is None:
+            raise
+        raise OutOfDeviceMemory(line) from e
 
 
 def check_finite(iteration: int, metrics: dict, last_saved: Optional[int], params_finite: bool = True) -> None:

@@ -298,6 +298,20 @@ def bench_ppo(env, ppo_overrides=(), iterations=3):
             "samples_per_s": samples / (roll + upd)}
 
 
+def section_error(section: str, exc: Exception, args) -> str:
+    """What a failed section records: the exception, or for the ppo section out of device memory
+    the training CLI's one line with what to try (``algos.runner.out_of_memory_line``)."""
+    if section == "ppo":
+        from algos.runner import out_of_memory_line
+        from scenarios.train import parse_overrides
+
+        chunks = int(parse_overrides(list(args.ppo_overrides)).get("gradient_chunks", 1))
+        line = out_of_memory_line(exc, "PPO iteration", args.worlds, args.robots, chunks, worlds_flag="--worlds")
+        if line is not None:
+            return line
+    return f"{type(exc).__name__}: {exc}"
+
+
 def bench_mixed(worlds, repeats, device):
     from newtoncarry.config import ModelConfig, SimConfig, TeamConfig
     from newtoncarry.sim import TeamSim
@@ -390,7 +404,8 @@ def main(argv=None) -> dict:
                else "python -m eval.bench " + " ".join(argv),
                "robots": args.robots, "worlds": args.worlds, "device": device_name(device), "versions": versions(),
                "substeps": model_cfg.sim.substeps, "dt": model_cfg.sim.dt,
-               "solver_iterations": model_cfg.sim.iterations, "ls_iterations": model_cfg.sim.ls_iterations}
+               "solver_iterations": model_cfg.sim.iterations, "ls_iterations": model_cfg.sim.ls_iterations,
+               "ppo_overrides": list(args.ppo_overrides)}
     t0 = time.perf_counter()
     env = TeamCarryEnv(EnvConfig(model=model_cfg))
     results["build_s"] = time.perf_counter() - t0
@@ -411,7 +426,7 @@ def main(argv=None) -> dict:
         except ImportError as exc:
             log(name, {"skipped": f"{exc}"})
         except Exception as exc:  # noqa: BLE001
-            log(name, {"error": f"{type(exc).__name__}: {exc}"})
+            log(name, {"error": section_error(name, exc, args)})
 
     few = max(2, args.repeats // 4)
     run("physics", bench_physics, sim, args.repeats)

@@ -32,6 +32,11 @@ absent): the rollout is ``SyntheticObsEnv``'s random observations shaped like DI
 only the ``update`` pieces and its memory mean anything; the PPO config is the policy's, then
 ``--ppo-set``. A set or decentralized policy is timed at any ``--robots N`` (default: its own).
 
+``--memory-only --policy DIR`` runs nothing: it lowers and compiles that update from abstract
+inputs (no batch is allocated, so any W compiles on a small machine) and writes XLA's
+``memory_analysis`` of the program (``update_memory``: argument, output, temp and generated-code
+bytes); on the CPU that is XLA:CPU's buffer assignment, which differs from the GPU's.
+
 The fixed actions are N(0, std) draws at the policy's initial std, so the physics meets the
 load an untrained policy gives it (a standing team takes far fewer solver iterations, see
 ``eval.bench``); ``physics`` and ``env_step`` start every call from the simulator state the
@@ -44,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import math
 import os
 import sys
@@ -337,6 +343,29 @@ def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -
     }
 
 
+MEMORY_FIELDS = ("argument", "output", "alias", "temp", "generated_code")
+
+
+def update_memory(env, config, networks, jit: Callable) -> dict:
+    """XLA's memory analysis of ``ppo.make_update``'s program for ``env``'s batch, compiled from
+    ``jax.eval_shape`` stand-ins: nothing is allocated or run. ``total_bytes`` is argument + output
+    + temp + generated code - alias (the outputs written into donated arguments)."""
+    import jax
+    import jax.numpy as jnp
+
+    from algos import ppo
+
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    env_state, obs = jax.eval_shape(env.reset, key)
+    ts = jax.eval_shape(lambda k, o: ppo.init_train_state(k, config, networks, o), key, obs)
+    batch = jax.eval_shape(ppo.make_rollout(env, config, networks), ts, env_state, obs)[3]
+    t0 = time.perf_counter()
+    stats = jit(ppo.make_update(config, networks)).lower(ts, batch).compile().memory_analysis()
+    out = {f"{name}_bytes": int(getattr(stats, f"{name}_size_in_bytes")) for name in MEMORY_FIELDS}
+    out["total_bytes"] = sum(out[f"{n}_bytes"] for n in MEMORY_FIELDS if n != "alias") - out["alias_bytes"]
+    return {**out, "compile_s": time.perf_counter() - t0}
+
+
 def shares(it: dict, roll: dict | None, upd: dict) -> dict:
     """Each piece over the whole it belongs to (E x M minibatch gradients and optimizer steps);
     with no ``roll`` (``--update-only``), the update's pieces only."""
@@ -414,10 +443,16 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
                    help="override a PPOConfig field as scenarios.train does (repeatable)")
     p.add_argument("--update-only", action="store_true",
                    help="time the update alone on random observations shaped like --policy's (no simulator)")
-    p.add_argument("--policy", default=None, help="with --update-only: the policy folder whose shapes and PPO "
-                   "config to use (its parameters are not used)")
+    p.add_argument("--memory-only", action="store_true",
+                   help="compile --policy's update for --worlds from abstract inputs and write XLA's memory "
+                   "analysis of it (nothing runs)")
+    p.add_argument("--policy", default=None, help="with --update-only or --memory-only: the policy folder whose "
+                   "shapes and PPO config to use (its parameters are not used)")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
+    if args.memory_only and args.policy is None:
+        p.error("--memory-only needs --policy")
+    args.update_only = args.update_only or args.memory_only  # the same synthetic batch, compiled only
     if args.update_only != (args.policy is not None):
         p.error("--update-only and --policy go together")
 
@@ -475,14 +510,22 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
            "jax_device": jax.devices()[0].device_kind, "versions": versions(), "graph_mode": graph_mode,
            "update_only": args.update_only, "repeats": args.repeats, "ppo": config.to_dict(), "build_s": build_s,
            "host_reads": HOST_READS}
-    iteration, state = profile_iterations(env, config, networks, args.repeats, jit)
-    out.update(iteration)
-    if not args.update_only:
-        out["rollout"] = profile_rollout(env, config, networks, state, args.repeats, jit)
-    out["update"] = profile_update(config, networks, state, args.repeats, jit)
-    out["shares"] = shares(out["iteration"], out.get("rollout"), out["update"])
-    out["memory"] = peak_memory()
-    print(table(out), flush=True)
+    if args.memory_only:
+        out.update(memory_only=True, update_memory=update_memory(env, config, networks, jit))
+        if jax.devices()[0].platform == "cpu":
+            out["note"] = ("XLA:CPU's buffer assignment: a GPU's compiler fuses and schedules otherwise, so compare "
+                           "these with each other, not with a GPU's peak")
+        summary = json.dumps(out["update_memory"])
+    else:
+        iteration, state = profile_iterations(env, config, networks, args.repeats, jit)
+        out.update(iteration)
+        if not args.update_only:
+            out["rollout"] = profile_rollout(env, config, networks, state, args.repeats, jit)
+        out["update"] = profile_update(config, networks, state, args.repeats, jit)
+        out["shares"] = shares(out["iteration"], out.get("rollout"), out["update"])
+        out["memory"] = peak_memory()
+        summary = table(out)
+    print(summary, flush=True)
     if args.json:
         write_json(args.json, out)
         print(f"wrote {os.path.relpath(args.json)}")

@@ -2,7 +2,7 @@
 
     python -m eval.sweep --robots 2 4 6 --worlds 512 2048 8192 --out eval/results [--sections physics,mujoco_warp]
     python -m eval.sweep --robots 2 4 6 --worlds 2048 4096 8192 --sections ppo --out eval/results/sweep_training_h100
-        [--skip-existing] [--timeout S] [--memory-budget-gb 20]
+        [--skip-existing] [--timeout S] [--memory-budget-gb 20] [--ppo-set network.matmul_dtype=bfloat16 ...]
     python -m eval.sweep --plot-only --out DIR
 
 Each point runs ``eval.bench`` in its own process (so that GPU memory and compiled
@@ -12,7 +12,9 @@ where the runs have them, training samples/s (the ``ppo`` section) and peak devi
 With training results, ``sweep.md`` and ``sweep.json`` tabulate each point and recommend,
 per N, the W with the most samples/s within the memory budget.
 
-``--skip-existing`` and ``--timeout`` let a sweep be split over calls of a time-limited
+``--ppo-set`` items go to every point's ppo section, and the table shows each point's; settings
+that differ by W (``gradient_chunks=2`` where the update would not fit) are a second sweep into
+the same folder. ``--skip-existing`` and ``--timeout`` let a sweep be split over calls of a time-limited
 machine: a point whose process times out or exits non-zero leaves ``bench_n{N}_w{W}.err``
 (its one-line reason, shown in the table) and the sweep goes on.
 """
@@ -94,13 +96,23 @@ def plot(out_dir: str, memory_budget_gb: float = 20.0) -> str | None:
              "speed ratio", log_y=False)
         ax.axhline(0.95, color="gray", ls="--", lw=1)
         ax.text(worlds[0], 0.955, "target 0.95", fontsize=8, color="gray")
+    failed = [r for r in runs if "error" in r.get("ppo", {})]
     if has_training:
-        draw(axes.pop(0), lambda r: r.get("ppo", {}).get("samples_per_s"), "training", "samples/s")
+        ax = axes.pop(0)
+        draw(ax, lambda r: r.get("ppo", {}).get("samples_per_s"), "training", "samples/s", log_y=False)
+        ax.set_ylim(0, 1.1 * ax.get_ylim()[1])  # from zero, so that the lines' ratios read off the plot
     if has_memory:
         ax = axes.pop(0)
-        draw(ax, _memory_gb, "peak memory [GB]", "GB (JAX + Warp)", log_y=False)
+        # a failed point's peak is what it held when it failed, not what it needed: a cross, off the line
+        draw(ax, lambda r: None if "error" in r.get("ppo", {}) else _memory_gb(r), "peak memory [GB]",
+             "GB (JAX + Warp)", log_y=False)
+        for r in failed:
+            if (gb := _memory_gb(r)) is not None:
+                ax.plot(r["worlds"], gb, "x", color="red", ms=9, mew=2)
+                ax.annotate(f"N = {r['robots']} failed", (r["worlds"], gb), textcoords="offset points",
+                            xytext=(-6, 6), ha="right", fontsize=8, color="red")
         ax.axhline(memory_budget_gb, color="gray", ls="--", lw=1)
-        ax.set_ylim(0, max(ax.get_ylim()[1], 1.12 * memory_budget_gb))  # room for the budget's label
+        ax.set_ylim(0, max(1.1 * ax.get_ylim()[1], 1.12 * memory_budget_gb))  # room for the labels
         ax.text(worlds[0], memory_budget_gb, f" budget {memory_budget_gb:g} GB", fontsize=8, color="gray",
                 va="bottom")
     if runs:
@@ -121,7 +133,7 @@ def _rows(runs, notes, points):
         ppo = run.get("ppo", {})
         row = {"robots": n, "worlds": w, "status": "ok", "error": None,
                **{k: ppo.get(k) for k in ("samples_per_s", "rollout_s", "update_s", "update_share")},
-               "peak_memory_gb": _memory_gb(run)}
+               "peak_memory_gb": _memory_gb(run), "ppo_overrides": run.get("ppo_overrides", [])}
         if row["samples_per_s"] is None:
             # the bench's own error first, else the sweep's note (timeout, exit code), else what is missing
             row["status"] = "failed"
@@ -171,10 +183,12 @@ def write_table(out_dir: str, memory_budget_gb: float = 20.0, points=()) -> tupl
     def fmt(value, spec):
         return "-" if value is None else format(value, spec)
 
+    with_overrides = any(r["ppo_overrides"] for r in rows)
     lines = [f"# Training sweep: {device}", "",
              "One PPO iteration per point (`eval.bench` ppo section); peak memory is JAX's plus Warp's.", "",
-             "| N | W | samples/s | rollout s | update s | update share | peak memory GB |",
-             "|---:|---:|---:|---:|---:|---:|---:|"]
+             "| N | W | samples/s | rollout s | update s | update share | peak memory GB |"
+             + (" PPO overrides |" if with_overrides else ""),
+             "|---:|---:|---:|---:|---:|---:|---:|" + ("---|" if with_overrides else "")]
     for r in rows:
         mem = fmt(r["peak_memory_gb"], ".2f")
         if r["status"] == "ok":
@@ -183,6 +197,8 @@ def write_table(out_dir: str, memory_budget_gb: float = 20.0, points=()) -> tupl
         else:  # one cell for the reason, kept to one table line
             reason = " ".join(str(r["error"]).split()).replace("|", "\\|")
             cells = ["failed: " + (reason[:200] + " ..." if len(reason) > 200 else reason), "", "", "", mem]
+        if with_overrides:
+            cells.append(" ".join(f"`{o}`" for o in r["ppo_overrides"]) or "none")
         lines.append(f"| {r['robots']} | {r['worlds']} | " + " | ".join(cells) + " |")
     lines += ["", f"## Recommended W per N (peak memory <= {memory_budget_gb:g} GB)", ""]
     for rec in recs:
@@ -226,6 +242,9 @@ def main(argv=None):
     p.add_argument("--plot-only", action="store_true")
     p.add_argument("--skip-existing", action="store_true", help="skip points whose JSON exists (resume a sweep)")
     p.add_argument("--timeout", type=float, default=None, help="kill a point's process after this many seconds")
+    p.add_argument("--ppo-set", action="append", default=[], metavar="PATH=VALUE", dest="ppo_overrides",
+                   help="a PPOConfig override for every point's ppo section (repeatable), e.g. "
+                   "network.matmul_dtype=bfloat16; each point's file and table row record them")
     p.add_argument("--memory-budget-gb", type=float, default=20.0,
                    help="the recommendation's limit on a point's peak memory (the issue's goal: 20 GB)")
     args = p.parse_args(argv)
@@ -243,7 +262,8 @@ def main(argv=None):
                     print(f"[sweep] skip {os.path.basename(path)}: exists", flush=True)
                     continue
                 cmd = [sys.executable, "-m", "eval.bench", "--robots", str(n), "--worlds", str(w), "--device",
-                       args.device, "--sections", args.sections, "--repeats", str(args.repeats), "--json", path]
+                       args.device, "--sections", args.sections, "--repeats", str(args.repeats), "--json", path,
+                       *[a for item in args.ppo_overrides for a in ("--ppo-set", item)]]
                 print("[sweep]", " ".join(cmd[1:]), flush=True)
                 _run_point(cmd, path, args.timeout)
     path = plot(args.out, args.memory_budget_gb)

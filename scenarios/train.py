@@ -313,7 +313,7 @@ def main(argv=None):
                                       report_every=args.report_every)
     except policy_file.PolicyFileError as e:
         raise SystemExit(f"--init-from: {e}") from None
-    except runner.TrainingDiverged as e:
+    except (runner.TrainingDiverged, runner.OutOfDeviceMemory) as e:
         raise SystemExit(f"scenarios.train: {e}") from None
     last = history[-1] if history else {}
     print(f"done: {len(history)} iterations, mean tracking {last.get('tracking', float('nan')):.3f}, "

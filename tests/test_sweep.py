@@ -174,3 +174,33 @@ def test_skip_existing_timeout_and_failed_exit_go_on(tmp_path, monkeypatch, caps
     assert len(calls) == 4 and not glob.glob(str(tmp_path / "*.err"))
     rows = json.loads((tmp_path / "sweep.json").read_text())["rows"]
     assert [r["status"] for r in rows] == ["ok"] * 4
+
+
+def test_ppo_overrides_reach_every_point_and_the_table(tmp_path, monkeypatch):
+    """--ppo-set goes to each bench process; each row shows the overrides its file records, so a
+    second sweep into the folder with other settings (e.g. gradient chunks at the largest W) reads."""
+    cmds = []
+
+    def fake_run(cmd, check=False, timeout=None):
+        cmds.append(cmd)
+        n, w = int(cmd[cmd.index("--robots") + 1]), int(cmd[cmd.index("--worlds") + 1])
+        run = bench_json(n, w, 1e3 * w, 5.0)
+        run["ppo_overrides"] = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--ppo-set"]
+        write(os.path.dirname(cmd[cmd.index("--json") + 1]), run)
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(sweep.subprocess, "run", fake_run)
+    base = ["--robots", "4", "--sections", "ppo", "--out", str(tmp_path)]
+    sweep.main(base + ["--worlds", "2048", "--ppo-set", "network.matmul_dtype=bfloat16"])
+    sweep.main(base + ["--worlds", "8192", "--ppo-set", "network.matmul_dtype=bfloat16",
+                       "--ppo-set", "gradient_chunks=2"])
+    assert [c[c.index("--ppo-set"):c.index("--ppo-set") + 2] for c in cmds] == [
+        ["--ppo-set", "network.matmul_dtype=bfloat16"]] * 2
+    assert cmds[1][-4:] == ["--ppo-set", "network.matmul_dtype=bfloat16", "--ppo-set", "gradient_chunks=2"]
+    md = (tmp_path / "sweep.md").read_text()
+    assert "PPO overrides |" in md
+    assert re.search(r"\| 4 \| 8192 \| 8,192,000 \|.*`network.matmul_dtype=bfloat16` `gradient_chunks=2` \|", md)
+    assert re.search(r"\| 4 \| 2048 \| 2,048,000 \|.*\| `network.matmul_dtype=bfloat16` \|$", md, re.M)
+    rows = json.loads((tmp_path / "sweep.json").read_text())["rows"]
+    assert [r["ppo_overrides"] for r in rows] == [["network.matmul_dtype=bfloat16"],
+                                                  ["network.matmul_dtype=bfloat16", "gradient_chunks=2"]]
