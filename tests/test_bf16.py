@@ -101,3 +101,33 @@ def test_training_cli_ppo_set_reaches_the_networks():
     assert config.network.matmul_dtype == "bfloat16" and ppo.PPOConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="matmul_dtype"):
         ppo.make_networks_from_config(ppo.PPOConfig.from_flat(matmul_dtype="float16"), 32)
+
+
+@pytest.mark.parametrize("arch", ["set", "decentralized"])
+def test_set_archs_take_bf16_in_the_cnn_and_token_mlp_on_the_float32_parameters(arch):
+    """The set and decentralized networks: the same parameter tree in both dtypes (a policy can
+    switch), outputs and gradients close to float32's, bf16 operands in some matmuls only (the
+    CNN and the token MLP; attention and heads stay float32)."""
+    from tests.test_set_policy import _obs
+
+    nets = {d: ppo.make_networks_from_config(tiny_config(policy_arch=arch, matmul_dtype=d), 32)
+            for d in ("float32", "bfloat16")}
+    obs = _obs(3, batch=4, seed=2)
+    params = fast_jit(nets["float32"].init)(jax.random.PRNGKey(0), _obs(2))
+    assert jax.tree.structure(fast_jit(nets["bfloat16"].init)(jax.random.PRNGKey(0), _obs(2))) == \
+        jax.tree.structure(params)
+
+    def objective(n):
+        return lambda p, o: jnp.sum(n.actor(p, o)[0] ** 2) + jnp.sum(n.critic(p, o))
+
+    out = {d: fast_jit(lambda p, o, n=n: (n.actor(p, o)[0], n.critic(p, o)))(params, obs) for d, n in nets.items()}
+    for got, want in zip(out["bfloat16"], out["float32"]):
+        assert got.dtype == jnp.float32 and not np.array_equal(got, want)
+        _scaled_close(got, want)
+    grads = [jnp.concatenate([g.ravel() for g in jax.tree.leaves(fast_jit(jax.grad(objective(nets[d])))(params, obs))])
+             for d in ("float32", "bfloat16")]
+    assert float(grads[0] @ grads[1] / (jnp.linalg.norm(grads[0]) * jnp.linalg.norm(grads[1]))) > 0.999
+    hlo = jax.jit(jax.grad(objective(nets["bfloat16"]))).lower(params, obs).as_text()
+    operands = re.findall(r"stablehlo\.dot_general .*: \((tensor<[^>]*>), (tensor<[^>]*>)\)", hlo)
+    low = [ops for ops in operands if all(t.endswith("xbf16>") for t in ops)]
+    assert 0 < len(low) < len(operands), (len(low), len(operands))
