@@ -563,6 +563,34 @@ def _value_stats(samples: dict, batches: dict, axis_name) -> dict:
     return out
 
 
+def make_minibatch_grad(config: PPOConfig, networks: Networks) -> Callable:
+    """``grad(params, normalizer, minibatches, advantages) -> ((loss, (aux, aux_by_size)), grads)``:
+    ``make_pooled_loss``'s value and gradient on one minibatch (``{N: Samples}`` and its
+    normalized advantages), the one ``make_update`` steps with (and ``eval.profile_iteration``
+    times). ``config.gradient_chunks`` K > 1 takes it as the mean over K equal chunks in a
+    ``lax.scan``: every loss and aux term is a mean over samples (each size chunked alike, so the
+    pooled weights B_N / B stay), so the mean over chunks is the minibatch's, with one chunk's
+    activations alive at a time. K = 1 is the plain gradient, no scan."""
+    num_chunks = config.gradient_chunks
+    grad_fn = jax.value_and_grad(make_pooled_loss(config, networks), has_aux=True)
+
+    def minibatch_grad(params, normalizer, minibatches: dict, advantages: dict):
+        if num_chunks == 1:
+            return grad_fn(params, normalizer, minibatches, advantages)
+        chunks = jax.tree.map(lambda x: x.reshape(num_chunks, x.shape[0] // num_chunks, *x.shape[1:]),
+                              (minibatches, advantages))
+
+        def add_chunk(total, chunk):
+            return jax.tree.map(jnp.add, total, grad_fn(params, normalizer, *chunk)), None
+
+        shapes = jax.eval_shape(grad_fn, params, normalizer, *jax.tree.map(lambda x: x[0], chunks))
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        total, _ = lax.scan(add_chunk, zeros, chunks)
+        return jax.tree.map(lambda x: x / num_chunks, total)
+
+    return minibatch_grad
+
+
 def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] = None) -> Callable:
     """Build ``update(train_state, batch) -> (train_state, metrics)`` for a ``Transition [T, W, ...]``
     or, for mixed-size training, ``{N: Transition [T, W_N, ...]}`` (one rollout per team size).
@@ -577,31 +605,12 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
     With ``axis_name`` the function must run under ``shard_map`` with ``batch`` sharded along W
     (see ``shard_update``); ``W`` is then the per-device env count.
 
-    ``config.gradient_chunks`` K > 1 takes each minibatch's gradient (a device's share of it) as
-    the mean over K equal chunks in a ``lax.scan``, after its advantages are normalized: the same
-    step with one chunk's activations in memory; K = 1 is the plain gradient, no scan.
+    ``config.gradient_chunks`` K > 1 takes each minibatch's gradient (a device's share of it) in
+    K chunks, after its advantages are normalized (``make_minibatch_grad``).
     """
     tx = make_optimizer(config)
     num_mb, num_chunks = config.num_minibatches, config.gradient_chunks
-    grad_fn = jax.value_and_grad(make_pooled_loss(config, networks), has_aux=True)
-
-    def minibatch_grad(params, normalizer, minibatches: dict, advantages: dict):
-        """``grad_fn`` on the minibatch, or the mean of its values and gradients over
-        ``gradient_chunks`` equal chunks run one after the other: every loss and aux term is a
-        mean over samples (each size chunked alike, so the pooled weights B_N / B stay), so the
-        mean over chunks is the minibatch's, with one chunk's activations alive at a time."""
-        if num_chunks == 1:
-            return grad_fn(params, normalizer, minibatches, advantages)
-        chunks = jax.tree.map(lambda x: x.reshape(num_chunks, x.shape[0] // num_chunks, *x.shape[1:]),
-                              (minibatches, advantages))
-
-        def add_chunk(total, chunk):
-            return jax.tree.map(jnp.add, total, grad_fn(params, normalizer, *chunk)), None
-
-        shapes = jax.eval_shape(grad_fn, params, normalizer, *jax.tree.map(lambda x: x[0], chunks))
-        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-        total, _ = lax.scan(add_chunk, zeros, chunks)
-        return jax.tree.map(lambda x: x / num_chunks, total)
+    minibatch_grad = make_minibatch_grad(config, networks)
 
     def update(ts: TrainState, batch):
         batches = batch if isinstance(batch, dict) else {None: batch}

@@ -18,7 +18,8 @@ call that compiles and warms it up. A piece is timed for one iteration's worth o
                (observations, rewards, resets) with the same fixed actions; ``policy_forward``:
                actor + critic on a [W] batch, T times; ``action_sampling``: Gaussian draw and
                log-prob, T times;
-``update``     ``gae``; ``minibatch_grad``: the loss's ``value_and_grad`` on one minibatch (an
+``update``     ``gae``; ``minibatch_grad``: the loss's ``value_and_grad`` on one minibatch as the
+               update takes it (``ppo.make_minibatch_grad``, in its ``gradient_chunks``; an
                update runs E x M), with XLA's cost analysis of its compiled program
                (``minibatch_grad_flops``, ``minibatch_grad_bytes``: what the compiler counts on
                this device, so the rate a gradient reaches can be set against the device's peak),
@@ -49,6 +50,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -314,11 +316,16 @@ def profile_update(config, networks, state: dict, repeats: int, jit: Callable) -
         return mb, losses.normalize_advantages(mb.advantage, None) if config.normalize_advantage else mb.advantage
 
     minibatch, advantage = jit(first_minibatch)(gae(batch))
-    # compiled ahead once: the same executable is timed and cost-analysed
-    grad = jit(jax.value_and_grad(ppo.make_loss(config, networks), has_aux=True)).lower(
-        ts.params, ts.normalizer, minibatch, advantage).compile()
-    cost = cost_analysis(grad)
-    encoders = scan_encoders_cost(config, minibatch.obs["height_scan"], jit)
+    # the update's own minibatch gradient (its gradient_chunks too), compiled ahead once: the
+    # same executable is timed and cost-analysed
+    minibatch, advantage = {None: minibatch}, {None: advantage}
+    args = (ts.params, ts.normalizer, minibatch, advantage)
+    grad = jit(ppo.make_minibatch_grad(config, networks)).lower(*args).compile()
+    # XLA's cost analysis counts a loop body once, so the counts come from the one-chunk program
+    # (compiled, not run): the minibatch's work whatever gradient_chunks is
+    whole = dataclasses.replace(config, gradient_chunks=1)
+    cost = cost_analysis(grad if whole == config else jit(ppo.make_minibatch_grad(whole, networks)).lower(*args).compile())
+    encoders = scan_encoders_cost(config, minibatch[None].obs["height_scan"], jit)
     _, grads = grad(ts.params, ts.normalizer, minibatch, advantage)
     tx = ppo.make_optimizer(config)
 

@@ -202,3 +202,21 @@ def test_the_training_cli_says_out_of_memory_in_one_line(tmp_path, monkeypatch):
     assert str(e.value.code) == ("scenarios.train: Out of memory in the PPO update at W=8, N=2 (allocating 35.19GiB): "
                                  "try --ppo-set gradient_chunks=2 (same update, less memory), "
                                  "network.matmul_dtype=bfloat16, or fewer worlds (--envs)")
+
+
+def test_the_update_profile_times_the_chunked_gradient_and_counts_the_whole_minibatch(tmp_path):
+    """``eval.profile_iteration --update-only`` times the gradient the update takes (in its chunks)
+    but counts the whole minibatch's work: XLA counts a loop body once, so a chunked program's
+    count alone would read as 1/K of it."""
+    from eval import profile_iteration
+
+    counts = {}
+    for k in (1, 2):
+        path = tmp_path / f"k{k}.json"
+        argv = ["--update-only", "--policy", "policies/n2_flat", "--worlds", "2", "--repeats", "1", "--json", str(path),
+                "--ppo-set", f"gradient_chunks={k}", *[a for s in TINY_PPO_SET for a in ("--ppo-set", s)]]
+        profile_iteration.main(argv, compiler_options=FAST_COMPILE)
+        out = json.loads(path.read_text())
+        assert out["ppo"]["gradient_chunks"] == k and out["update"]["minibatch_grad_s"] > 0
+        counts[k] = out["update"]["minibatch_grad_flops"], out["update"]["minibatch_grad_bytes"]
+    assert counts[2] == counts[1] and counts[1][0] > 0
