@@ -29,8 +29,8 @@ Heads:
     - actor:  ``Dense(action_dim)`` means + a state-independent learned ``log_std[action_dim]``
       (initialized to ``init_log_std``); the mean layer uses orthogonal(0.01) init so the
       initial policy mean is ~0,
-    - critic: ``Dense(1)`` value (orthogonal(1.0) init); with ``critic_scan="actor"`` its trunk
-      has no CNNs and reads the actor's latents (``critic_on_actor_latents``).
+    - critic: ``Dense(1)`` value (orthogonal(1.0) init); with ``critic_scan="actor"`` or
+      ``"shared"`` its trunk has no CNNs and reads the actor's latents (``critic_on_actor_latents``).
 Other layers use Flax defaults (LeCun-normal kernels, zero biases).
 
 The 3x3 convolutions are computed as im2col (shifted slices) @ kernel by default
@@ -65,7 +65,7 @@ OBS_KEYS: tuple[str, str] = ("proprio", "height_scan")
 
 ENCODER_MODES = ("per_robot", "shared")
 CONV_IMPLS = ("im2col", "xla")
-CRITIC_SCANS = ("own", "actor")
+CRITIC_SCANS = ("own", "actor", "shared")
 MATMUL_DTYPES = ("float32", "bfloat16")
 
 Params = Any  # nested dict of arrays: {"actor": {...}, "critic": {...}}
@@ -112,8 +112,10 @@ class NetworkConfig:
     operands, float32 parameters, accumulation and outputs)."""
     critic_scan: str = "own"
     """Height-scan latents of the critic (every arch): ``"own"`` (its own CNNs, the paper's
-    identical networks) or ``"actor"`` (the actor's latents, with no gradient from the value loss:
-    the CNNs are the update's cost, so half the CNN work; ``eval/results/README.md``)."""
+    identical networks), ``"actor"`` (the actor's latents, with no gradient from the value loss:
+    the CNNs are the update's cost, so half the CNN work; ``eval/results/README.md``) or
+    ``"shared"`` (the actor's latents, trained by the value loss too: one encoder for both, as in
+    PPO codebases with a shared trunk; the same cost as ``"actor"``)."""
 
 
 def _same_padding(size: int, stride: int, k: int = 3) -> tuple[tuple[int, int], int]:
@@ -397,24 +399,25 @@ def make_networks(
     actor = Actor(action_dim=action_dim, init_log_std=init_log_std, **trunk_kw)
     critic = Critic(encode_scans=critic_scan == "own", **trunk_kw)
     functions = actor_critic_functions(actor, critic, OBS_KEYS)
-    if critic_scan == "actor":
+    if critic_scan != "own":
         encoders = ScanEncoders(encoder_mode, tuple(conv_channels), latent_dim, conv_impl, matmul_dtype)
-        functions = critic_on_actor_latents(*functions, encoders)
+        functions = critic_on_actor_latents(*functions, encoders, train_encoder=critic_scan == "shared")
     return Networks(*functions, action_dim, encoder_mode)
 
 
 def critic_on_actor_latents(init, actor_apply, critic_apply, encoders: "ScanEncoders",
-                            encoder_path: tuple[str, ...] = ACTOR_ENCODER_PATH):
+                            encoder_path: tuple[str, ...] = ACTOR_ENCODER_PATH, train_encoder: bool = False):
     """``(init, actor_apply, critic_apply)`` whose critic reads the actor's scan latents,
     recomputed from its parameters at ``encoder_path`` (one jitted loss computes them once: XLA
-    merges the two identical forward passes) and held out of the value loss's gradient by
-    ``stop_gradient``."""
+    merges the two identical forward passes), held out of the value loss's gradient by
+    ``stop_gradient`` unless ``train_encoder`` (``critic_scan="shared"``)."""
 
     def latents(params: Params, obs: Obs) -> jax.Array:
         scans = obs["height_scan"]
         encoder_params = functools.reduce(lambda tree, name: tree[name], encoder_path, params["actor"])
         flat = encoders.apply({"params": encoder_params}, scans.reshape(-1, *scans.shape[-3:]))
-        return lax.stop_gradient(flat.reshape(*scans.shape[:-2], -1))
+        flat = flat.reshape(*scans.shape[:-2], -1)
+        return flat if train_encoder else lax.stop_gradient(flat)
 
     def init_with_latents(key: jax.Array, obs: Obs) -> Params:
         return init(key, {**obs, SCAN_LATENTS: jnp.zeros((*obs["height_scan"].shape[:-2], encoders.latent_dim))})

@@ -170,11 +170,13 @@ def _check_shapes(template, tree) -> None:
 
 def init_from(train_state: ppo.TrainState, policy: Policy, config: ppo.PPOConfig) -> ppo.TrainState:
     """``train_state`` with the policy's parameters and normalizer and a fresh optimizer (the
-    train state's key and iteration count are kept). A run that changes ``network.critic_scan``
+    train state's key and iteration count are kept). A run whose ``network.critic_scan`` gives the
+    critic other parameters (``"own"`` against ``"actor"`` or ``"shared"``, which have the same)
     takes the policy's actor and keeps its own fresh critic (a warning says so). Raises
     :class:`PolicyFileError` when the networks do not match."""
     params = policy.params
-    if policy.config.network.critic_scan != config.network.critic_scan:
+    own_cnn = lambda c: c.network.critic_scan == "own"  # noqa: E731
+    if own_cnn(policy.config) != own_cnn(config):
         params = {**policy.params, "critic": train_state.params["critic"]}
         warnings.warn(f"--init-from: the critic starts fresh (critic_scan {policy.config.network.critic_scan!r} "
                       f"-> {config.network.critic_scan!r}); the actor and normalizer are {policy.directory}'s")

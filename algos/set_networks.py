@@ -186,8 +186,8 @@ def make_set_networks(
     """Build a set or decentralized actor-critic. ``action_dim`` (``16 N`` of the training team)
     is recorded only: the same parameters act for any N. ``critic_scan``: as for
     ``networks.make_networks`` (``"actor"``: the critic reads the actor's scan latents, held out
-    of the value loss's gradient). ``sizes``: ``hidden_sizes``, ``latent_dim``,
-    ``conv_channels``, ``conv_impl``, ``matmul_dtype`` as for ``networks.make_networks`` (bf16
+    of the value loss's gradient; ``"shared"``: trained by it too). ``sizes``: ``hidden_sizes``,
+    ``latent_dim``, ``conv_channels``, ``conv_impl``, ``matmul_dtype`` as for ``networks.make_networks`` (bf16
     operands in the CNN and the token MLP only, ``_TeamHead.matmul_dtype``)."""
     if policy_arch not in SET_ARCHS:
         raise ValueError(f"policy_arch must be one of {SET_ARCHS}, got {policy_arch!r}")
@@ -206,8 +206,8 @@ def make_set_networks(
     actor = SetActor(init_log_std=init_log_std, **dict(head_kw, mixing_layers=actor_layers))
     critic = SetCritic(**dict(head_kw, encode_scans=critic_scan == "own"))
     functions = actor_critic_functions(actor, critic, OBS_KEYS)
-    if critic_scan == "actor":
+    if critic_scan != "own":
         encoders = scan_encoders(actor.conv_channels, actor.latent_dim, actor.conv_impl, actor.matmul_dtype)
-        functions = critic_on_actor_latents(*functions, encoders, ACTOR_ENCODER_PATH)
+        functions = critic_on_actor_latents(*functions, encoders, ACTOR_ENCODER_PATH, critic_scan == "shared")
     return Networks(*functions, action_dim, "shared", obs_keys=OBS_KEYS, optional_obs_keys=(MASK_KEY,),
                     per_robot_keys=PER_ROBOT_KEYS)

@@ -66,6 +66,9 @@ ARMS: dict[str, tuple[dict, dict]] = {
     # the critic on the actor's scan latents: half the update's CNN work (docs/design.md,
     # "Networks"); from a policy with its own critic CNNs the critic starts fresh
     "critic_on_actor": ({}, {"critic_scan": "actor"}),
+    # the same critic on the actor's latents, but the value loss trains the shared CNN too: run 11's
+    # critic_on_actor drifted to a slow gait, perhaps because its critic could not shape the features
+    "critic_shared": ({}, {"critic_scan": "shared"}),
     # bf16 matmul inputs, float32 accumulation and parameters: the H100's update 0.371 -> 0.322 s
     # (eval/results/profile_update_gpu_h100_n4_w2048_{plain,bf16}_counted.json); does it learn as well?
     "bf16": ({}, {"matmul_dtype": "bfloat16"}),

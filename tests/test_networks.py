@@ -147,3 +147,20 @@ def test_a_critic_on_the_actors_scan_latents_has_no_cnn_and_leaves_the_actor_as_
     assert grad_bytes(on_actor, q) < 0.6 * grad_bytes(own, p)
     with pytest.raises(ValueError, match="critic_scan"):
         make_networks(16 * N, critic_scan="mine")
+
+
+def test_a_shared_scan_encoder_is_trained_by_the_value_loss_and_nothing_else_of_the_actor_is():
+    """``critic_scan="shared"``: the critic of ``"actor"`` (same parameters, same value), but the
+    value loss's gradient reaches the actor's CNNs, and only them."""
+    import jax.numpy as jnp
+
+    N = 2
+    obs = _obs(N, batch=8, seed=5)
+    on_actor, shared = make_networks(16 * N, critic_scan="actor"), make_networks(16 * N, critic_scan="shared")
+    q = on_actor.init(jax.random.PRNGKey(0), obs)
+    assert jax.tree.structure(shared.init(jax.random.PRNGKey(0), obs)) == jax.tree.structure(q)
+    np.testing.assert_array_equal(shared.critic(q, obs), on_actor.critic(q, obs))
+    grads = jax.grad(lambda q: shared.critic(q, obs).sum())(q)["actor"]
+    encoder = grads["Trunk_0"].pop("ScanEncoders_0")
+    assert all(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(encoder))
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))  # the actor's MLP and head

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -116,6 +117,16 @@ def test_init_from_with_another_critic_scan_keeps_the_actor_and_starts_the_criti
     for a, b in zip(jax.tree.leaves(started.params["critic"]), jax.tree.leaves(fresh.params["critic"])):
         np.testing.assert_array_equal(a, b)
     assert "ScanEncoders_0" not in started.params["critic"]["Trunk_0"]
+    # "actor" -> "shared": the critic has the same parameters, so it is continued, not restarted
+    env, _, trained, shapes = _train_state(seed=3, config=on_actor)
+    saved = save_policy(str(tmp_path / "on_actor"), trained, on_actor, {"num_robots": 2, "action_dim": env.action_dim},
+                        shapes)
+    shared = tiny_config(num_envs=4, critic_scan="shared")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        continued = init_from(_train_state(seed=9, config=shared)[2], load_policy(saved), shared)
+    for a, b in zip(jax.tree.leaves(continued.params), jax.tree.leaves(load_policy(saved).params)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_init_from_runs_start_at_the_policys_last_learning_rate(tmp_path):

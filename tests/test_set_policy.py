@@ -169,3 +169,9 @@ def test_a_set_critic_on_the_actors_scan_latents_has_no_cnn_and_leaves_the_actor
     grads = fast_jit(jax.grad(lambda q: on_actor.critic(q, obs).sum()))(q)
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads["actor"]))
     assert any(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(grads["critic"]))
+    # "shared": the same critic, whose value gradient reaches the actor's CNN and nothing else of it
+    shared = ppo.make_networks_from_config(tiny_config(policy_arch=arch, critic_scan="shared"), 32)
+    np.testing.assert_array_equal(fast_jit(shared.critic)(q, obs), value)
+    grads = dict(fast_jit(jax.grad(lambda q: shared.critic(q, obs).sum()))(q)["actor"])
+    assert all(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(grads.pop("ScanEncoders_0")))
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
