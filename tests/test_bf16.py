@@ -108,13 +108,13 @@ def test_set_archs_take_bf16_in_the_cnn_and_token_mlp_on_the_float32_parameters(
     """The set and decentralized networks: the same parameter tree in both dtypes (a policy can
     switch), outputs and gradients close to float32's, bf16 operands in some matmuls only (the
     CNN and the token MLP; attention and heads stay float32)."""
-    from tests.test_set_policy import _obs
+    from tests.test_set_policy import team_obs
 
     nets = {d: ppo.make_networks_from_config(tiny_config(policy_arch=arch, matmul_dtype=d), 32)
             for d in ("float32", "bfloat16")}
-    obs = _obs(3, batch=4, seed=2)
-    params = fast_jit(nets["float32"].init)(jax.random.PRNGKey(0), _obs(2))
-    assert jax.tree.structure(fast_jit(nets["bfloat16"].init)(jax.random.PRNGKey(0), _obs(2))) == \
+    obs = team_obs(3, batch=4, seed=2)
+    params = fast_jit(nets["float32"].init)(jax.random.PRNGKey(0), team_obs(2))
+    assert jax.tree.structure(fast_jit(nets["bfloat16"].init)(jax.random.PRNGKey(0), team_obs(2))) == \
         jax.tree.structure(params)
 
     def objective(n):

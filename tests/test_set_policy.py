@@ -16,7 +16,7 @@ from tests.toy_env import ToyTeamEnv, fast_jit, tiny_config
 ARCHS = [("set", "attention"), ("set", "pool"), ("decentralized", "attention")]
 
 
-def _obs(n, batch=2, seed=0):
+def team_obs(n, batch=2, seed=0):
     # numpy data: eager jax.random would compile a PRNG kernel per shape.
     rng = np.random.default_rng(seed)
     shapes = {"payload": (6,), "robots": (n, 58), "robot_anchor": (n, 3), "height_scan": (n, 24, 12)}
@@ -27,7 +27,7 @@ def _obs(n, batch=2, seed=0):
 def model(request):
     arch, mixing = request.param
     nets = ppo.make_networks_from_config(tiny_config(policy_arch=arch, set_mixing=mixing), 16 * 2)
-    params = fast_jit(nets.init)(jax.random.PRNGKey(0), _obs(2))  # initialized at N = 2
+    params = fast_jit(nets.init)(jax.random.PRNGKey(0), team_obs(2))  # initialized at N = 2
     both = fast_jit(lambda p, o: (nets.actor(p, o)[0], nets.critic(p, o)))
     return dict(arch=arch, nets=nets, params=params, apply=lambda o: jax.device_get(both(params, o)))
 
@@ -35,7 +35,7 @@ def model(request):
 def _padded(teams: dict, slots: int, fill: float) -> dict:
     """Each team of ``teams`` (``{n: obs}``, batch 2) in ``slots`` robot slots, stacked along
     the batch; the padding holds ``fill`` and is masked out."""
-    out = {k: np.full((2 * len(teams), slots, *v.shape[2:]), fill, np.float32) for k, v in _obs(slots).items()}
+    out = {k: np.full((2 * len(teams), slots, *v.shape[2:]), fill, np.float32) for k, v in team_obs(slots).items()}
     out["payload"] = np.concatenate([t["payload"] for t in teams.values()])
     out[MASK_KEY] = np.zeros((2 * len(teams), slots), bool)
     for j, (n, team) in enumerate(teams.items()):
@@ -48,12 +48,12 @@ def _padded(teams: dict, slots: int, fill: float) -> dict:
 def test_every_team_size_and_padding_with_one_parameter_set(model):
     nets, params = model["nets"], model["params"]
     for n in range(2, 7):  # shapes only: eval_shape traces without compiling
-        mean, log_std = jax.eval_shape(nets.actor, params, _obs(n))
+        mean, log_std = jax.eval_shape(nets.actor, params, team_obs(n))
         assert mean.shape == (2, 16 * n) and log_std.shape == (16 * n,)
-        assert jax.eval_shape(nets.critic, params, _obs(n)).shape == (2,)
+        assert jax.eval_shape(nets.critic, params, team_obs(n)).shape == (2,)
     # Teams of 2..5 in 6 slots: whatever the padding holds (NaN too), the present robots act
     # and the team is valued as without it; absent robots act 0.
-    teams = {n: _obs(n, seed=n) for n in range(2, 6)}
+    teams = {n: team_obs(n, seed=n) for n in range(2, 6)}
     mean_nan, value_nan = model["apply"](_padded(teams, 6, np.nan))
     mean_big, value_big = model["apply"](_padded(teams, 6, 1e3))
     np.testing.assert_array_equal(mean_nan, mean_big)
@@ -66,7 +66,7 @@ def test_every_team_size_and_padding_with_one_parameter_set(model):
 
 
 def test_permuting_the_robots_permutes_the_actions_and_keeps_the_value(model):
-    obs = _obs(3, seed=1)
+    obs = team_obs(3, seed=1)
     perm = np.array([2, 0, 1])
     permuted = dict(obs, **{k: obs[k][:, perm] for k in ROBOT_INPUTS})
     mean, value = model["apply"](obs)
@@ -79,7 +79,7 @@ def test_a_decentralized_actor_cannot_read_a_teammate(model):
     # d action_i / d input_j, exactly: zero for every teammate j != i in the decentralized actor,
     # non-zero in the set actor (robots do read each other there).
     n, nets, params = 3, model["nets"], model["params"]
-    obs = _obs(n, batch=1, seed=2)
+    obs = team_obs(n, batch=1, seed=2)
 
     def actions(robot_inputs):
         return nets.actor(params, dict(obs, **robot_inputs))[0].reshape(n, 16)
@@ -125,12 +125,12 @@ def test_one_ppo_update_with_each_arch(trained):
 @pytest.mark.parametrize("trained", ["set"], indirect=True)
 def test_a_set_policy_file_saved_for_two_robots_acts_for_three_and_six(trained, tmp_path):
     config, nets, ts = trained["config"], trained["nets"], trained["new_ts"]
-    shapes = {k: v.shape[1:] for k, v in _obs(2).items()}
+    shapes = {k: v.shape[1:] for k, v in team_obs(2).items()}
     path = save_policy(str(tmp_path / "set"), ts, config, {"num_robots": 2, "action_dim": 32}, shapes)
     policy = load_policy(path)
     act = policy.actor()
     for n in (3, 6):
-        obs = _obs(n, batch=4, seed=n)
+        obs = team_obs(n, batch=4, seed=n)
         policy.check_observations(obs)
         got = np.asarray(act(obs))
         assert got.shape == (4, 16 * n) and np.isfinite(got).all()
@@ -138,9 +138,9 @@ def test_a_set_policy_file_saved_for_two_robots_acts_for_three_and_six(trained, 
     np.testing.assert_allclose(got, np.asarray(want), atol=2e-3)  # the N = 6 actions, float16 parameters
     seven_robots = r"N = 2..6 robots expects height_scan of shape \('N', 24, 12\); this env gives \(7, 24, 12\)"
     with pytest.raises(PolicyFileError, match=seven_robots):
-        policy.check_observations(_obs(7))
+        policy.check_observations(team_obs(7))
     with pytest.raises(PolicyFileError, match="expects robot_anchor of shape"):
-        policy.check_observations(dict(_obs(3), robot_anchor=np.zeros((2, 3, 2))))
+        policy.check_observations(dict(team_obs(3), robot_anchor=np.zeros((2, 3, 2))))
 
 
 @pytest.mark.parametrize("arch", ["set", "decentralized"])
@@ -152,10 +152,10 @@ def test_a_set_critic_on_the_actors_scan_latents_has_no_cnn_and_leaves_the_actor
 
     own, on_actor = (ppo.make_networks_from_config(tiny_config(policy_arch=arch, critic_scan=c), 32)
                      for c in ("own", "actor"))
-    p, q = (fast_jit(nets.init)(jax.random.PRNGKey(0), _obs(2)) for nets in (own, on_actor))
+    p, q = (fast_jit(nets.init)(jax.random.PRNGKey(0), team_obs(2)) for nets in (own, on_actor))
     assert "ScanEncoders_0" in p["critic"] and "ScanEncoders_0" not in q["critic"]
     assert jax.tree.structure(p["actor"]) == jax.tree.structure(q["actor"])
-    obs = _obs(3, seed=5)
+    obs = team_obs(3, seed=5)
     np.testing.assert_array_equal(on_actor.actor(q, obs)[0], own.actor(q, obs)[0])
     critic = fast_jit(on_actor.critic)
     value = np.asarray(critic(q, obs))
