@@ -43,6 +43,9 @@ grouped convolution whose kernel gradient XLA:CPU computes 7-15x slower (measure
 to bf16 and the products accumulated and returned in float32 (forward and backward, see
 ``low_precision_matmul``); parameters, activations and everything downstream (log-probs,
 losses) stay float32. ``"float32"`` is the plain path. The ``"xla"`` conv stays float32.
+``cnn_dtype="bfloat16"`` goes further in the height-scan CNNs only: their activations, im2col
+patches and the cotangents between their layers are bf16 too (the CNNs' memory traffic is the
+update's cost), on float32 parameters and weight gradients; the latent comes out float32 (im2col only).
 
 Channel / latent / hidden sizes are constructor arguments defaulting to the paper values so
 that tests can run small models; the layer structure is fixed.
@@ -67,6 +70,7 @@ ENCODER_MODES = ("per_robot", "shared")
 CONV_IMPLS = ("im2col", "xla")
 CRITIC_SCANS = ("own", "actor", "shared")
 MATMUL_DTYPES = ("float32", "bfloat16")
+CNN_DTYPES = ("float32", "bfloat16")
 
 Params = Any  # nested dict of arrays: {"actor": {...}, "critic": {...}}
 Obs = Mapping[str, jax.Array]
@@ -110,6 +114,10 @@ class NetworkConfig:
     matmul_dtype: str = "float32"
     """Dense / im2col-conv matmuls of actor and critic: ``"float32"`` or ``"bfloat16"`` (bf16
     operands, float32 parameters, accumulation and outputs)."""
+    cnn_dtype: str = "float32"
+    """The height-scan CNNs' activations: ``"float32"`` (their matmuls follow ``matmul_dtype``) or
+    ``"bfloat16"`` (bf16 patches, products, ReLUs and cotangents between the layers; float32
+    parameters, weight gradients and latents; needs ``conv_impl="im2col"``)."""
     critic_scan: str = "own"
     """Height-scan latents of the critic (every arch): ``"own"`` (its own CNNs, the paper's
     identical networks), ``"actor"`` (the actor's latents, with no gradient from the value loss:
@@ -138,41 +146,56 @@ def im2col_3x3(x: jax.Array, stride: int) -> jax.Array:
     return jnp.concatenate(cols, axis=-1)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def low_precision_matmul(x: jax.Array, w: jax.Array, dtype) -> jax.Array:
-    """``x[..., K] @ w[K, F]`` for float32 ``x`` and ``w``: operands rounded to ``dtype``, products
-    accumulated and returned in float32. Its gradient does the same with the cotangent, so the
-    backward matmuls also run in ``dtype`` while the weight gradient stays float32 (plain autodiff
-    would contract the float32 cotangent with the rounded operands and round the gradients)."""
-    return _low_precision_matmul_fwd(x, w, dtype)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def low_precision_matmul(x: jax.Array, w: jax.Array, dtype, out_dtype=jnp.float32) -> jax.Array:
+    """``x[..., K] @ w[K, F]`` for a float32 ``w``: operands rounded to ``dtype``, products
+    accumulated in float32 and returned in ``out_dtype``, which is also ``x``'s dtype (float32, or
+    bf16 activations). Its gradient does the same with the cotangent, so the backward matmuls also
+    run in ``dtype``, ``x``'s cotangent comes back in ``out_dtype`` and the weight gradient is float32
+    (plain autodiff would contract the cotangent with the rounded operands and round the gradients)."""
+    return _low_precision_matmul_fwd(x, w, dtype, out_dtype)[0]
 
 
-def _dot_f32(a, b, contract_a, contract_b):
-    return lax.dot_general(a, b, ((contract_a, contract_b), ((), ())), preferred_element_type=jnp.float32)
+def _dot(a, b, contract_a, contract_b, out_dtype=jnp.float32):
+    # a bf16 out_dtype is the dot's own output (float32 accumulation inside, as cuBLAS and XLA's
+    # Triton gemms do): a float32 product then cast would be written out at twice the bytes first
+    return lax.dot_general(a, b, ((contract_a, contract_b), ((), ())), preferred_element_type=out_dtype)
 
 
-def _low_precision_matmul_fwd(x, w, dtype):
+def _low_precision_matmul_fwd(x, w, dtype, out_dtype):
+    if x.dtype != out_dtype:
+        raise TypeError(f"low_precision_matmul: x is {x.dtype}, its product and cotangent {jnp.dtype(out_dtype)}")
     x_low, w_low = x.astype(dtype), w.astype(dtype)
-    return _dot_f32(x_low, w_low, (x.ndim - 1,), (0,)), (x_low, w_low)
+    return _dot(x_low, w_low, (x.ndim - 1,), (0,), out_dtype), (x_low, w_low)
 
 
-def _low_precision_matmul_bwd(dtype, residuals, g):
+def _low_precision_matmul_bwd(dtype, out_dtype, residuals, g):
     x_low, w_low = residuals
     g_low = g.astype(dtype)
     batch_axes = tuple(range(g.ndim - 1))
-    dx = _dot_f32(g_low, w_low, (g.ndim - 1,), (1,))  # [..., F] . [K, F] -> [..., K]
-    dw = _dot_f32(x_low, g_low, batch_axes, batch_axes)  # [..., K] . [..., F] -> [K, F]
+    dx = _dot(g_low, w_low, (g.ndim - 1,), (1,), out_dtype)  # [..., F] . [K, F] -> [..., K]
+    dw = _dot(x_low, g_low, batch_axes, batch_axes)  # [..., K] . [..., F] -> [K, F], float32
     return dx, dw
 
 
 low_precision_matmul.defvjp(_low_precision_matmul_fwd, _low_precision_matmul_bwd)
 
 
-def matmul(x: jax.Array, w: jax.Array, matmul_dtype: str) -> jax.Array:
-    """``x @ w`` in ``matmul_dtype`` (one of ``MATMUL_DTYPES``; float32 is the plain ``@``)."""
-    if matmul_dtype == "float32":
+def matmul(x: jax.Array, w: jax.Array, matmul_dtype: str, out_dtype: str = "float32") -> jax.Array:
+    """``x @ w`` in ``matmul_dtype`` (one of ``MATMUL_DTYPES``; float32 is the plain ``@``), returned
+    in ``out_dtype``, ``x``'s dtype (``CNN_DTYPES``)."""
+    if matmul_dtype == out_dtype == "float32":
         return x @ w
-    return low_precision_matmul(x, w, jnp.dtype(matmul_dtype))
+    return low_precision_matmul(x, w, jnp.dtype(matmul_dtype), jnp.dtype(out_dtype))
+
+
+def add_bias(y: jax.Array, bias: jax.Array) -> jax.Array:
+    """``y + bias`` in ``y``'s dtype for a float32 ``bias``. For bf16 ``y`` the sum is formed in
+    float32 (fused, nothing float32 is stored) so that the bias gradient, a sum over every batch
+    position, accumulates in float32: a bf16 add would make autodiff reduce it in bf16."""
+    if y.dtype == bias.dtype:
+        return y + bias
+    return (y.astype(bias.dtype) + bias).astype(y.dtype)
 
 
 def _dense_dot_general(lhs, rhs, dimension_numbers, precision=None, *, matmul_dtype: str):
@@ -194,13 +217,15 @@ class Conv3x3(nn.Module):
 
     ``impl="im2col"``: patches @ kernel (see the module docstring for why);
     ``impl="xla"``: ``lax.conv_general_dilated``. Both equal ``nn.Conv`` (tested).
-    ``matmul_dtype`` applies to the im2col matmul only.
+    ``matmul_dtype`` applies to the im2col matmul only; ``cnn_dtype`` is the input's and the
+    output's dtype (a bf16 one takes bf16 operands whatever ``matmul_dtype``; im2col only).
     """
 
     features: int
     strides: int = 1
     impl: str = "im2col"
     matmul_dtype: str = "float32"
+    cnn_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -208,31 +233,56 @@ class Conv3x3(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, cin, self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         if self.impl == "im2col":
-            y = matmul(im2col_3x3(x, self.strides), kernel.reshape(9 * cin, self.features), self.matmul_dtype)
+            operands = self.matmul_dtype if self.cnn_dtype == "float32" else self.cnn_dtype
+            y = matmul(im2col_3x3(x, self.strides), kernel.reshape(9 * cin, self.features), operands,
+                       self.cnn_dtype)
         elif self.impl == "xla":
+            check_dtypes(self.matmul_dtype, self.cnn_dtype, self.impl)
             y = lax.conv_general_dilated(
                 x, kernel, (self.strides,) * 2, "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
             )
         else:
             raise ValueError(f"conv impl must be one of {CONV_IMPLS}, got {self.impl!r}")
-        return y + bias
+        return add_bias(y, bias)
+
+
+class LowPrecisionDense(nn.Module):
+    """``nn.Dense``'s parameters and init (name it as the ``nn.Dense`` it stands for) on ``dtype``
+    inputs: the product (``matmul``) and the output in ``dtype``, the weight gradients float32.
+    Not ``nn.Dense(dtype=...)``: that casts the kernel before the matmul, so its gradient is bf16."""
+
+    features: int
+    dtype: str = "bfloat16"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return add_bias(matmul(x, kernel, self.dtype, self.dtype), bias)
 
 
 class HeightScanEncoder(nn.Module):
-    """CNN for one robot's height scan: ``[B, H, W] -> [B, latent_dim]``."""
+    """CNN for one robot's height scan: ``[B, H, W] -> [B, latent_dim]`` (float32), its
+    activations in ``cnn_dtype``."""
 
     conv_channels: tuple[int, int] = (16, 32)
     latent_dim: int = 64
     conv_impl: str = "im2col"
     matmul_dtype: str = "float32"
+    cnn_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, scan: jax.Array) -> jax.Array:
-        x = scan[..., None]  # [B, 24, 12, 1]: single input channel
-        x = nn.relu(Conv3x3(self.conv_channels[0], 1, self.conv_impl, self.matmul_dtype)(x))  # [B, 24, 12, 16]
-        x = nn.relu(Conv3x3(self.conv_channels[1], 2, self.conv_impl, self.matmul_dtype)(x))  # [B, 12, 6, 32]
+        conv = functools.partial(Conv3x3, impl=self.conv_impl, matmul_dtype=self.matmul_dtype, cnn_dtype=self.cnn_dtype)
+        x = scan.astype(self.cnn_dtype)[..., None]  # [B, 24, 12, 1]: single input channel
+        x = nn.relu(conv(self.conv_channels[0], 1)(x))  # [B, 24, 12, 16]
+        x = nn.relu(conv(self.conv_channels[1], 2)(x))  # [B, 12, 6, 32]
         x = x.reshape(x.shape[0], -1)  # [B, 12*6*32]
-        return nn.relu(dense(self.latent_dim, self.matmul_dtype)(x))
+        if self.cnn_dtype == "float32":
+            latent = dense(self.latent_dim, self.matmul_dtype)
+        else:  # the same parameters as the float32 path's nn.Dense
+            latent = LowPrecisionDense(self.latent_dim, self.cnn_dtype, name="Dense_0")
+        return nn.relu(latent(x)).astype(jnp.float32)
 
 
 class ScanEncoders(nn.Module):
@@ -243,9 +293,12 @@ class ScanEncoders(nn.Module):
     latent_dim: int = 64
     conv_impl: str = "im2col"
     matmul_dtype: str = "float32"
+    cnn_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, scans: jax.Array) -> jax.Array:
+        encoder = dict(conv_channels=self.conv_channels, latent_dim=self.latent_dim, conv_impl=self.conv_impl,
+                       matmul_dtype=self.matmul_dtype, cnn_dtype=self.cnn_dtype)
         if self.mode == "per_robot":
             # vmap over the robot axis with params split along a new leading axis: N distinct
             # parameter sets, one fused batched computation (no Python loop over robots).
@@ -256,15 +309,11 @@ class ScanEncoders(nn.Module):
                 variable_axes={"params": 0},
                 split_rngs={"params": True},
             )
-            return vmapped(self.conv_channels, self.latent_dim, self.conv_impl, self.matmul_dtype,
-                           name="per_robot")(scans)
+            return vmapped(**encoder, name="per_robot")(scans)
         if self.mode == "shared":
             b, n = scans.shape[:2]
             # Fold robots into the batch: one parameter set sees every robot's scan.
-            lat = HeightScanEncoder(self.conv_channels, self.latent_dim, self.conv_impl, self.matmul_dtype,
-                                    name="shared")(
-                scans.reshape(b * n, *scans.shape[2:])
-            )
+            lat = HeightScanEncoder(**encoder, name="shared")(scans.reshape(b * n, *scans.shape[2:]))
             return lat.reshape(b, n, -1)
         raise ValueError(f"encoder mode must be one of {ENCODER_MODES}, got {self.mode!r}")
 
@@ -280,6 +329,7 @@ class Trunk(nn.Module):
     matmul_dtype: str = "float32"
     encode_scans: bool = True
     """False: read the latents ``obs[SCAN_LATENTS]`` ``[..., N, latent_dim]`` (another trunk's)."""
+    cnn_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
@@ -289,7 +339,8 @@ class Trunk(nn.Module):
         proprio = proprio.reshape(-1, proprio.shape[-1])
         if self.encode_scans:
             latents = ScanEncoders(
-                self.encoder_mode, self.conv_channels, self.latent_dim, self.conv_impl, self.matmul_dtype
+                self.encoder_mode, self.conv_channels, self.latent_dim, self.conv_impl, self.matmul_dtype,
+                self.cnn_dtype
             )(obs["height_scan"].reshape(-1, *obs["height_scan"].shape[-3:]))
         else:
             latents = obs[SCAN_LATENTS].reshape(proprio.shape[0], -1)
@@ -310,10 +361,11 @@ class _Head(nn.Module):
     conv_impl: str = "im2col"
     matmul_dtype: str = "float32"
     encode_scans: bool = True
+    cnn_dtype: str = "float32"
 
     def features(self, obs: Obs) -> jax.Array:
         return Trunk(self.encoder_mode, self.conv_channels, self.latent_dim, self.hidden_sizes, self.conv_impl,
-                     self.matmul_dtype, self.encode_scans)(obs)
+                     self.matmul_dtype, self.encode_scans, self.cnn_dtype)(obs)
 
 
 class Actor(_Head):
@@ -378,16 +430,16 @@ def make_networks(
     conv_impl: str = "im2col",
     matmul_dtype: str = "float32",
     critic_scan: str = "own",
+    cnn_dtype: str = "float32",
 ) -> Networks:
     """Build the actor-critic. ``action_dim`` is ``16*N`` for the real env."""
     if critic_scan not in CRITIC_SCANS:
         raise ValueError(f"critic_scan must be one of {CRITIC_SCANS}, got {critic_scan!r}")
     if encoder_mode not in ENCODER_MODES:
         raise ValueError(f"encoder_mode must be one of {ENCODER_MODES}, got {encoder_mode!r}")
-    if matmul_dtype not in MATMUL_DTYPES:
-        raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got {matmul_dtype!r}")
     if conv_impl not in CONV_IMPLS:
         raise ValueError(f"conv_impl must be one of {CONV_IMPLS}, got {conv_impl!r}")
+    check_dtypes(matmul_dtype, cnn_dtype, conv_impl)
     trunk_kw = dict(
         encoder_mode=encoder_mode,
         conv_channels=tuple(conv_channels),
@@ -395,14 +447,26 @@ def make_networks(
         hidden_sizes=tuple(hidden_sizes),
         conv_impl=conv_impl,
         matmul_dtype=matmul_dtype,
+        cnn_dtype=cnn_dtype,
     )
     actor = Actor(action_dim=action_dim, init_log_std=init_log_std, **trunk_kw)
     critic = Critic(encode_scans=critic_scan == "own", **trunk_kw)
     functions = actor_critic_functions(actor, critic, OBS_KEYS)
     if critic_scan != "own":
-        encoders = ScanEncoders(encoder_mode, tuple(conv_channels), latent_dim, conv_impl, matmul_dtype)
+        encoders = ScanEncoders(encoder_mode, tuple(conv_channels), latent_dim, conv_impl, matmul_dtype, cnn_dtype)
         functions = critic_on_actor_latents(*functions, encoders, train_encoder=critic_scan == "shared")
     return Networks(*functions, action_dim, encoder_mode)
+
+
+def check_dtypes(matmul_dtype: str, cnn_dtype: str, conv_impl: str) -> None:
+    """One ``ValueError`` naming the field for a ``matmul_dtype`` or ``cnn_dtype`` the networks do not take."""
+    if matmul_dtype not in MATMUL_DTYPES:
+        raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got {matmul_dtype!r}")
+    if cnn_dtype not in CNN_DTYPES:
+        raise ValueError(f"cnn_dtype must be one of {CNN_DTYPES}, got {cnn_dtype!r}")
+    if cnn_dtype != "float32" and conv_impl != "im2col":
+        # lax.conv's autodiff would round the kernel gradient to bf16; im2col's is float32 (low_precision_matmul)
+        raise ValueError(f"cnn_dtype={cnn_dtype!r} needs conv_impl='im2col', got {conv_impl!r}")
 
 
 def critic_on_actor_latents(init, actor_apply, critic_apply, encoders: "ScanEncoders",

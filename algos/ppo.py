@@ -183,7 +183,8 @@ def make_networks_from_config(config: PPOConfig, action_dim: int) -> Networks:
     """The actor-critic of ``config.network`` for ``action_dim`` (16 N) actions."""
     net = config.network
     sizes = dict(init_log_std=net.init_log_std, hidden_sizes=net.hidden_sizes, latent_dim=net.latent_dim,
-                 conv_channels=net.conv_channels, conv_impl=net.conv_impl, matmul_dtype=net.matmul_dtype)
+                 conv_channels=net.conv_channels, conv_impl=net.conv_impl, matmul_dtype=net.matmul_dtype,
+                 cnn_dtype=net.cnn_dtype)
     if net.policy_arch in set_networks.SET_ARCHS:
         return set_networks.make_set_networks(action_dim, net.policy_arch, net.set_mixing, net.set_layers,
                                               net.set_heads, critic_scan=net.critic_scan, **sizes)

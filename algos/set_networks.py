@@ -39,8 +39,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from algos.networks import (CRITIC_SCANS, MATMUL_DTYPES, SCAN_LATENTS, Networks, Obs, ScanEncoders,
-                            actor_critic_functions, critic_on_actor_latents, dense)
+from algos.networks import (CRITIC_SCANS, SCAN_LATENTS, Networks, Obs, ScanEncoders, actor_critic_functions,
+                            check_dtypes, critic_on_actor_latents, dense)
 from newtoncarry.joints import NUM_JOINTS
 
 SET_ARCHS = ("set", "decentralized")
@@ -119,6 +119,8 @@ class _TeamHead(nn.Module):
     matmul_dtype: str = "float32"
     """The CNN's and the token MLP's matmul operands (``networks.matmul``): they are nearly all of the
     flops and bytes; the mixing blocks, LayerNorms and heads stay float32."""
+    cnn_dtype: str = "float32"
+    """The CNN's activations (``networks.HeightScanEncoder``); its latents are float32."""
 
     def tokens(self, obs: Obs) -> tuple[tuple[int, ...], jax.Array, jax.Array]:
         """``(batch_shape, tokens [B, N, d], mask [B, N])``: one encoder for every robot, then mixing."""
@@ -126,7 +128,7 @@ class _TeamHead(nn.Module):
         robots, payload = inputs["robots"], inputs["payload"]
         if self.encode_scans:
             latents = scan_encoders(self.conv_channels, self.latent_dim, self.conv_impl,
-                                    self.matmul_dtype)(inputs["height_scan"])
+                                    self.matmul_dtype, self.cnn_dtype)(inputs["height_scan"])
         else:
             latents = inputs[SCAN_LATENTS]
         shared = jnp.broadcast_to(payload[:, None, :], (*robots.shape[:2], payload.shape[-1]))
@@ -138,9 +140,10 @@ class _TeamHead(nn.Module):
         return batch_shape, nn.LayerNorm()(x), mask
 
 
-def scan_encoders(conv_channels, latent_dim: int, conv_impl: str, matmul_dtype: str = "float32") -> ScanEncoders:
+def scan_encoders(conv_channels, latent_dim: int, conv_impl: str, matmul_dtype: str = "float32",
+                  cnn_dtype: str = "float32") -> ScanEncoders:
     """The one CNN every robot's scan goes through (the actor's, and the critic's unless it reads the actor's)."""
-    return ScanEncoders("shared", tuple(conv_channels), latent_dim, conv_impl, matmul_dtype)
+    return ScanEncoders("shared", tuple(conv_channels), latent_dim, conv_impl, matmul_dtype, cnn_dtype)
 
 
 #: where linen puts the actor's CNN in its parameters (``critic_scan="actor"`` reads it there)
@@ -187,8 +190,8 @@ def make_set_networks(
     is recorded only: the same parameters act for any N. ``critic_scan``: as for
     ``networks.make_networks`` (``"actor"``: the critic reads the actor's scan latents, held out
     of the value loss's gradient; ``"shared"``: trained by it too). ``sizes``: ``hidden_sizes``,
-    ``latent_dim``, ``conv_channels``, ``conv_impl``, ``matmul_dtype`` as for ``networks.make_networks`` (bf16
-    operands in the CNN and the token MLP only, ``_TeamHead.matmul_dtype``)."""
+    ``latent_dim``, ``conv_channels``, ``conv_impl``, ``matmul_dtype``, ``cnn_dtype`` as for
+    ``networks.make_networks`` (bf16 operands in the CNN and the token MLP only, ``_TeamHead.matmul_dtype``)."""
     if policy_arch not in SET_ARCHS:
         raise ValueError(f"policy_arch must be one of {SET_ARCHS}, got {policy_arch!r}")
     if set_mixing not in SET_MIXINGS:
@@ -197,8 +200,8 @@ def make_set_networks(
         raise ValueError(f"critic_scan must be one of {CRITIC_SCANS}, got {critic_scan!r}")
     if action_dim % ROBOT_ACTIONS:
         raise ValueError(f"action_dim must be {ROBOT_ACTIONS} per robot, got {action_dim}")
-    if sizes.get("matmul_dtype", "float32") not in MATMUL_DTYPES:
-        raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got {sizes['matmul_dtype']!r}")
+    check_dtypes(sizes.get("matmul_dtype", "float32"), sizes.get("cnn_dtype", "float32"),
+                 sizes.get("conv_impl", "im2col"))
     sizes = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in sizes.items()}
     head_kw = dict(sizes, mixing=set_mixing, mixing_layers=set_layers, num_heads=set_heads)
     # Decentralized: no mixing block in the actor, so no path from a teammate's inputs to an action.
@@ -207,7 +210,8 @@ def make_set_networks(
     critic = SetCritic(**dict(head_kw, encode_scans=critic_scan == "own"))
     functions = actor_critic_functions(actor, critic, OBS_KEYS)
     if critic_scan != "own":
-        encoders = scan_encoders(actor.conv_channels, actor.latent_dim, actor.conv_impl, actor.matmul_dtype)
+        encoders = scan_encoders(actor.conv_channels, actor.latent_dim, actor.conv_impl, actor.matmul_dtype,
+                                 actor.cnn_dtype)
         functions = critic_on_actor_latents(*functions, encoders, ACTOR_ENCODER_PATH, critic_scan == "shared")
     return Networks(*functions, action_dim, "shared", obs_keys=OBS_KEYS, optional_obs_keys=(MASK_KEY,),
                     per_robot_keys=PER_ROBOT_KEYS)

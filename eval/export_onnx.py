@@ -12,7 +12,8 @@ convert the per-robot encoders: its ``linen.Dense`` rule has no batching rule un
 ``nn.vmap``): normalizer ``clip((x - mean) / std)``, the 3x3 "SAME" convolutions of all robots
 as one grouped ``Conv`` each (group r holds robot r's kernels; a shared encoder is repeated
 per robot), the latent ``Dense`` as one batched ``MatMul`` over the robots, the ELU MLP and
-the mean head (``algos/networks.py``).
+the mean head (``algos/networks.py``). A policy trained with bf16 matmuls or CNNs
+(``network.matmul_dtype`` / ``cnn_dtype``) exports as this float32 graph of its float32 parameters.
 """
 
 from __future__ import annotations

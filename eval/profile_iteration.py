@@ -282,7 +282,7 @@ def scan_encoders_cost(config, scans, jit: Callable) -> dict:
     if net.policy_arch != "per_robot":
         return {}
     encoders = ScanEncoders(net.encoder_mode, tuple(net.conv_channels), net.latent_dim, net.conv_impl,
-                            net.matmul_dtype)
+                            net.matmul_dtype, net.cnn_dtype)
     params = encoders.init(jax.random.PRNGKey(0), scans[:1])
     latents = jax.eval_shape(encoders.apply, params, scans)
     cotangent = jax.random.normal(jax.random.PRNGKey(1), latents.shape, latents.dtype)

@@ -18,26 +18,31 @@ W, T = 16, 8
 RTOL = 2e-2  # of the output's scale: bf16 keeps 8 mantissa bits (relative rounding 2^-9)
 
 
+def toy_rollout(config, networks):
+    """``(train_state, batch)``: ``config``'s fresh train state and one rollout of a toy N = 2 team."""
+    env = ToyCarryEnv(num_envs=config.num_envs, num_robots=2, episode_length=5, arena=0.6)
+    env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
+    ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(jax.random.PRNGKey(1), obs)
+    ts, _, _, batch, _ = fast_jit(ppo.make_rollout(env, config, networks))(ts, env_state, obs)
+    return ts, batch
+
+
 @pytest.fixture(scope="module")
 def setup():
-    env = ToyCarryEnv(num_envs=W, num_robots=2, episode_length=5, arena=0.6)
     configs = {d: tiny_config(num_envs=W, num_steps=T, matmul_dtype=d) for d in ("float32", "bfloat16")}
-    nets = {d: ppo.make_networks_from_config(c, env.action_dim) for d, c in configs.items()}
-    env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
-    f32 = configs["float32"]
-    ts = fast_jit(lambda k, o: ppo.init_train_state(k, f32, nets["float32"], o))(jax.random.PRNGKey(1), obs)
-    ts, _, _, batch, _ = fast_jit(ppo.make_rollout(env, f32, nets["float32"]))(ts, env_state, obs)
+    nets = {d: ppo.make_networks_from_config(c, 16 * 2) for d, c in configs.items()}
+    ts, batch = toy_rollout(configs["float32"], nets["float32"])
     return dict(configs=configs, nets=nets, ts=ts, batch=batch)
 
 
-def _full_batch_loss(config, networks, params, ts, batch):
+def full_batch_loss(config, networks, params, ts, batch):
     """The PPO loss over the whole rollout (one minibatch of every sample), in float32."""
     samples = ppo.gae_samples(config, batch)
     return ppo.make_loss(config, networks)(params, ts.normalizer, samples,
                                            losses.normalize_advantages(samples.advantage, None))[0]
 
 
-def _scaled_close(got, want, rtol=RTOL):
+def scaled_close(got, want, rtol=RTOL):
     np.testing.assert_allclose(got, want, rtol=0, atol=rtol * float(np.max(np.abs(want))))
 
 
@@ -48,12 +53,12 @@ def test_bf16_actor_critic_and_gradients_match_float32_on_the_same_params(setup)
     out = {d: fast_jit(lambda p, o, n=n: (*n.actor(p, o), n.critic(p, o)))(ts.params, net_obs) for d, n in nets.items()}
     (mean32, log_std32, value32), (mean16, log_std16, value16) = out["float32"], out["bfloat16"]
     assert mean16.dtype == value16.dtype == jnp.float32
-    _scaled_close(mean16, mean32)
-    _scaled_close(value16, value32)
+    scaled_close(mean16, mean32)
+    scaled_close(value16, value32)
     np.testing.assert_array_equal(log_std16, log_std32)  # a parameter, no matmul
     assert not np.array_equal(mean16, mean32)  # the bf16 path is taken
     # The loss gradient: float32 leaves, the same direction.
-    grads = {d: fast_jit(jax.grad(lambda p, n=n: _full_batch_loss(config, n, p, ts, batch)))(ts.params)
+    grads = {d: fast_jit(jax.grad(lambda p, n=n: full_batch_loss(config, n, p, ts, batch)))(ts.params)
              for d, n in nets.items()}
     g32, g16 = (jnp.concatenate([x.ravel() for x in jax.tree.leaves(grads[d])]) for d in ("float32", "bfloat16"))
     assert g16.dtype == jnp.float32
@@ -66,7 +71,7 @@ def test_bf16_matmuls_take_bf16_operands_and_give_float32_forward_and_backward(s
 
     def dots(matmul_dtype):
         config, nets = setup["configs"][matmul_dtype], setup["nets"][matmul_dtype]
-        grad = jax.jit(jax.grad(lambda p: _full_batch_loss(config, nets, p, ts, batch)))
+        grad = jax.jit(jax.grad(lambda p: full_batch_loss(config, nets, p, ts, batch)))
         hlo = grad.lower(ts.params).as_text()
         return re.findall(r"stablehlo\.dot_general .*: \((tensor<[^>]*>), (tensor<[^>]*>)\) -> (tensor<[^>]*>)", hlo)
 
@@ -80,7 +85,7 @@ def test_one_bf16_update_reaches_the_float32_update_loss(setup):
     ts, batch = setup["ts"], setup["batch"]
     config32, nets32 = setup["configs"]["float32"], setup["nets"]["float32"]
     after = {d: fast_jit(ppo.make_update(setup["configs"][d], setup["nets"][d]))(ts, batch) for d in setup["configs"]}
-    loss = fast_jit(lambda p: _full_batch_loss(config32, nets32, p, ts, batch))
+    loss = fast_jit(lambda p: full_batch_loss(config32, nets32, p, ts, batch))
     before, loss32, loss16 = loss(ts.params), loss(after["float32"][0].params), loss(after["bfloat16"][0].params)
     assert loss32 < before and loss16 < before  # both updates improve the objective
     assert abs(float(loss16 - loss32)) < 0.01 * abs(float(before - loss32)), (before, loss32, loss16)
@@ -123,7 +128,7 @@ def test_set_archs_take_bf16_in_the_cnn_and_token_mlp_on_the_float32_parameters(
     out = {d: fast_jit(lambda p, o, n=n: (n.actor(p, o)[0], n.critic(p, o)))(params, obs) for d, n in nets.items()}
     for got, want in zip(out["bfloat16"], out["float32"]):
         assert got.dtype == jnp.float32 and not np.array_equal(got, want)
-        _scaled_close(got, want)
+        scaled_close(got, want)
     grads = [jnp.concatenate([g.ravel() for g in jax.tree.leaves(fast_jit(jax.grad(objective(nets[d])))(params, obs))])
              for d in ("float32", "bfloat16")]
     assert float(grads[0] @ grads[1] / (jnp.linalg.norm(grads[0]) * jnp.linalg.norm(grads[1]))) > 0.999
