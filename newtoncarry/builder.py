@@ -15,6 +15,9 @@ frozen :class:`TeamLayout` that tells the simulator where everything sits.
 - Friction: MuJoCo takes the larger friction of a contact pair, so the terrain carries
   the lowest value of the randomization range (``friction_floor``) and each robot and
   payload geom of a world carries that world's sampled value.
+- Hinges: the two CONNECT rows of each arm-to-payload hinge get ``SimConfig.hinge_solref`` and
+  ``hinge_solimp`` in every world (:func:`set_hinge_solver_params`); Newton leaves them at MuJoCo's
+  defaults.
 - Per-world randomization writes MuJoCo Warp's ``geom_friction``, ``body_mass``,
   ``body_inertia`` and ``body_subtreemass``, so those get one row per world here.
 """
@@ -102,6 +105,8 @@ def build_scene(cfg: ModelConfig, friction_floor: float = 0.5) -> Scene:
     cells = not terrain.is_flat and cfg.sim.terrain_collider == "cells"
     model = _build_model(cfg, team_builder, terrain, friction_floor, device, stand_in_heights=cells)
     solver = _build_solver(cfg, model, cells)
+    set_hinge_solver_params(solver, hinge_eq_rows(solver, team.hinges, team_builder.joint_count),
+                            cfg.sim.hinge_solref, cfg.sim.hinge_solimp)
     layout = _build_layout(cfg, team_builder, team, model, solver)
     collider = None
     if cells:
@@ -155,6 +160,36 @@ def _build_solver(cfg: ModelConfig, model: newton.Model, cell_contacts: bool) ->
                 setattr(mw, name, wp.array(np.repeat(arr.numpy(), cfg.num_worlds, axis=0), dtype=arr.dtype,
                                            device=model.device))
     return solver
+
+
+def hinge_eq_rows(solver: newton.solvers.SolverMuJoCo, hinges, joints_per_world: int) -> np.ndarray:
+    """``[W, neq]`` bool: the MuJoCo equality rows that ``SolverMuJoCo`` made from the revolute loop
+    joints ``hinges`` (one world's Newton joint indices; world ``w``'s are offset by
+    ``w * joints_per_world``), two CONNECT rows per hinge and world."""
+    by_joint = solver.mjc_eq_to_newton_jnt.numpy()
+    W = by_joint.shape[0]
+    joints = (np.arange(W)[:, None] * joints_per_world + np.asarray(hinges)[None, :]).ravel()
+    # jnt_connect_hinge_side is +-1 exactly on the CONNECT pairs of revolute loop joints
+    rows = np.isin(by_joint, joints) & (solver.jnt_connect_hinge_side.numpy() != 0)
+    if not np.all(rows.sum(axis=1) == 2 * len(hinges)):
+        raise RuntimeError(f"expected two CONNECT rows per hinge and world, got {rows.sum(axis=1).tolist()}")
+    return rows
+
+
+def set_hinge_solver_params(solver: newton.solvers.SolverMuJoCo, rows: np.ndarray, solref, solimp) -> None:
+    """Write ``solref``/``solimp`` into the equality ``rows`` (:func:`hinge_eq_rows`) of every world.
+    Newton sets no solver parameters on loop-joint rows and never rewrites them (its
+    ``notify_model_changed`` writes only rows of Newton equality constraints)."""
+    mw = solver.mjw_model
+    for arr, value in ((mw.eq_solref, solref), (mw.eq_solimp, solimp)):
+        if arr.shape != rows.shape:
+            raise RuntimeError(f"MuJoCo Warp's {arr.shape} equality parameters are not per world {rows.shape}")
+        values = arr.numpy().copy()  # .copy(): a view on the CPU
+        values[rows] = value
+        arr.assign(values)
+    # the CPU model's template world, for whoever reads it (its own step is not used)
+    solver.mj_model.eq_solref[rows[0]] = solref
+    solver.mj_model.eq_solimp[rows[0]] = solimp
 
 
 def _build_layout(cfg: ModelConfig, tb: newton.ModelBuilder, h: TeamHandles, m: newton.Model,

@@ -13,6 +13,7 @@ Data flows one way through the package::
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 MIN_ROBOTS = 2
@@ -150,6 +151,18 @@ class SimConfig:
     False sets ``mjDSBL_WARMSTART``). Off: on a trained N = 4 policy's states on the H100 the solver
     needs 4.4 instead of 5.7 iterations (a mean), 4 % less time a control step, at the same hinge
     gaps and walking, and n4_rough's runs 3-8 trained with it off (``docs/design.md``)."""
+    hinge_solref: tuple[float, float] = (0.02, 1.0)
+    """MuJoCo ``solref`` (time constant [s], damping ratio) of the two CONNECT rows of every
+    arm-to-payload hinge (``builder.set_hinge_solver_params``). MuJoCo's default, which every shipped
+    policy trained with. The stiffness goes as 1 / timeconst^2; MuJoCo Warp raises a time constant
+    below 2 dt to 2 dt, so validation refuses one. On ``policies/n4_rough``'s states (CPU, 16 worlds,
+    two seeds) 0.01 cuts the hinge gap's p99 from 6.7-7.3 to 2.5-2.6 mm (max 13-14 to 6 mm) at the
+    same solver iterations and walking
+    (``eval/results/solver_load_cpu_n4_rough_policy_w16_hinge_solref.json``)."""
+    hinge_solimp: tuple[float, float, float, float, float] = (0.9, 0.95, 0.001, 0.5, 2.0)
+    """MuJoCo ``solimp`` (d0, d_width, width [m], midpoint, power) of the same rows; MuJoCo's
+    default. A d closer to 1 regularizes the rows less: (0.95, 0.99, ...) lowers the mean gap
+    by 12-19 % but not its p99 on the same states (the same file)."""
     njmax_per_robot: int = 60
     """Constraint rows per robot (plus ``njmax_base``); the default njmax of
     MuJoCo Warp (64 per world) overflows and the team collapses."""
@@ -247,6 +260,7 @@ def validate_model_config(cfg: ModelConfig) -> None:
         raise ValueError(f"num_worlds must be >= 1, got {cfg.num_worlds}")
     if cfg.sim.substeps < 1 or cfg.sim.dt <= 0.0:
         raise ValueError(f"need substeps >= 1 and dt > 0, got {cfg.sim.substeps}, {cfg.sim.dt}")
+    _validate_hinge_params(cfg.sim)
     if cfg.sim.graph_mode not in GRAPH_MODES:
         raise ValueError(f"sim.graph_mode must be one of {tuple(GRAPH_MODES)}, got {cfg.sim.graph_mode!r}")
     if cfg.sim.terrain_collider not in TERRAIN_COLLIDERS:
@@ -254,6 +268,18 @@ def validate_model_config(cfg: ModelConfig) -> None:
     if cfg.sim.use_graph and cfg.sim.substeps % 2:
         # Graph replay must end on the state buffer it started from (double buffering).
         raise ValueError(f"use_graph needs an even number of substeps, got {cfg.sim.substeps}")
+
+
+def _validate_hinge_params(sim: SimConfig) -> None:
+    ref, imp = tuple(sim.hinge_solref), tuple(sim.hinge_solimp)
+    # MuJoCo's direct format (negative values) is not supported: time constant and damping ratio only.
+    if len(ref) != 2 or not ref[0] >= 2.0 * sim.dt or not ref[1] > 0.0 or not all(map(math.isfinite, ref)):
+        raise ValueError(f"sim.hinge_solref must be (timeconst, dampratio) with timeconst >= 2 dt = {2.0 * sim.dt:g} s "
+                         f"(MuJoCo Warp raises a smaller one to 2 dt) and dampratio > 0, got {sim.hinge_solref!r}")
+    if (len(imp) != 5 or not all(0.0 < d < 1.0 for d in (imp[0], imp[1], imp[3]))
+            or not imp[2] > 0.0 or not 1.0 <= imp[4] < math.inf):
+        raise ValueError(f"sim.hinge_solimp must be (d0, d_width, width, midpoint, power) with d0, d_width and "
+                         f"midpoint in (0, 1), width > 0 and power >= 1, got {sim.hinge_solimp!r}")
 
 
 def replace(cfg, **changes):
