@@ -72,6 +72,11 @@ ARMS: dict[str, tuple[dict, dict]] = {
     # bf16 matmul inputs, float32 accumulation and parameters: the H100's update 0.371 -> 0.322 s
     # (eval/results/profile_update_gpu_h100_n4_w2048_{plain,bf16}_counted.json); does it learn as well?
     "bf16": ({}, {"matmul_dtype": "bfloat16"}),
+    # and bf16 activations in the height-scan CNNs (their memory traffic is the update's time): does it still learn?
+    "bf16_cnn": ({}, {"matmul_dtype": "bfloat16", "cnn_dtype": "bfloat16"}),
+    # the hinges' CONNECT rows at MuJoCo's stiffest time constant (2 dt): on n4_rough's states the
+    # hinge gap's p99 falls from 6.7-7.3 to 2.5-2.6 mm, under #17's 5 mm (solver_load_cpu_..._hinge_solref.json)
+    "hinge_stiff": ({"model.sim.hinge_solref": "0.01,1"}, {}),
 }
 
 

@@ -128,6 +128,7 @@ def test_learning_curve_names_a_missing_or_empty_metrics_file(tmp_path, capsys):
     ({"lr_min": "0.1", "lr_max": "0.01"}, "need 0 < lr_min <= lr_max"),
     ({"desired_kl": "-1"}, "desired_kl must be > 0"),
     ({"conv_impl": "fft"}, "conv_impl must be one of"),
+    ({"cnn_dtype": "float16"}, r"cnn_dtype must be one of \('float32', 'bfloat16'\), got 'float16'"),
     ({"num_minibatches": "5"}, r"T\*W = 24\*8 \(team size 2\) must split into 5 minibatches"),
 ])
 def test_bad_ppo_values_are_one_error(overrides, message):
@@ -146,6 +147,7 @@ def test_bad_ppo_values_are_one_error(overrides, message):
     (["--terrain", "mixed", "--set", "model.terrain.column_weights=1,3"], r"column_weights needs 4 non-negative"),
     (["--terrain", "mixed", "--set", "model.terrain.column_weights=1,-1,1,1"], r"column_weights needs 4 non-negative"),
     (["--ppo-set", "learning_rate=-1"], "learning_rate must be > 0"),
+    (["--ppo-set", "network.cnn_dtype=float16"], "cnn_dtype must be one of .*'float16'$"),
 ])
 def test_train_names_a_bad_configuration_in_one_line_before_building(argv, message, tmp_path):
     from scenarios import train

@@ -53,6 +53,8 @@ def test_each_arm_is_one_train_command_with_its_overrides():
     assert cmd[1:3] == ["-m", "scenarios.train"] and "rewards.tracking_sigma=1" in cmd
     assert any(c.startswith("init_log_std=") for c in cmd) and train_command("recipe", Args, "r").count("--set") == 0
     assert set(ARMS) >= {"recipe", "table3", "ratio_per_robot", "feet_clearance"}
+    assert train_command("bf16_cnn", Args, "r")[-4:] == ["--ppo-set", "matmul_dtype=bfloat16",
+                                                         "--ppo-set", "cnn_dtype=bfloat16"]
 
 
 def test_every_arm_names_real_config_fields_with_values_they_take(monkeypatch):
