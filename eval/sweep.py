@@ -29,6 +29,8 @@ import re
 import subprocess
 import sys
 
+from paper_figs.results_file import save_figure
+
 _POINT = re.compile(r"bench_n(\d+)_w(\d+)\.(?:json|err)$")
 
 
@@ -117,11 +119,7 @@ def plot(out_dir: str, memory_budget_gb: float = 20.0) -> str | None:
                 va="bottom")
     if runs:
         fig.suptitle(runs[0].get("device", ""), fontsize=9)
-    fig.tight_layout()
-    path = os.path.join(out_dir, "sweep.png")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, os.path.join(out_dir, "sweep.png"))
 
 
 def _rows(runs, notes, points):

@@ -29,6 +29,7 @@ import numpy as np
 
 from newtoncarry.metrics import XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS, episode_mean
 from paper_figs.learning_curve import TERRAIN_LEVEL, plot_defined, read_columns, rolling_median
+from paper_figs.results_file import save_figure
 
 SAMPLES = "perf/total_samples"
 EPISODE_LENGTH = episode_mean("length_s")
@@ -166,9 +167,7 @@ def plot_runs(runs: dict[str, dict[str, np.ndarray]], out: str, title: str, wind
     fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=9, frameon=False)
     if title:
         fig.suptitle(title)
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    save_figure(fig, out, tight_layout=False)  # the legend sits "outside", by the figure's own layout
 
 
 def last_median(cols: dict[str, np.ndarray], column: str) -> float:

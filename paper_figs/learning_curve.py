@@ -28,6 +28,7 @@ from newtoncarry.config import EnvConfig
 from newtoncarry.metrics import (DISTANCE_RATIO, WALKING_METRICS, XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE,
                                  YAW_RMSE_MOTIONLESS, team_size_prefix)
 from newtoncarry.rewards import motionless_tracking
+from paper_figs.results_file import save_figure
 from scenarios.teams import SCENARIO_FILE, load_scenario
 
 
@@ -187,8 +188,7 @@ def main(argv=None):
     perf = throughput(cols)
     fig.suptitle(f"{args.title}  {perf['samples_per_s']:,.0f} samples/s, update share {perf['update_share']:.0%}",
                  fontsize=9)
-    fig.tight_layout()
-    fig.savefig(args.out, dpi=110)
+    save_figure(fig, args.out)
     print(f"wrote {args.out}; median samples/s {perf['samples_per_s']:.0f}, update share {perf['update_share']:.3f}")
 
 

@@ -92,3 +92,27 @@ def test_bad_input_is_one_line_and_exit_2(case, two_runs, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "error" in err
     assert not (tmp_path / "x.png").exists()
+
+
+def test_figures_are_written_as_palette_pngs_a_third_the_size(tmp_path):
+    """``results_file.save_figure`` (every figure script's writer) stores 256 colours, not RGBA."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    from paper_figs.results_file import save_figure
+
+    def figure():
+        fig, ax = plt.subplots(figsize=(6, 4))
+        x = np.linspace(0, 10, 2000)
+        for k in range(6):
+            ax.plot(x, np.sin(x * (k + 1)) + 0.05 * np.random.default_rng(k).normal(size=x.size), alpha=0.5)
+        return fig
+
+    figure().savefig(tmp_path / "rgba.png", dpi=110)
+    save_figure(figure(), str(tmp_path / "out" / "palette.png"))
+    with Image.open(tmp_path / "out" / "palette.png") as image:
+        assert image.mode == "P" and image.size == Image.open(tmp_path / "rgba.png").size
+    assert (tmp_path / "out" / "palette.png").stat().st_size < 0.6 * (tmp_path / "rgba.png").stat().st_size

@@ -64,7 +64,7 @@ def test_training_sweep_plots_tabulates_and_recommends_best_within_budget(tmp_pa
     out = training_dir(tmp_path)
     sweep.main(["--plot-only", "--out", str(out)])
     png = out / "sweep.png"
-    assert png.stat().st_size > 20_000 and panels(png) == 2  # training, peak memory
+    assert png.stat().st_size > 14_000 and panels(png) == 2  # training, peak memory (empty: 8 kB)
     table = json.loads((out / "sweep.json").read_text())
     assert table["device"] == DEVICE and table["memory_budget_gb"] == 20.0
     rows = {(r["robots"], r["worlds"]): r for r in table["rows"]}
@@ -123,7 +123,7 @@ def test_physics_only_sweep_still_plots_without_a_table(tmp_path):
     sweep.main(["--plot-only", "--out", str(tmp_path)])
     png = tmp_path / "sweep.png"
     # physics, mujoco_warp, the ratio and (the files report it) peak memory
-    assert png.stat().st_size > 20_000 and panels(png) == 4
+    assert png.stat().st_size > 25_000 and panels(png) == 4  # an empty 4-panel figure: 13 kB
     assert not (tmp_path / "sweep.md").exists() and not (tmp_path / "sweep.json").exists()
 
 
@@ -158,7 +158,7 @@ def test_skip_existing_timeout_and_failed_exit_go_on(tmp_path, monkeypatch, caps
     assert rows[(2, 4096)]["error"] == "timed out after 5 s"
     assert rows[(4, 2048)]["error"] == "exit code -9"
     assert rows[(4, 4096)]["status"] == "ok" and rows[(2, 2048)]["samples_per_s"] == 123.0
-    assert (tmp_path / "sweep.png").stat().st_size > 20_000
+    assert (tmp_path / "sweep.png").stat().st_size > 11_000  # empty: 8 kB
 
     # A rerun without --skip-existing runs every point; a point that now succeeds drops its failure note.
     calls.clear()
