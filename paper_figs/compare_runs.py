@@ -3,7 +3,8 @@
 command [m/s, rad/s] next to a motionless team's, the length of finished episodes [s], value loss,
 policy entropy, clip fraction, update time and samples/s, and the curriculum's terrain row; one
 colour per arm, a rolling median over ``--window`` iterations over the faint per-iteration values.
-A terminal table gives each arm's medians over its last 20 iterations.
+A terminal table gives each arm's medians over its last 20 iterations, and ``--at-samples``
+one per sample count, over the 20 iterations around it (arms compared at equal samples).
 
     python -m paper_figs.compare_runs \\
         recipe=eval/results/recipe/ab_run11/recipe_metrics.csv.gz \\
@@ -27,7 +28,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from newtoncarry.metrics import XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS, episode_mean
+from newtoncarry.metrics import (DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS,
+                                 episode_mean)
 from paper_figs.learning_curve import TERRAIN_LEVEL, plot_defined, read_columns, rolling_median
 from paper_figs.results_file import save_figure
 
@@ -74,7 +76,7 @@ def read_run(item: str) -> tuple[str, dict[str, np.ndarray]]:
     if not os.path.isfile(path):
         raise BadRun(f"{label}: no metrics file {path!r}")
     try:
-        cols = read_columns(path, [SAMPLES] + PLOTTED)
+        cols = read_columns(path, [SAMPLES] + PLOTTED + [DISTANCE_RATIO])
     except (OSError, EOFError, UnicodeDecodeError, ValueError, csv.Error) as e:  # not a (gzipped) CSV of numbers
         raise BadRun(f"{label}: cannot read {path}: {e}") from None
     if not cols[SAMPLES]:
@@ -170,8 +172,8 @@ def plot_runs(runs: dict[str, dict[str, np.ndarray]], out: str, title: str, wind
     save_figure(fig, out, tight_layout=False)  # the legend sits "outside", by the figure's own layout
 
 
-def last_median(cols: dict[str, np.ndarray], column: str) -> float:
-    values = cols.get(column, np.empty(0))[-TABLE_ITERATIONS:]
+def window_median(cols: dict[str, np.ndarray], column: str, rows: slice) -> float:
+    values = cols.get(column, np.empty(0))[rows]
     return float(np.nanmedian(values)) if np.isfinite(values).any() else float("nan")
 
 
@@ -180,6 +182,14 @@ TABLE = (  # header, column, format
     ("yaw RMSE", YAW_RMSE, "{:.3f}"), ("yaw still", YAW_RMSE_MOTIONLESS, "{:.3f}"),
     ("length s", EPISODE_LENGTH, "{:.1f}"), ("update s", UPDATE_TIME, "{:.3f}"),
     ("samples/s", SAMPLES_PER_S, "{:.0f}"), ("terrain", TERRAIN_LEVEL, "{:.2f}"))
+AT_SAMPLES_TABLE = (("xy RMSE", XY_RMSE, "{:.3f}"), ("xy still", XY_RMSE_MOTIONLESS, "{:.3f}"),
+                    ("distance", DISTANCE_RATIO, "{:.2f}"), ("length s", EPISODE_LENGTH, "{:.1f}"))
+
+
+def cells(cols: dict[str, np.ndarray], rows: slice, table=TABLE) -> str:
+    """The ``table``'s medians over ``rows`` of one arm's iterations, formatted ("-": not logged)."""
+    return " ".join(f"{fmt.format(v) if np.isfinite(v := window_median(cols, column, rows)) else '-':>9}"
+                    for _, column, fmt in table)
 
 
 def summary_table(runs: dict[str, dict[str, np.ndarray]]) -> str:
@@ -190,9 +200,25 @@ def summary_table(runs: dict[str, dict[str, np.ndarray]]) -> str:
     lines = [f"median of the last {TABLE_ITERATIONS} iterations",
              f"{'arm':<{width}} {'iters':>6} {'samples M':>9} " + " ".join(f"{h:>9}" for h, _, _ in TABLE)]
     for label, cols in runs.items():
-        cells = [fmt.format(v) if np.isfinite(v := last_median(cols, column)) else "-" for _, column, fmt in TABLE]
         lines.append(f"{label:<{width}} {len(cols[SAMPLES]):>6} {x[label][-1]:>9.2f} "
-                     + " ".join(f"{c:>9}" for c in cells))
+                     + cells(cols, slice(-TABLE_ITERATIONS, None)))
+    return "\n".join(lines)
+
+
+def at_samples_table(runs: dict[str, dict[str, np.ndarray]], counts_m: list[float]) -> str:
+    """Per sample count [M] and arm: the medians of the ``TABLE_ITERATIONS`` iterations around the
+    first that reaches it ("-" for an arm that never did)."""
+    x, _ = samples_axis(runs)
+    width = max(len("arm"), *map(len, runs))
+    lines = [f"median of the {TABLE_ITERATIONS} iterations around each sample count",
+             f"{'samples M':>9} {'arm':<{width}} " + " ".join(f"{h:>9}" for h, _, _ in AT_SAMPLES_TABLE)]
+    for count in counts_m:
+        for label, cols in runs.items():
+            i = int(np.searchsorted(x[label], count))
+            rows = slice(max(0, i - TABLE_ITERATIONS // 2), i + TABLE_ITERATIONS // 2)
+            row = cells(cols, rows, AT_SAMPLES_TABLE) if i < len(x[label]) else " ".join(
+                f"{'-':>9}" for _ in AT_SAMPLES_TABLE)
+            lines.append(f"{count:>9g} {label:<{width}} {row}")
     return "\n".join(lines)
 
 
@@ -202,6 +228,8 @@ def main(argv=None):
     p.add_argument("--out", required=True, help="the PNG to write")
     p.add_argument("--title", default="")
     p.add_argument("--window", type=int, default=15, help="iterations of the rolling median (default 15)")
+    p.add_argument("--at-samples", type=float, nargs="+", default=[], metavar="M",
+                   help="also tabulate every arm at these sample counts [millions]")
     args = p.parse_args(argv)
     try:
         if args.window < 1:
@@ -211,6 +239,8 @@ def main(argv=None):
         p.exit(2, f"{p.prog}: error: {e}\n")
     plot_runs(runs, args.out, args.title, args.window)
     print(summary_table(runs))
+    if args.at_samples:
+        print(at_samples_table(runs, args.at_samples))
     print(f"wrote {args.out}")
 
 

@@ -177,6 +177,8 @@ def test_residuals_and_counted_bytes_of_the_paper_cnns_shrink():
         residuals[name] = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(vjp))
         grad = jax.jit(lambda p, s, c: jax.vjp(lambda p: enc.apply(p, s), p)[1](c))
         counted[name] = grad.lower(params, scans, cotangent).cost_analysis()["bytes accessed"]
+    print(f"residual MB {({k: round(v / 1e6, 1) for k, v in residuals.items()})}, "
+          f"counted MB {({k: round(v / 1e6) for k, v in counted.items()})}")  # shown with pytest -s
     assert residuals["cnn"] < 0.85 * residuals["matmul"] < 0.85 * residuals["float32"], residuals
     assert counted["cnn"] < 0.75 * counted["matmul"], counted
 

@@ -66,6 +66,20 @@ def test_figure_and_table(two_runs, tmp_path, capsys):
                                          "8765", "-"]
 
 
+def test_arms_are_tabulated_at_equal_sample_counts(two_runs, tmp_path, capsys):
+    """``--at-samples``: the medians of the 20 iterations around the first to reach each count
+    (rows 0-13 around 5 k samples, rows 14-29 around 25 k; not the last 20), "-" past the log."""
+    plain, gzipped = two_runs
+    main([f"recipe={plain}", f"bf16={gzipped}", "--out", str(tmp_path / "c.png"),
+          "--at-samples", "0.005", "0.025", "1"])
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()
+            if line.split()[:1] in (["0.005"], ["0.025"], ["1"])]
+    # samples M, arm, xy RMSE, xy still, distance ratio (not logged), episode length
+    assert rows == [["0.005", "recipe", "0.500", "0.600", "-", "10.0"], ["0.005", "bf16", "0.500", "0.600", "-", "10.0"],
+                    ["0.025", "recipe", "0.400", "0.600", "-", "29.0"], ["0.025", "bf16", "0.400", "0.600", "-", "29.0"],
+                    ["1", "recipe", "-", "-", "-", "-"], ["1", "bf16", "-", "-", "-", "-"]]
+
+
 def test_resumed_logs_count_from_their_first_row():
     fresh = {"perf/total_samples": np.array([10.0, 20.0, 30.0]) * 1e6}
     resumed = {"perf/total_samples": np.array([500.0, 510.0, 520.0]) * 1e6}
@@ -94,7 +108,7 @@ def test_bad_input_is_one_line_and_exit_2(case, two_runs, tmp_path, capsys):
     assert not (tmp_path / "x.png").exists()
 
 
-def test_figures_are_written_as_palette_pngs_a_third_the_size(tmp_path):
+def test_figures_are_written_as_palette_pngs_smaller_than_rgba(tmp_path):
     """``results_file.save_figure`` (every figure script's writer) stores 256 colours, not RGBA."""
     import matplotlib
 
