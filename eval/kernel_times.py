@@ -16,6 +16,7 @@ import gzip
 import json
 import os
 import re
+import shutil
 import tempfile
 import time
 
@@ -174,25 +175,32 @@ def op_times(events: list, instructions: dict, repeats: int, top: int, scopes: t
                                "share": sum(op["share"] for op in in_ops)} for scope, in_ops in in_scope.items()}}
 
 
-def load_trace(log_dir: str) -> list:
-    """The events of the newest ``perfetto_trace.json.gz`` that ``jax.profiler.trace(log_dir,
-    create_perfetto_trace=True)`` wrote (``log_dir/plugins/profile/<timestamp>/``); ``[]`` if none."""
+def trace_path(log_dir: str) -> str | None:
+    """The newest ``perfetto_trace.json.gz`` that ``jax.profiler.trace(log_dir,
+    create_perfetto_trace=True)`` wrote (``log_dir/plugins/profile/<timestamp>/``), if any."""
     paths = glob.glob(os.path.join(log_dir, "plugins", "profile", "*", "perfetto_trace.json.gz"))
-    if not paths:
+    return max(paths, key=os.path.getmtime) if paths else None
+
+
+def load_trace(log_dir: str) -> list:
+    """The events of ``trace_path(log_dir)``; ``[]`` if there is none."""
+    path = trace_path(log_dir)
+    if path is None:
         return []
-    with gzip.open(max(paths, key=os.path.getmtime), "rt") as f:
+    with gzip.open(path, "rt") as f:
         trace = json.load(f)
     return trace.get("traceEvents", []) if isinstance(trace, dict) else list(trace)
 
 
-def kernel_times(compiled, *args, repeats: int, top: int, scopes: tuple = ()) -> dict:
+def kernel_times(compiled, *args, repeats: int, top: int, scopes: tuple = (), keep_trace: str | None = None) -> dict:
     """``op_times`` of ``repeats`` calls of ``compiled`` (a ``jax.jit(...).lower(...).compile()``)
     on ``args``, each ended by ``jax.block_until_ready``, traced after one untraced warm-up call;
     ``wall_s_per_call`` is the traced loop's wall time over ``repeats``, the profiler's overhead in
     it (and on a GPU more: under a profiler XLA runs its command buffers, CUDA graphs, a kernel at a
     time unless ``--xla_enable_command_buffers_during_profiling``; the kernels take what they take).
-    The trace is written to a temporary folder and deleted; a trace that fails gives no ops and a
-    ``note`` that says why."""
+    The trace is written to a temporary folder and deleted (``keep_trace``: its perfetto file is
+    first copied there, to read a device's trace format by hand); a trace that fails gives no ops
+    and a ``note`` that says why."""
     import jax
 
     if repeats < 1:
@@ -208,6 +216,8 @@ def kernel_times(compiled, *args, repeats: int, top: int, scopes: tuple = ()) ->
                     jax.block_until_ready(compiled(*args))
                 wall = time.perf_counter() - t0
             events = load_trace(log_dir)
+            if keep_trace and events:
+                shutil.copyfile(trace_path(log_dir), keep_trace)
         # a profiler already running, a trace folder or file it could not write or read: no
         # table, and why
         except (RuntimeError, OSError, EOFError, ValueError) as e:

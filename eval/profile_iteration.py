@@ -324,10 +324,12 @@ def scan_encoders_cost(config, scans, jit: Callable, repeats: int = 0, kernels: 
     return out
 
 
-def profile_update(config, networks, state: dict, repeats: int, jit: Callable, kernels: int = 0) -> dict:
+def profile_update(config, networks, state: dict, repeats: int, jit: Callable, kernels: int = 0,
+                   keep_trace: str | None = None) -> dict:
     """The update's pieces: GAE, one minibatch gradient, one optimizer step, the normalizer (the
     whole is timed by ``profile_iterations``); with ``kernels``, the top ``kernels`` ops of the
-    minibatch gradient and of the scan CNNs' gradient by device time (``eval.kernel_times``)."""
+    minibatch gradient and of the scan CNNs' gradient by device time (``eval.kernel_times``;
+    ``keep_trace``: where to copy the minibatch gradient's trace)."""
     import jax
     import optax
     from jax import lax
@@ -373,7 +375,8 @@ def profile_update(config, networks, state: dict, repeats: int, jit: Callable, k
         "minibatch_grad_s": median_seconds(grad, *args, repeats=repeats),
         "minibatch_grad_flops": cost["flops"],
         "minibatch_grad_bytes": cost["bytes accessed"],
-        **({"minibatch_grad_kernels": kernel_times(grad, *args, repeats=repeats, top=kernels, scopes=SCAN_SCOPES)}
+        **({"minibatch_grad_kernels": kernel_times(grad, *args, repeats=repeats, top=kernels, scopes=SCAN_SCOPES,
+                                                    keep_trace=keep_trace)}
            if kernels else {}),
         **encoders,
         "optimizer_step_s": median_seconds(jit(optimizer_steps), ts.params, ts.opt_state, grads,
@@ -519,8 +522,12 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
                    help="also trace the minibatch gradient and the scan CNNs' gradient with the JAX profiler "
                    "and write their top K ops by device time (update.minibatch_grad_kernels, "
                    "update.scan_encoders_grad_kernels; default 0: off)")
+    p.add_argument("--keep-trace", default=None, metavar="FILE",
+                   help="with --kernels: copy the minibatch gradient's perfetto trace (.json.gz) to FILE")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
+    if args.keep_trace and not args.kernels:
+        p.error("--keep-trace needs --kernels")
     if args.kernels < 0:
         p.error(f"--kernels must be 0 (off) or more, got {args.kernels}")
     if args.memory_only and args.policy is None:
@@ -594,7 +601,8 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
         out.update(iteration)
         if not args.update_only:
             out["rollout"] = profile_rollout(env, config, networks, state, args.repeats, jit)
-        out["update"] = profile_update(config, networks, state, args.repeats, jit, args.kernels)
+        out["update"] = profile_update(config, networks, state, args.repeats, jit, args.kernels,
+                                       args.keep_trace)
         out["shares"] = shares(out["iteration"], out.get("rollout"), out["update"])
         out["memory"] = peak_memory()
         summary = table(out)
