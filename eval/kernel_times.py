@@ -112,9 +112,15 @@ def _busy_us(events: list) -> float:
     return total
 
 
-def _op_key(event: dict) -> str:
-    """What an event is grouped by: its ``hlo_op`` argument (a GPU kernel's op), else its name."""
-    return str((event.get("args") or {}).get("hlo_op") or event.get("name", ""))
+def _op_key(event: dict, by_key: dict) -> str:
+    """What an event is grouped by: the instruction its name is (a fusion's kernel, also inside a
+    CUDA graph, whose ``hlo_op`` is then the graph's ``command_buffer``), else its ``hlo_op``
+    argument (a library kernel's custom-call) unless that is a command buffer, else its name."""
+    name = str(event.get("name", ""))
+    if _key(name) in by_key:
+        return by_key[_key(name)]
+    hlo_op = str((event.get("args") or {}).get("hlo_op") or "")
+    return hlo_op if hlo_op and not hlo_op.startswith("command_buffer") else name
 
 
 def op_times(events: list, instructions: dict, repeats: int, top: int, scopes: tuple = ()) -> dict:
@@ -123,8 +129,8 @@ def op_times(events: list, instructions: dict, repeats: int, top: int, scopes: t
 
     The counted events are the device lines' (``_device_threads``) or, where there are none,
     those of any other process whose ``args["hlo_op"]`` or name is an instruction (the CPU backend
-    runs its ops as host events); of them only the leaves (``_leaves``). They are grouped by their
-    ``hlo_op`` (else their name): ``s_per_call`` is a group's summed duration over ``repeats``,
+    runs its ops as host events); of them only the leaves (``_leaves``). They are grouped by
+    ``_op_key`` (the instruction a kernel is): ``s_per_call`` is a group's summed duration over ``repeats``,
     ``calls_per_call`` its events over ``repeats``, ``name`` its kernel (event name) of the most
     time, ``kernels`` how many kernel names it has, ``hlo`` and ``op_name`` its instruction's line
     and the JAX op that line's metadata names. ``traced_s_per_call`` is all counted events'
@@ -141,7 +147,7 @@ def op_times(events: list, instructions: dict, repeats: int, top: int, scopes: t
     source = "device"
     if not counted:
         source = "host"
-        counted = [e for e in complete if _key(_op_key(e)) in by_key]
+        counted = [e for e in complete if _key(_op_key(e, by_key)) in by_key]
     counted = _leaves(counted)
     out = {"repeats": repeats, "source": source}
     if not counted:
@@ -151,7 +157,7 @@ def op_times(events: list, instructions: dict, repeats: int, top: int, scopes: t
                         "instruction of the program)"}
     groups = {}
     for e in counted:
-        g = groups.setdefault(_op_key(e), {"us": 0.0, "events": 0, "kernels": {}})
+        g = groups.setdefault(_op_key(e, by_key), {"us": 0.0, "events": 0, "kernels": {}})
         g["us"] += e["dur"]
         g["events"] += 1
         g["kernels"][e.get("name", "")] = g["kernels"].get(e.get("name", ""), 0.0) + e["dur"]

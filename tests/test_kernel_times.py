@@ -189,3 +189,22 @@ def test_a_trace_that_cannot_start_gives_no_ops_and_says_why(tmp_path):
     assert out["ops"] == [] and "the trace failed (RuntimeError" in out["note"]
     with pytest.raises(ValueError, match="repeats must be at least 1"):
         kernel_times(compiled, a, repeats=0, top=3)
+
+
+def test_kernels_of_a_cuda_graph_are_grouped_by_their_own_op_not_the_graph():
+    """Under a CUDA graph (XLA's command buffers, the H100 trace of the update) every kernel's
+    ``hlo_op`` is ``command_buffer_N``: a fusion's kernel still counts as its instruction, and a
+    library kernel with no instruction of its own as its kernel name, not all as one op."""
+    instructions = hlo_instructions(HLO)
+    events = _meta(1, "/device:GPU:0", {14: "Stream #14(Memset,Compute)"})
+    for call in range(2):
+        t = 100.0 * call
+        events += [_x(1, 14, t, 10.0, "loop_add_fusion_3", hlo_op="command_buffer_1"),
+                   _x(1, 14, t + 10.0, 20.0, "nvjet_sm90_tss_128x160", hlo_op="command_buffer_1"),
+                   _x(1, 14, t + 30.0, 4.0, "loop_add_fusion_3", hlo_op="command_buffer_1")]
+    out = op_times(events, instructions, repeats=2, top=10)
+    fusion, gemm = out["ops"][1], out["ops"][0]
+    assert gemm["name"] == "nvjet_sm90_tss_128x160" and gemm["hlo_op"] is None and gemm["s_per_call"] == pytest.approx(20e-6)
+    assert fusion["hlo_op"] == "loop_add_fusion.3" and fusion["calls_per_call"] == 2.0
+    assert fusion["s_per_call"] == pytest.approx(14e-6) and fusion["hlo"].startswith("ROOT %loop_add_fusion.3 = ")
+    assert len(out["ops"]) == 2
