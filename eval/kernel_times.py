@@ -5,6 +5,11 @@ what the compiler counts (flops, bytes), not what the device takes for them.
     compiled = jax.jit(f).lower(*args).compile()
     kernel_times(compiled, *args, repeats=10, top=20)   # {"ops": [...], "traced_s_per_call": ...}
 
+A trace kept by ``kernel_times(..., keep_trace=FILE)`` (``eval.profile_iteration --keep-trace``),
+with the program's HLO text beside it (``FILE.hlo.txt``), is read again offline:
+
+    python -m eval.kernel_times trace.json.gz --repeats 5 --top 25 [--hlo trace.json.gz.hlo.txt] [--json ops.json]
+
 Device work: a GPU's kernels (its ``/device:GPU:N`` process's stream lines), else, on the CPU, the
 host's events named for the program's HLO instructions (:func:`op_times` says which exactly).
 """
@@ -133,7 +138,8 @@ def op_times(events: list, instructions: dict, repeats: int, top: int, scopes: t
     ``_op_key`` (the instruction a kernel is): ``s_per_call`` is a group's summed duration over ``repeats``,
     ``calls_per_call`` its events over ``repeats``, ``name`` its kernel (event name) of the most
     time, ``kernels`` how many kernel names it has, ``hlo`` and ``op_name`` its instruction's line
-    and the JAX op that line's metadata names. ``traced_s_per_call`` is all counted events'
+    and the JAX op that line's metadata names, ``details`` a GPU kernel's launch (registers, grid,
+    block: the trace's ``kernel_details``, else None). ``traced_s_per_call`` is all counted events'
     summed duration over ``repeats`` (device time: streams or threads that overlap add up), so the
     ``top`` ops' ``s_per_call`` plus ``other_s_per_call`` is it, and ``share`` is the part of it;
     ``busy_s_per_call`` is the union of their intervals over ``repeats``. ``scopes``: for each
@@ -157,7 +163,8 @@ def op_times(events: list, instructions: dict, repeats: int, top: int, scopes: t
                         "instruction of the program)"}
     groups = {}
     for e in counted:
-        g = groups.setdefault(_op_key(e, by_key), {"us": 0.0, "events": 0, "kernels": {}})
+        g = groups.setdefault(_op_key(e, by_key), {"us": 0.0, "events": 0, "kernels": {}, "details": {}})
+        g["details"].setdefault(e.get("name", ""), (e.get("args") or {}).get("kernel_details"))
         g["us"] += e["dur"]
         g["events"] += 1
         g["kernels"][e.get("name", "")] = g["kernels"].get(e.get("name", ""), 0.0) + e["dur"]
@@ -171,7 +178,7 @@ def op_times(events: list, instructions: dict, repeats: int, top: int, scopes: t
                     "calls_per_call": g["events"] / repeats, "s_per_call": g["us"] * 1e-6 / repeats,
                     "share": g["us"] / total_us if total_us > 0 else 0.0,
                     "hlo": None if hlo_op is None else instructions[hlo_op][:HLO_CHARS],
-                    "op_name": _op_name(instructions.get(hlo_op, ""))})
+                    "op_name": _op_name(instructions.get(hlo_op, "")), "details": g["details"][kernel]})
     traced = total_us * 1e-6 / repeats
     shown = ops[:max(top, 0)]
     in_scope = {scope: [op for op in ops if scope in (op["op_name"] or "")] for scope in scopes}
@@ -205,7 +212,7 @@ def kernel_times(compiled, *args, repeats: int, top: int, scopes: tuple = (), ke
     it (and on a GPU more: under a profiler XLA runs its command buffers, CUDA graphs, a kernel at a
     time unless ``--xla_enable_command_buffers_during_profiling``; the kernels take what they take).
     The trace is written to a temporary folder and deleted (``keep_trace``: its perfetto file is
-    first copied there, to read a device's trace format by hand); a trace that fails gives no ops
+    first copied there and the program's HLO text to ``keep_trace.hlo.txt``, for ``main``); a trace that fails gives no ops
     and a ``note`` that says why."""
     import jax
 
@@ -224,6 +231,8 @@ def kernel_times(compiled, *args, repeats: int, top: int, scopes: tuple = (), ke
             events = load_trace(log_dir)
             if keep_trace and events:
                 shutil.copyfile(trace_path(log_dir), keep_trace)
+                with open(f"{keep_trace}.hlo.txt", "w") as f:  # the names the offline table reads
+                    f.write(compiled.as_text())
         # a profiler already running, a trace folder or file it could not write or read: no
         # table, and why
         except (RuntimeError, OSError, EOFError, ValueError) as e:
@@ -238,3 +247,55 @@ def kernel_times(compiled, *args, repeats: int, top: int, scopes: tuple = (), ke
     if notes or "note" in out:
         out["note"] = "; ".join(notes + ([out["note"]] if "note" in out else []))
     return out
+
+
+def kernel_table(k: dict, what: str) -> list[str]:
+    """Lines of a ``kernel_times`` (or ``op_times``) result: its top ops by time, each with its
+    kernel, its HLO instruction and the JAX op that instruction came from (else its launch)."""
+    calls = f"{k['repeats']} traced call{'' if k['repeats'] == 1 else 's'}"
+    wall = f", {1e3 * k['wall_s_per_call']:.2f} ms wall" if "wall_s_per_call" in k else ""
+    lines = ["", f"top ops of {what} by {k['source']} time ({calls}): "
+                 f"{1e3 * k['traced_s_per_call']:.2f} ms of ops per call, {1e3 * k['busy_s_per_call']:.2f} ms busy{wall}"]
+    lines += [f"  ops under {scope}: {1e3 * v['s_per_call']:.2f} ms per call, {v['share']:.1%} of the ops' time"
+              for scope, v in k.get("scopes", {}).items()]
+    lines += [f"  {k['note']}"] if "note" in k else [f"{'ms/call':>10} {'share':>6} {'calls':>6}  kernel, HLO, JAX op"]
+    for op in k["ops"]:
+        kernels = f" (+{op['kernels'] - 1} other kernels)" if op["kernels"] > 1 else ""
+        lines.append(f"{1e3 * op['s_per_call']:>10.3f} {op['share']:>6.1%} {op['calls_per_call']:>6.1f}  "
+                     f"{op['name'][:80]}{kernels}")
+        texts = (op["hlo"], op["op_name"]) if op["hlo"] else (op.get("details"),)
+        lines += [f"{'':>26}{text[:110]}" for text in texts if text]
+    return lines
+
+
+def main(argv=None) -> dict:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m eval.kernel_times",
+                                description="Tabulate a kept trace (eval.profile_iteration --keep-trace) by op.")
+    p.add_argument("trace", help="a perfetto_trace.json.gz")
+    p.add_argument("--repeats", type=int, required=True, help="how many calls of the program the trace holds")
+    p.add_argument("--hlo", default=None, help="the program's HLO text (default: TRACE.hlo.txt if it exists)")
+    p.add_argument("--top", type=int, default=25)
+    p.add_argument("--json", default=None, help="write the table here")
+    args = p.parse_args(argv)
+    if args.repeats < 1:
+        p.error(f"--repeats must be at least 1, got {args.repeats}")
+    hlo = args.hlo or (f"{args.trace}.hlo.txt" if os.path.isfile(f"{args.trace}.hlo.txt") else None)
+    try:
+        with gzip.open(args.trace, "rt") as f:
+            trace = json.load(f)
+        text = "" if hlo is None else open(hlo).read()
+    except (OSError, EOFError, ValueError) as e:  # not there, not gzip, not JSON
+        p.exit(2, f"{p.prog}: error: cannot read {e.filename or args.trace}: {e}\n")
+    events = trace.get("traceEvents", []) if isinstance(trace, dict) else list(trace)
+    out = {"trace": args.trace, "hlo": hlo, **op_times(events, hlo_instructions(text), args.repeats, args.top)}
+    print("\n".join(kernel_table(out, os.path.basename(args.trace))[1:]))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    main()

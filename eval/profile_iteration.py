@@ -70,7 +70,7 @@ from typing import Callable
 
 import numpy as np
 
-from eval.kernel_times import kernel_times
+from eval.kernel_times import kernel_table, kernel_times
 
 #: ``jax.monitoring`` duration events of an XLA compilation and of a jaxpr trace.
 BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
@@ -480,24 +480,6 @@ def table(out: dict) -> str:
         if key in upd:
             lines += kernel_table(upd[key], what)
     return "\n".join(lines)
-
-
-def kernel_table(k: dict, what: str) -> list[str]:
-    """Lines of an ``eval.kernel_times`` result: its top ops by time, each with its kernel, its
-    HLO instruction and the JAX op that instruction came from."""
-    calls = f"{k['repeats']} traced call{'' if k['repeats'] == 1 else 's'}"
-    lines = ["", f"top ops of {what} by {k['source']} time ({calls}): "
-                 f"{1e3 * k['traced_s_per_call']:.2f} ms of ops per call, {1e3 * k['busy_s_per_call']:.2f} ms busy, "
-                 f"{1e3 * k['wall_s_per_call']:.2f} ms wall"]
-    lines += [f"  ops under {scope}: {1e3 * v['s_per_call']:.2f} ms per call, {v['share']:.1%} of the ops' time"
-              for scope, v in k.get("scopes", {}).items()]
-    lines += [f"  {k['note']}"] if "note" in k else [f"{'ms/call':>10} {'share':>6} {'calls':>6}  kernel, HLO, JAX op"]
-    for op in k["ops"]:
-        kernels = f" (+{op['kernels'] - 1} other kernels)" if op["kernels"] > 1 else ""
-        lines.append(f"{1e3 * op['s_per_call']:>10.3f} {op['share']:>6.1%} {op['calls_per_call']:>6.1f}  "
-                     f"{op['name'][:80]}{kernels}")
-        lines += [f"{'':>26}{text[:110]}" for text in (op["hlo"], op["op_name"]) if text]
-    return lines
 
 
 def main(argv=None, compiler_options: dict | None = None) -> dict:

@@ -1,9 +1,12 @@
 """``eval.kernel_times`` finds a program's ops in a JAX profiler trace: on the CPU (run here) the
 host events named for its HLO instructions, leaf ones only; on a GPU (hand-written events in the
-trace's format) the kernels of the device's stream lines, grouped by their ``hlo_op``."""
+trace's format) the kernels of the device's stream lines, grouped by the instruction each is; and
+its command line reads a kept trace again."""
 
 from __future__ import annotations
 
+import gzip
+import json
 import re
 
 import jax
@@ -12,6 +15,7 @@ import numpy as np
 import pytest
 
 from eval.kernel_times import hlo_instructions, kernel_times, op_times
+from eval.kernel_times import main as kernel_main
 
 HLO = """HloModule jit_f, entry_computation_layout={(f32[8]{0})->f32[8]{0}}
 
@@ -208,3 +212,26 @@ def test_kernels_of_a_cuda_graph_are_grouped_by_their_own_op_not_the_graph():
     assert fusion["hlo_op"] == "loop_add_fusion.3" and fusion["calls_per_call"] == 2.0
     assert fusion["s_per_call"] == pytest.approx(14e-6) and fusion["hlo"].startswith("ROOT %loop_add_fusion.3 = ")
     assert len(out["ops"]) == 2
+
+
+def test_the_command_line_reads_a_kept_trace_and_refuses_a_bad_file_in_one_line(tmp_path, capsys):
+    """``python -m eval.kernel_times TRACE``: the table of a trace file with the HLO beside it
+    (``TRACE.hlo.txt``), each op with its instruction; a file that is not a trace is one line."""
+    events = _meta(1, "/device:GPU:0", {14: "Stream #14(Memset,Compute)"})
+    events += [_x(1, 14, 0.0, 10.0, "loop_add_fusion_3", hlo_op="command_buffer_1",
+                  kernel_details="regs:16 grid:2,1,1 block:128,1,1"),
+               _x(1, 14, 10.0, 30.0, "nvjet_gemm", hlo_op="command_buffer_1", kernel_details="regs:168 grid:2,66,1")]
+    trace = tmp_path / "t.json.gz"
+    with gzip.open(trace, "wt") as f:
+        json.dump({"traceEvents": events}, f)
+    (tmp_path / "t.json.gz.hlo.txt").write_text(HLO)
+    out = kernel_main([str(trace), "--repeats", "1", "--json", str(tmp_path / "ops.json")])
+    assert [(op["name"], op["hlo_op"], op["details"]) for op in out["ops"]] == [
+        ("nvjet_gemm", None, "regs:168 grid:2,66,1"), ("loop_add_fusion_3", "loop_add_fusion.3", "regs:16 grid:2,1,1 block:128,1,1")]
+    printed = capsys.readouterr().out
+    assert "regs:168 grid:2,66,1" in printed and "ROOT %loop_add_fusion.3" in printed  # launch, else HLO
+    assert json.loads((tmp_path / "ops.json").read_text())["traced_s_per_call"] == pytest.approx(40e-6)
+    (tmp_path / "bad.json.gz").write_text("not gzip")
+    with pytest.raises(SystemExit) as e:
+        kernel_main([str(tmp_path / "bad.json.gz"), "--repeats", "1"])
+    assert e.value.code == 2 and capsys.readouterr().err.count("\n") == 1

@@ -3,7 +3,6 @@ repeat), reports every piece, and sees no compilation in steady-state iterations
 
 from __future__ import annotations
 
-import gzip
 import json
 import math
 import os
@@ -72,7 +71,8 @@ def test_update_only_times_the_update_without_the_simulator(tmp_path):
     """``--update-only`` imports no simulator package and times the update of a batch shaped
     like the policy's (N = 2: proprio 6 + 58 x 2, the scans [2, 24, 12]); ``--kernels 3`` adds
     the top 3 ops of the minibatch gradient and of the scan CNNs' gradient from a profiler trace,
-    and ``--keep-trace`` keeps the gradient's trace, whose events give the same table."""
+    and ``--keep-trace`` keeps the gradient's trace and HLO, which ``eval.kernel_times`` reads
+    offline into the same table."""
     path = tmp_path / "update.json"
     proc = subprocess.run([sys.executable, "-c", UPDATE_ONLY_SCRIPT, str(path)], cwd=REPO, capture_output=True,
                           text=True, timeout=300)
@@ -97,12 +97,11 @@ def test_update_only_times_the_update_without_the_simulator(tmp_path):
     # and the part of the traced gradient's op time in the encoders' ops
     scope = kernels["minibatch_grad_kernels"]["scopes"]["ScanEncoders"]
     assert 0 < scope["s_per_call"] < kernels["minibatch_grad_kernels"]["traced_s_per_call"]
-    with gzip.open(str(path) + ".trace.json.gz", "rt") as f:
-        events = json.load(f)["traceEvents"]
-    top = kernels["minibatch_grad_kernels"]["ops"]  # the CPU's ops are host events named for these
-    kept = kernel_times.op_times(events, {op["hlo_op"]: op["hlo"] for op in top}, repeats=1, top=3)
-    assert [op["hlo_op"] for op in kept["ops"]] == [op["hlo_op"] for op in top]
-    assert kept["traced_s_per_call"] == pytest.approx(sum(op["s_per_call"] for op in top))
+    # read offline (its HLO text kept beside it), the kept trace gives the same table
+    kept = kernel_times.main([str(path) + ".trace.json.gz", "--repeats", "1", "--top", "3"])
+    grad = kernels["minibatch_grad_kernels"]
+    assert [(op["hlo_op"], op["s_per_call"]) for op in kept["ops"]] == [(op["hlo_op"], op["s_per_call"]) for op in grad["ops"]]
+    assert kept["traced_s_per_call"] == pytest.approx(grad["traced_s_per_call"])
     assert out["shares"]["scan_encoders_of_grad_ops"] == pytest.approx(scope["share"]) and 0 < scope["share"] < 1
     assert "top ops of one minibatch gradient by host time (1 traced call)" in proc.stdout
     assert out["update"]["minibatches"] == 4 and out["iteration"]["samples_per_iteration"] == 4 * 2
