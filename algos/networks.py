@@ -44,10 +44,12 @@ on a GPU is cuDNN's implicit GEMM), with the same parameters.
 ``matmul_dtype="bfloat16"`` runs every Dense and im2col-conv matmul with its operands rounded
 to bf16 and the products accumulated and returned in float32 (forward and backward, see
 ``low_precision_matmul``); parameters, activations and everything downstream (log-probs,
-losses) stay float32. ``"float32"`` is the plain path. The ``"xla"`` conv stays float32.
+losses) stay float32. ``"float32"`` is the plain path. The ``"xla"`` convs stay float32 with it.
 ``cnn_dtype="bfloat16"`` goes further in the height-scan CNNs only: their activations, im2col
 patches and the cotangents between their layers are bf16 too (the CNNs' memory traffic is the
-update's cost), on float32 parameters and weight gradients; the latent comes out float32 (im2col only).
+update's cost), on float32 parameters and weight gradients; the latent comes out float32. With
+``"xla"`` and ``"xla_per_robot"`` the convolutions are then bf16 ``lax.conv`` calls (cuDNN's on a
+GPU) with float32 accumulation and kernel gradients (``low_precision_conv3x3``).
 
 Channel / latent / hidden sizes are constructor arguments defaulting to the paper values so
 that tests can run small models; the layer structure is fixed.
@@ -193,6 +195,45 @@ def matmul(x: jax.Array, w: jax.Array, matmul_dtype: str, out_dtype: str = "floa
     return low_precision_matmul(x, w, jnp.dtype(matmul_dtype), jnp.dtype(out_dtype))
 
 
+#: lax.conv's layouts here: NHWC activations, HWIO kernels (``nn.Conv``'s)
+CONV_SPECS = ("NHWC", "HWIO", "NHWC")
+
+
+def _conv3x3(x: jax.Array, w: jax.Array, stride: int, out_dtype=None) -> jax.Array:
+    return lax.conv_general_dilated(x, w, (stride, stride), "SAME", dimension_numbers=CONV_SPECS,
+                                    preferred_element_type=out_dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def low_precision_conv3x3(x: jax.Array, w: jax.Array, stride: int) -> jax.Array:
+    """3x3 "SAME" ``lax.conv`` of a low-precision ``x`` (bf16) with a float32 kernel ``w`` rounded
+    to ``x``'s dtype, accumulated in float32 and returned in ``x``'s dtype (cuDNN's implicit GEMM:
+    no im2col patches). Its gradient: ``x``'s cotangent in ``x``'s dtype, the kernel's in float32.
+    Not plain autodiff: that would round the kernel gradient to bf16, or, for a float32 output,
+    convert ``x`` and run the backward convolutions in float32."""
+    return _low_precision_conv_fwd(x, w, stride)[0]
+
+
+def _low_precision_conv_fwd(x, w, stride):
+    w_low = w.astype(x.dtype)
+    return _conv3x3(x, w_low, stride, x.dtype), (x, w_low)
+
+
+def _low_precision_conv_bwd(stride, residuals, g):
+    x, w_low = residuals
+    g = g.astype(x.dtype)
+    dx = jax.vjp(lambda x: _conv3x3(x, w_low, stride, x.dtype), x)[1](g)[0]
+    # dw[kh, kw, c, f] = sum over b, oh, ow of x_padded[b, s oh + kh, s ow + kw, c] g[b, oh, ow, f]: the
+    # convolution of x (C as its batch, B as its feature) with g dilated by the stride (B in, F out)
+    pads = [_same_padding(x.shape[1], stride)[0], _same_padding(x.shape[2], stride)[0]]
+    dw = lax.conv_general_dilated(x, g, (1, 1), pads, rhs_dilation=(stride, stride),
+                                  dimension_numbers=("CHWN", "IHWO", "HWNC"), preferred_element_type=jnp.float32)
+    return dx, dw
+
+
+low_precision_conv3x3.defvjp(_low_precision_conv_fwd, _low_precision_conv_bwd)
+
+
 def add_bias(y: jax.Array, bias: jax.Array) -> jax.Array:
     """``y + bias`` in ``y``'s dtype for a float32 ``bias``. For bf16 ``y`` the sum is formed in
     float32 (fused, nothing float32 is stored) so that the bias gradient, a sum over every batch
@@ -222,7 +263,8 @@ class Conv3x3(nn.Module):
     ``impl="im2col"``: patches @ kernel (see the module docstring for why);
     ``impl="xla"``: ``lax.conv_general_dilated``. Both equal ``nn.Conv`` (tested).
     ``matmul_dtype`` applies to the im2col matmul only; ``cnn_dtype`` is the input's and the
-    output's dtype (a bf16 one takes bf16 operands whatever ``matmul_dtype``; im2col only).
+    output's dtype (a bf16 one takes bf16 operands whatever ``matmul_dtype``; for ``"xla"``:
+    ``low_precision_conv3x3``).
     """
 
     features: int
@@ -241,10 +283,8 @@ class Conv3x3(nn.Module):
             y = matmul(im2col_3x3(x, self.strides), kernel.reshape(9 * cin, self.features), operands,
                        self.cnn_dtype)
         elif self.impl in ("xla", "xla_per_robot"):  # one robot's (or a shared) conv: the same call
-            check_dtypes(self.matmul_dtype, self.cnn_dtype, self.impl)
-            y = lax.conv_general_dilated(
-                x, kernel, (self.strides,) * 2, "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
-            )
+            y = (_conv3x3(x, kernel, self.strides) if self.cnn_dtype == "float32"
+                 else low_precision_conv3x3(x, kernel, self.strides))
         else:
             raise ValueError(f"conv impl must be one of {CONV_IMPLS}, got {self.impl!r}")
         return add_bias(y, bias)
@@ -451,7 +491,7 @@ def make_networks(
         raise ValueError(f"encoder_mode must be one of {ENCODER_MODES}, got {encoder_mode!r}")
     if conv_impl not in CONV_IMPLS:
         raise ValueError(f"conv_impl must be one of {CONV_IMPLS}, got {conv_impl!r}")
-    check_dtypes(matmul_dtype, cnn_dtype, conv_impl)
+    check_dtypes(matmul_dtype, cnn_dtype)
     trunk_kw = dict(
         encoder_mode=encoder_mode,
         conv_channels=tuple(conv_channels),
@@ -470,15 +510,12 @@ def make_networks(
     return Networks(*functions, action_dim, encoder_mode)
 
 
-def check_dtypes(matmul_dtype: str, cnn_dtype: str, conv_impl: str) -> None:
+def check_dtypes(matmul_dtype: str, cnn_dtype: str) -> None:
     """One ``ValueError`` naming the field for a ``matmul_dtype`` or ``cnn_dtype`` the networks do not take."""
     if matmul_dtype not in MATMUL_DTYPES:
         raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got {matmul_dtype!r}")
     if cnn_dtype not in CNN_DTYPES:
         raise ValueError(f"cnn_dtype must be one of {CNN_DTYPES}, got {cnn_dtype!r}")
-    if cnn_dtype != "float32" and conv_impl != "im2col":
-        # lax.conv's autodiff would round the kernel gradient to bf16; im2col's is float32 (low_precision_matmul)
-        raise ValueError(f"cnn_dtype={cnn_dtype!r} needs conv_impl='im2col', got {conv_impl!r}")
 
 
 def critic_on_actor_latents(init, actor_apply, critic_apply, encoders: "ScanEncoders",

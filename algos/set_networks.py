@@ -200,8 +200,7 @@ def make_set_networks(
         raise ValueError(f"critic_scan must be one of {CRITIC_SCANS}, got {critic_scan!r}")
     if action_dim % ROBOT_ACTIONS:
         raise ValueError(f"action_dim must be {ROBOT_ACTIONS} per robot, got {action_dim}")
-    check_dtypes(sizes.get("matmul_dtype", "float32"), sizes.get("cnn_dtype", "float32"),
-                 sizes.get("conv_impl", "im2col"))
+    check_dtypes(sizes.get("matmul_dtype", "float32"), sizes.get("cnn_dtype", "float32"))
     sizes = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in sizes.items()}
     head_kw = dict(sizes, mixing=set_mixing, mixing_layers=set_layers, num_heads=set_heads)
     # Decentralized: no mixing block in the actor, so no path from a teammate's inputs to an action.

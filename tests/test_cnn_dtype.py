@@ -220,7 +220,62 @@ def test_a_bad_cnn_dtype_is_one_error_naming_the_field():
     for arch in ("per_robot", "set"):
         with pytest.raises(ValueError, match=r"^cnn_dtype must be one of \('float32', 'bfloat16'\), got 'float16'$"):
             ppo.make_networks_from_config(ppo.PPOConfig.from_flat(policy_arch=arch, cnn_dtype="float16"), 32)
-        # lax.conv would round its kernel gradient: the bf16 CNN is im2col only
-        with pytest.raises(ValueError, match=r"^cnn_dtype='bfloat16' needs conv_impl='im2col', got 'xla'$"):
-            ppo.make_networks_from_config(ppo.PPOConfig.from_flat(policy_arch=arch, cnn_dtype="bfloat16",
-                                                                  conv_impl="xla"), 32)
+
+
+
+def test_bf16_lax_convolutions_are_as_close_to_the_float32_cnn_as_im2cols_with_float32_kernel_gradients():
+    """``cnn_dtype="bfloat16"`` with ``conv_impl="xla"`` or ``"xla_per_robot"``: bf16 ``lax.conv``
+    calls (``low_precision_conv3x3``), whose latents and parameter gradients are as near the
+    float32 CNN's as the bf16 im2col CNN's are, and whose kernel gradients are float32, not
+    rounded to bf16. (The two bf16 paths round differently: im2col sums the first layer's input
+    cotangent from its 9 patch slices in bf16, cuDNN in float32.)"""
+    params = _params("per_robot")
+    cotangent = np.random.default_rng(4).normal(size=(6, 3, 8)).astype(np.float32)
+
+    def latents_and_grads(conv_impl, cnn_dtype):
+        enc = ScanEncoders("per_robot", (4, 8), 8, conv_impl, "float32", cnn_dtype)
+        lat, vjp = jax.vjp(lambda p: enc.apply(p, SCANS), params)
+        return lat, vjp(cotangent)[0]
+
+    def error(got, want):  # of the largest value
+        return float(np.abs(np.asarray(got) - np.asarray(want)).max() / np.abs(np.asarray(want)).max())
+
+    ref_lat, ref_grads = fast_jit(lambda: latents_and_grads("im2col", "float32"))()
+    im2col_lat, im2col_grads = fast_jit(lambda: latents_and_grads("im2col", "bfloat16"))()
+    for conv_impl in ("xla", "xla_per_robot"):
+        enc = ScanEncoders("per_robot", (4, 8), 8, conv_impl, "float32", "bfloat16")
+        convs = _ops(enc.apply, params, SCANS, name="conv_general_dilated")
+        assert convs and all(c == ((BF16, BF16), BF16) for c in convs), convs  # bf16 in, bf16 out
+        lat, grads = fast_jit(lambda c=conv_impl: latents_and_grads(c, "bfloat16"))()
+        assert not np.array_equal(lat, ref_lat) and error(lat, ref_lat) < 1.5 * error(im2col_lat, ref_lat) + 1e-3
+        for (path, got), bf16, want in zip(jax.tree_util.tree_flatten_with_path(grads)[0],
+                                           jax.tree.leaves(im2col_grads), jax.tree.leaves(ref_grads)):
+            assert got.dtype == F32, path
+            assert error(got, want) < 1.5 * error(bf16, want) + 1e-3, (path, error(got, want), error(bf16, want))
+        kernel = np.asarray(grads["params"]["per_robot"]["Conv3x3_1"]["kernel"])
+        assert np.any(kernel != kernel.astype(jnp.bfloat16).astype(np.float32))  # more bits than bf16 has
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_the_bf16_lax_convolution_gradient_is_the_float32_convolutions_on_rounded_operands(stride):
+    """``low_precision_conv3x3``'s kernel gradient (its own convolution of ``x`` with the dilated
+    cotangent) is the float32 conv's gradient on the same bf16-rounded ``x``, kernel and cotangent."""
+    from algos.networks import low_precision_conv3x3
+
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.normal(size=(3, 24, 12, 4)), jnp.bfloat16)
+    w = jnp.asarray(rng.normal(size=(3, 3, 4, 5)), jnp.float32)
+    y, vjp = jax.vjp(lambda x, w: low_precision_conv3x3(x, w, stride), x, w)
+    g = jnp.asarray(rng.normal(size=y.shape), jnp.bfloat16)
+    dx, dw = vjp(g)
+    assert y.dtype == dx.dtype == BF16 and dw.dtype == F32 and dw.shape == w.shape
+
+    def conv32(x, w):
+        return jax.lax.conv_general_dilated(x, w, (stride, stride), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    w_rounded = w.astype(jnp.bfloat16).astype(F32)
+    y32, vjp32 = jax.vjp(conv32, x.astype(F32), w_rounded)
+    dx32, dw32 = vjp32(g.astype(F32))
+    scaled_close(y.astype(F32), y32, 1e-2)
+    scaled_close(dx.astype(F32), dx32, 1e-2)
+    np.testing.assert_allclose(dw, dw32, rtol=1e-5, atol=1e-5)  # float32 sums of exact bf16 products
