@@ -5,7 +5,8 @@ policy entropy, clip fraction, update time and samples/s, and the curriculum's t
 colour per arm, a rolling median over ``--window`` iterations over the faint per-iteration values.
 A terminal table gives each arm's medians over its last 20 iterations, ``--at-samples`` one per
 sample count, over the 20 iterations around it (arms compared at equal samples), and
-``--at-iterations`` one after each iteration count (equal updates: arms whose W differs).
+``--at-iterations`` one after each iteration count (equal updates: arms whose W differs), and
+``--at-seconds`` one after each number of seconds of training iterations (equal card time).
 
     python -m paper_figs.compare_runs \\
         recipe=eval/results/recipe/ab_run11/recipe_metrics.csv.gz \\
@@ -37,6 +38,7 @@ from paper_figs.results_file import save_figure
 SAMPLES = "perf/total_samples"
 EPISODE_LENGTH = episode_mean("length_s")
 UPDATE_TIME = "perf/update_time_s"
+ROLLOUT_TIME = "perf/rollout_time_s"
 SAMPLES_PER_S = "perf/samples_per_s"
 HINGE_GAP = "hinge_error_m"  # each team's worst hinge gap, averaged over the rollout [m]
 TABLE_ITERATIONS = 20
@@ -78,7 +80,7 @@ def read_run(item: str) -> tuple[str, dict[str, np.ndarray]]:
     if not os.path.isfile(path):
         raise BadRun(f"{label}: no metrics file {path!r}")
     try:
-        cols = read_columns(path, [SAMPLES] + PLOTTED + [DISTANCE_RATIO, HINGE_GAP])
+        cols = read_columns(path, [SAMPLES] + PLOTTED + [DISTANCE_RATIO, HINGE_GAP, ROLLOUT_TIME])
     except (OSError, EOFError, UnicodeDecodeError, ValueError, csv.Error) as e:  # not a (gzipped) CSV of numbers
         raise BadRun(f"{label}: cannot read {path}: {e}") from None
     if not cols[SAMPLES]:
@@ -88,10 +90,26 @@ def read_run(item: str) -> tuple[str, dict[str, np.ndarray]]:
         raise BadRun(f"{label}: {path} has no {SAMPLES} column (the x axis)")
     if len(logged) == 1:
         raise BadRun(f"{label}: {path} logs none of the plotted columns ({', '.join(PLOTTED)})")
+    if ROLLOUT_TIME in logged and UPDATE_TIME in logged:
+        logged[SECONDS] = training_seconds(logged[ROLLOUT_TIME] + logged[UPDATE_TIME])
     for column in COMPILING:  # the first iteration's times include XLA's compilation (20-25 s)
         if column in logged:
             logged[column] = np.concatenate([[np.nan], logged[column][1:].astype(float)])
     return label, logged
+
+
+SECONDS = "seconds of training iterations"
+#: An iteration that took this many times the median compiled at a start or a resume.
+COMPILED = 3.0
+
+
+def training_seconds(iteration_s: np.ndarray) -> np.ndarray:
+    """The seconds of rollouts and updates after each iteration, the card time an arm has had.
+    Iterations longer than ``COMPILED`` times the median (XLA's compilation at a start, and again
+    at a resume) count as the median, so a run resumed in another call is not charged twice."""
+    t = np.asarray(iteration_s, dtype=float)
+    median = np.nanmedian(t)
+    return np.cumsum(np.where(np.isfinite(t) & (t <= COMPILED * median), t, median))
 
 
 def read_runs(items: list[str]) -> dict[str, dict[str, np.ndarray]]:
@@ -214,14 +232,20 @@ def summary_table(runs: dict[str, dict[str, np.ndarray]]) -> str:
 def at_points_table(runs: dict[str, dict[str, np.ndarray]], points: list[float], axis: str = "samples") -> str:
     """Per point and arm: the medians of the ``TABLE_ITERATIONS`` iterations around the first row
     that reaches it ("-" for an arm that never did). ``axis``: ``"samples"`` (points in millions
-    of samples: arms compared at equal samples) or ``"iterations"`` (at equal PPO iterations: equal
-    updates, whatever the batch)."""
+    of samples: arms compared at equal samples), ``"iterations"`` (at equal PPO iterations: equal
+    updates, whatever the batch) or ``"seconds"`` (``training_seconds``: at equal card time)."""
     if axis == "samples":
         x, header = samples_axis(runs)[0], "samples M"
+    elif axis == "seconds":
+        missing = [label for label, cols in runs.items() if SECONDS not in cols]
+        if missing:
+            raise BadRun(f"{', '.join(missing)}: no {ROLLOUT_TIME} and {UPDATE_TIME} columns to count seconds by")
+        x, header = {label: cols[SECONDS] for label, cols in runs.items()}, "seconds"
     else:
         x, header = {label: np.arange(1, len(cols[SAMPLES]) + 1) for label, cols in runs.items()}, "iteration"
     width = max(len("arm"), *map(len, runs))
-    lines = [f"median of the {TABLE_ITERATIONS} iterations around each {'sample count' if axis == 'samples' else 'iteration'}",
+    around = {"samples": "sample count", "iterations": "iteration", "seconds": "second of training iterations"}
+    lines = [f"median of the {TABLE_ITERATIONS} iterations around each {around[axis]}",
              f"{header:>9} {'arm':<{width}} " + " ".join(f"{h:>9}" for h, *_ in AT_SAMPLES_TABLE)]
     for point in points:
         for label, cols in runs.items():
@@ -243,19 +267,23 @@ def main(argv=None):
                    help="also tabulate every arm at these sample counts [millions]")
     p.add_argument("--at-iterations", type=int, nargs="+", default=[], metavar="K",
                    help="also tabulate every arm after these PPO iterations (equal updates, whatever W)")
+    p.add_argument("--at-seconds", type=float, nargs="+", default=[], metavar="S",
+                   help="also tabulate every arm after these seconds of training iterations (rollouts and "
+                   "updates, compilations left out: equal card time)")
     args = p.parse_args(argv)
     try:
         if args.window < 1:
             raise BadRun(f"--window {args.window}: needs at least 1 iteration")
         runs = read_runs(args.runs)
+        tables = [at_points_table(runs, points, axis) for points, axis in
+                  ((args.at_samples, "samples"), (args.at_iterations, "iterations"), (args.at_seconds, "seconds"))
+                  if points]
     except BadRun as e:  # one line, no usage: the message names what to fix
         p.exit(2, f"{p.prog}: error: {e}\n")
     plot_runs(runs, args.out, args.title, args.window)
     print(summary_table(runs))
-    if args.at_samples:
-        print(at_points_table(runs, args.at_samples, "samples"))
-    if args.at_iterations:
-        print(at_points_table(runs, args.at_iterations, "iterations"))
+    for table in tables:
+        print(table)
     print(f"wrote {args.out}")
 
 

@@ -8,7 +8,7 @@ import gzip
 import numpy as np
 import pytest
 
-from paper_figs.compare_runs import main, samples_axis
+from paper_figs.compare_runs import main, samples_axis, training_seconds
 
 ITERATIONS = 30
 LAST = 20  # the table's medians are over the last 20 iterations
@@ -159,3 +159,29 @@ def test_figures_are_written_as_palette_pngs_smaller_than_rgba(tmp_path):
     with Image.open(tmp_path / "out" / "palette.png") as image:
         assert image.mode == "P" and image.size == Image.open(tmp_path / "rgba.png").size
     assert (tmp_path / "out" / "palette.png").stat().st_size < 0.6 * (tmp_path / "rgba.png").stat().st_size
+
+
+def test_training_seconds_charge_compilations_as_a_median_iteration():
+    """A start's and a resume's compilation (iterations over 3x the median) count as the median."""
+    t = np.array([25.0, 1.0, 1.0, 1.2, 20.0, 0.8, 1.0])
+    assert training_seconds(t).tolist() == pytest.approx([1.0, 2.0, 3.0, 4.2, 5.2, 6.0, 7.0])
+
+
+def test_arms_are_tabulated_at_equal_card_time(tmp_path, capsys):
+    """``--at-seconds``: an arm whose iterations take 2 s is read at half the iterations of one
+    whose take 1 s; a log without the time columns is refused in one line."""
+    xy = np.linspace(0.7, 0.1, ITERATIONS).tolist()
+    fast = write_metrics(tmp_path / "fast.csv", {"walk/xy_vel_rmse": xy, "perf/rollout_time_s": [0.6] * ITERATIONS,
+                                                 "perf/update_time_s": [0.4] * ITERATIONS})
+    slow = write_metrics(tmp_path / "slow.csv", {"walk/xy_vel_rmse": xy, "perf/rollout_time_s": [1.5] * ITERATIONS,
+                                                 "perf/update_time_s": [0.5] * ITERATIONS})
+    main([f"fast={fast}", f"slow={slow}", "--out", str(tmp_path / "c.png"), "--at-seconds", "24"])
+    out = capsys.readouterr().out
+    rows = {line.split()[1]: line.split()[2] for line in out[out.index("around each second"):].splitlines()
+            if line.split()[:1] == ["24"]}
+    # 24 s: row 23 of the fast arm (rows 13-29), row 11 of the slow one (rows 1-20)
+    assert rows == {"fast": f"{np.median(xy[13:30]):.3f}", "slow": f"{np.median(xy[1:21]):.3f}"}
+    untimed = write_metrics(tmp_path / "untimed.csv", {"walk/xy_vel_rmse": xy})
+    with pytest.raises(SystemExit) as e:
+        main([f"fast={fast}", f"untimed={untimed}", "--out", str(tmp_path / "d.png"), "--at-seconds", "5"])
+    assert e.value.code == 2 and "untimed: no perf/rollout_time_s" in capsys.readouterr().err
