@@ -212,8 +212,8 @@ def kernel_times(compiled, *args, repeats: int, top: int, scopes: tuple = (), ke
     it (and on a GPU more: under a profiler XLA runs its command buffers, CUDA graphs, a kernel at a
     time unless ``--xla_enable_command_buffers_during_profiling``; the kernels take what they take).
     The trace is written to a temporary folder and deleted (``keep_trace``: its perfetto file is
-    first copied there and the program's HLO text to ``keep_trace.hlo.txt``, for ``main``); a trace that fails gives no ops
-    and a ``note`` that says why."""
+    first copied there and the program's HLO text to ``keep_trace.hlo.txt``, for ``main``); a
+    trace that fails gives no ops and a ``note`` that says why."""
     import jax
 
     if repeats < 1:
