@@ -505,7 +505,8 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
                    "and write their top K ops by device time (update.minibatch_grad_kernels, "
                    "update.scan_encoders_grad_kernels; default 0: off)")
     p.add_argument("--keep-trace", default=None, metavar="FILE",
-                   help="with --kernels: copy the minibatch gradient's perfetto trace (.json.gz) to FILE")
+                   help="with --kernels: copy the minibatch gradient's perfetto trace (.json.gz) to FILE and its "
+                   "HLO text to FILE.hlo.txt (python -m eval.kernel_times FILE reads them again)")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
     if args.keep_trace and not args.kernels:

@@ -42,7 +42,7 @@ ROLLOUT_TIME = "perf/rollout_time_s"
 SAMPLES_PER_S = "perf/samples_per_s"
 HINGE_GAP = "hinge_error_m"  # each team's worst hinge gap, averaged over the rollout [m]
 TABLE_ITERATIONS = 20
-COMPILING = (UPDATE_TIME, SAMPLES_PER_S)
+COMPILING = (ROLLOUT_TIME, UPDATE_TIME, SAMPLES_PER_S)
 
 
 class Panel(NamedTuple):
@@ -200,7 +200,7 @@ def window_median(cols: dict[str, np.ndarray], column: str, rows: slice) -> floa
 TABLE = (  # header, column, format[, scale]
     ("xy RMSE", XY_RMSE, "{:.3f}"), ("xy still", XY_RMSE_MOTIONLESS, "{:.3f}"),
     ("yaw RMSE", YAW_RMSE, "{:.3f}"), ("yaw still", YAW_RMSE_MOTIONLESS, "{:.3f}"),
-    ("length s", EPISODE_LENGTH, "{:.1f}"), ("update s", UPDATE_TIME, "{:.3f}"),
+    ("length s", EPISODE_LENGTH, "{:.1f}"), ("rollout s", ROLLOUT_TIME, "{:.3f}"), ("update s", UPDATE_TIME, "{:.3f}"),
     ("samples/s", SAMPLES_PER_S, "{:.0f}"), ("terrain", TERRAIN_LEVEL, "{:.2f}"),
     ("hinge mm", HINGE_GAP, "{:.2f}", 1e3))
 AT_SAMPLES_TABLE = (("xy RMSE", XY_RMSE, "{:.3f}"), ("xy still", XY_RMSE_MOTIONLESS, "{:.3f}"),

@@ -45,10 +45,15 @@ COLUMNS = ["step", "tracking", "rollout/reward_mean", "curriculum/command_level"
            "rollout/terminated_frac", "perf/samples_per_s", "perf/rollout_time_s", "perf/update_time_s"]
 
 
+def open_metrics(path: str):
+    """A run's ``metrics.csv`` for reading as text; results committed beside a run's evaluation
+    keep its log gzipped (``metrics.csv.gz``)."""
+    return gzip.open(path, "rt") if path.endswith(".gz") else open(path)
+
+
 def read_columns(path: str, names: list[str]) -> dict[str, list[float]]:
     out = {n: [] for n in names}
-    # results committed beside a run's evaluation keep its log gzipped (metrics.csv.gz)
-    with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
+    with open_metrics(path) as f:
         for row in csv.DictReader(f):
             for n in names:
                 value = row.get(n, "")
@@ -63,7 +68,7 @@ def terrain_level_series(path: str) -> dict[str, list[float]]:
     """``{label: per-iteration mean terrain level}``: the overall mean, and one per tile type where
     the run logged them (``curriculum/terrain_level/<type>``); empty for a run that never left
     level 0 (flat ground), whose panel would only show a line at zero."""
-    with open(path) as f:
+    with open_metrics(path) as f:
         names = [n for n in (csv.DictReader(f).fieldnames or []) if n.startswith(TERRAIN_LEVEL)]
     cols = read_columns(path, names)
     if not any(np.nan_to_num(v).any() for v in cols.values()):
@@ -74,7 +79,7 @@ def terrain_level_series(path: str) -> dict[str, list[float]]:
 def team_size_series(path: str, metric: str) -> dict[int, list[float]]:
     """``{N: per-iteration metric}`` for each team size of a mixed-size run (its
     ``n<N>/<metric>`` columns); empty for a run of one size."""
-    with open(path) as f:
+    with open_metrics(path) as f:
         names = csv.DictReader(f).fieldnames or []
     sizes = sorted(int(n[1:].split("/", 1)[0]) for n in names
                    if re.fullmatch(r"n\d+/" + re.escape(metric), n))

@@ -38,6 +38,7 @@ def two_runs(tmp_path):
         "walk/yaw_rate_rmse": last_twenty(0.3, 0.087, 0.2), "walk/yaw_rate_rmse_motionless": [0.25] * ITERATIONS,
         "episode/length_s@done": last_twenty(10.0, 27.5, 29.0), "train/value_loss": [1e-3] * ITERATIONS,
         "train/entropy": np.linspace(70, 72, ITERATIONS).tolist(), "train/clip_frac": [0.2] * ITERATIONS,
+        "perf/rollout_time_s": last_twenty(3.0, 2.222, 2.5),
         "perf/update_time_s": last_twenty(2.0, 1.111, 1.5), "perf/samples_per_s": last_twenty(900, 4321, 5000),
         "curriculum/terrain_level": np.linspace(3, 4, ITERATIONS).tolist(),
         "hinge_error_m": last_twenty(0.003, 0.00182, 0.004)})
@@ -60,10 +61,11 @@ def test_figure_and_table(two_runs, tmp_path, capsys):
     main([f"recipe={plain}", f"bf16={gzipped}", "--out", str(out), "--title", "test", "--window", "5"])
     assert out.stat().st_size > 10_000
     stdout = capsys.readouterr().out
-    # arm, iterations, samples [M], xy, xy still, yaw, yaw still, length, update, samples/s, terrain, hinge [mm]
+    # arm, iterations, samples [M], xy, xy still, yaw, yaw still, length, rollout, update, samples/s, terrain,
+    # hinge [mm]
     assert table_row(stdout, "recipe") == ["recipe", "30", "0.03", "0.123", "0.600", "0.087", "0.250", "27.5",
-                                           "1.111", "4321", "3.67", "1.82"]
-    assert table_row(stdout, "bf16") == ["bf16", "30", "0.03", "0.234", "0.600", "-", "-", "26.5", "0.777",
+                                           "2.222", "1.111", "4321", "3.67", "1.82"]
+    assert table_row(stdout, "bf16") == ["bf16", "30", "0.03", "0.234", "0.600", "-", "-", "26.5", "-", "0.777",
                                          "8765", "-", "-"]
 
 

@@ -1,6 +1,8 @@
 """Config overrides from the command line: dotted paths, typed values, clear errors, and
 the overrides travel with the run (scenario.json) so that play rebuilds the same env."""
 
+import gzip
+
 import pytest
 
 from newtoncarry.config import EnvConfig, override
@@ -106,6 +108,15 @@ def test_learning_curve_draws_each_team_size_of_a_mixed_run(tmp_path):
     one_size = tmp_path / "one.csv"
     one_size.write_text("step,walk/xy_vel_rmse\n1,0.4\n")
     assert learning_curve.team_size_series(str(one_size), "walk/xy_vel_rmse") == {}
+    # a log committed gzipped beside its results (metrics.csv.gz) reads the same
+    gzipped = tmp_path / "metrics.csv.gz"
+    with gzip.open(gzipped, "wt") as f:
+        f.write(mixed.read_text())
+    assert learning_curve.team_size_series(str(gzipped), "walk/xy_vel_rmse").keys() == series.keys()
+    assert learning_curve.terrain_level_series(str(gzipped)) == {}
+    out = tmp_path / "curve.png"
+    learning_curve.main(["eval/results/recipe/ab_run14/w2048_metrics.csv.gz", "--out", str(out)])
+    assert out.stat().st_size > 10_000
 
 
 def test_learning_curve_names_a_missing_or_empty_metrics_file(tmp_path, capsys):
