@@ -37,7 +37,8 @@ The 3x3 convolutions are computed as im2col (shifted slices) @ kernel by default
 (``conv_impl="im2col"``): same result and parameters as ``nn.Conv``, but when the kernels are
 vmapped per robot it stays a batched matmul, whereas ``lax.conv_general_dilated`` becomes a
 grouped convolution whose kernel gradient XLA:CPU computes 7-15x slower (measured, N=2..6).
-``conv_impl="xla"`` selects ``lax.conv_general_dilated``; ``conv_impl="xla_per_robot"`` calls it once
+``conv_impl="banded"`` multiplies whole image rows by banded kernels instead (``banded_conv3x3``:
+no 9-fold patches in memory, more multiply-adds). ``conv_impl="xla"`` selects ``lax.conv_general_dilated``; ``conv_impl="xla_per_robot"`` calls it once
 per robot with that robot's kernels (N ungrouped convolutions, unrolled: no patches in memory, which
 on a GPU is cuDNN's implicit GEMM), with the same parameters.
 
@@ -65,13 +66,14 @@ from typing import Any, Callable, Mapping, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 #: Observation keys consumed by the networks (and normalized by the normalizer).
 OBS_KEYS: tuple[str, str] = ("proprio", "height_scan")
 
 ENCODER_MODES = ("per_robot", "shared")
-CONV_IMPLS = ("im2col", "xla", "xla_per_robot")
+CONV_IMPLS = ("im2col", "banded", "xla", "xla_per_robot")
 CRITIC_SCANS = ("own", "actor", "shared")
 MATMUL_DTYPES = ("float32", "bfloat16")
 CNN_DTYPES = ("float32", "bfloat16")
@@ -107,7 +109,8 @@ class NetworkConfig:
     conv_channels: tuple[int, int] = (16, 32)
     """Channels of the two height-scan conv layers."""
     conv_impl: str = "im2col"
-    """Conv implementation: ``"im2col"`` (patches @ kernel, fast per-robot gradients), ``"xla"``
+    """Conv implementation: ``"im2col"`` (patches @ kernel, fast per-robot gradients),
+    ``"banded"`` (image rows @ banded kernels: no 9-fold patches, ``banded_conv3x3``), ``"xla"``
     (``lax.conv``; per robot a grouped convolution) or ``"xla_per_robot"`` (``lax.conv`` robot by
     robot: ungrouped, no patches in memory). The same parameters and results in every one."""
     set_mixing: str = "attention"
@@ -123,7 +126,7 @@ class NetworkConfig:
     cnn_dtype: str = "float32"
     """The height-scan CNNs' activations: ``"float32"`` (their matmuls follow ``matmul_dtype``) or
     ``"bfloat16"`` (bf16 patches, products, ReLUs and cotangents between the layers; float32
-    parameters, weight gradients and latents; needs ``conv_impl="im2col"``)."""
+    parameters, weight gradients and latents)."""
     critic_scan: str = "own"
     """Height-scan latents of the critic (every arch): ``"own"`` (its own CNNs, the paper's
     identical networks), ``"actor"`` (the actor's latents, with no gradient from the value loss:
@@ -150,6 +153,64 @@ def im2col_3x3(x: jax.Array, stride: int) -> jax.Array:
         for j in range(3)
     ]
     return jnp.concatenate(cols, axis=-1)
+
+
+def _band_selection(size: int, stride: int) -> np.ndarray:
+    """``S[kw, w_in, w_out] = 1`` where input column ``w_in`` is tap ``kw`` of output column ``w_out``
+    ("SAME" padding: a tap on the padding has no input column and is dropped)."""
+    (pad_low, _), out = _same_padding(size, stride)
+    selection = np.zeros((3, size, out), np.float32)
+    for kw in range(3):
+        for w_out in range(out):
+            if 0 <= (w_in := stride * w_out + kw - pad_low) < size:
+                selection[kw, w_in, w_out] = 1
+    return selection
+
+
+def banded_kernels(kernel: jax.Array, width: int, stride: int) -> jax.Array:
+    """A ``[3, 3, C, F]`` kernel as 3 banded matrices ``[3, W*C, W'*F]``: row ``kh``'s taps as one
+    matmul of a whole image row (``W`` columns x ``C`` channels) to a whole output row."""
+    selection = jnp.asarray(_band_selection(width, stride))
+    c, f = kernel.shape[2:]
+    return jnp.einsum("kio,hkcf->hicof", selection, kernel).reshape(3, width * c, -1)
+
+
+def banded_conv3x3(x: jax.Array, kernel: jax.Array, stride: int, operands: str, out_dtype: str,
+                   form: str | None = None) -> jax.Array:
+    """3x3 "SAME" convolution ``[B, H, W, C] -> [B, H', W', F]`` as matmuls of whole image rows with
+    banded kernels (``banded_kernels``): no 9-fold im2col patches. Two forms, the one moving fewer
+    bytes by default (``form=None``):
+
+    - ``"rows"``: each output row's 3 input rows side by side (patches 3/stride times the input)
+      @ the 3 bands stacked; the first layer's (one input channel, 16 output) pick.
+    - ``"blocks"``: the input's rows grouped ``stride`` at a time (a reshape: no patches) @ every
+      band a block's rows feed, then each output row sums the products of the blocks it overlaps;
+      the strided second layer's pick (products of about the input's size, not 2.25 times it).
+
+    Both do more multiply-adds than im2col (the bands are mostly zeros), which a GPU's matrix
+    units have to spare: the update's CNNs are bound by memory traffic (``docs/design.md``)."""
+    b, h, w, c = x.shape
+    (pad_low, _), out_rows = _same_padding(h, stride)
+    bands = banded_kernels(kernel, w, stride)  # [3, W C, W' F]
+    rows_bytes = out_rows * 3 * w * c
+    offsets = 2 // stride + 1  # the block-minus-output-row offsets d with a tap: kh = stride d + j
+    blocks = out_rows + offsets - 1
+    blocks_bytes = blocks * offsets * bands.shape[-1]
+    if (form or ("rows" if rows_bytes <= blocks_bytes else "blocks")) == "rows":
+        padded = jnp.pad(x.reshape(b, h, w * c), ((0, 0), _same_padding(h, stride)[0], (0, 0)))
+        rows = jnp.concatenate([padded[:, kh : kh + (out_rows - 1) * stride + 1 : stride] for kh in range(3)], -1)
+        y = matmul(rows, bands.reshape(3 * w * c, -1), operands, out_dtype)
+    else:
+        extra = stride * blocks - h - pad_low  # zero rows below: the high padding and the last block's rest
+        padded = jnp.pad(x.reshape(b, h, w * c), ((0, 0), (pad_low, max(extra, 0)), (0, 0)))[:, : stride * blocks]
+        zeros = jnp.zeros_like(bands[0])
+        block_kernel = jnp.stack([jnp.concatenate([bands[stride * d + j] if stride * d + j < 3 else zeros
+                                                   for j in range(stride)]) for d in range(offsets)], axis=1)
+        z = matmul(padded.reshape(b, blocks, stride * w * c), block_kernel.reshape(stride * w * c, -1), operands,
+                   out_dtype).reshape(b, blocks, offsets, -1)
+        # output row r = block r - d's product through its offset-d bands, summed in float32
+        y = sum(z[:, d : d + out_rows, d].astype(jnp.float32) for d in range(offsets)).astype(out_dtype)
+    return y.reshape(b, out_rows, -1, kernel.shape[-1])
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -278,10 +339,12 @@ class Conv3x3(nn.Module):
         cin = x.shape[-1]
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, cin, self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        operands = self.matmul_dtype if self.cnn_dtype == "float32" else self.cnn_dtype  # of a matmul conv
         if self.impl == "im2col":
-            operands = self.matmul_dtype if self.cnn_dtype == "float32" else self.cnn_dtype
             y = matmul(im2col_3x3(x, self.strides), kernel.reshape(9 * cin, self.features), operands,
                        self.cnn_dtype)
+        elif self.impl == "banded":
+            y = banded_conv3x3(x, kernel, self.strides, operands, self.cnn_dtype)
         elif self.impl in ("xla", "xla_per_robot"):  # one robot's (or a shared) conv: the same call
             y = (_conv3x3(x, kernel, self.strides) if self.cnn_dtype == "float32"
                  else low_precision_conv3x3(x, kernel, self.strides))

@@ -223,11 +223,11 @@ def test_a_bad_cnn_dtype_is_one_error_naming_the_field():
 
 
 
-def test_bf16_lax_convolutions_are_as_close_to_the_float32_cnn_as_im2cols_with_float32_kernel_gradients():
-    """``cnn_dtype="bfloat16"`` with ``conv_impl="xla"`` or ``"xla_per_robot"``: bf16 ``lax.conv``
-    calls (``low_precision_conv3x3``), whose latents and parameter gradients are as near the
-    float32 CNN's as the bf16 im2col CNN's are, and whose kernel gradients are float32, not
-    rounded to bf16. (The two bf16 paths round differently: im2col sums the first layer's input
+def test_bf16_lax_and_banded_convolutions_are_as_close_to_the_float32_cnn_as_im2cols_with_float32_kernel_gradients():
+    """``cnn_dtype="bfloat16"`` with ``conv_impl="xla"`` or ``"xla_per_robot"`` (bf16 ``lax.conv``
+    calls, ``low_precision_conv3x3``) or ``"banded"`` (bf16 row matmuls): latents and parameter
+    gradients as near the float32 CNN's as the bf16 im2col CNN's are, and float32 kernel
+    gradients, not rounded to bf16. (The two bf16 paths round differently: im2col sums the first layer's input
     cotangent from its 9 patch slices in bf16, cuDNN in float32.)"""
     params = _params("per_robot")
     cotangent = np.random.default_rng(4).normal(size=(6, 3, 8)).astype(np.float32)
@@ -242,9 +242,13 @@ def test_bf16_lax_convolutions_are_as_close_to_the_float32_cnn_as_im2cols_with_f
 
     ref_lat, ref_grads = fast_jit(lambda: latents_and_grads("im2col", "float32"))()
     im2col_lat, im2col_grads = fast_jit(lambda: latents_and_grads("im2col", "bfloat16"))()
-    for conv_impl in ("xla", "xla_per_robot"):
+    for conv_impl, op in (("xla", "conv_general_dilated"), ("xla_per_robot", "conv_general_dilated"),
+                          ("banded", "dot_general")):
         enc = ScanEncoders("per_robot", (4, 8), 8, conv_impl, "float32", "bfloat16")
-        convs = _ops(enc.apply, params, SCANS, name="conv_general_dilated")
+        convs = _ops(enc.apply, params, SCANS, name=op)
+        if op == "dot_general":  # the banded kernels are built from the float32 kernel: an einsum
+            convs = [c for c in convs if c[0][0] == BF16]
+            assert len(convs) == 3, convs  # two banded convs and the latent layer
         assert convs and all(c == ((BF16, BF16), BF16) for c in convs), convs  # bf16 in, bf16 out
         lat, grads = fast_jit(lambda c=conv_impl: latents_and_grads(c, "bfloat16"))()
         assert not np.array_equal(lat, ref_lat) and error(lat, ref_lat) < 1.5 * error(im2col_lat, ref_lat) + 1e-3

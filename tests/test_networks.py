@@ -6,6 +6,8 @@ import pytest
 from newtoncarry.observations import proprio_size
 from tests.toy_env import fast_jit
 from algos.networks import (
+    CONV_SPECS,
+    banded_conv3x3,
     Conv3x3,
     ScanEncoders,
     make_networks,
@@ -93,9 +95,45 @@ def test_conv_impls_match_flax_conv(stride):
     variables = fast_jit(ref.init)(jax.random.PRNGKey(1), x)
     want = fast_jit(ref.apply)(variables, x)
     assert want.shape == ((2, 24, 12, 5) if stride == 1 else (2, 12, 6, 5))
-    for impl in ["im2col", "xla", "xla_per_robot"]:
+    for impl in ["im2col", "banded", "xla", "xla_per_robot"]:
         got = fast_jit(Conv3x3(5, stride, impl).apply)(variables, x)
         np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+@pytest.mark.parametrize("form", ["rows", "blocks"])
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("shape", [(24, 12, 1, 16), (24, 12, 16, 32), (7, 5, 3, 4)])
+def test_both_banded_forms_are_lax_conv_with_its_gradients(shape, stride, form):
+    """Either form of ``banded_conv3x3``, on the encoder's two layers and on odd sizes (where "SAME"
+    pads one side more): ``lax.conv``'s output and input and kernel gradients."""
+    h, w, c, f = shape
+    rng = np.random.default_rng(stride)
+    x, kernel = rng.normal(size=(2, h, w, c)).astype(np.float32), rng.normal(size=(3, 3, c, f)).astype(np.float32)
+    cotangent = rng.normal(size=(2, -(-h // stride), -(-w // stride), f)).astype(np.float32)
+
+    def output_and_grads(conv):
+        y, vjp = jax.vjp(conv, x, kernel)
+        return (y, *vjp(cotangent))
+
+    want = fast_jit(lambda: output_and_grads(
+        lambda x, k: jax.lax.conv_general_dilated(x, k, (stride, stride), "SAME", dimension_numbers=CONV_SPECS)))()
+    got = fast_jit(lambda: output_and_grads(lambda x, k: banded_conv3x3(x, k, stride, "float32", "float32", form)))()
+    for g, w_ in zip(got, want):
+        np.testing.assert_allclose(g, w_, atol=1e-4 * np.abs(w_).max())
+
+
+def test_the_banded_conv_picks_the_form_that_moves_fewer_bytes():
+    """The encoder's first layer (one input channel) multiplies row patches, the strided second
+    layer row blocks: the default's program is that form's (the blocks form sums shifted
+    products, the rows form adds nothing)."""
+    rng = np.random.default_rng(0)
+    for (c, f, stride), pick in {(1, 16, 1): "rows", (16, 32, 2): "blocks"}.items():
+        x, kernel = rng.normal(size=(2, 24, 12, c)).astype(np.float32), rng.normal(size=(3, 3, c, f)).astype(np.float32)
+        programs = {form: [e.primitive.name for e in jax.make_jaxpr(
+            lambda x, k, form=form: banded_conv3x3(x, k, stride, "float32", "float32", form))(x, kernel).jaxpr.eqns]
+            for form in ("rows", "blocks", None)}
+        assert ("add" in programs["blocks"]) and ("add" not in programs["rows"])
+        assert programs[None] == programs[pick]
 
 
 def test_robot_by_robot_convolutions_keep_the_parameters_latents_and_gradients_of_im2col():
