@@ -135,6 +135,24 @@ def test_ppo_loss_gradients_are_float32_and_point_as_the_float32_cnns(rollout):
     assert cnn_leaves == 2 * 6  # 2 CNNs x (2 convs + dense) x (kernel, bias)
 
 
+def test_the_banded_cnns_ppo_gradient_is_im2cols_and_in_bf16_points_the_same_way(rollout):
+    """``conv_impl="banded"`` in the whole PPO loss on a toy rollout: in float32 the gradient is
+    im2col's up to float rounding; with bf16 CNNs every leaf is float32 and points as the float32
+    gradient does."""
+    ts, batch, config = rollout["ts"], rollout["batch"], rollout["configs"]["float32"]
+    nets = {(impl, d): ppo.make_networks_from_config(tiny_config(num_envs=8, num_steps=4, cnn_dtype=d,
+                                                                 conv_impl=impl), 16 * 2)
+            for impl, d in (("im2col", "float32"), ("banded", "float32"), ("banded", "bfloat16"))}
+    grads = {k: jax.tree.leaves(fast_jit(jax.grad(lambda p, n=n: full_batch_loss(config, n, p, ts, batch)))(ts.params))
+             for k, n in nets.items()}
+    for g_im2col, g_banded, g_bf16 in zip(*grads.values()):
+        scaled_close(g_banded, g_im2col, 1e-4)
+        assert g_bf16.dtype == F32
+    flat = {k: np.concatenate([np.ravel(g) for g in v]) for k, v in grads.items()}
+    want, got = flat[("im2col", "float32")], flat[("banded", "bfloat16")]
+    assert float(want @ got / (np.linalg.norm(want) * np.linalg.norm(got))) > 0.99 and not np.array_equal(want, got)
+
+
 @pytest.mark.parametrize("arch, critic_scan", [("per_robot", "shared"), ("per_robot", "actor"), ("set", "actor")])
 def test_every_arch_and_critic_scan_runs_its_cnns_in_bf16(arch, critic_scan):
     """Actor and critic outputs stay float32 and near the float32 CNNs' on the same parameters,
