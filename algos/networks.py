@@ -38,11 +38,12 @@ The 3x3 convolutions are computed as im2col (shifted slices) @ kernel by default
 vmapped per robot it stays a batched matmul, whereas ``lax.conv_general_dilated`` becomes a
 grouped convolution whose kernel gradient XLA:CPU computes 7-15x slower (measured, N=2..6).
 ``conv_impl="banded"`` multiplies whole image rows by banded kernels instead (``banded_conv3x3``:
-no 9-fold patches in memory, more multiply-adds). ``conv_impl="xla"`` selects ``lax.conv_general_dilated``; ``conv_impl="xla_per_robot"`` calls it once
-per robot with that robot's kernels (N ungrouped convolutions, unrolled: no patches in memory, which
-on a GPU is cuDNN's implicit GEMM), with the same parameters.
+no 9-fold patches in memory, more multiply-adds). ``conv_impl="xla"`` selects
+``lax.conv_general_dilated``; ``conv_impl="xla_per_robot"`` calls it once per robot with that
+robot's kernels (N ungrouped convolutions, unrolled: no patches in memory, which on a GPU is
+cuDNN's implicit GEMM), with the same parameters.
 
-``matmul_dtype="bfloat16"`` runs every Dense and im2col-conv matmul with its operands rounded
+``matmul_dtype="bfloat16"`` runs every Dense and im2col or banded conv matmul with its operands rounded
 to bf16 and the products accumulated and returned in float32 (forward and backward, see
 ``low_precision_matmul``); parameters, activations and everything downstream (log-probs,
 losses) stay float32. ``"float32"`` is the plain path. The ``"xla"`` convs stay float32 with it.
@@ -190,19 +191,18 @@ def banded_conv3x3(x: jax.Array, kernel: jax.Array, stride: int, operands: str, 
     Both do more multiply-adds than im2col (the bands are mostly zeros), which a GPU's matrix
     units have to spare: the update's CNNs are bound by memory traffic (``docs/design.md``)."""
     b, h, w, c = x.shape
-    (pad_low, _), out_rows = _same_padding(h, stride)
+    pad_rows, out_rows = _same_padding(h, stride)
     bands = banded_kernels(kernel, w, stride)  # [3, W C, W' F]
-    rows_bytes = out_rows * 3 * w * c
     offsets = 2 // stride + 1  # the block-minus-output-row offsets d with a tap: kh = stride d + j
     blocks = out_rows + offsets - 1
-    blocks_bytes = blocks * offsets * bands.shape[-1]
-    if (form or ("rows" if rows_bytes <= blocks_bytes else "blocks")) == "rows":
-        padded = jnp.pad(x.reshape(b, h, w * c), ((0, 0), _same_padding(h, stride)[0], (0, 0)))
+    rows_size, blocks_size = out_rows * 3 * w * c, blocks * offsets * bands.shape[-1]  # values a sample
+    if (form or ("rows" if rows_size <= blocks_size else "blocks")) == "rows":
+        padded = jnp.pad(x.reshape(b, h, w * c), ((0, 0), pad_rows, (0, 0)))
         rows = jnp.concatenate([padded[:, kh : kh + (out_rows - 1) * stride + 1 : stride] for kh in range(3)], -1)
         y = matmul(rows, bands.reshape(3 * w * c, -1), operands, out_dtype)
     else:
-        extra = stride * blocks - h - pad_low  # zero rows below: the high padding and the last block's rest
-        padded = jnp.pad(x.reshape(b, h, w * c), ((0, 0), (pad_low, max(extra, 0)), (0, 0)))[:, : stride * blocks]
+        extra = stride * blocks - h - pad_rows[0]  # zero rows below: the high padding and the last block's rest
+        padded = jnp.pad(x.reshape(b, h, w * c), ((0, 0), (pad_rows[0], max(extra, 0)), (0, 0)))[:, : stride * blocks]
         zeros = jnp.zeros_like(bands[0])
         block_kernel = jnp.stack([jnp.concatenate([bands[stride * d + j] if stride * d + j < 3 else zeros
                                                    for j in range(stride)]) for d in range(offsets)], axis=1)
@@ -321,11 +321,11 @@ def dense(features: int, matmul_dtype: str = "float32", **kwargs) -> nn.Dense:
 class Conv3x3(nn.Module):
     """3x3 "SAME" convolution, NHWC, with ``nn.Conv``'s parameters and init.
 
-    ``impl="im2col"``: patches @ kernel (see the module docstring for why);
-    ``impl="xla"``: ``lax.conv_general_dilated``. Both equal ``nn.Conv`` (tested).
-    ``matmul_dtype`` applies to the im2col matmul only; ``cnn_dtype`` is the input's and the
-    output's dtype (a bf16 one takes bf16 operands whatever ``matmul_dtype``; for ``"xla"``:
-    ``low_precision_conv3x3``).
+    ``impl="im2col"``: patches @ kernel (see the module docstring for why); ``"banded"``: image
+    rows @ banded kernels (``banded_conv3x3``); ``"xla"``: ``lax.conv_general_dilated``. Each
+    equals ``nn.Conv`` (tested). ``matmul_dtype`` applies to the im2col and banded matmuls only;
+    ``cnn_dtype`` is the input's and the output's dtype (a bf16 one takes bf16 operands whatever
+    ``matmul_dtype``; for ``"xla"``: ``low_precision_conv3x3``).
     """
 
     features: int
