@@ -195,14 +195,17 @@ def trace_path(log_dir: str) -> str | None:
     return max(paths, key=os.path.getmtime) if paths else None
 
 
-def load_trace(log_dir: str) -> list:
-    """The events of ``trace_path(log_dir)``; ``[]`` if there is none."""
-    path = trace_path(log_dir)
-    if path is None:
-        return []
+def read_events(path: str) -> list:
+    """The events of a gzipped trace file (Chrome trace format: ``{"traceEvents": [...]}`` or a list)."""
     with gzip.open(path, "rt") as f:
         trace = json.load(f)
     return trace.get("traceEvents", []) if isinstance(trace, dict) else list(trace)
+
+
+def load_trace(log_dir: str) -> list:
+    """The events of ``trace_path(log_dir)``; ``[]`` if there is none."""
+    path = trace_path(log_dir)
+    return [] if path is None else read_events(path)
 
 
 def kernel_times(compiled, *args, repeats: int, top: int, scopes: tuple = (), keep_trace: str | None = None) -> dict:
@@ -283,12 +286,10 @@ def main(argv=None) -> dict:
         p.error(f"--repeats must be at least 1, got {args.repeats}")
     hlo = args.hlo or (f"{args.trace}.hlo.txt" if os.path.isfile(f"{args.trace}.hlo.txt") else None)
     try:
-        with gzip.open(args.trace, "rt") as f:
-            trace = json.load(f)
+        events = read_events(args.trace)
         text = "" if hlo is None else open(hlo).read()
-    except (OSError, EOFError, ValueError) as e:  # not there, not gzip, not JSON
-        p.exit(2, f"{p.prog}: error: cannot read {e.filename or args.trace}: {e}\n")
-    events = trace.get("traceEvents", []) if isinstance(trace, dict) else list(trace)
+    except (OSError, EOFError, ValueError) as e:  # not there, not gzip, not JSON (only OSError names a file)
+        p.exit(2, f"{p.prog}: error: cannot read {getattr(e, 'filename', None) or args.trace}: {e}\n")
     out = {"trace": args.trace, "hlo": hlo, **op_times(events, hlo_instructions(text), args.repeats, args.top)}
     print("\n".join(kernel_table(out, os.path.basename(args.trace))[1:]))
     if args.json:

@@ -43,6 +43,9 @@ SAMPLES_PER_S = "perf/samples_per_s"
 HINGE_GAP = "hinge_error_m"  # each team's worst hinge gap, averaged over the rollout [m]
 TABLE_ITERATIONS = 20
 COMPILING = (ROLLOUT_TIME, UPDATE_TIME, SAMPLES_PER_S)
+SECONDS = "seconds of training iterations"
+#: An iteration that took this many times the median compiled at a start or a resume.
+COMPILED = 3.0
 
 
 class Panel(NamedTuple):
@@ -96,11 +99,6 @@ def read_run(item: str) -> tuple[str, dict[str, np.ndarray]]:
         if column in logged:
             logged[column] = np.concatenate([[np.nan], logged[column][1:].astype(float)])
     return label, logged
-
-
-SECONDS = "seconds of training iterations"
-#: An iteration that took this many times the median compiled at a start or a resume.
-COMPILED = 3.0
 
 
 def training_seconds(iteration_s: np.ndarray) -> np.ndarray:

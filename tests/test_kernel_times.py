@@ -232,6 +232,10 @@ def test_the_command_line_reads_a_kept_trace_and_refuses_a_bad_file_in_one_line(
     assert "regs:168 grid:2,66,1" in printed and "ROOT %loop_add_fusion.3" in printed  # launch, else HLO
     assert json.loads((tmp_path / "ops.json").read_text())["traced_s_per_call"] == pytest.approx(40e-6)
     (tmp_path / "bad.json.gz").write_text("not gzip")
-    with pytest.raises(SystemExit) as e:
-        kernel_main([str(tmp_path / "bad.json.gz"), "--repeats", "1"])
-    assert e.value.code == 2 and capsys.readouterr().err.count("\n") == 1
+    with gzip.open(tmp_path / "not_json.json.gz", "wt") as f:
+        f.write("not JSON")
+    for bad in ("bad.json.gz", "not_json.json.gz"):
+        with pytest.raises(SystemExit) as e:
+            kernel_main([str(tmp_path / bad), "--repeats", "1"])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and err.count("\n") == 1 and bad in err, err
