@@ -75,8 +75,8 @@ ARMS: dict[str, tuple[dict, dict]] = {
     # and bf16 activations in the height-scan CNNs: XLA counts 40 % fewer bytes, but the H100's update is
     # no faster (0.327 against 0.313 s, profile_update_gpu_h100_n4_w2048_bf16_cnn.json); it learns alike (run 13)
     "bf16_cnn": ({}, {"matmul_dtype": "bfloat16", "cnn_dtype": "bfloat16"}),
-    # those bf16 CNNs with banded row matmuls in place of im2col: no 9-fold patches, whose writes and
-    # reads were half of the gradient's kernels (kernels_gpu_h100_n4_w2048_bf16_minibatch_grad.json)
+    # those bf16 CNNs with banded row matmuls in place of im2col: no 9-fold patches; the H100's update
+    # 0.309 -> 0.157 s, and from n4_rough it learns as bf16 does (eval/results/recipe/README.md, run 16)
     "banded": ({}, {"matmul_dtype": "bfloat16", "cnn_dtype": "bfloat16", "conv_impl": "banded"}),
     # the hinges' CONNECT rows at MuJoCo's default time constant, 0.02 s, what every shipped policy trained
     # with: the default 0.01 (2 dt) keeps n4_rough's hinge p99 at 2.5-2.6 mm against 6.7-7.3 (run 13's arm
