@@ -433,8 +433,8 @@ class ScanEncoders(nn.Module):
         raise ValueError(f"encoder mode must be one of {ENCODER_MODES}, got {self.mode!r}")
 
 
-class Trunk(nn.Module):
-    """Encoders + MLP: obs with batch dims ``[...]`` -> features ``[..., hidden_sizes[-1]]``."""
+class _TrunkSettings(nn.Module):
+    """The trunk's settings, shared by ``Trunk`` and the heads that build one."""
 
     encoder_mode: str = "per_robot"
     conv_channels: tuple[int, int] = (16, 32)
@@ -445,6 +445,14 @@ class Trunk(nn.Module):
     encode_scans: bool = True
     """False: read the latents ``obs[SCAN_LATENTS]`` ``[..., N, latent_dim]`` (another trunk's)."""
     cnn_dtype: str = "float32"
+
+    def trunk_settings(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(_TrunkSettings)
+                if f.name not in ("parent", "name")}
+
+
+class Trunk(_TrunkSettings):
+    """Encoders + MLP: obs with batch dims ``[...]`` -> features ``[..., hidden_sizes[-1]]``."""
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
@@ -465,22 +473,12 @@ class Trunk(nn.Module):
         return x.reshape(*batch_shape, x.shape[-1])
 
 
-class _Head(nn.Module):
+class _Head(_TrunkSettings):
     """Trunk settings shared by the actor and the critic (each builds its own Trunk, so
     the two networks have separate weights, as in the paper)."""
 
-    encoder_mode: str = "per_robot"
-    conv_channels: tuple[int, int] = (16, 32)
-    latent_dim: int = 64
-    hidden_sizes: tuple[int, ...] = (512, 256, 128)
-    conv_impl: str = "im2col"
-    matmul_dtype: str = "float32"
-    encode_scans: bool = True
-    cnn_dtype: str = "float32"
-
     def features(self, obs: Obs) -> jax.Array:
-        return Trunk(self.encoder_mode, self.conv_channels, self.latent_dim, self.hidden_sizes, self.conv_impl,
-                     self.matmul_dtype, self.encode_scans, self.cnn_dtype)(obs)
+        return Trunk(**self.trunk_settings())(obs)
 
 
 class Actor(_Head):
@@ -548,12 +546,9 @@ def make_networks(
     cnn_dtype: str = "float32",
 ) -> Networks:
     """Build the actor-critic. ``action_dim`` is ``16*N`` for the real env."""
-    if critic_scan not in CRITIC_SCANS:
-        raise ValueError(f"critic_scan must be one of {CRITIC_SCANS}, got {critic_scan!r}")
-    if encoder_mode not in ENCODER_MODES:
-        raise ValueError(f"encoder_mode must be one of {ENCODER_MODES}, got {encoder_mode!r}")
-    if conv_impl not in CONV_IMPLS:
-        raise ValueError(f"conv_impl must be one of {CONV_IMPLS}, got {conv_impl!r}")
+    check_choice("critic_scan", critic_scan, CRITIC_SCANS)
+    check_choice("encoder_mode", encoder_mode, ENCODER_MODES)
+    check_choice("conv_impl", conv_impl, CONV_IMPLS)
     check_dtypes(matmul_dtype, cnn_dtype)
     trunk_kw = dict(
         encoder_mode=encoder_mode,
@@ -573,12 +568,16 @@ def make_networks(
     return Networks(*functions, action_dim, encoder_mode)
 
 
+def check_choice(name: str, value: str, choices: Sequence[str]) -> None:
+    """One ``ValueError`` naming the setting, for a ``value`` that is not one of ``choices``."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {tuple(choices)}, got {value!r}")
+
+
 def check_dtypes(matmul_dtype: str, cnn_dtype: str) -> None:
     """One ``ValueError`` naming the field for a ``matmul_dtype`` or ``cnn_dtype`` the networks do not take."""
-    if matmul_dtype not in MATMUL_DTYPES:
-        raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got {matmul_dtype!r}")
-    if cnn_dtype not in CNN_DTYPES:
-        raise ValueError(f"cnn_dtype must be one of {CNN_DTYPES}, got {cnn_dtype!r}")
+    check_choice("matmul_dtype", matmul_dtype, MATMUL_DTYPES)
+    check_choice("cnn_dtype", cnn_dtype, CNN_DTYPES)
 
 
 def critic_on_actor_latents(init, actor_apply, critic_apply, encoders: "ScanEncoders",

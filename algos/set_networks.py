@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 
 from algos.networks import (CRITIC_SCANS, SCAN_LATENTS, Networks, Obs, ScanEncoders, actor_critic_functions,
-                            check_dtypes, critic_on_actor_latents, dense)
+                            check_choice, check_dtypes, critic_on_actor_latents, dense)
 from newtoncarry.joints import NUM_JOINTS
 
 SET_ARCHS = ("set", "decentralized")
@@ -192,12 +192,9 @@ def make_set_networks(
     of the value loss's gradient; ``"shared"``: trained by it too). ``sizes``: ``hidden_sizes``,
     ``latent_dim``, ``conv_channels``, ``conv_impl``, ``matmul_dtype``, ``cnn_dtype`` as for
     ``networks.make_networks`` (bf16 operands in the CNN and the token MLP only, ``_TeamHead.matmul_dtype``)."""
-    if policy_arch not in SET_ARCHS:
-        raise ValueError(f"policy_arch must be one of {SET_ARCHS}, got {policy_arch!r}")
-    if set_mixing not in SET_MIXINGS:
-        raise ValueError(f"set_mixing must be one of {SET_MIXINGS}, got {set_mixing!r}")
-    if critic_scan not in CRITIC_SCANS:
-        raise ValueError(f"critic_scan must be one of {CRITIC_SCANS}, got {critic_scan!r}")
+    check_choice("policy_arch", policy_arch, SET_ARCHS)
+    check_choice("set_mixing", set_mixing, SET_MIXINGS)
+    check_choice("critic_scan", critic_scan, CRITIC_SCANS)
     if action_dim % ROBOT_ACTIONS:
         raise ValueError(f"action_dim must be {ROBOT_ACTIONS} per robot, got {action_dim}")
     check_dtypes(sizes.get("matmul_dtype", "float32"), sizes.get("cnn_dtype", "float32"))
