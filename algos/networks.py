@@ -208,7 +208,7 @@ def banded_conv3x3(x: jax.Array, kernel: jax.Array, stride: int, operands: str, 
                                                    for j in range(stride)]) for d in range(offsets)], axis=1)
         z = matmul(padded.reshape(b, blocks, stride * w * c), block_kernel.reshape(stride * w * c, -1), operands,
                    out_dtype).reshape(b, blocks, offsets, -1)
-        # output row r = block r - d's product through its offset-d bands, summed in float32
+        # output row r = block r + d's product through its offset-d bands, summed in float32
         y = sum(z[:, d : d + out_rows, d].astype(jnp.float32) for d in range(offsets)).astype(out_dtype)
     return y.reshape(b, out_rows, -1, kernel.shape[-1])
 

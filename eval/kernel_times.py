@@ -20,6 +20,7 @@ import glob
 import gzip
 import json
 import os
+import pathlib
 import re
 import shutil
 import tempfile
@@ -287,7 +288,7 @@ def main(argv=None) -> dict:
     hlo = args.hlo or (f"{args.trace}.hlo.txt" if os.path.isfile(f"{args.trace}.hlo.txt") else None)
     try:
         events = read_events(args.trace)
-        text = "" if hlo is None else open(hlo).read()
+        text = "" if hlo is None else pathlib.Path(hlo).read_text()
     except (OSError, EOFError, ValueError) as e:  # not there, not gzip, not JSON (only OSError names a file)
         p.exit(2, f"{p.prog}: error: cannot read {getattr(e, 'filename', None) or args.trace}: {e}\n")
     out = {"trace": args.trace, "hlo": hlo, **op_times(events, hlo_instructions(text), args.repeats, args.top)}

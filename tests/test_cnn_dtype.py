@@ -240,7 +240,6 @@ def test_a_bad_cnn_dtype_is_one_error_naming_the_field():
             ppo.make_networks_from_config(ppo.PPOConfig.from_flat(policy_arch=arch, cnn_dtype="float16"), 32)
 
 
-
 def test_bf16_lax_and_banded_convolutions_are_as_close_to_the_float32_cnn_as_im2cols_with_float32_kernel_gradients():
     """``cnn_dtype="bfloat16"`` with ``conv_impl="xla"`` or ``"xla_per_robot"`` (bf16 ``lax.conv``
     calls, ``low_precision_conv3x3``) or ``"banded"`` (bf16 row matmuls): latents and parameter
