@@ -513,6 +513,7 @@ class Networks:
     - ``init(key, obs) -> params``: ``obs`` is an example batch (any batch size >= 1).
     - ``actor(params, obs) -> (mean [..., A], log_std [A])``
     - ``critic(params, obs) -> value [...]``
+    - ``actor_and_critic(params, obs) -> (mean, log_std, value)``: both in one pass (the loss's)
     """
 
     init: Callable[[jax.Array, Obs], Params]
@@ -527,6 +528,14 @@ class Networks:
     per_robot_keys: tuple[str, ...] = ()
     """Inputs ``[..., N, ...]`` whose robot count may differ from the training team's: the
     parameters do not depend on N (empty here: this trunk's input width is ``6 + 122 N``)."""
+    joint: Callable[[Params, Obs], tuple[jax.Array, jax.Array, jax.Array]] | None = None
+    """``actor_and_critic`` where the two share work (a critic on the actor's latents); else the two calls."""
+
+    def actor_and_critic(self, params: Params, obs: Obs) -> tuple[jax.Array, jax.Array, jax.Array]:
+        if self.joint is not None:
+            return self.joint(params, obs)
+        mean, log_std = self.actor(params, obs)
+        return mean, log_std, self.critic(params, obs)
 
     def select_obs(self, obs: Obs) -> dict:
         """The observations these networks read, out of everything the env gives."""
@@ -561,11 +570,13 @@ def make_networks(
     )
     actor = Actor(action_dim=action_dim, init_log_std=init_log_std, **trunk_kw)
     critic = Critic(encode_scans=critic_scan == "own", **trunk_kw)
-    functions = actor_critic_functions(actor, critic, OBS_KEYS)
+    init, actor_fn, critic_fn = actor_critic_functions(actor, critic, OBS_KEYS)
+    joint = None
     if critic_scan != "own":
         encoders = ScanEncoders(encoder_mode, tuple(conv_channels), latent_dim, conv_impl, matmul_dtype, cnn_dtype)
-        functions = critic_on_actor_latents(*functions, encoders, train_encoder=critic_scan == "shared")
-    return Networks(*functions, action_dim, encoder_mode)
+        init, actor_fn, critic_fn, joint = critic_on_actor_latents(init, actor_fn, critic_fn, actor, encoders,
+                                                                   train_encoder=critic_scan == "shared")
+    return Networks(init, actor_fn, critic_fn, action_dim, encoder_mode, joint=joint)
 
 
 def check_choice(name: str, value: str, choices: Sequence[str]) -> None:
@@ -580,27 +591,39 @@ def check_dtypes(matmul_dtype: str, cnn_dtype: str) -> None:
     check_choice("cnn_dtype", cnn_dtype, CNN_DTYPES)
 
 
-def critic_on_actor_latents(init, actor_apply, critic_apply, encoders: "ScanEncoders",
-                            encoder_path: tuple[str, ...] = ACTOR_ENCODER_PATH, train_encoder: bool = False):
-    """``(init, actor_apply, critic_apply)`` whose critic reads the actor's scan latents,
-    recomputed from its parameters at ``encoder_path`` (one jitted loss computes them once: XLA
-    merges the two identical forward passes), held out of the value loss's gradient by
-    ``stop_gradient`` unless ``train_encoder`` (``critic_scan="shared"``)."""
+def critic_on_actor_latents(init, actor_apply, critic_apply, actor: nn.Module, encoders: "ScanEncoders",
+                            encoder_path: tuple[str, ...] = ACTOR_ENCODER_PATH, train_encoder: bool = False,
+                            scans_of: Callable[[Obs], jax.Array] = lambda obs: obs["height_scan"]):
+    """``(init, actor_apply, critic_apply, actor_and_critic)`` whose critic reads the actor's scan
+    latents, recomputed from its parameters at ``encoder_path`` on ``scans_of(obs)`` (the scans the
+    actor's encoders see), held out of the value loss's gradient by ``stop_gradient`` unless
+    ``train_encoder`` (``critic_scan="shared"``).
+    ``actor_and_critic`` runs the encoders once for both heads and feeds the actor its latents
+    (``actor`` without its encoders): XLA merges two identical forward passes, but not the two
+    backward passes that separate ``actor_apply`` and ``critic_apply`` calls give a shared encoder."""
+    actor_on_latents = actor.clone(encode_scans=False)  # the same parameters, its encoders' unread
 
     def latents(params: Params, obs: Obs) -> jax.Array:
-        scans = obs["height_scan"]
+        scans = scans_of(obs)
         encoder_params = functools.reduce(lambda tree, name: tree[name], encoder_path, params["actor"])
         flat = encoders.apply({"params": encoder_params}, scans.reshape(-1, *scans.shape[-3:]))
-        flat = flat.reshape(*scans.shape[:-2], -1)
-        return flat if train_encoder else lax.stop_gradient(flat)
+        return flat.reshape(*scans.shape[:-2], -1)
+
+    def for_critic(latents: jax.Array) -> jax.Array:
+        return latents if train_encoder else lax.stop_gradient(latents)
 
     def init_with_latents(key: jax.Array, obs: Obs) -> Params:
         return init(key, {**obs, SCAN_LATENTS: jnp.zeros((*obs["height_scan"].shape[:-2], encoders.latent_dim))})
 
     def critic_on_latents(params: Params, obs: Obs) -> jax.Array:
-        return critic_apply(params, {**obs, SCAN_LATENTS: latents(params, obs)})
+        return critic_apply(params, {**obs, SCAN_LATENTS: for_critic(latents(params, obs))})
 
-    return init_with_latents, actor_apply, critic_on_latents
+    def actor_and_critic(params: Params, obs: Obs) -> tuple[jax.Array, jax.Array, jax.Array]:
+        scan_latents = latents(params, obs)
+        mean, log_std = actor_on_latents.apply({"params": params["actor"]}, {**obs, SCAN_LATENTS: scan_latents})
+        return mean, log_std, critic_apply(params, {**obs, SCAN_LATENTS: for_critic(scan_latents)})
+
+    return init_with_latents, actor_apply, critic_on_latents, actor_and_critic
 
 
 def actor_critic_functions(actor: nn.Module, critic: nn.Module, obs_keys: Sequence[str]):

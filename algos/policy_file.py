@@ -168,15 +168,19 @@ def _check_shapes(template, tree) -> None:
             raise ValueError(f"{jax.tree_util.keystr(path)} has shape {np.shape(got)}, expected {want.shape}")
 
 
-def init_from(train_state: ppo.TrainState, policy: Policy, config: ppo.PPOConfig) -> ppo.TrainState:
+def init_from(train_state: ppo.TrainState, policy: Policy, config: ppo.PPOConfig,
+              actor_only: bool = False) -> ppo.TrainState:
     """``train_state`` with the policy's parameters and normalizer and a fresh optimizer (the
     train state's key and iteration count are kept). A run whose ``network.critic_scan`` gives the
     critic other parameters (``"own"`` against ``"actor"`` or ``"shared"``, which have the same)
-    takes the policy's actor and keeps its own fresh critic (a warning says so). Raises
-    :class:`PolicyFileError` when the networks do not match."""
+    takes the policy's actor and keeps its own fresh critic (a warning says so); ``actor_only``
+    keeps the fresh critic in any case (the control of an A/B whose other arm's critic must start
+    fresh). Raises :class:`PolicyFileError` when the networks do not match."""
     params = policy.params
     own_cnn = lambda c: c.network.critic_scan == "own"  # noqa: E731
-    if own_cnn(policy.config) != own_cnn(config):
+    if actor_only:
+        params = {**policy.params, "critic": train_state.params["critic"]}
+    elif own_cnn(policy.config) != own_cnn(config):
         params = {**policy.params, "critic": train_state.params["critic"]}
         warnings.warn(f"--init-from: the critic starts fresh (critic_scan {policy.config.network.critic_scan!r} "
                       f"-> {config.network.critic_scan!r}); the actor and normalizer are {policy.directory}'s")

@@ -402,8 +402,7 @@ def make_loss(config: PPOConfig, networks: Networks) -> Callable:
 
     def loss_fn(params, normalizer, mb: Samples, advantage):
         net_obs = network_inputs(config, networks, normalizer, mb.obs)
-        mean, log_std = networks.actor(params, net_obs)
-        value = networks.critic(params, net_obs)
+        mean, log_std, value = networks.actor_and_critic(params, net_obs)
         log_std = jnp.broadcast_to(log_std, mean.shape)
         if config.ratio_per_robot:
             per_robot = lambda x: x.reshape(*x.shape[:-1], -1, NUM_JOINTS)  # [B, 16N] -> [B, N, 16]

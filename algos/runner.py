@@ -117,6 +117,7 @@ def train(
     compiler_options: Optional[dict] = None,
     time_budget_s: Optional[float] = None,
     init_policy: Optional[Policy] = None,
+    init_actor_only: bool = False,
     on_save: Optional[Callable[[ppo.TrainState], None]] = None,
     report_every: Optional[int] = None,
 ) -> tuple[ppo.TrainState, list[dict]]:
@@ -150,6 +151,7 @@ def train(
             cleanly and the next one resumes; ``None`` runs all ``iterations``.
         init_policy: start a fresh run from this policy's parameters and normalizer (fresh
             optimizer and episodes); ignored when resuming from a checkpoint.
+        init_actor_only: take only ``init_policy``'s actor and normalizer; the critic starts fresh.
         on_save: called with the train state whenever a checkpoint is written (the training
             CLI exports its compact policy file there).
         report_every: print one plain progress line every k iterations (for logs that are
@@ -177,7 +179,7 @@ def train(
 
     latest = ckpt.latest_checkpoint(ckpt_dir) if resume else None
     if init_policy is not None and latest is None:
-        ts = init_from(ts, init_policy, config)
+        ts = init_from(ts, init_policy, config, actor_only=init_actor_only)
     if resume and latest is None:
         start_from = "the initial policy" if init_policy is not None else "fresh"
         warnings.warn(f"resume requested but no checkpoint in {ckpt_dir}: starting from {start_from}")

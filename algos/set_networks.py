@@ -140,6 +140,14 @@ class _TeamHead(nn.Module):
         return batch_shape, nn.LayerNorm()(x), mask
 
 
+def present_scans(obs: Obs) -> jax.Array:
+    """``obs["height_scan"]`` with an absent robot's zeroed, as ``team_inputs`` gives the encoder:
+    whatever a padding slot holds (even NaN) stays out of the latents' gradient."""
+    if MASK_KEY not in obs:
+        return obs["height_scan"]
+    return jnp.where(obs[MASK_KEY].astype(bool)[..., None, None], obs["height_scan"], 0.0)
+
+
 def scan_encoders(conv_channels, latent_dim: int, conv_impl: str, matmul_dtype: str = "float32",
                   cnn_dtype: str = "float32") -> ScanEncoders:
     """The one CNN every robot's scan goes through (the actor's, and the critic's unless it reads the actor's)."""
@@ -204,10 +212,12 @@ def make_set_networks(
     actor_layers = set_layers if policy_arch == "set" else 0
     actor = SetActor(init_log_std=init_log_std, **dict(head_kw, mixing_layers=actor_layers))
     critic = SetCritic(**dict(head_kw, encode_scans=critic_scan == "own"))
-    functions = actor_critic_functions(actor, critic, OBS_KEYS)
+    init, actor_fn, critic_fn = actor_critic_functions(actor, critic, OBS_KEYS)
+    joint = None
     if critic_scan != "own":
         encoders = scan_encoders(actor.conv_channels, actor.latent_dim, actor.conv_impl, actor.matmul_dtype,
                                  actor.cnn_dtype)
-        functions = critic_on_actor_latents(*functions, encoders, ACTOR_ENCODER_PATH, critic_scan == "shared")
-    return Networks(*functions, action_dim, "shared", obs_keys=OBS_KEYS, optional_obs_keys=(MASK_KEY,),
-                    per_robot_keys=PER_ROBOT_KEYS)
+        init, actor_fn, critic_fn, joint = critic_on_actor_latents(init, actor_fn, critic_fn, actor, encoders,
+                                                                   ACTOR_ENCODER_PATH, critic_scan == "shared", present_scans)
+    return Networks(init, actor_fn, critic_fn, action_dim, "shared", obs_keys=OBS_KEYS, optional_obs_keys=(MASK_KEY,),
+                    per_robot_keys=PER_ROBOT_KEYS, joint=joint)

@@ -2,7 +2,7 @@
 
     python -m eval.recipe_ab --arms recipe table3 --robots 2 --envs 2048 --budget 420 \
         --out runs/ab --export DIR [--eval-worlds 256] [--json eval/results/recipe/ab.json] \
-        [--parallel K] [--init-from POLICY] [--init-from ARM=POLICY] [--resume] [--set PATH=VALUE] \
+        [--parallel K] [--init-from POLICY] [--init-from ARM=POLICY] [--init-actor-only] [--resume] [--set PATH=VALUE] \
         [--ppo-set PATH=VALUE] [--eval-set PATH=VALUE]
 
 Each arm is one ``scenarios.train`` process with its own ``--set`` / ``--ppo-set`` changes
@@ -94,7 +94,7 @@ def train_command(arm: str, args, out: str) -> list[str]:
     if args.device:
         cmd += ["--device", args.device]
     if args.init_from_of.get(arm):
-        cmd += ["--init-from", args.init_from_of[arm]]
+        cmd += ["--init-from", args.init_from_of[arm]] + (["--init-actor-only"] if args.init_actor_only else [])
     if args.resume:
         cmd += ["--resume"]
     # the changes common to every arm first: train applies them in order, so the arm's own win
@@ -246,6 +246,7 @@ def arm_row(arm: str, run_dir: str, returncode, args) -> dict:
     row = {"arm": arm, "set": ARMS[arm][0], "ppo_set": ARMS[arm][1], "returncode": returncode}
     if args.init_from_of.get(arm):
         row["init_from"] = args.init_from_of[arm]
+        row["init_actor_only"] = args.init_actor_only
     if returncode:
         row["failed"] = failure_line(os.path.join(run_dir, "train.log"))
     metrics_csv = os.path.join(run_dir, "metrics.csv")
@@ -296,6 +297,8 @@ def main(argv=None) -> dict:
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--init-from", action="append", default=[], metavar="[ARM=]POLICY",
                    help="the policy every arm starts from; ARM=POLICY: that arm's own (repeatable)")
+    p.add_argument("--init-actor-only", action="store_true",
+                   help="every arm takes only the --init-from policy's actor and normalizer (a fresh critic)")
     p.add_argument("--resume", action="store_true", help="continue each arm from its last checkpoint in --out")
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
                    help="an EnvConfig change for every arm (before the arm's own)")
@@ -319,6 +322,8 @@ def main(argv=None) -> dict:
 
     args.eval_conditions = parse_overrides(args.eval_overrides, "--eval-set")
     args.init_from_of = init_from_of(args.init_from, args.arms)
+    if args.init_actor_only and not any(args.init_from_of.values()):
+        raise SystemExit("eval.recipe_ab: --init-actor-only: needs --init-from (the policy whose actor to take)")
     if not args.from_runs:
         check_arms(args)
     export = args.export or args.out

@@ -69,6 +69,9 @@ def parse_args(argv=None):
                         "command started (build and compile included); --resume continues")
     p.add_argument("--init-from", default=None, metavar="POLICY_DIR",
                    help="start from a policy folder's parameters and normalizer (policies/<name>)")
+    p.add_argument("--init-actor-only", action="store_true",
+                   help="with --init-from: take its actor and normalizer only, the critic starts fresh "
+                        "(the control of an A/B whose other arm's critic has to start fresh)")
     p.add_argument("--policy-out", default=None, metavar="DIR",
                    help="also write the compact policy here at every checkpoint (OUT/policy always "
                         "holds it)")
@@ -227,6 +230,8 @@ def main(argv=None):
     sizes = team_sizes(args.robots, args.envs)
     mixed = len(sizes) > 1
     init_policy = None
+    if args.init_actor_only and not args.init_from:
+        raise SystemExit("--init-actor-only: needs --init-from (the policy whose actor to take)")
     if args.init_from:
         try:
             init_policy = policy_file.load_policy(args.init_from)
@@ -309,7 +314,8 @@ def main(argv=None):
                                       resume=args.resume, checkpoint_every=args.checkpoint_every, mesh=mesh,
                                       time_budget_s=None if args.time_budget is None
                                       else args.time_budget - (time.perf_counter() - started),
-                                      init_policy=init_policy, on_save=export_policy,
+                                      init_policy=init_policy, init_actor_only=args.init_actor_only,
+                                      on_save=export_policy,
                                       report_every=args.report_every)
     except policy_file.PolicyFileError as e:
         raise SystemExit(f"--init-from: {e}") from None

@@ -231,3 +231,41 @@ def test_a_shared_scan_encoder_is_trained_by_the_value_loss_and_nothing_else_of_
     encoder = grads["Trunk_0"].pop("ScanEncoders_0")
     assert all(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(encoder))
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))  # the actor's MLP and head
+
+
+@pytest.mark.parametrize("critic_scan", ["own", "actor", "shared"])
+def test_actor_and_critic_in_one_pass_is_the_two_calls_with_their_gradient(critic_scan):
+    """The loss's ``actor_and_critic``: the actor's and the critic's outputs and the gradient of any
+    function of both, as the two separate calls give them; for a ``"shared"`` encoder one backward
+    pass through it, not two (XLA merges the repeated forward, not the two backward passes)."""
+    N = 2
+    obs = _obs(N, batch=8, seed=6)
+    nets = make_networks(16 * N, hidden_sizes=(16,), latent_dim=8, conv_channels=(4, 8), critic_scan=critic_scan)
+    params = fast_jit(nets.init)(jax.random.PRNGKey(1), obs)
+    weights = np.random.default_rng(0).normal(size=(8, 16 * N)).astype(np.float32)
+
+    def objective(heads):
+        def of(p):
+            mean, log_std, value = heads(p)  # once: two calls would be two encoder passes again
+            return (mean * weights).sum() + (value ** 2).sum() + log_std.sum()
+        return of
+
+    def separate(p):
+        return (*nets.actor(p, obs), nets.critic(p, obs))
+
+    joint = fast_jit(lambda p: nets.actor_and_critic(p, obs))(params)
+    for a, b in zip(joint, fast_jit(separate)(params)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    g_joint = fast_jit(jax.grad(objective(lambda p: nets.actor_and_critic(p, obs))))(params)
+    g_separate = fast_jit(jax.grad(objective(separate)))(params)
+    for a, b in zip(jax.tree.leaves(g_joint), jax.tree.leaves(g_separate)):
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
+
+    def flops(heads):
+        cost = jax.jit(jax.grad(objective(heads))).lower(params).compile().cost_analysis()
+        return (cost[0] if isinstance(cost, list) else cost)["flops"]
+
+    if critic_scan == "shared":  # about the critic_scan="actor" gradient's count
+        assert flops(lambda p: nets.actor_and_critic(p, obs)) < 0.8 * flops(separate)
+    else:
+        assert flops(lambda p: nets.actor_and_critic(p, obs)) == flops(separate)

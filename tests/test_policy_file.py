@@ -103,6 +103,20 @@ def test_init_from_takes_parameters_and_normalizer_with_a_fresh_optimizer(tmp_pa
     assert int(started.iteration) == int(fresh.iteration)
 
 
+def test_init_from_actor_only_takes_the_actor_and_normalizer_and_keeps_the_fresh_critic(tmp_path):
+    path, _, saved_ts = _save(tmp_path)
+    policy = load_policy(path)
+    _, _, fresh, _ = _train_state(seed=7)
+    started = init_from(fresh, policy, CONFIG, actor_only=True)
+    for a, b in zip(jax.tree.leaves(started.params["actor"]), jax.tree.leaves(policy.params["actor"])):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree.leaves(started.params["critic"]), jax.tree.leaves(fresh.params["critic"])):
+        np.testing.assert_array_equal(a, b)
+    assert not all(np.allclose(a, b) for a, b in zip(jax.tree.leaves(started.params["critic"]),
+                                                    jax.tree.leaves(policy.params["critic"])))
+    np.testing.assert_array_equal(started.normalizer["proprio"].mean, saved_ts.normalizer["proprio"].mean)
+
+
 def test_init_from_with_another_critic_scan_keeps_the_actor_and_starts_the_critic_fresh(tmp_path):
     """A run that moves the critic onto the actor's scan latents continues the policy's actor
     (a policy trained with its own critic CNNs, as every committed one is) and says so."""

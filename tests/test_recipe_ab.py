@@ -45,7 +45,7 @@ def test_the_table_of_earlier_runs_needs_no_training(tmp_path):
 
 class Args:
     robots, terrain, envs, budget, seed, checkpoint_every, device, init_from_of = 2, "flat", 64, 60, 0, 50, None, {}
-    overrides, ppo_overrides, resume = [], [], False
+    overrides, ppo_overrides, resume, init_actor_only = [], [], False, False
 
 
 def test_each_arm_is_one_train_command_with_its_overrides():
@@ -94,6 +94,8 @@ def test_an_arm_can_continue_its_own_line_while_the_others_start_from_the_common
 
     cmd = train_command("sigma0.1", Own, "r")
     assert cmd[cmd.index("--init-from") + 1] == own and "rewards.tracking_sigma=0.1" in cmd
+    assert "--init-actor-only" not in cmd
+    assert "--init-actor-only" in train_command("sigma0.1", type("ActorOnly", (Own,), {"init_actor_only": True}), "r")
     with pytest.raises(SystemExit, match="table3 is not one of --arms"):
         init_from_of([f"table3={own}"], ["recipe"])
     with pytest.raises(SystemExit, match="a second policy for every arm"):
@@ -160,6 +162,14 @@ def test_at_most_parallel_arms_train_at_once_and_a_failed_arm_names_its_error(tm
     table = markdown_table([{"arm": "b", "failed": line}])
     assert "b failed: RuntimeError: RESOURCE_EXHAUSTED" in table
     assert failure_line(str(tmp_path / "none" / "train.log")) == "no train.log"
+
+
+def test_init_actor_only_without_a_policy_is_one_line(tmp_path):
+    from eval.recipe_ab import main
+
+    with pytest.raises(SystemExit, match="--init-actor-only: needs --init-from"):
+        main(["--arms", "recipe", "--envs", "4", "--out", str(tmp_path / "runs"), "--init-actor-only"])
+    assert not (tmp_path / "runs").exists()
 
 
 def test_parallel_below_one_is_one_line(capsys):

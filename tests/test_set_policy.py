@@ -175,3 +175,29 @@ def test_a_set_critic_on_the_actors_scan_latents_has_no_cnn_and_leaves_the_actor
     grads = dict(fast_jit(jax.grad(lambda q: shared.critic(q, obs).sum()))(q)["actor"])
     assert all(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(grads.pop("ScanEncoders_0")))
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
+
+
+@pytest.mark.parametrize("critic_scan", ["actor", "shared"])
+def test_a_set_actor_and_critic_in_one_pass_is_the_two_calls_and_keeps_the_padding_out(critic_scan):
+    """``actor_and_critic`` of a set policy whose critic reads the actor's latents: the two calls'
+    outputs and gradient, also on teams padded with NaN scans (no NaN reaches a gradient)."""
+    nets = ppo.make_networks_from_config(tiny_config(policy_arch="set", critic_scan=critic_scan), 32)
+    params = fast_jit(nets.init)(jax.random.PRNGKey(0), team_obs(2))
+    for obs in (team_obs(3, seed=7), _padded({2: team_obs(2, seed=8), 3: team_obs(3, seed=9)}, 4, np.nan)):
+        def objective(heads):
+            def of(p):
+                mean, _, value = heads(p)
+                return (mean ** 2).sum() + value.sum()
+            return of
+
+        def separate(p, obs=obs):
+            return (*nets.actor(p, obs), nets.critic(p, obs))
+
+        joint = fast_jit(lambda p, obs=obs: nets.actor_and_critic(p, obs))(params)
+        for a, b in zip(joint, fast_jit(separate)(params)):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        g_joint = fast_jit(jax.grad(objective(lambda p, obs=obs: nets.actor_and_critic(p, obs))))(params)
+        g_separate = fast_jit(jax.grad(objective(separate)))(params)
+        for a, b in zip(jax.tree.leaves(g_joint), jax.tree.leaves(g_separate)):
+            assert np.isfinite(a).all()
+            np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
