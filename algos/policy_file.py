@@ -178,10 +178,10 @@ def init_from(train_state: ppo.TrainState, policy: Policy, config: ppo.PPOConfig
     fresh). Raises :class:`PolicyFileError` when the networks do not match."""
     params = policy.params
     own_cnn = lambda c: c.network.critic_scan == "own"  # noqa: E731
-    if actor_only:
+    other_critic = own_cnn(policy.config) != own_cnn(config)
+    if actor_only or other_critic:
         params = {**policy.params, "critic": train_state.params["critic"]}
-    elif own_cnn(policy.config) != own_cnn(config):
-        params = {**policy.params, "critic": train_state.params["critic"]}
+    if other_critic and not actor_only:
         warnings.warn(f"--init-from: the critic starts fresh (critic_scan {policy.config.network.critic_scan!r} "
                       f"-> {config.network.critic_scan!r}); the actor and normalizer are {policy.directory}'s")
     try:

@@ -4,7 +4,7 @@
         --iterations K --out DIR --seed S [--resume] [--encoder per_robot|shared] \
         [--policy-arch per_robot|set|decentralized] \
         [--set rewards.tracking_sigma=0.25 ...] [--time-budget SECONDS] [--gpus G] \
-        [--init-from policies/NAME] [--policy-out DIR] [--report-every K]
+        [--init-from policies/NAME [--init-actor-only]] [--policy-out DIR] [--report-every K]
 
 Mixed-size training: several sizes, ``--policy-arch set --robots 2 3 4 6 --envs 1024``, train one
 set (or decentralized) policy on a ``MixedTeamEnv`` whose W worlds are split evenly over the
