@@ -177,11 +177,11 @@ def test_a_set_critic_on_the_actors_scan_latents_has_no_cnn_and_leaves_the_actor
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
 
 
-@pytest.mark.parametrize("critic_scan", ["actor", "shared"])
-def test_a_set_actor_and_critic_in_one_pass_is_the_two_calls_and_keeps_the_padding_out(critic_scan):
-    """``actor_and_critic`` of a set policy whose critic reads the actor's latents: the two calls'
-    outputs and gradient, also on teams padded with NaN scans (no NaN reaches a gradient)."""
-    nets = ppo.make_networks_from_config(tiny_config(policy_arch="set", critic_scan=critic_scan), 32)
+def test_a_set_actor_and_critic_in_one_pass_is_the_two_calls_and_keeps_the_padding_out():
+    """``actor_and_critic`` of a set policy with a shared encoder: the two calls' outputs and
+    gradient, also on teams padded with NaN scans (no NaN reaches a gradient). ``"actor"`` is the
+    same code with the critic's latents under ``stop_gradient`` (``tests/test_networks.py``)."""
+    nets = ppo.make_networks_from_config(tiny_config(policy_arch="set", critic_scan="shared"), 32)
     params = fast_jit(nets.init)(jax.random.PRNGKey(0), team_obs(2))
     for obs in (team_obs(3, seed=7), _padded({2: team_obs(2, seed=8), 3: team_obs(3, seed=9)}, 4, np.nan)):
         def objective(heads):
