@@ -172,3 +172,24 @@ def test_ratio_per_robot_clips_each_robots_joints(setup):
     g_team, g_robot = policy_grad(config), policy_grad(per_robot)
     assert float(jnp.linalg.norm(g_team)) > 0
     np.testing.assert_allclose(g_robot, g_team / n, rtol=1e-4, atol=1e-6 * float(jnp.max(jnp.abs(g_team))))
+
+
+def test_a_shared_critic_encoder_updates_as_the_two_separate_calls_would():
+    """``critic_scan="shared"``: one PPO update through the loss's ``actor_and_critic`` (one
+    backward pass through the CNNs) moves every parameter as the actor's and the critic's separate
+    calls do, the actor's CNNs by both losses."""
+    import dataclasses
+
+    env = ToyCarryEnv(num_envs=W, num_robots=2, episode_length=5, arena=0.6)
+    config = tiny_config(num_envs=W, num_steps=T, critic_scan="shared")
+    nets = ppo.make_networks_from_config(config, env.action_dim)
+    assert nets.joint is not None
+    env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
+    ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
+    ts, _, _, batch, _ = fast_jit(ppo.make_rollout(env, config, nets))(ts, env_state, obs)
+    one_pass, _ = fast_jit(ppo.make_update(config, nets))(ts, batch)
+    two_calls, _ = fast_jit(ppo.make_update(config, dataclasses.replace(nets, joint=None)))(ts, batch)
+    for a, b, before in zip(jax.tree.leaves(one_pass.params), jax.tree.leaves(two_calls.params),
+                            jax.tree.leaves(ts.params)):
+        assert not np.allclose(a, before)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
