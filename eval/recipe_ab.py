@@ -48,9 +48,8 @@ ARMS: dict[str, tuple[dict, dict]] = {
     "sigma1": ({"rewards.tracking_sigma": 1}, {}),
     "curriculum": ({"commands.curriculum": "true"}, {}),
     "iters10": ({"model.sim.iterations": 10}, {}),
-    # with the stiffer hinge (hinge_solref 0.01, the default) a cap of 6 keeps n4_rough's hinge p99 at
-    # 2.5-2.6 mm and its walking, and its slowest world needs 6 instead of 9 iterations, which sets a
-    # GPU step's time (eval/results/solver_load_cpu_n4_rough_policy_w16_stiff_hinge_caps.json)
+    # a cap of 6 keeps the hinge p99 under 3 mm and makes a GPU step 0.81x, but teams fall 3.5x as
+    # often under it; trained at it, a policy learns alike (run 18: docs/throughput.md, "The settings")
     "iters6": ({"model.sim.iterations": 6, "model.sim.ls_iterations": 6}, {}),
     # levers for the 10 cm cells and for N = 4 (eval/results/recipe/README.md, "Levers not tried")
     "feet_clearance": ({"rewards.feet_clearance": -2}, {}),

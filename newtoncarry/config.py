@@ -130,7 +130,8 @@ class SimConfig:
     substeps: int = 4
     """Physics steps per control step: 4 x 5 ms = 50 Hz control."""
     iterations: int = 20
-    """Newton-solver iterations."""
+    """Newton-solver iterations (a cap: a world stops when it converges). 6 makes a GPU step 0.81x
+    on a trained team's states, but its teams fall 3.5x as often (``docs/throughput.md``)."""
     ls_iterations: int = 10
     """Line-search iterations."""
     solver: str = "newton"
