@@ -100,6 +100,13 @@ class PPOConfig:
     """Upper LR bound of the adaptive schedule."""
     normalize_advantage: bool = True
     """Normalize advantages per minibatch (global moments across devices)."""
+    critic_warmup_iterations: int = 0
+    """The first K updates of a run train the critic alone: the actor's gradient is zeroed and the
+    adaptive learning rate held (the actor's KL is zero, which would raise it K times); update K + 1
+    restarts Adam. Counted by the train state's iteration, so a run from ``--init-from`` starts it
+    and a resumed one goes on.
+    For a trained actor given a fresh critic, which unlearned its walking without one (run 17,
+    ``eval/results/recipe/README.md``; whether K updates prevent that is unmeasured). 0 = off."""
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
     """Actor and critic (``NetworkConfig``); ``--ppo-set network.hidden_sizes=256,128``."""
     normalize_obs: bool = True
@@ -455,6 +462,8 @@ def validate_ppo_config(config: PPOConfig, worlds_per_size=None, num_devices: in
     for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "gradient_chunks"):
         if getattr(c, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(c, name)}")
+    if c.critic_warmup_iterations < 0:
+        raise ValueError(f"critic_warmup_iterations must be >= 0, got {c.critic_warmup_iterations}")
     if not (0.0 < c.gamma <= 1.0 and 0.0 <= c.gae_lambda <= 1.0):
         raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {c.gamma}, {c.gae_lambda}")
     for name in ("clip_eps", "value_clip_eps", "max_grad_norm", "learning_rate", "lr_factor", "obs_clip"):
@@ -629,6 +638,14 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
             check_minibatch_split(count, num_mb, num_devices, f"T*W={count}{'' if n is None else f' (team size {n})'}",
                                   num_chunks)
 
+        warming_up = ts.iteration < config.critic_warmup_iterations
+        opt_state = ts.opt_state
+        if config.critic_warmup_iterations:
+            # the actor's first steps after the warm-up from a fresh Adam: its moments are zero while
+            # the step count is not, so bias correction would make those steps several times too large
+            restart = ts.iteration == config.critic_warmup_iterations
+            opt_state = jax.tree.map(lambda fresh, kept: jnp.where(restart, fresh, kept), tx.init(ts.params), opt_state)
+
         def minibatch_step(carry, idx):
             params, opt_state, lr = carry
             minibatches, advantages = {}, {}
@@ -645,11 +662,16 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
                 # Equal shard sizes: mean of per-device mean-loss gradients = full-minibatch gradient.
                 grads = lax.pmean(grads, axis_name)
                 aux, aux_by_size = lax.pmean((aux, aux_by_size), axis_name)
+            # warm-up: the critic alone (Adam, from zero moments, does not move a zero gradient)
+            if config.critic_warmup_iterations:
+                grads = {**grads, "actor": jax.tree.map(lambda g: jnp.where(warming_up, jnp.zeros_like(g), g),
+                                                        grads["actor"])}
             aux["grad_norm"] = optax.tree.norm(grads)
             # rsl_rl order: adapt the LR from this minibatch's KL, then step with the new LR.
-            lr = adapt_learning_rate(
+            adapted = adapt_learning_rate(
                 lr, aux["kl"], config.desired_kl, config.lr_factor, config.lr_min, config.lr_max
             )
+            lr = jnp.where(warming_up, lr, adapted) if config.critic_warmup_iterations else adapted
             opt_state = _set_learning_rate(opt_state, lr)
             updates, opt_state = tx.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
@@ -663,12 +685,14 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
 
         key, perm_key = jax.random.split(ts.key)
         (params, opt_state, lr), (aux, aux_by_size) = lax.scan(
-            epoch, (ts.params, ts.opt_state, ts.lr), jax.random.split(perm_key, config.update_epochs)
+            epoch, (ts.params, opt_state, ts.lr), jax.random.split(perm_key, config.update_epochs)
         )
         metrics = {f"train/{k}": jnp.mean(v) for k, v in aux.items()}
         for n, size_aux in aux_by_size.items():
             metrics.update({f"{metric_names.team_size_prefix(n)}train/{k}": jnp.mean(v) for k, v in size_aux.items()})
         metrics["train/learning_rate"] = lr
+        if config.critic_warmup_iterations:
+            metrics["train/critic_warmup"] = warming_up.astype(jnp.float32)
         metrics.update(value_stats)
         # Fold this rollout's raw observations into the stats used by the next rollout (every
         # size into the same statistics: the set archs' are per robot, so they fit every N).

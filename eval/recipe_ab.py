@@ -72,6 +72,8 @@ ARMS: dict[str, tuple[dict, dict]] = {
     # the same critic on the actor's latents, but the value loss trains the shared CNN too: run 11's
     # critic_on_actor drifted to a slow gait, perhaps because its critic could not shape the features
     "critic_shared": ({}, {"critic_scan": "shared"}),
+    # a trained actor's fresh critic trained alone first (run 17's actors unlearned without it)
+    "critic_warmup": ({}, {"critic_warmup_iterations": 50}),
     # bf16 matmul inputs, float32 accumulation and parameters: the H100's update 0.371 -> 0.322 s
     # (eval/results/profile_update_gpu_h100_n4_w2048_{plain,bf16}_counted.json); does it learn as well?
     "bf16": ({}, {"matmul_dtype": "bfloat16"}),
@@ -161,7 +163,7 @@ def training_tail(metrics_csv: str, tail: int, prefix: str = "") -> dict:
     import numpy as np
 
     from newtoncarry.metrics import WALKING_METRICS
-    from paper_figs.learning_curve import read_columns
+    from newtoncarry.logging import read_columns
 
     keys = (*(prefix + k for k in (*WALKING_METRICS, "episode/length_s@done", "train/entropy")),
             "perf/samples_per_s", "perf/rollout_time_s", "perf/update_time_s", "perf/peak_memory_gb")

@@ -1,4 +1,4 @@
-"""Run logger: ``metrics.csv`` + TensorBoard scalars (tensorboardX).
+"""Run logger: ``metrics.csv`` + TensorBoard scalars (tensorboardX), and the readers of its logs.
 
 CSV policy: columns are the union of all keys logged so far, ``step`` first, then keys in
 order of first appearance. When a row brings new keys the file is rewritten once with the
@@ -11,11 +11,15 @@ Resume: ``RunLogger(out_dir, resume_step=k)`` keeps the existing CSV rows with `
 second header, and opens TensorBoard with ``purge_step=k + 1`` so that stale events past the
 checkpoint are hidden. Steps are whatever the caller passes (the runner passes the completed
 iteration count, so a resumed run continues the numbering).
+
+A policy kept in the tree (``scenarios.keep_policy``) holds its log gzipped, ``metrics.csv.gz``;
+:func:`open_metrics`, :func:`read_columns` and :func:`policy_metrics` read either form.
 """
 
 from __future__ import annotations
 
 import csv
+import gzip
 import math
 import os
 import sys
@@ -123,7 +127,36 @@ def csv_value(v: float) -> str:
     return format(v, ".6g")
 
 
-def chain_csv(earlier: Optional[str], run: str, out: str) -> int:
+METRICS_FILES = ("metrics.csv.gz", "metrics.csv")
+"""A policy folder's training log: gzipped where the policy is kept in the tree, plain in a run's export."""
+
+
+def open_metrics(path: str):
+    """A ``metrics.csv`` or ``metrics.csv.gz`` opened for reading as text."""
+    return gzip.open(path, "rt", newline="") if path.endswith(".gz") else open(path, newline="")
+
+
+def policy_metrics(directory: str) -> Optional[str]:
+    """The path of the training log in a policy folder (:data:`METRICS_FILES`), None without one."""
+    for name in METRICS_FILES:
+        path = os.path.join(directory, name)
+        if os.path.isfile(path):
+            return path
+    return None
+
+
+def read_columns(path: str, names: list[str]) -> dict[str, list[float]]:
+    """``{name: per-row float}`` of a metrics log's columns ``names``; an empty or absent cell is NaN."""
+    out = {n: [] for n in names}
+    with open_metrics(path) as f:
+        for row in csv.DictReader(f):
+            for n in names:
+                value = row.get(n, "")
+                out[n].append(float(value) if value not in ("", None) else float("nan"))
+    return out
+
+
+def chain_csv(earlier: Optional[str], run: Optional[str], out: str) -> int:
     """Write ``out``: the rows of ``earlier`` (the metrics of the runs a run continued, or
     None / a missing file) followed by ``run``'s, whose steps are shifted past ``earlier``'s
     last step, so that one file holds a policy's whole training. Columns are the union
@@ -131,7 +164,7 @@ def chain_csv(earlier: Optional[str], run: str, out: str) -> int:
     def read(path):
         if path is None or not os.path.exists(path):
             return [], []
-        with open(path, newline="") as f:
+        with open_metrics(path) as f:
             reader = csv.DictReader(f)
             return list(reader.fieldnames or []), [r for r in reader if r.get("step")]
 

@@ -30,9 +30,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from newtoncarry.logging import read_columns
 from newtoncarry.metrics import (DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS,
                                  episode_mean)
-from paper_figs.learning_curve import TERRAIN_LEVEL, plot_defined, read_columns, rolling_median
+from paper_figs.learning_curve import TERRAIN_LEVEL, plot_defined, rolling_median
 from paper_figs.results_file import save_figure
 
 SAMPLES = "perf/total_samples"

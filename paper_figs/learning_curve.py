@@ -1,7 +1,7 @@
-"""A run's learning curve from its ``metrics.csv``: the payload's velocity RMSE against the
-command [m/s, rad/s] next to what a motionless team scores on the same commands, the distance
-travelled along the command against the commanded one (with the terrain level it promotes,
-per tile type on a mixed grid), and the paper's Figs. 4 (mean
+"""A run's learning curve from its ``metrics.csv`` (or a kept policy's ``metrics.csv.gz``): the
+payload's velocity RMSE against the command [m/s, rad/s] next to what a motionless team scores
+on the same commands, the distance travelled along the command against the commanded one (with
+the terrain level it promotes, per tile type on a mixed grid), and the paper's Figs. 4 (mean
 velocity-tracking reward against its motionless value) and 6 (mean total reward), with the
 command level and the episode length, per PPO iteration.
 
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import gzip
 import math
 import os
 import re
@@ -25,6 +24,7 @@ import re
 import numpy as np
 
 from newtoncarry.config import EnvConfig
+from newtoncarry.logging import open_metrics, read_columns
 from newtoncarry.metrics import (DISTANCE_RATIO, WALKING_METRICS, XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE,
                                  YAW_RMSE_MOTIONLESS, team_size_prefix)
 from newtoncarry.rewards import motionless_tracking
@@ -43,22 +43,6 @@ def run_env_config(metrics_path: str) -> EnvConfig:
 
 COLUMNS = ["step", "tracking", "rollout/reward_mean", "curriculum/command_level", "episode/length_s@done",
            "rollout/terminated_frac", "perf/samples_per_s", "perf/rollout_time_s", "perf/update_time_s"]
-
-
-def open_metrics(path: str):
-    """A run's ``metrics.csv`` for reading as text; results committed beside a run's evaluation
-    keep its log gzipped (``metrics.csv.gz``)."""
-    return gzip.open(path, "rt") if path.endswith(".gz") else open(path)
-
-
-def read_columns(path: str, names: list[str]) -> dict[str, list[float]]:
-    out = {n: [] for n in names}
-    with open_metrics(path) as f:
-        for row in csv.DictReader(f):
-            for n in names:
-                value = row.get(n, "")
-                out[n].append(float(value) if value not in ("", None) else float("nan"))
-    return out
 
 
 TERRAIN_LEVEL = "curriculum/terrain_level"

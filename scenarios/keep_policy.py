@@ -1,6 +1,6 @@
 """Keep a trained policy in the tree: the policy folder a GPU call returns (``scenarios.train
---policy-out``), copied with a compact ``metrics.csv``, its ``scenario.json`` and its learning
-curve, and the training's last iterations printed per team size.
+--policy-out``), copied with a compact, gzipped ``metrics.csv.gz``, its ``scenario.json`` and its
+learning curve, and the training's last iterations printed per team size.
 
     python -m scenarios.keep_policy /work/.device/7/set_mixed policies/set_mixed \
         [--title "..."] [--tail 20]
@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gzip
+import io
 import os
 import re
 import shutil
@@ -38,12 +40,17 @@ def kept_columns(header: list[str]) -> list[str]:
 
 
 def write_compact_metrics(source: str, dest: str) -> int:
-    """Copy ``source`` to ``dest`` with :func:`kept_columns` only; the number of columns kept."""
-    with open(source, newline="") as f:
+    """Copy the log ``source`` (plain or gzipped) to the gzipped ``dest`` with :func:`kept_columns`
+    only; the number of columns kept. The gzip header carries no time, so the same log gives the
+    same bytes."""
+    from newtoncarry.logging import open_metrics
+
+    with open_metrics(source) as f:
         reader = csv.DictReader(f)
         names = kept_columns(reader.fieldnames or [])
         rows = list(reader)
-    with open(dest, "w", newline="") as f:
+    with open(dest, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as packed, \
+            io.TextIOWrapper(packed, newline="") as f:
         writer = csv.DictWriter(f, names, extrasaction="ignore", lineterminator="\n")
         writer.writeheader()
         writer.writerows(rows)
@@ -67,6 +74,7 @@ def main(argv=None) -> dict:
 
     from algos.policy_file import PolicyFileError, load_policy
     from eval.recipe_ab import training_tail
+    from newtoncarry.logging import METRICS_FILES, policy_metrics
     from newtoncarry.metrics import team_size_prefix
     from paper_figs import learning_curve
 
@@ -76,18 +84,21 @@ def main(argv=None) -> dict:
         policy = load_policy(args.source)
     except PolicyFileError as e:
         p.error(str(e))
-    metrics = os.path.join(args.source, "metrics.csv")
-    if not os.path.isfile(metrics):
+    metrics = policy_metrics(args.source)
+    if metrics is None:
         p.error(f"{args.source} has no metrics.csv")
     os.makedirs(args.dest, exist_ok=True)
     for name in ("policy.json", "policy.msgpack"):
         shutil.copyfile(os.path.join(args.source, name), os.path.join(args.dest, name))  # not the mode: read-only
-    columns = write_compact_metrics(metrics, os.path.join(args.dest, "metrics.csv"))
+    kept = os.path.join(args.dest, METRICS_FILES[0])
+    columns = write_compact_metrics(metrics, kept)
+    for stale in METRICS_FILES[1:]:  # one log a folder: not a plain one an earlier keep left there
+        if os.path.exists(os.path.join(args.dest, stale)):
+            os.remove(os.path.join(args.dest, stale))
     if os.path.exists(os.path.join(args.source, SCENARIO_FILE)):
         shutil.copyfile(os.path.join(args.source, SCENARIO_FILE), os.path.join(args.dest, SCENARIO_FILE))
     else:
         save_scenario(args.dest, **scenario_arguments(policy))
-    kept = os.path.join(args.dest, "metrics.csv")
     learning_curve.main([kept, "--out", os.path.join(args.dest, "learning_curve.png"),
                          "--title", args.title or args.dest])
     sizes = policy.team_sizes

@@ -46,7 +46,7 @@ def cells(robots: list[int], masses: list[float], terrain: str) -> list[dict]:
     return out
 
 
-def samples_to_bar(metrics_csv: str, samples_per_iteration: int, samples_total=None,
+def samples_to_bar(metrics_csv: str | None, samples_per_iteration: int, samples_total=None,
                    min_distance_ratio: float = 0.7, max_rmse_share: float = 0.5):
     """Samples at the first training iteration whose last :data:`BAR_WINDOW` iterations clear
     ``eval.walking.walks``'s bar in median (distance ratio and xy RMSE against a motionless
@@ -55,10 +55,11 @@ def samples_to_bar(metrics_csv: str, samples_per_iteration: int, samples_total=N
     Counted from the start of the policy's whole chain: the log's rows are its iterations, and
     ``samples_total`` (the policy file's) beyond them went to the policies it was initialised
     from. (The log's own ``perf/total_samples`` restarts with every ``--init-from`` run.)"""
+    from newtoncarry.logging import read_columns
     from newtoncarry.metrics import DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS
-    from paper_figs.learning_curve import read_columns, rolling_median
+    from paper_figs.learning_curve import rolling_median
 
-    if not os.path.exists(metrics_csv):
+    if metrics_csv is None or not os.path.exists(metrics_csv):
         return None
     cols = read_columns(metrics_csv, [XY_RMSE, XY_RMSE_MOTIONLESS, DISTANCE_RATIO])
     ratio, rmse, still = (rolling_median(cols[k], BAR_WINDOW) for k in (DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS))
@@ -75,6 +76,7 @@ def study(policy_dirs: list[str], robots: list[int], masses: list[float], terrai
           seconds: float, device=None, seed: int = 0, progress: bool = True) -> dict:
     from algos.policy_file import PolicyFileError, load_policy
     from eval.suite import Suite, cell_result
+    from newtoncarry.logging import policy_metrics
 
     spec = C.GRID_RUN | {"seconds": seconds}
     out = []
@@ -96,7 +98,7 @@ def study(policy_dirs: list[str], robots: list[int], masses: list[float], terrai
                               "pairs": [["robots", "payload_mass_kg"]],
                               "nominal": {"robots": sizes[0], "payload_mass_kg": masses[0]}, "cells": results}
         out.append({"policy": directory, "arch": policy.config.network.policy_arch, "trained_sizes": sizes,
-                    "samples_to_bar": samples_to_bar(os.path.join(directory, "metrics.csv"),
+                    "samples_to_bar": samples_to_bar(policy_metrics(directory),
                                                      policy.config.num_steps * policy.config.num_envs,
                                                      policy.meta.get("progress", {}).get("samples_total")),
                     "samples_trained": policy.meta.get("progress", {}).get("samples_total"), "grids": grids})

@@ -30,7 +30,6 @@ import argparse
 import dataclasses
 import json
 import os
-import shutil
 import sys
 import time
 import warnings
@@ -164,7 +163,7 @@ def loop_seconds(metrics_csv: str, first_iteration: int) -> float:
     """Rollout + update seconds of the rows of ``metrics_csv`` from ``first_iteration`` on."""
     import numpy as np
 
-    from paper_figs.learning_curve import read_columns
+    from newtoncarry.logging import read_columns
 
     if not os.path.exists(metrics_csv):
         return 0.0
@@ -225,7 +224,7 @@ def main(argv=None):
 
     from algos import policy_file, ppo, runner
     from newtoncarry.env import MixedTeamEnv, TeamCarryEnv, make_device_envs
-    from newtoncarry.logging import chain_csv
+    from newtoncarry.logging import chain_csv, policy_metrics
 
     sizes = team_sizes(args.robots, args.envs)
     mixed = len(sizes) > 1
@@ -291,9 +290,9 @@ def main(argv=None):
     # the policy folder carries the metrics of its whole chain of runs, the --init-from ones first
     earlier_metrics = os.path.join(args.out, EARLIER_METRICS_FILE)
     if not before["resumed"]:
-        init_metrics = None if init_policy is None else os.path.join(init_policy.directory, "metrics.csv")
-        if init_metrics is not None and os.path.exists(init_metrics):
-            shutil.copyfile(init_metrics, earlier_metrics)
+        init_metrics = None if init_policy is None else policy_metrics(init_policy.directory)
+        if init_metrics is not None:
+            chain_csv(init_metrics, None, earlier_metrics)  # a plain copy of a kept policy's gzipped log
         elif os.path.exists(earlier_metrics):
             os.remove(earlier_metrics)
     run_metrics = os.path.join(args.out, "metrics.csv")

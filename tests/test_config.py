@@ -92,7 +92,7 @@ def test_learning_curve_plots_the_terrain_level_per_tile_type_and_skips_flat_run
     flat.write_text("step,curriculum/terrain_level\n1,0.0\n2,0.0\n")
     assert learning_curve.terrain_level_series(str(flat)) == {}  # a line at zero says nothing
     out = tmp_path / "curve.png"  # a real run with a terrain curriculum draws the panel
-    learning_curve.main(["policies/training/n4_rough/metrics.csv", "--out", str(out)])
+    learning_curve.main(["policies/training/n4_rough/metrics.csv.gz", "--out", str(out)])
     assert out.stat().st_size > 10_000
 
 

@@ -8,6 +8,7 @@ import json
 
 import pytest
 
+from newtoncarry.logging import open_metrics
 from scenarios import keep_policy
 
 
@@ -22,11 +23,10 @@ def test_a_sizes_reward_terms_go_and_its_walking_columns_and_every_pooled_one_st
 def test_keeping_the_set_policy_rebuilds_its_committed_folder(tmp_path, capsys):
     dest = tmp_path / "set_mixed"
     out = keep_policy.main(["policies/set_mixed", str(dest)])
-    with open("policies/set_mixed/metrics.csv") as f:
+    with open_metrics("policies/set_mixed/metrics.csv.gz") as f:
         committed = list(csv.reader(f))
-    with open(dest / "metrics.csv") as f:
-        assert list(csv.reader(f)) == committed  # already compact: nothing more goes
-    assert out["columns"] == len(committed[0])
+    assert (dest / "metrics.csv.gz").read_bytes() == open("policies/set_mixed/metrics.csv.gz", "rb").read()
+    assert len(committed) == 735 and out["columns"] == len(committed[0])  # already compact: nothing more goes
     assert json.loads((dest / "scenario.json").read_text())["robots"] == [2, 4, 6]  # not the policy's default N
     assert (dest / "learning_curve.png").stat().st_size > 10_000
     assert (dest / "policy.msgpack").read_bytes() == open("policies/set_mixed/policy.msgpack", "rb").read()

@@ -215,7 +215,9 @@ def test_a_policy_records_every_call_of_its_chain(tmp_path):
 
 
 def test_chained_metrics_number_steps_on_from_the_earlier_runs(tmp_path):
-    from newtoncarry.logging import chain_csv
+    import gzip
+
+    from newtoncarry.logging import chain_csv, policy_metrics
 
     earlier, run, out = (str(tmp_path / n) for n in ("earlier.csv", "run.csv", "out.csv"))
     (tmp_path / "earlier.csv").write_text("step,a\n1,0.5\n2,0.6\n3,0.7\n")
@@ -232,3 +234,12 @@ def test_chained_metrics_number_steps_on_from_the_earlier_runs(tmp_path):
     assert loop_seconds(str(tmp_path / "times.csv"), 2) == 7.0  # a resumed call's rows only, blanks as 0
     with open(out) as f:
         assert f.read() == (tmp_path / "run.csv").read_text()
+    kept = tmp_path / "kept"  # a policy kept in the tree holds its log gzipped
+    kept.mkdir()
+    assert policy_metrics(str(kept)) is None
+    with gzip.open(kept / "metrics.csv.gz", "wt") as f:
+        f.write((tmp_path / "earlier.csv").read_text())
+    assert policy_metrics(str(kept)) == str(kept / "metrics.csv.gz")
+    chain_csv(earlier, run, out)
+    assert chain_csv(policy_metrics(str(kept)), run, str(tmp_path / "from_kept.csv")) == 5
+    assert (tmp_path / "from_kept.csv").read_text() == open(out).read()

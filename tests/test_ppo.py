@@ -174,6 +174,33 @@ def test_ratio_per_robot_clips_each_robots_joints(setup):
     np.testing.assert_allclose(g_robot, g_team / n, rtol=1e-4, atol=1e-6 * float(jnp.max(jnp.abs(g_team))))
 
 
+def test_a_critic_warmup_trains_the_critic_alone_and_then_updates_as_without_it(setup):
+    """``critic_warmup_iterations=1``: the first update moves the critic only and holds the
+    learning rate; the next is the plain update's from a fresh Adam (the actor's moments are zero
+    after the warm-up, its step count is not)."""
+    import dataclasses
+
+    config = dataclasses.replace(setup["config"], critic_warmup_iterations=1)
+    update = fast_jit(ppo.make_update(config, setup["nets"]))
+    ts0, batch = setup["ts_after"], setup["batch"]
+    assert int(ts0.iteration) == 0
+    ts1, metrics = update(ts0, batch)
+    for a, b in zip(jax.tree.leaves(ts1.params["actor"]), jax.tree.leaves(ts0.params["actor"])):
+        np.testing.assert_array_equal(a, b)
+    assert all(not np.allclose(a, b) for a, b in zip(jax.tree.leaves(ts1.params["critic"]),
+                                                     jax.tree.leaves(ts0.params["critic"])))
+    assert float(ts1.lr) == float(ts0.lr) and float(metrics["train/critic_warmup"]) == 1.0
+    assert float(metrics["train/kl"]) < 1e-6  # the actor the rollout sampled from
+    warmed, after = update(ts1, batch)
+    plain, _ = setup["update"](ts1.replace(opt_state=ppo.make_optimizer(config).init(ts1.params)), batch)
+    assert float(after["train/critic_warmup"]) == 0.0
+    for a, b, before in zip(jax.tree.leaves(warmed.params), jax.tree.leaves(plain.params), jax.tree.leaves(ts1.params)):
+        assert not np.allclose(a, before)
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="critic_warmup_iterations"):
+        ppo.validate_ppo_config(dataclasses.replace(config, critic_warmup_iterations=-1))
+
+
 def test_a_shared_critic_encoder_updates_as_the_two_separate_calls_would():
     """``critic_scan="shared"``: one PPO update through the loss's ``actor_and_critic`` (one
     backward pass through the CNNs) moves every parameter as the actor's and the critic's separate
