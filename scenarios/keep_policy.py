@@ -92,9 +92,6 @@ def main(argv=None) -> dict:
         shutil.copyfile(os.path.join(args.source, name), os.path.join(args.dest, name))  # not the mode: read-only
     kept = os.path.join(args.dest, METRICS_FILES[0])
     columns = write_compact_metrics(metrics, kept)
-    for stale in METRICS_FILES[1:]:  # one log a folder: not a plain one an earlier keep left there
-        if os.path.exists(os.path.join(args.dest, stale)):
-            os.remove(os.path.join(args.dest, stale))
     if os.path.exists(os.path.join(args.source, SCENARIO_FILE)):
         shutil.copyfile(os.path.join(args.source, SCENARIO_FILE), os.path.join(args.dest, SCENARIO_FILE))
     else:
