@@ -5,7 +5,7 @@ train state a simple pytree (jit / shard_map / msgpack serialization need nothin
 and ``nn.vmap`` gives per-robot parameter sets without any Python loop over robots.
 
 Observation contract (batch dims ``[...]``, usually ``[B]``; the spec is
-``newtoncarry.observations``):
+``newtoncarry.mdp.observations``):
 
 - ``obs["proprio"]``:     ``[..., 6 + 58*N]`` float32 (command, payload gravity, N robot blocks)
 - ``obs["height_scan"]``: ``[..., N, 24, 12]`` float32
@@ -87,14 +87,23 @@ SCAN_LATENTS = "scan_latents"
 #: where linen puts the actor's scan encoders in its parameters (the modules' default names)
 ACTOR_ENCODER_PATH = ("Trunk_0", "ScanEncoders_0")
 
+SAVED_BEFORE_FAST_DEFAULTS = {"matmul_dtype": "float32", "cnn_dtype": "float32", "conv_impl": "im2col",
+                              "critic_scan": "own"}
+"""The values of the fields whose defaults became the fast ones: a saved config without such a
+field predates it and was trained with this value."""
+
+
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
-    """Actor and critic settings (``PPOConfig.network``; defaults: the paper's network)."""
+    """Actor and critic settings (``PPOConfig.network``; defaults: the paper's network, computed
+    in bf16 with banded convolutions and one scan encoder for actor and critic, which learn as
+    the float32 paper networks at twice the update speed: ``docs/results/README.md``, "Fast
+    defaults")."""
 
     init_log_std: float = math.log(0.5)
     """Initial log std of the Gaussian policy: log(0.5), std 0.5 (rsl_rl starts at 1.0). With
     the arm's smaller action scale the legs can explore at this std without saturating the arm
-    torques (``python -m eval.reward_signal``); at 0.25 the legs only jitter and no step appears
+    torques (``python -m eval.diagnose.reward_signal``); at 0.25 the legs only jitter and no step appears
     (``docs/design.md``)."""
     policy_arch: str = "per_robot"
     """``"per_robot"``: the paper's network (this module), its input width fixed by N;
@@ -109,7 +118,7 @@ class NetworkConfig:
     """Per-robot height-scan latent size."""
     conv_channels: tuple[int, int] = (16, 32)
     """Channels of the two height-scan conv layers."""
-    conv_impl: str = "im2col"
+    conv_impl: str = "banded"
     """Conv implementation: ``"im2col"`` (patches @ kernel, fast per-robot gradients),
     ``"banded"`` (image rows @ banded kernels: no 9-fold patches, ``banded_conv3x3``), ``"xla"``
     (``lax.conv``; per robot a grouped convolution) or ``"xla_per_robot"`` (``lax.conv`` robot by
@@ -121,17 +130,17 @@ class NetworkConfig:
     """Mixing blocks of the set arch (and of the decentralized critic)."""
     set_heads: int = 4
     """Attention heads; must divide ``hidden_sizes[-1]`` (the token width)."""
-    matmul_dtype: str = "float32"
+    matmul_dtype: str = "bfloat16"
     """Dense / im2col-conv matmuls of actor and critic: ``"float32"`` or ``"bfloat16"`` (bf16
     operands, float32 parameters, accumulation and outputs)."""
-    cnn_dtype: str = "float32"
+    cnn_dtype: str = "bfloat16"
     """The height-scan CNNs' activations: ``"float32"`` (their matmuls follow ``matmul_dtype``) or
     ``"bfloat16"`` (bf16 patches, products, ReLUs and cotangents between the layers; float32
     parameters, weight gradients and latents)."""
-    critic_scan: str = "own"
+    critic_scan: str = "shared"
     """Height-scan latents of the critic (every arch): ``"own"`` (its own CNNs, the paper's
     identical networks), ``"actor"`` (the actor's latents, with no gradient from the value loss:
-    the CNNs are the update's cost, so half the CNN work; ``eval/results/README.md``) or
+    the CNNs are the update's cost, so half the CNN work; ``docs/results/README.md``) or
     ``"shared"`` (the actor's latents, trained by the value loss too: one encoder for both, as in
     PPO codebases with a shared trunk; the same cost as ``"actor"``)."""
 

@@ -5,7 +5,7 @@ A policy folder ``policies/<name>/`` holds
 - ``policy.msgpack``: actor and critic parameters (float16 by default, restored as float32) and
   the observation normalizer's statistics (float32), in ``flax.serialization`` msgpack;
 - ``policy.json``: the PPO config, the scenario arguments of the environment it was trained on
-  (``scenarios.teams.scenario``), the observation shapes and the training progress.
+  (``newtoncarry.scenario.scenario``), the observation shapes and the training progress.
 
 A full checkpoint (``algos.checkpoint``) also holds the optimizer and the environments' state
 for an exact resume; this file drops both, so it is a few MB and can be committed.
@@ -25,6 +25,7 @@ import numpy as np
 from flax import serialization
 
 from algos import ppo
+from algos.ppo_config import PPOConfig, make_networks_from_config
 from algos.checkpoint import atomic_write
 from algos.networks import Networks
 from newtoncarry.config import MAX_ROBOTS, MIN_ROBOTS
@@ -42,7 +43,7 @@ class PolicyFileError(ValueError):
 class Policy:
     """A loaded policy: networks, parameters, normalizer and what it was trained on."""
 
-    config: ppo.PPOConfig
+    config: PPOConfig
     networks: Networks
     params: Any
     normalizer: Any
@@ -67,7 +68,7 @@ class Policy:
 
     @property
     def scenario(self) -> dict:
-        """Keyword arguments of ``scenarios.teams.scenario`` for its training environment."""
+        """Keyword arguments of ``newtoncarry.scenario.scenario`` for its training environment."""
         return dict(self.meta.get("scenario", {}))
 
     def check_observations(self, obs: dict) -> None:
@@ -98,7 +99,7 @@ def _obs_template(shapes: dict) -> dict:
     return {k: jnp.zeros((1, *shape), jnp.float32) for k, shape in shapes.items()}
 
 
-def save_policy(directory: str, train_state: ppo.TrainState, config: ppo.PPOConfig, env_info: dict,
+def save_policy(directory: str, train_state: ppo.TrainState, config: PPOConfig, env_info: dict,
                 obs_shapes: dict, scenario: Optional[dict] = None, progress: Optional[dict] = None,
                 dtype: str = "float16") -> str:
     """Write ``directory/policy.msgpack`` and ``policy.json`` (atomically, each). ``env_info``
@@ -126,6 +127,16 @@ def save_policy(directory: str, train_state: ppo.TrainState, config: ppo.PPOConf
     return directory
 
 
+def update_progress(directory: str, **fields) -> None:
+    """Add ``fields`` to the training progress in ``directory/policy.json`` (atomically); the
+    parameters are left as they are."""
+    path = os.path.join(directory, META_FILE)
+    with open(path) as f:
+        meta = json.load(f)
+    meta["progress"] = {**meta.get("progress", {}), **fields}
+    atomic_write(path, json.dumps(meta, indent=2, sort_keys=True).encode())
+
+
 def load_policy(directory: str) -> Policy:
     """Read a policy folder; any problem is one :class:`PolicyFileError` naming the file."""
     directory = os.fspath(directory)
@@ -137,14 +148,14 @@ def load_policy(directory: str) -> Policy:
     try:
         with open(os.path.join(directory, META_FILE)) as f:
             meta = json.load(f)
-        config = ppo.PPOConfig.from_dict(meta["ppo"])
+        config = PPOConfig.from_dict(meta["ppo"])
         env = meta["env"]
         action_dim, shapes = int(env["action_dim"]), env["obs_shapes"]
     except (ValueError, KeyError, TypeError) as e:
         raise PolicyFileError(f"{directory}/{META_FILE} is not a readable policy description ({e})") from None
     if meta.get("format") != FORMAT:
         raise PolicyFileError(f"{directory}: policy format {meta.get('format')!r}, this code reads {FORMAT}")
-    networks = ppo.make_networks_from_config(config, action_dim)
+    networks = make_networks_from_config(config, action_dim)
     example = _obs_template(shapes)
     template = {
         "params": jax.eval_shape(lambda o: networks.init(jax.random.PRNGKey(0), o), example),
@@ -168,7 +179,7 @@ def _check_shapes(template, tree) -> None:
             raise ValueError(f"{jax.tree_util.keystr(path)} has shape {np.shape(got)}, expected {want.shape}")
 
 
-def init_from(train_state: ppo.TrainState, policy: Policy, config: ppo.PPOConfig,
+def init_from(train_state: ppo.TrainState, policy: Policy, config: PPOConfig,
               actor_only: bool = False) -> ppo.TrainState:
     """``train_state`` with the policy's parameters and normalizer and a fresh optimizer (the
     train state's key and iteration count are kept). A run whose ``network.critic_scan`` gives the
@@ -185,7 +196,7 @@ def init_from(train_state: ppo.TrainState, policy: Policy, config: ppo.PPOConfig
         warnings.warn(f"--init-from: the critic starts fresh (critic_scan {policy.config.network.critic_scan!r} "
                       f"-> {config.network.critic_scan!r}); the actor and normalizer are {policy.directory}'s. "
                       "A fresh critic unlearned a trained actor's walking in run 17 "
-                      "(eval/results/recipe/README.md): to continue a trained policy, keep its critic_scan")
+                      "(docs/results/recipe/README.md): to continue a trained policy, keep its critic_scan")
     try:
         _check_shapes(train_state.params, params)
         if jax.tree.structure(train_state.params) != jax.tree.structure(params):

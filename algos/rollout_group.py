@@ -27,7 +27,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from algos import ppo
-from newtoncarry.metrics import team_size_prefix
+from algos.ppo_config import PPOConfig, check_team_sizes
+from newtoncarry.mdp.metrics import team_size_prefix
 
 
 def _mean_of_defined(values, weights=None) -> float:
@@ -39,7 +40,7 @@ def _mean_of_defined(values, weights=None) -> float:
 
 
 class RolloutGroup:
-    def __init__(self, envs: Sequence, config: ppo.PPOConfig, networks, jit: Callable,
+    def __init__(self, envs: Sequence, config: PPOConfig, networks, jit: Callable,
                  mesh: Optional[Mesh] = None):
         self.envs = list(envs)
         self.mesh = mesh
@@ -112,9 +113,9 @@ class MixedSizeGroup(RolloutGroup):
     each on its own simulator of ``MixedTeamSim``), all on one device. ``envs`` is the list of
     the sizes' envs in increasing N (the carries are lists in that order, as for devices)."""
 
-    def __init__(self, env, config: ppo.PPOConfig, networks, jit: Callable):
+    def __init__(self, env, config: PPOConfig, networks, jit: Callable):
         self.sizes = tuple(env.envs)
-        ppo.check_team_sizes(config, self.sizes)
+        check_team_sizes(config, self.sizes)
         super().__init__(list(env.envs.values()), config, networks, jit, mesh=None)
 
     def _devices(self, mesh: Optional[Mesh]) -> list:

@@ -32,11 +32,12 @@ from flax import serialization
 
 from algos import checkpoint as ckpt
 from algos import ppo
+from algos.ppo_config import PPOConfig, make_networks_from_config
 from algos.policy_file import Policy, init_from
 from algos.rollout_group import MixedSizeGroup, RolloutGroup
-from newtoncarry.device_memory import peak_memory_gb
+from newtoncarry.sim.device_memory import peak_memory_gb
 from newtoncarry.logging import RunLogger, progress_bar
-from newtoncarry.metrics import walking_metrics
+from newtoncarry.mdp.metrics import walking_metrics
 
 
 def env_info(env) -> dict:
@@ -104,7 +105,7 @@ def _restore(path: str, envs, ts, env_states, obs):
 
 def train(
     env,
-    config: ppo.PPOConfig,
+    config: PPOConfig,
     out_dir: str | os.PathLike,
     iterations: int,
     seed: int = 0,
@@ -120,6 +121,7 @@ def train(
     init_actor_only: bool = False,
     on_save: Optional[Callable[[ppo.TrainState], None]] = None,
     report_every: Optional[int] = None,
+    stop_when: Optional[Callable[[dict], bool]] = None,
 ) -> tuple[ppo.TrainState, list[dict]]:
     """Run ``iterations`` PPO iterations (on top of the checkpoint when resuming).
 
@@ -156,6 +158,8 @@ def train(
             CLI exports its compact policy file there).
         report_every: print one plain progress line every k iterations (for logs that are
             read later, where the progress bar's redraws are noise).
+        stop_when: called with every iteration's metrics; ``True`` ends the run after that
+            iteration, checkpointed as at the end (a recipe stage's stop condition).
     Returns:
         final train state and the list of per-iteration metric dicts (``"iteration"`` = step).
         The first iteration's timings include compilation.
@@ -170,7 +174,7 @@ def train(
     os.makedirs(out_dir, exist_ok=True)
 
     jit = lambda f: jax.jit(f, compiler_options=compiler_options)  # noqa: E731
-    networks = ppo.make_networks_from_config(config, envs[0].action_dim)
+    networks = make_networks_from_config(config, envs[0].action_dim)
     group = (RolloutGroup(envs, config, networks, jit, mesh) if sizes is None
              else MixedSizeGroup(env, config, networks, jit))
     init_key, env_key = jax.random.split(jax.random.PRNGKey(seed))
@@ -272,6 +276,9 @@ def train(
                 bar.write(report_line(it, metrics))  # its own line, not glued to the bar's
             if it % checkpoint_every == 0:
                 save(ts, env_states, obs)
+            if stop_when is not None and stop_when(metrics):
+                bar.write(f"stop condition met after iteration {it}")
+                break
             if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
                 print(f"time budget of {time_budget_s:.0f} s reached after iteration {it}", flush=True)
                 break
@@ -298,7 +305,7 @@ def out_of_memory_line(exc: BaseException, stage: str, worlds: int, robots, grad
     for any other error. ``robots``: N, or the team sizes of a mixed run. Only the update's
     activations shrink with ``gradient_chunks`` and bf16 matmuls, so the rollout's line offers
     fewer worlds alone. It starts with XLA's "Out of memory", which log readers look for
-    (``eval.recipe_ab.failure_line``), and fits the sweep table's 200 characters."""
+    (``eval.studies.recipe_ab.failure_line``), and fits the sweep table's 200 characters."""
     message = str(exc)
     if "RESOURCE_EXHAUSTED" not in message:
         return None
@@ -311,7 +318,7 @@ def out_of_memory_line(exc: BaseException, stage: str, worlds: int, robots, grad
 
 
 @contextlib.contextmanager
-def one_line_out_of_memory(stage: str, config: ppo.PPOConfig, robots):
+def one_line_out_of_memory(stage: str, config: PPOConfig, robots):
     """Re-raise XLA's out-of-memory error inside the block as ``OutOfDeviceMemory`` (one line)."""
     try:
         yield
@@ -363,8 +370,8 @@ def load_policy(
     (deterministic = Gaussian mean).
     """
     raw, meta = ckpt.restore_checkpoint(checkpoint_path)
-    config = ppo.PPOConfig.from_dict(meta["config"])
-    networks = ppo.make_networks_from_config(config, meta["env"]["action_dim"])
+    config = PPOConfig.from_dict(meta["config"])
+    networks = make_networks_from_config(config, meta["env"]["action_dim"])
     template = jax.eval_shape(
         lambda o: ppo.init_train_state(jax.random.PRNGKey(0), config, networks, o), example_obs
     )

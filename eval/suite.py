@@ -1,6 +1,6 @@
 """The evaluation suite: velocity tracking, disturbance rejection and a generalization grid.
 
-    python -m eval.suite --policy policies/n2_flat --out eval/results/suite_n2 [--worlds 64]
+    python -m eval.suite --policy policies/n2_flat --out docs/results/suite_n2 [--worlds 64]
         [--device cuda:0] [--quick] [--seed 0] [--experiments tracking disturbance generalization]
 
 Writes ``tracking.json``, ``disturbance.json``, ``generalization.json`` (each with the
@@ -32,7 +32,7 @@ import sys
 
 import numpy as np
 
-from eval import conditions as C
+import eval.conditions as C
 from eval.trace import (Trace, cost_of_transport, masked_max, rms, settle_summary, sim_failures, survival,
                         time_to_track, world_series)
 from newtoncarry.logging import progress_bar
@@ -62,7 +62,7 @@ class Suite:
 
     def run(self, name: str, condition_overrides: list[dict], seconds: float, command, then=None, then_at=None):
         from eval.walking import schedule
-        from scenarios.play import policy_env, rollout
+        from eval.rollout import rollout
 
         env = policy_env(self.policy, self.worlds, self.device, self.overrides(condition_overrides))
         steps = int(round(seconds * self.time_scale / env.dt))
@@ -191,7 +191,7 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
 
     from algos.policy_file import PolicyFileError, load_policy
-    from eval.bench import device_name, versions, write_json
+    from eval.perf.bench import device_name, versions, write_json
     from paper_figs.generalization import plot_heatmaps
 
     try:

@@ -1,6 +1,6 @@
 """Per-step records of a rollout and the suite's metrics on them (``eval.suite``).
 
-:class:`Trace` is an ``on_step`` for ``scenarios.play.rollout`` that keeps, on the host, what
+:class:`Trace` is an ``on_step`` for ``eval.rollout.rollout`` that keeps, on the host, what
 the metrics need of every world: command, payload velocities (payload frame), net arm force
 (world frame), worst hinge gap, payload tilt and the ends of episodes. A world counts from
 t = 0 until its first episode ends (as in ``eval.walking``), and only if it started on the
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from newtoncarry.robot import ROBOT_MASS
+from newtoncarry.sim.robot import ROBOT_MASS
 
 GRAVITY_MPS2 = 9.81
 

@@ -41,7 +41,7 @@ import time
 import numpy as np
 
 from newtoncarry.logging import progress_bar
-from newtoncarry.metrics import LEFT_TERRAIN, SWING_PEAK_SUM, SWINGS, TERMINATION, WALK_SUMS
+from newtoncarry.mdp.metrics import LEFT_TERRAIN, SWING_PEAK_SUM, SWINGS, TERMINATION, WALK_SUMS
 
 ENDED_BY = "ended_by/"
 #: [m/s] edges of the commanded-speed classes of ``by_command`` (the top level reaches 1.12)
@@ -67,12 +67,12 @@ def command_classes(command):
 def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progress: bool = False,
              on_step=None) -> dict:
     """The walking metrics of ``policy`` on ``env`` (see the module docstring). ``on_step``, if
-    given, sees every step as ``scenarios.play.rollout``'s hook does, after the metrics'."""
+    given, sees every step as ``eval.rollout.rollout``'s hook does, after the metrics'."""
     import jax
     import jax.numpy as jnp
 
     from newtoncarry.env import TERMINATIONS, along_command_sq_err, speed_and_along, walking_increments
-    from scenarios.play import control_steps, rollout
+    from eval.rollout import rollout
 
     W, steps = env.num_envs, control_steps(seconds, env.dt)
     if env.cfg.random_initial_time:
@@ -211,8 +211,8 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
 
     from algos.policy_file import PolicyFileError, load_policy
-    from scenarios.play import policy_env
-    from scenarios.teams import parse_overrides
+    from eval.rollout import policy_env
+    from newtoncarry.scenario import parse_overrides
 
     try:
         policy = load_policy(args.policy)
@@ -225,7 +225,7 @@ def main(argv=None) -> dict:
            "policy": args.policy, "progress": policy.meta.get("progress", {}), **result}
     print(json.dumps({k: v for k, v in out.items() if k != "progress"}, indent=1))
     if args.json:
-        from eval.bench import device_name, versions, write_json
+        from eval.perf.bench import device_name, versions, write_json
 
         write_json(args.json, out | {"device": device_name(args.device), "versions": versions()})
     return out

@@ -34,7 +34,7 @@ TERRAIN_DISTANCES = ("along_command", "displacement")
 
 @dataclass(frozen=True)
 class RobotConfig:
-    """One ANYmal C with a 4-DoF arm (geometry and masses: ``newtoncarry/robot.py``)."""
+    """One ANYmal C with a 4-DoF arm (geometry and masses: ``newtoncarry/sim/robot.py``)."""
 
     leg_kp: float = 80.0
     """Leg PD stiffness [N m/rad]; legged_gym's ANYmal C value."""
@@ -158,7 +158,7 @@ class SimConfig:
     1 / timeconst^2, and MuJoCo Warp raises a time constant below 2 dt to 2 dt, so validation
     refuses one. 0.01 = 2 dt, not MuJoCo's 0.02: on ``policies/n4_rough``'s states (CPU, 16 worlds,
     two seeds) it cuts the hinge gap's p99 from 6.7-7.3 to 2.5-2.6 mm, under #17's 5 mm, at the same
-    solver iterations and walking (``eval/results/solver_load_cpu_n4_rough_policy_w16_hinge_solref.json``),
+    solver iterations and walking (``docs/results/solver_load_cpu_n4_rough_policy_w16_hinge_solref.json``),
     and N = 2 trained with it from scratch learns at least as fast (run 13, the recipe README). The
     shipped policies trained at 0.02 and keep it in their scenario."""
     hinge_solimp: tuple[float, float, float, float, float] = (0.9, 0.95, 0.001, 0.5, 2.0)
@@ -177,7 +177,7 @@ class SimConfig:
     heightfields finer than twice their radius (see shared notes)."""
     terrain_collider: str = "cells"
     """Contacts with non-flat terrain. ``"cells"``: computed from the known cell heights
-    (``newtoncarry/terrain_collider.py``: spheres exact, other geoms by proxy spheres) and fed
+    (``newtoncarry/sim/terrain_collider.py``: spheres exact, other geoms by proxy spheres) and fed
     to the solver with Newton's pipeline for the other pairs. ``"mujoco"``: MuJoCo Warp's
     heightfield collider, unsound in 3.17 (``docs/terrain-contacts.md``). Flat terrain always
     uses the ground plane and MuJoCo's plane colliders."""
@@ -197,12 +197,12 @@ class SimConfig:
     """Capture the control step (all substeps) in a Warp graph. On CPU this is 5-20x
     faster than eager stepping and bit-identical to it."""
     graph_mode: str = "warp"
-    """Who captures the physics callable on CUDA (``newtoncarry.bridge``). ``"warp"``: Warp
+    """Who captures the physics callable on CUDA (``newtoncarry.sim.bridge``). ``"warp"``: Warp
     captures it and the jitted step launches that graph (MuJoCo Warp's solver stops early
     per step). ``"xla"``: XLA records it into its own command buffer, so the whole jitted
     step is one CUDA graph; the solver then runs all ``iterations`` and MuJoCo Warp's scratch
     stays allocated. On the H100 at N = 4, W = 2048 the environment runs at 0.97 of
-    ``"warp"``'s speed in ``"xla"`` mode (``eval/results/gpu_h100_n4_w2048_graph_modes.json``).
+    ``"warp"``'s speed in ``"xla"`` mode (``docs/results/gpu_h100_n4_w2048_graph_modes.json``).
     Ignored on CPU."""
     device: str | None = None
     """Warp device ('cpu', 'cuda:0', ...); None picks Warp's default."""
@@ -381,7 +381,7 @@ class RewardConfig:
     feet_clearance: float = 0.0
     """Not in Table III (off): |clearance - target| x sqrt(|v_xy|) summed over the feet, a moving
     foot away from ``feet_clearance_target`` (MuJoCo Playground's Go1 and Go2 joystick envs). A
-    lever for the 10 cm cells, where swings lift 9.5 cm (``eval.falls``)."""
+    lever for the 10 cm cells, where swings lift 9.5 cm (``eval.diagnose.falls``)."""
     tracking_sigma: float = 0.25
     """exp(-err^2 / sigma) for the tracking terms. Table III writes sigma = 1, under which perfect
     tracking beats standing by only ~16 % of the per-step reward; 0.25 as in legged_gym."""

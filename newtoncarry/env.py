@@ -8,7 +8,7 @@ host round trip. Worlds that end an episode are reset inside ``step`` (auto-rese
 one of the old episode (PPO bootstraps time-outs from it).
 
 The pieces are declared as terms, like Isaac Lab's manager-based envs: observations in
-``newtoncarry.observations`` (Table II), rewards in ``newtoncarry.rewards`` (Table III),
+``newtoncarry.mdp.observations`` (Table II), rewards in ``newtoncarry.mdp.rewards`` (Table III),
 terminations in :data:`TERMINATIONS` here, curricula in ``update_command_level`` and
 ``update_terrain_level``. ``step`` runs the stages in order: actions to joint targets (legs
 and arm scaled separately) and the push at 15 s; physics; the non-finite guard (a world whose
@@ -27,17 +27,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import observations
-from . import rewards as rw
-from .bridge import SimFunctions
-from .config import EnvConfig, replace, validate_env_config
-from .frames import GRAVITY, quat_rotate_inverse
-from . import metrics
-from .metrics import WALK_SUMS
-from .joints import NUM_JOINTS, NUM_LEG_JOINTS
-from .robot import effort_limits
-from .sim import MixedTeamSim, TeamSim
-from .terrain import SPAWN_PAD
+import newtoncarry.mdp.observations as observations
+import newtoncarry.mdp.rewards as rw
+from newtoncarry.sim.bridge import SimFunctions
+from newtoncarry.config import EnvConfig, replace, validate_env_config
+from newtoncarry.frames import GRAVITY, quat_rotate_inverse
+import newtoncarry.mdp.metrics as metrics
+from newtoncarry.mdp.metrics import WALK_SUMS
+from newtoncarry.joints import NUM_JOINTS, NUM_LEG_JOINTS
+from newtoncarry.sim.robot import effort_limits
+from newtoncarry.sim.simulator import MixedTeamSim, TeamSim
+from newtoncarry.sim.terrain import SPAWN_PAD
 
 observation_size = observations.proprio_size  # Table II without the scans: 6 + 58 N
 
@@ -169,7 +169,7 @@ class TeamCarryEnv:
         )
 
     def observe(self, ro, command, actions) -> dict:
-        """Table II's observations (``newtoncarry.observations``) of the read-out ``ro``."""
+        """Table II's observations (``newtoncarry.mdp.observations``) of the read-out ``ro``."""
         return observations.observe(observations.ObsInputs(ro, command, actions, self.default_q, self.anchors,
                                                            self.cfg))
 
@@ -606,7 +606,7 @@ def make_device_envs(cfg: EnvConfig, devices: list[str]) -> list[TeamCarryEnv]:
 
 class MixedTeamEnv:
     """Several team sizes in one batch, on a :class:`sim.MixedTeamSim` (one model and
-    solver per N, measured cheaper than padding; see ``eval/bench.py --sections mixed``).
+    solver per N, measured cheaper than padding; see ``eval/perf/bench.py --sections mixed``).
     Observations, actions, rewards and infos are dicts keyed by N."""
 
     def __init__(self, cfgs: dict[int, EnvConfig]):

@@ -186,3 +186,13 @@ def write_csv(path: str, fields: list[str], rows: list[dict]) -> None:
         w.writeheader()
         w.writerows(rows)
     os.replace(tmp, path)
+
+
+def rolling_median(y, window: int = 15):
+    """The median of each ``window`` iterations up to this one, NaNs left out: one world's solver
+    blow-up (before the ``diverged`` termination existed) puts a single iteration at up to 10^9 m/s."""
+    import numpy as np
+
+    y = np.asarray(y, dtype=float)
+    chunks = [y[max(i - window + 1, 0):i + 1] for i in range(len(y))]
+    return np.array([np.nanmedian(c) if np.isfinite(c).any() else np.nan for c in chunks])

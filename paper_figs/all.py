@@ -1,6 +1,6 @@
 """Every figure from committed result files (no simulation).
 
-    python -m paper_figs.all [--results eval/results/suite] [--metrics paper_figs/n2_flat_w2048/metrics.csv]
+    python -m paper_figs.all [--results docs/results/suite] [--metrics paper_figs/n2_flat_w2048/metrics.csv]
         [--out paper_figs/out]
 
 Figs. 4/6 from a training run's ``metrics.csv`` (``paper_figs.learning_curve``), Fig. 5 from
@@ -19,7 +19,7 @@ from paper_figs import disturbance, generalization, learning_curve, tracking
 
 def main(argv=None) -> list[str]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--results", default="eval/results/suite", help="eval.suite's output folder")
+    p.add_argument("--results", default="docs/results/suite", help="eval.suite's output folder")
     p.add_argument("--metrics", default="paper_figs/n2_flat_w2048/metrics.csv", help="a training run's metrics.csv")
     p.add_argument("--out", default="paper_figs/out")
     args = p.parse_args(argv)

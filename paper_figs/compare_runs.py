@@ -9,10 +9,10 @@ sample count, over the 20 iterations around it (arms compared at equal samples),
 ``--at-seconds`` one after each number of seconds of training iterations (equal card time).
 
     python -m paper_figs.compare_runs \\
-        recipe=eval/results/recipe/ab_run11/recipe_metrics.csv.gz \\
-        bf16=eval/results/recipe/ab_run11/bf16_metrics.csv.gz \\
-        critic_on_actor=eval/results/recipe/ab_run11/critic_on_actor_metrics.csv.gz \\
-        --out eval/results/recipe/ab_run11/learning_curves.png \\
+        recipe=docs/results/recipe/ab_run11/recipe_metrics.csv.gz \\
+        bf16=docs/results/recipe/ab_run11/bf16_metrics.csv.gz \\
+        critic_on_actor=docs/results/recipe/ab_run11/critic_on_actor_metrics.csv.gz \\
+        --out docs/results/recipe/ab_run11/learning_curves.png \\
         --title "Run 11: three arms from policies/n4_rough on one H100 (N = 4, W = 2048, mixed terrain)"
 
 The training curves pool every terrain row the curriculum has the worlds on, and the rows climb
@@ -31,9 +31,10 @@ from typing import NamedTuple
 import numpy as np
 
 from newtoncarry.logging import read_columns
-from newtoncarry.metrics import (DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS,
+from newtoncarry.mdp.metrics import (DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS,
                                  episode_mean)
-from paper_figs.learning_curve import TERRAIN_LEVEL, plot_defined, rolling_median
+from newtoncarry.logging import rolling_median
+from paper_figs.learning_curve import TERRAIN_LEVEL, plot_defined
 from paper_figs.results_file import save_figure
 
 SAMPLES = "perf/total_samples"

@@ -1,7 +1,7 @@
 """Figs. 7/8 style: each push of ``eval.suite``'s ``disturbance.json``: the payload's velocity
 against the command and the net arm force on the payload over time (first counted world, 10 Hz).
 
-    python -m paper_figs.disturbance eval/results/suite/disturbance.json --out paper_figs/out
+    python -m paper_figs.disturbance docs/results/suite/disturbance.json --out paper_figs/out
 """
 
 from __future__ import annotations

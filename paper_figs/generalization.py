@@ -1,6 +1,6 @@
 """Heat maps of the generalization grid from ``eval.suite``'s ``generalization.json``.
 
-    python -m paper_figs.generalization eval/results/suite/generalization.json --out paper_figs/out
+    python -m paper_figs.generalization docs/results/suite/generalization.json --out paper_figs/out
 
 One figure per factor pair of the grid (``eval.conditions.GRID_PAIRS``): survival and xy
 velocity RMSE over the pair's values, the other factors at their nominal values.

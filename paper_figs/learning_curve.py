@@ -24,12 +24,12 @@ import re
 import numpy as np
 
 from newtoncarry.config import EnvConfig
-from newtoncarry.logging import open_metrics, read_columns
-from newtoncarry.metrics import (DISTANCE_RATIO, WALKING_METRICS, XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE,
+from newtoncarry.logging import open_metrics, read_columns, rolling_median
+from newtoncarry.mdp.metrics import (DISTANCE_RATIO, WALKING_METRICS, XY_RMSE, XY_RMSE_MOTIONLESS, YAW_RMSE,
                                  YAW_RMSE_MOTIONLESS, team_size_prefix)
-from newtoncarry.rewards import motionless_tracking
+from newtoncarry.mdp.rewards import motionless_tracking
 from paper_figs.results_file import save_figure
-from scenarios.teams import SCENARIO_FILE, load_scenario
+from newtoncarry.scenario import SCENARIO_FILE, load_scenario
 
 
 def run_env_config(metrics_path: str) -> EnvConfig:
@@ -84,14 +84,6 @@ def plot_defined(ax, x, y, *args, **kwargs):
     x, y = np.asarray(x), np.asarray(y)
     keep = ~np.isnan(y)
     return ax.plot(x[keep], y[keep], *args, **kwargs)
-
-
-def rolling_median(y, window: int = 15):
-    """The median of each ``window`` iterations up to this one, NaNs left out: one world's solver
-    blow-up (before the ``diverged`` termination existed) puts a single iteration at up to 10^9 m/s."""
-    y = np.asarray(y, dtype=float)
-    chunks = [y[max(i - window + 1, 0):i + 1] for i in range(len(y))]
-    return np.array([np.nanmedian(c) if np.isfinite(c).any() else np.nan for c in chunks])
 
 
 def throughput(cols: dict[str, list[float]]) -> dict[str, float]:

@@ -1,8 +1,8 @@
-"""Heat maps of the scaling study from ``scenarios.scaling``'s ``scaling.json``: per policy and
+"""Heat maps of the scaling study from ``eval.studies.scaling``'s ``scaling.json``: per policy and
 terrain, survival, xy velocity RMSE and cost of transport over team size x payload mass.
 
-    python -m paper_figs.scaling eval/results/scaling_set_mixed_cpu_w8/scaling.json \
-        --out eval/results/scaling_set_mixed_cpu_w8
+    python -m paper_figs.scaling docs/results/scaling_set_mixed_cpu_w8/scaling.json \
+        --out docs/results/scaling_set_mixed_cpu_w8
 
 Writes ``<policy>_<terrain>/heatmap_robots_x_payload_mass_kg.png`` (a cell a policy cannot run,
 another N for the paper's one-N network, shows "-").

@@ -1,7 +1,7 @@
 """Fig. 5 style: the payload's velocity against the command over time, from ``eval.suite``'s
 ``tracking.json`` (its first counted world, 10 Hz), with roll/pitch rates, tilt and hinge gap.
 
-    python -m paper_figs.tracking eval/results/suite/tracking.json --out paper_figs/out
+    python -m paper_figs.tracking docs/results/suite/tracking.json --out paper_figs/out
 """
 
 from __future__ import annotations

@@ -59,7 +59,7 @@ def write_compact_metrics(source: str, dest: str) -> int:
 
 def scenario_arguments(policy) -> dict:
     """``scenario.json`` of the policy's training run: its scenario, with every team size of a
-    mixed-size run (``scenarios.teams.load_scenario`` builds the smallest's config)."""
+    mixed-size run (``newtoncarry.scenario.load_scenario`` builds the smallest's config)."""
     sizes = policy.team_sizes
     return policy.scenario | {"robots": sizes if len(sizes) > 1 else sizes[0]}
 
@@ -73,12 +73,12 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
 
     from algos.policy_file import PolicyFileError, load_policy
-    from eval.recipe_ab import training_tail
+    from eval.studies.recipe_ab import training_tail
     from newtoncarry.logging import METRICS_FILES, policy_metrics
-    from newtoncarry.metrics import team_size_prefix
+    from newtoncarry.mdp.metrics import team_size_prefix
     from paper_figs import learning_curve
 
-    from .teams import SCENARIO_FILE, save_scenario
+    from newtoncarry.scenario import SCENARIO_FILE, save_scenario
 
     try:
         policy = load_policy(args.source)

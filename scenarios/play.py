@@ -11,7 +11,7 @@ refuses any N but its own with one line. Without
 ``--command`` the env samples commands as in training. Columns: step, time, world, commanded
 V*lx, V*ly, w*lz, payload Vlx, Vly, Vlz, wlx, wly, wlz (payload frame), net arm force on the
 payload Fx, Fy, Fz (world frame), tracking score, done. ``eval.walking`` builds on
-:func:`rollout`.
+``eval.rollout``.
 """
 
 from __future__ import annotations
@@ -19,63 +19,9 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
-from typing import Callable, Optional, Sequence
 
 COLUMNS = ["step", "time", "world", "cmd_vx", "cmd_vy", "cmd_wz", "vx", "vy", "vz", "wx", "wy", "wz",
            "force_x", "force_y", "force_z", "tracking", "done"]
-
-
-def policy_env(policy, envs: int, device: Optional[str] = None, overrides: Optional[dict] = None,
-               **scenario_changes):
-    """The policy's training environment with ``envs`` worlds (``overrides``: dotted EnvConfig
-    paths, applied after the policy's own)."""
-    from newtoncarry.env import TeamCarryEnv
-
-    from .teams import scenario
-
-    import numpy as np
-
-    from newtoncarry.observations import observation_shapes
-
-    kwargs = policy.scenario | scenario_changes | {"envs": envs, "device": device}
-    kwargs["overrides"] = dict(kwargs.get("overrides") or {}) | dict(overrides or {})
-    cfg = scenario(**kwargs)
-    # a policy for another team size is refused before the simulator is built
-    shapes = observation_shapes(cfg.model.team.num_robots)
-    policy.check_observations({k: np.zeros((1, *shape)) for k, shape in shapes.items()})
-    return TeamCarryEnv(cfg)
-
-
-def control_steps(seconds: float, dt: float) -> int:
-    """The control steps in ``seconds`` (``ValueError`` for less than one)."""
-    steps = int(round(seconds / dt))
-    if steps < 1:
-        raise ValueError(f"{seconds} s is shorter than one control step ({dt} s)")
-    return steps
-
-
-def rollout(policy, env, steps: int, command_at: Optional[Callable[[int], Optional[Sequence[float]]]] = None,
-            seed: int = 0, on_step: Optional[Callable] = None):
-    """Run ``policy`` deterministically for ``steps`` control steps of ``env``.
-
-    ``command_at(t)`` gives the command for step t (``None``: the env's own). ``on_step(t,
-    info, terminated, truncated)`` sees every step's ``info`` (device arrays).
-    """
-    import jax
-
-    state, obs = jax.jit(env.reset)(jax.random.PRNGKey(seed))
-    policy.check_observations(obs)
-    act = policy.actor(deterministic=True)
-    step = jax.jit(env.step)
-    set_command = jax.jit(env.with_command)
-    for t in range(steps):
-        command = command_at(t) if command_at is not None else None
-        if command is not None:
-            state, obs = set_command(state, obs, command)
-        state, obs, _, terminated, truncated, info = step(state, act(obs))
-        if on_step is not None:
-            on_step(t, info, terminated, truncated)
-    return state
 
 
 def main(argv=None):
@@ -97,8 +43,9 @@ def main(argv=None):
     import numpy as np
 
     from algos.policy_file import PolicyFileError, load_policy
+    from eval.rollout import control_steps, policy_env, rollout
 
-    from .teams import parse_overrides
+    from newtoncarry.scenario import parse_overrides
 
     try:
         policy = load_policy(args.policy)

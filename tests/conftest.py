@@ -1,6 +1,6 @@
 """Shared fixtures: a tiny untrained policy file and its one-world environment on Warp's CPU.
 
-MuJoCo picks its OpenGL backend when it is first imported (``newtoncarry.sim`` imports it
+MuJoCo picks its OpenGL backend when it is first imported (``newtoncarry.sim.simulator`` imports it
 through MuJoCo Warp, before any test runs), so the headless one is chosen here."""
 
 from __future__ import annotations
@@ -40,13 +40,14 @@ def write_tiny_policy(directory, robots: int = 2, action_gain: float = 100.0, se
     import numpy as np
 
     from algos import ppo
+    from algos.ppo_config import PPOConfig, make_networks_from_config
     from algos.normalizer import init_normalizer, update_normalizer
     from algos.policy_file import save_policy
-    from newtoncarry.observations import observation_shapes
+    from newtoncarry.mdp.observations import observation_shapes
     from tests.toy_env import FAST_COMPILE
 
-    config = ppo.PPOConfig.from_flat(num_envs=1, **(TINY_NETWORKS | config))
-    networks = ppo.make_networks_from_config(config, 16 * robots)
+    config = PPOConfig.from_flat(num_envs=1, **(TINY_NETWORKS | config))
+    networks = make_networks_from_config(config, 16 * robots)
     shapes = {k: observation_shapes(robots)[k] for k in networks.obs_keys}
     rng = np.random.default_rng(seed)  # numpy: eager jax.random takes seconds to compile here
     obs = {k: jnp.asarray(2.0 * rng.normal(size=(64, *s)) + 0.5, jnp.float32) for k, s in shapes.items()}
@@ -77,7 +78,7 @@ def tiny_policy(tiny_policy_dir):
 @pytest.fixture(scope="session")
 def tiny_env(tiny_policy):
     """The tiny policy's environment with one world, as the replay tools build it."""
-    from eval.replay import replay_env
+    from eval.export.replay import replay_env
 
     return replay_env(tiny_policy, "cpu")
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 
-from eval import bench
+import eval.perf.bench as bench
 from tests.toy_env import TINY_PPO_SET
 
 
@@ -36,13 +36,13 @@ def test_benchmark_json_has_every_field_positive(tmp_path):
 
 
 def test_solver_load_shows_moving_teams_need_more_solver_iterations(tmp_path):
-    from eval import solver_load
+    import eval.diagnose.solver_load as solver_load
 
     path = tmp_path / "load.json"
     out = solver_load.main(["--robots", "2", "--worlds", "2", "--device", "cpu", "--caps", "6", "--steps", "4",
                             "--json", str(path)])
     (r,) = json.loads(path.read_text())["results"]
-    assert out["command"].startswith("python -m eval.solver_load --robots 2")
+    assert out["command"].startswith("python -m eval.diagnose.solver_load --robots 2")
     assert r["standing"]["max_hinge_error_mm"] < 5.0
     assert r["random_targets"]["solver_iterations_mean"] > r["standing"]["solver_iterations_mean"]
     assert r["random_targets"]["ms_per_control_step"] > 0
@@ -61,7 +61,7 @@ def test_naming_the_device_initialises_warp_quietly():
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", "from eval.bench import device_name; print(device_name('cpu'))"],
+    out = subprocess.run([sys.executable, "-c", "from eval.perf.bench import device_name; print(device_name('cpu'))"],
                          capture_output=True, text=True, check=True, env={**os.environ, "NEWTONCARRY_VERBOSE": "0"})
     assert out.stdout.startswith("cpu (")
     assert "initialized" not in out.stdout + out.stderr

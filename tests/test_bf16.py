@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from algos import losses, ppo
+from algos.ppo_config import PPOConfig, make_networks_from_config
 from tests.toy_env import ToyCarryEnv, fast_jit, tiny_config
 
 W, T = 16, 8
@@ -30,7 +31,7 @@ def toy_rollout(config, networks):
 @pytest.fixture(scope="module")
 def setup():
     configs = {d: tiny_config(num_envs=W, num_steps=T, matmul_dtype=d) for d in ("float32", "bfloat16")}
-    nets = {d: ppo.make_networks_from_config(c, 16 * 2) for d, c in configs.items()}
+    nets = {d: make_networks_from_config(c, 16 * 2) for d, c in configs.items()}
     ts, batch = toy_rollout(configs["float32"], nets["float32"])
     return dict(configs=configs, nets=nets, ts=ts, batch=batch)
 
@@ -99,13 +100,15 @@ def test_one_bf16_update_reaches_the_float32_update_loss(setup):
 
 
 def test_training_cli_ppo_set_reaches_the_networks():
-    from scenarios.train import parse_args, parse_overrides, ppo_config
+    from algos.ppo_config import resolve_ppo_config as ppo_config
+    from newtoncarry.scenario import parse_overrides
+    from scenarios.train import parse_args
 
     args = parse_args(["--ppo-set", "matmul_dtype=bfloat16"])
     config = ppo_config(args.envs, args.encoder, parse_overrides(args.ppo_overrides))
-    assert config.network.matmul_dtype == "bfloat16" and ppo.PPOConfig.from_dict(config.to_dict()) == config
+    assert config.network.matmul_dtype == "bfloat16" and PPOConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="matmul_dtype"):
-        ppo.make_networks_from_config(ppo.PPOConfig.from_flat(matmul_dtype="float16"), 32)
+        make_networks_from_config(PPOConfig.from_flat(matmul_dtype="float16"), 32)
 
 
 @pytest.mark.parametrize("arch", ["set", "decentralized"])
@@ -115,7 +118,7 @@ def test_set_archs_take_bf16_in_the_cnn_and_token_mlp_on_the_float32_parameters(
     CNN and the token MLP; attention and heads stay float32)."""
     from tests.test_set_policy import team_obs
 
-    nets = {d: ppo.make_networks_from_config(tiny_config(policy_arch=arch, matmul_dtype=d), 32)
+    nets = {d: make_networks_from_config(tiny_config(policy_arch=arch, matmul_dtype=d), 32)
             for d in ("float32", "bfloat16")}
     obs = team_obs(3, batch=4, seed=2)
     params = fast_jit(nets["float32"].init)(jax.random.PRNGKey(0), team_obs(2))

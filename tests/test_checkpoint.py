@@ -6,6 +6,7 @@ import pytest
 
 from algos import checkpoint as ckpt
 from algos import ppo
+from algos.ppo_config import PPOConfig, make_networks_from_config
 from tests.toy_env import ToyCarryEnv, tiny_config
 
 
@@ -29,7 +30,7 @@ def train_state():
     # contents, so every leaf carries non-trivial bits.
     env = ToyCarryEnv(num_envs=8, num_robots=3)
     config = tiny_config(num_envs=8)
-    nets = ppo.make_networks_from_config(config, env.action_dim)
+    nets = make_networks_from_config(config, env.action_dim)
     env_state, obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     ts = jax.eval_shape(lambda o: ppo.init_train_state(jax.random.PRNGKey(0), config, nets, o), obs)
     return _random_like(ts), env.save_state(_random_like(env_state, seed=1))
@@ -38,13 +39,13 @@ def train_state():
 def test_round_trip_bit_exact(train_state, tmp_path):
     ts, env_saved = train_state
     tree = {"train_state": ts, "env_state": env_saved}
-    meta = {"iteration": 1, "config": ppo.PPOConfig().to_dict()}
+    meta = {"iteration": 1, "config": PPOConfig().to_dict()}
     path = ckpt.save_checkpoint(tmp_path, 1, tree, meta)
     assert os.path.basename(path) == "ckpt_000000001.msgpack"
     restored, meta2 = ckpt.restore_checkpoint(path, target=tree)
     assert ckpt.tree_equal(restored, tree)
     assert meta2["iteration"] == 1
-    assert ppo.PPOConfig.from_dict(meta2["config"]) == ppo.PPOConfig()  # JSON lists -> tuples
+    assert PPOConfig.from_dict(meta2["config"]) == PPOConfig()  # JSON lists -> tuples
     assert isinstance(restored["train_state"], ppo.TrainState)
     assert restored["train_state"].key.dtype == np.uint32
     # A perturbed tree is detected as different (tree_equal is not vacuous).

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from algos import ppo
+from algos.ppo_config import PPOConfig, make_networks_from_config
 from algos.networks import NetworkConfig, ScanEncoders
 from tests.test_bf16 import full_batch_loss, scaled_close, toy_rollout
 from tests.test_set_policy import team_obs
@@ -54,10 +55,10 @@ def _params(mode):
 
 
 def test_the_default_is_the_float32_cnn_and_old_configs_load_with_it():
-    assert NetworkConfig().cnn_dtype == "float32" and ppo.PPOConfig().network.cnn_dtype == "float32"
-    saved = ppo.PPOConfig().to_dict()
+    assert NetworkConfig().cnn_dtype == "float32" and PPOConfig().network.cnn_dtype == "float32"
+    saved = PPOConfig().to_dict()
     del saved["network"]["cnn_dtype"]  # a policy.json written before the field
-    assert ppo.PPOConfig.from_dict(saved) == ppo.PPOConfig()
+    assert PPOConfig.from_dict(saved) == PPOConfig()
     # the module built without the field (as before it) is the explicit float32 one, bit for bit
     params = _params("per_robot")
     before = fast_jit(ScanEncoders("per_robot", (4, 8), 8).apply)(params, SCANS)
@@ -65,7 +66,7 @@ def test_the_default_is_the_float32_cnn_and_old_configs_load_with_it():
     # and it casts nothing: float32 products of float32 operands; bf16 only where matmul_dtype asks
     assert _ops(_encoders("per_robot", "float32").apply, params, SCANS, name="dot_general") == [((F32, F32), F32)] * 3
     for matmul_dtype in ("float32", "bfloat16"):
-        nets = ppo.make_networks_from_config(tiny_config(matmul_dtype=matmul_dtype), 32)
+        nets = make_networks_from_config(tiny_config(matmul_dtype=matmul_dtype), 32)
         obs = {"proprio": np.ones((2, 6 + 58 * 2), np.float32), "height_scan": SCANS[:2, :2]}
         abstract = jax.eval_shape(nets.init, jax.random.PRNGKey(0), obs)
         jaxpr = str(jax.make_jaxpr(lambda p, o: (nets.actor(p, o), nets.critic(p, o)))(abstract, obs))
@@ -114,7 +115,7 @@ def test_bf16_cnn_activations_products_and_cotangents_are_bf16():
 @pytest.fixture(scope="module")
 def rollout():
     configs = {d: tiny_config(num_envs=8, num_steps=4, cnn_dtype=d) for d in ("float32", "bfloat16")}
-    nets = {d: ppo.make_networks_from_config(c, 16 * 2) for d, c in configs.items()}
+    nets = {d: make_networks_from_config(c, 16 * 2) for d, c in configs.items()}
     ts, batch = toy_rollout(configs["float32"], nets["float32"])
     return dict(configs=configs, nets=nets, ts=ts, batch=batch)
 
@@ -140,7 +141,7 @@ def test_the_banded_cnns_ppo_gradient_is_im2cols_and_in_bf16_points_the_same_way
     im2col's up to float rounding; with bf16 CNNs every leaf is float32 and points as the float32
     gradient does."""
     ts, batch, config = rollout["ts"], rollout["batch"], rollout["configs"]["float32"]
-    nets = {(impl, d): ppo.make_networks_from_config(tiny_config(num_envs=8, num_steps=4, cnn_dtype=d,
+    nets = {(impl, d): make_networks_from_config(tiny_config(num_envs=8, num_steps=4, cnn_dtype=d,
                                                                  conv_impl=impl), 16 * 2)
             for impl, d in (("im2col", "float32"), ("banded", "float32"), ("banded", "bfloat16"))}
     grads = {k: jax.tree.leaves(fast_jit(jax.grad(lambda p, n=n: full_batch_loss(config, n, p, ts, batch)))(ts.params))
@@ -160,7 +161,7 @@ def test_every_arch_and_critic_scan_runs_its_cnns_in_bf16(arch, critic_scan):
     decentralized arch is the set arch's modules with no actor mixing)."""
     # one pooling block: the set arch's mixing is not what is tested, its compile time is
     config = dict(policy_arch=arch, critic_scan=critic_scan, set_mixing="pool", set_layers=1)
-    nets = {d: ppo.make_networks_from_config(tiny_config(cnn_dtype=d, **config), 16 * 3)
+    nets = {d: make_networks_from_config(tiny_config(cnn_dtype=d, **config), 16 * 3)
             for d in ("float32", "bfloat16")}
     if arch == "per_robot":
         obs = {"proprio": np.random.default_rng(1).normal(size=(4, 6 + 58 * 3)).astype(np.float32),
@@ -183,7 +184,7 @@ def test_residuals_and_counted_bytes_of_the_paper_cnns_shrink():
     bytes (XLA's count before the backend's optimizations), paper sizes, N = 4, 64 teams: the bf16
     CNNs keep and move less than the bf16 matmuls alone. Not XLA:CPU's compiled temp or count:
     the CPU computes bf16 concatenates, pads and dots in float32 temporaries, so its buffers and
-    counted bytes do not shrink (``eval.profile_iteration --memory-only``); a GPU keeps them bf16."""
+    counted bytes do not shrink (``eval.perf.profile_iteration --memory-only``); a GPU keeps them bf16."""
     scans = jax.ShapeDtypeStruct((64, 4, 24, 12), jnp.float32)
     cotangent = jax.ShapeDtypeStruct((64, 4, 64), jnp.float32)
     residuals, counted = {}, {}
@@ -202,8 +203,8 @@ def test_residuals_and_counted_bytes_of_the_paper_cnns_shrink():
 
 
 def test_the_memory_report_compiles_the_bf16_cnn_update(rollout):
-    """``eval.profile_iteration --memory-only``'s compile of the whole update (with its optimizer)."""
-    from eval.profile_iteration import update_memory
+    """``eval.perf.profile_iteration --memory-only``'s compile of the whole update (with its optimizer)."""
+    from eval.perf.profile_iteration import update_memory
 
     env = ToyCarryEnv(num_envs=8, num_robots=2)
     memory = update_memory(env, rollout["configs"]["bfloat16"], rollout["nets"]["bfloat16"], fast_jit)
@@ -214,7 +215,7 @@ def test_a_bf16_cnn_policy_loads_acts_and_exports_its_float32_graph(tmp_path):
     import dataclasses
 
     from algos.policy_file import load_policy
-    from eval import export_onnx
+    import eval.export.onnx as export_onnx
     from tests.conftest import write_tiny_policy
     from tests.test_export_onnx import assert_onnx_acts_as_jax, random_observations
 
@@ -223,7 +224,7 @@ def test_a_bf16_cnn_policy_loads_acts_and_exports_its_float32_graph(tmp_path):
     as_float32 = dataclasses.replace(policy.config, network=dataclasses.replace(policy.config.network,
                                                                                 cnn_dtype="float32"))
     policy32 = dataclasses.replace(policy, config=as_float32,
-                                   networks=ppo.make_networks_from_config(as_float32, 16 * policy.num_robots))
+                                   networks=make_networks_from_config(as_float32, 16 * policy.num_robots))
     obs = random_observations(policy, 9)  # a batch assert_onnx_acts_as_jax takes: one float32 program
     scaled_close(np.asarray(policy.actor()(obs)), np.asarray(policy32.actor()(obs)), RTOL)
     import onnx
@@ -237,7 +238,7 @@ def test_a_bad_cnn_dtype_is_one_error_naming_the_field():
     """(scenarios.train's one line for it: tests/test_config.py.)"""
     for arch in ("per_robot", "set"):
         with pytest.raises(ValueError, match=r"^cnn_dtype must be one of \('float32', 'bfloat16'\), got 'float16'$"):
-            ppo.make_networks_from_config(ppo.PPOConfig.from_flat(policy_arch=arch, cnn_dtype="float16"), 32)
+            make_networks_from_config(PPOConfig.from_flat(policy_arch=arch, cnn_dtype="float16"), 32)
 
 
 def test_bf16_lax_and_banded_convolutions_are_as_close_to_the_float32_cnn_as_im2cols_with_float32_kernel_gradients():

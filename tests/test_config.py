@@ -6,8 +6,9 @@ import gzip
 import pytest
 
 from newtoncarry.config import EnvConfig, override
-from scenarios.teams import load_scenario, save_scenario, scenario
-from scenarios.train import parse_overrides, ppo_config
+from newtoncarry.scenario import load_scenario, save_scenario, scenario
+from algos.ppo_config import resolve_ppo_config as ppo_config
+from newtoncarry.scenario import parse_overrides
 
 
 def test_dotted_overrides_convert_to_the_field_type():
@@ -115,7 +116,7 @@ def test_learning_curve_draws_each_team_size_of_a_mixed_run(tmp_path):
     assert learning_curve.team_size_series(str(gzipped), "walk/xy_vel_rmse").keys() == series.keys()
     assert learning_curve.terrain_level_series(str(gzipped)) == {}
     out = tmp_path / "curve.png"
-    learning_curve.main(["eval/results/recipe/ab_run14/w2048_metrics.csv.gz", "--out", str(out)])
+    learning_curve.main(["docs/results/recipe/ab_run14/w2048_metrics.csv.gz", "--out", str(out)])
     assert out.stat().st_size > 10_000
 
 
@@ -143,7 +144,7 @@ def test_learning_curve_names_a_missing_or_empty_metrics_file(tmp_path, capsys):
     ({"num_minibatches": "5"}, r"T\*W = 24\*8 \(team size 2\) must split into 5 minibatches"),
 ])
 def test_bad_ppo_values_are_one_error(overrides, message):
-    from algos.ppo import validate_ppo_config
+    from algos.ppo_config import validate_ppo_config
 
     with pytest.raises(ValueError, match=message):
         validate_ppo_config(ppo_config(8, "per_robot", overrides), {2: 8})
@@ -161,7 +162,7 @@ def test_bad_ppo_values_are_one_error(overrides, message):
     (["--ppo-set", "network.cnn_dtype=float16"], "cnn_dtype must be one of .*'float16'$"),
 ])
 def test_train_names_a_bad_configuration_in_one_line_before_building(argv, message, tmp_path):
-    from scenarios import train
+    import scenarios.train as train
 
     with pytest.raises(SystemExit, match=rf"^scenarios.train: .*{message}"):
         train.main([*argv, "--out", str(tmp_path / "run")])
@@ -187,7 +188,7 @@ def test_the_training_cli_shows_a_warning_as_one_line(tmp_path, monkeypatch):
     --init-from stops it right after)."""
     import warnings
 
-    from scenarios import train
+    import scenarios.train as train
 
     monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)  # restored after the test
     with pytest.raises(SystemExit, match="--init-from"):

@@ -9,8 +9,8 @@ import pytest
 
 from newtoncarry.config import (EnvConfig, ModelConfig, RandomizationConfig, CommandConfig, TeamConfig, replace)
 from newtoncarry.env import MixedTeamEnv, TeamCarryEnv, observation_size
-from newtoncarry.metrics import ROBOTS
-from newtoncarry.team import team_layout
+from newtoncarry.mdp.metrics import ROBOTS
+from newtoncarry.sim.team import team_layout
 
 
 def env_config(n=2, worlds=2, **kw) -> EnvConfig:
@@ -181,7 +181,7 @@ def test_a_fixed_push_direction_gives_every_world_the_same_impulse():
 def test_terrain_bounds_are_the_grid_edge_less_the_margin():
     from newtoncarry.config import TerrainConfig
     from newtoncarry.env import left_terrain, terrain_bounds
-    from newtoncarry.terrain import build_terrain
+    from newtoncarry.sim.terrain import build_terrain
 
     grid = build_terrain(TerrainConfig(kind="rough", num_levels=2))
     lo, hi = np.asarray(terrain_bounds(grid, 1.0))
@@ -201,7 +201,7 @@ def test_terrain_bounds_are_the_grid_edge_less_the_margin():
 
 
 def test_a_team_past_the_terrain_edge_is_truncated_not_terminated(env):
-    from newtoncarry.metrics import LEFT_TERRAIN
+    from newtoncarry.mdp.metrics import LEFT_TERRAIN
 
     edged = TeamCarryEnv(env.cfg, sim=env.sim)
     # a box that the spawn tile's centre lies outside of: every world is off the terrain

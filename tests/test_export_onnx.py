@@ -1,4 +1,4 @@
-"""eval.export_onnx: the ONNX actor, run by onnxruntime on raw observations, acts as the JAX actor."""
+"""eval.export.onnx: the ONNX actor, run by onnxruntime on raw observations, acts as the JAX actor."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import onnxruntime
 import pytest
 
 from algos.policy_file import load_policy
-from eval import export_onnx
+import eval.export.onnx as export_onnx
 from tests.conftest import write_tiny_policy
 
 
@@ -49,5 +49,5 @@ def test_shared_encoder_and_normalized_height_scan_match_the_jax_actor(tmp_path)
 
 
 def test_missing_policy_folder_is_one_line(tmp_path):
-    with pytest.raises(SystemExit, match=r"^eval.export_onnx: no policy folder"):
+    with pytest.raises(SystemExit, match=r"^eval.export.onnx: no policy folder"):
         export_onnx.main(["--policy", str(tmp_path / "nope")])

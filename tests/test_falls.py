@@ -1,4 +1,4 @@
-"""``eval.falls``: how and when a policy's teams end their episodes."""
+"""``eval.diagnose.falls``: how and when a policy's teams end their episodes."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from eval import falls
+import eval.diagnose.falls as falls
 
 SECONDS = 1.5
 # an 8 m/s push at 0.1 s knocks the untrained team over within about a second (3 m/s did not)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from algos import ppo, runner
+from algos.ppo_config import PPOConfig, make_networks_from_config, resolve_ppo_config, validate_ppo_config
 from algos.rollout_group import MixedSizeGroup
 from tests.toy_env import FAST_COMPILE, TINY_PPO_SET, ToyCarryEnv, ToyMixedEnv, fast_jit, tiny_config
 
@@ -21,7 +22,7 @@ OOM = "RESOURCE_EXHAUSTED: Out of memory while trying to allocate 35.19GiB. [exe
 
 def rollout_batch(env, config, group=None):
     """The train state after one rollout of ``env`` and that rollout's batch."""
-    nets = ppo.make_networks_from_config(config, 32)
+    nets = make_networks_from_config(config, 32)
     if group is None:
         env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
         ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
@@ -104,30 +105,30 @@ def test_a_minibatch_that_does_not_split_into_the_chunks_is_one_line():
     config = tiny_config(num_envs=W, num_steps=T, gradient_chunks=3)
     with pytest.raises(ValueError, match=r"^T\*W = 8\*16 \(team size 2\): a minibatch of 64 samples per device "
                                          r"does not split into gradient_chunks=3 equal chunks$"):
-        ppo.validate_ppo_config(config, {2: W})
+        validate_ppo_config(config, {2: W})
     with pytest.raises(ValueError, match="gradient_chunks must be >= 1, got 0"):
-        ppo.validate_ppo_config(dataclasses.replace(config, gradient_chunks=0))
+        validate_ppo_config(dataclasses.replace(config, gradient_chunks=0))
     # over 2 devices each holds 32 samples of a minibatch: 4 chunks split it, 64 do not
-    ppo.validate_ppo_config(dataclasses.replace(config, gradient_chunks=4), {2: W}, num_devices=2)
+    validate_ppo_config(dataclasses.replace(config, gradient_chunks=4), {2: W}, num_devices=2)
     with pytest.raises(ValueError, match="a minibatch of 32 samples per device"):
-        ppo.validate_ppo_config(dataclasses.replace(config, gradient_chunks=64), {2: W}, num_devices=2)
+        validate_ppo_config(dataclasses.replace(config, gradient_chunks=64), {2: W}, num_devices=2)
 
 
 def test_the_training_cli_sets_and_checks_gradient_chunks(tmp_path):
-    from scenarios import train
+    import scenarios.train as train
 
-    assert train.ppo_config(8, "per_robot", {"gradient_chunks": "2"}).gradient_chunks == 2
+    assert resolve_ppo_config(8, "per_robot", {"gradient_chunks": "2"}).gradient_chunks == 2
     # defaults: T*W = 24*8 in 4 minibatches of 48 samples
     with pytest.raises(SystemExit, match=r"^scenarios.train: .*48 samples .* gradient_chunks=5 equal chunks$"):
         train.main(["--ppo-set", "gradient_chunks=5", "--out", str(tmp_path / "run")])
     # a policy file written before the field loads with it off
-    saved = ppo.PPOConfig().to_dict()
+    saved = PPOConfig().to_dict()
     del saved["gradient_chunks"]
-    assert ppo.PPOConfig.from_dict(saved) == ppo.PPOConfig()
+    assert PPOConfig.from_dict(saved) == PPOConfig()
 
 
 def test_the_memory_report_compiles_the_update_and_chunks_shrink_its_temp(tmp_path):
-    from eval import profile_iteration
+    import eval.perf.profile_iteration as profile_iteration
 
     def report(chunks):
         path = tmp_path / f"memory_{chunks}.json"
@@ -165,7 +166,9 @@ def test_out_of_memory_is_one_line_with_what_to_try():
 def test_the_bench_and_the_sweep_record_the_same_line(tmp_path):
     import types
 
-    from eval import bench, sweep
+    import eval.perf.bench as bench
+
+    import eval.perf.sweep as sweep
 
     args = types.SimpleNamespace(robots=4, worlds=8192, ppo_overrides=["gradient_chunks=2"])
     line = bench.section_error("ppo", jax.errors.JaxRuntimeError(OOM), args)
@@ -183,8 +186,8 @@ def test_the_training_cli_says_out_of_memory_in_one_line(tmp_path, monkeypatch):
     """An update that runs out of memory (a fake one, on the toy team) ends the CLI with the line,
     no traceback."""
     import newtoncarry.env
-    from newtoncarry import observations
-    from scenarios import train
+    import newtoncarry.mdp.observations as observations
+    import scenarios.train as train
 
     class ToyEnv(ToyCarryEnv):
         observation_shapes = observations.observation_shapes(2)
@@ -205,10 +208,10 @@ def test_the_training_cli_says_out_of_memory_in_one_line(tmp_path, monkeypatch):
 
 
 def test_the_update_profile_times_the_chunked_gradient_and_counts_the_whole_minibatch(tmp_path):
-    """``eval.profile_iteration --update-only`` times the gradient the update takes (in its chunks)
+    """``eval.perf.profile_iteration --update-only`` times the gradient the update takes (in its chunks)
     but counts the whole minibatch's work: XLA counts a loop body once, so a chunked program's
     count alone would read as 1/K of it."""
-    from eval import profile_iteration
+    import eval.perf.profile_iteration as profile_iteration
 
     counts = {}
     for k in (1, 2):

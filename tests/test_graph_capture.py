@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 
-from eval import graph_capture
+import eval.perf.graph_capture as graph_capture
 
 
 def test_probe_reports_runs_and_failures_per_variant(tmp_path):

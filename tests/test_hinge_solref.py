@@ -10,9 +10,9 @@ import warp as wp
 
 import newton
 from newton.solvers import mujoco as newton_mujoco
-from newtoncarry import builder
+import newtoncarry.sim.builder as builder
 from newtoncarry.config import ModelConfig, SimConfig, TeamConfig, override, validate_model_config
-from newtoncarry.sim import TeamSim
+from newtoncarry.sim.simulator import TeamSim
 
 wp.config.quiet = True
 
@@ -111,7 +111,7 @@ def test_the_team_keeps_the_setting_through_resets_randomization_and_steps(stiff
     check()
     assert np.isfinite(sim.numpy_readout()["hinge_error"]).all()
 
-    from newtoncarry.export_mjcf import export_team_mjcf
+    from newtoncarry.sim.export_mjcf import export_team_mjcf
 
     m = mujoco.MjModel.from_xml_path(export_team_mjcf(str(tmp_path / "team.xml"), team=TeamConfig(num_robots=2),
                                                       sim=SimConfig(hinge_solref=STIFF_REF, hinge_solimp=STIFF_IMP)))
@@ -157,7 +157,7 @@ def test_bad_hinge_values_are_one_clear_value_error(sim, message):
 def test_the_command_line_parses_the_setting_and_names_a_bad_one_in_one_line(tmp_path, monkeypatch):
     import warnings
 
-    from scenarios import train
+    import scenarios.train as train
 
     monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)  # train.main replaces it
     cfg = override(ModelConfig(), "sim.hinge_solref", "0.01,1")

@@ -9,7 +9,7 @@ import json
 import pytest
 
 from newtoncarry.logging import open_metrics
-from scenarios import keep_policy
+import scenarios.keep_policy as keep_policy
 
 
 def test_a_sizes_reward_terms_go_and_its_walking_columns_and_every_pooled_one_stay():
@@ -30,7 +30,7 @@ def test_keeping_the_set_policy_rebuilds_its_committed_folder(tmp_path, capsys):
     assert json.loads((dest / "scenario.json").read_text())["robots"] == [2, 4, 6]  # not the policy's default N
     assert (dest / "learning_curve.png").stat().st_size > 10_000
     assert (dest / "policy.msgpack").read_bytes() == open("policies/set_mixed/policy.msgpack", "rb").read()
-    # the training table of eval/results/recipe/README.md, "Run 2 of the set policy"
+    # the training table of docs/results/recipe/README.md, "Run 2 of the set policy"
     assert out["tails"]["N = 2"]["n2/walk/xy_vel_rmse"] == pytest.approx(0.163, abs=5e-4)
     assert out["tails"]["N = 6"]["n6/walk/distance_ratio"] == pytest.approx(0.914, abs=5e-4)
     assert "N = 4: walk/xy_vel_rmse 0.130" in capsys.readouterr().out

@@ -1,4 +1,4 @@
-"""``eval.kernel_times`` finds a program's ops in a JAX profiler trace: on the CPU (run here) the
+"""``eval.perf.kernel_times`` finds a program's ops in a JAX profiler trace: on the CPU (run here) the
 host events named for its HLO instructions, leaf ones only; on a GPU (hand-written events in the
 trace's format) the kernels of the device's stream lines, grouped by the instruction each is; and
 its command line reads a kept trace again."""
@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eval.kernel_times import hlo_instructions, kernel_times, op_times
-from eval.kernel_times import main as kernel_main
+from eval.perf.kernel_times import hlo_instructions, kernel_times, op_times
+from eval.perf.kernel_times import main as kernel_main
 
 HLO = """HloModule jit_f, entry_computation_layout={(f32[8]{0})->f32[8]{0}}
 
@@ -215,7 +215,7 @@ def test_kernels_of_a_cuda_graph_are_grouped_by_their_own_op_not_the_graph():
 
 
 def test_the_command_line_reads_a_kept_trace_and_refuses_a_bad_file_in_one_line(tmp_path, capsys):
-    """``python -m eval.kernel_times TRACE``: the table of a trace file with the HLO beside it
+    """``python -m eval.perf.kernel_times TRACE``: the table of a trace file with the HLO beside it
     (``TRACE.hlo.txt``), each op with its instruction; a file that is not a trace is one line."""
     events = _meta(1, "/device:GPU:0", {14: "Stream #14(Memset,Compute)"})
     events += [_x(1, 14, 0.0, 10.0, "loop_add_fusion_3", hlo_op="command_buffer_1",

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from algos import ppo, runner
+from algos.ppo_config import make_networks_from_config
 from algos.rollout_group import MixedSizeGroup
 from tests.toy_env import FAST_COMPILE, ToyMixedEnv, fast_jit, tiny_config
 
@@ -25,7 +26,7 @@ SET_NET = dict(policy_arch="decentralized", set_mixing="pool", set_layers=1)  # 
 def toy():
     env = ToyMixedEnv(sizes=(2, 3), num_envs=W, episode_length=3)
     config = tiny_config(num_envs=2 * W, num_steps=T, update_epochs=1, **SET_NET)
-    nets = ppo.make_networks_from_config(config, 32)
+    nets = make_networks_from_config(config, 32)
     group = MixedSizeGroup(env, config, nets, fast_jit)
     env_states, obs = group.reset(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs[0])
@@ -83,11 +84,11 @@ def test_the_pooled_loss_is_the_loss_over_the_concatenated_samples(toy):
 
 
 def test_a_per_robot_policy_refuses_several_team_sizes(toy, tmp_path):
-    from scenarios import train
+    import scenarios.train as train
 
     per_robot = tiny_config(num_envs=2 * W)
     with pytest.raises(ValueError, match="needs a team-size-agnostic policy_arch"):
-        MixedSizeGroup(toy["env"], per_robot, ppo.make_networks_from_config(per_robot, 32), fast_jit)
+        MixedSizeGroup(toy["env"], per_robot, make_networks_from_config(per_robot, 32), fast_jit)
     with pytest.raises(SystemExit, match=r"^scenarios.train: --robots: mixed-size training \(team sizes \[2, 3\]\) needs a team-size"):
         train.main(["--robots", "2", "3", "--out", str(tmp_path / "run")])
     with pytest.raises(SystemExit, match="does not split evenly over the 2 team sizes"):
@@ -101,7 +102,7 @@ TINY_PPO = ["num_steps=4", "num_minibatches=2", "update_epochs=1", "hidden_sizes
 @pytest.fixture(scope="module")
 def mixed_run(tmp_path_factory):
     """Two iterations of the training CLI on teams of 2 and 3 (one world each), payload 5-45 kg."""
-    from scenarios import train
+    import scenarios.train as train
 
     out = str(tmp_path_factory.mktemp("mixed") / "run")
     argv = ["--policy-arch", "decentralized", "--robots", "3", "2", "--envs", "2", "--iterations", "2", "--out", out,
@@ -115,7 +116,7 @@ def mixed_run(tmp_path_factory):
 
 
 def test_the_training_cli_logs_every_size_and_records_them(mixed_run):
-    from scenarios.teams import load_scenario
+    from newtoncarry.scenario import load_scenario
 
     out, history = mixed_run["out"], mixed_run["history"]
     assert [h["iteration"] for h in history] == [1, 2]
@@ -148,9 +149,10 @@ def test_the_training_cli_logs_every_size_and_records_them(mixed_run):
 def test_a_policy_from_a_mixed_run_acts_for_a_team_size_it_was_not_trained_on(mixed_run, tmp_path,
                                                                               tiny_policy_dir, monkeypatch):
     from algos.policy_file import load_policy
-    from newtoncarry.observations import observation_shapes
-    from scenarios import play, train
-    from scenarios.train import check_init_policy
+    from newtoncarry.mdp.observations import observation_shapes
+    import scenarios.play as play
+    import scenarios.train as train
+    from algos.run import check_init_policy
 
     policy = load_policy(os.path.join(mixed_run["out"], "policy"))
     assert policy.team_sizes == [2, 3]

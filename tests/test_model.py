@@ -9,12 +9,12 @@ import pytest
 import warp as wp
 
 import newton
-from newtoncarry import robot as rb
+import newtoncarry.sim.robot as rb
 from newtoncarry.config import ModelConfig, RobotConfig, SimConfig, TeamConfig, TerrainConfig
-from newtoncarry.heightscan import HeightScanner, SCAN_X, SCAN_Y
+from newtoncarry.sim.heightscan import HeightScanner, SCAN_X, SCAN_Y
 from newtoncarry.joints import JOINT_NAMES, NUM_JOINTS
-from newtoncarry.sim import TeamSim
-from newtoncarry.terrain import build_terrain, difficulty
+from newtoncarry.sim.simulator import TeamSim
+from newtoncarry.sim.terrain import build_terrain, difficulty
 
 wp.config.quiet = True
 
@@ -77,7 +77,7 @@ def test_default_impratio_stops_the_loaded_feet_from_creeping():
 
 
 def test_the_height_off_the_grid_is_its_edges_also_for_float32_points():
-    """A team that walks off the terrain reads the edge's height (eval.falls reads float32
+    """A team that walks off the terrain reads the edge's height (eval.diagnose.falls reads float32
     positions from the device; in float32 the edge clip rounded onto the last sample and indexed
     one past the grid)."""
     grid = build_terrain(TerrainConfig(kind="rough", num_levels=2, tile_size=6.0, seed=1))
@@ -298,7 +298,7 @@ def test_feet_stand_on_cells_and_steps_without_sinking(kind, column):
 def test_solver_settings_reach_mujoco_warp_and_the_exported_mjcf(tmp_path):
     import mujoco
 
-    from newtoncarry.export_mjcf import export_team_mjcf
+    from newtoncarry.sim.export_mjcf import export_team_mjcf
 
     def solver_iterations(sim_cfg):  # mean solver iterations under random joint targets (seeded)
         sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=4, sim=sim_cfg))
@@ -325,7 +325,7 @@ def test_solver_settings_reach_mujoco_warp_and_the_exported_mjcf(tmp_path):
 
 def test_exported_mjcf_holds_its_stand_keyframe(tmp_path):
     mujoco = pytest.importorskip("mujoco")
-    from newtoncarry.export_mjcf import export_team_mjcf
+    from newtoncarry.sim.export_mjcf import export_team_mjcf
 
     path = export_team_mjcf(str(tmp_path / "team.xml"), team=TeamConfig(num_robots=3))
     m = mujoco.MjModel.from_xml_path(path)
@@ -371,7 +371,7 @@ def test_snapshot_restore_reproduces_the_simulation_exactly():
 
 
 def test_mixed_team_sizes_step_and_reset_in_one_batch():
-    from newtoncarry.sim import MixedTeamSim
+    from newtoncarry.sim.simulator import MixedTeamSim
 
     batch = MixedTeamSim({n: ModelConfig(team=TeamConfig(num_robots=n), num_worlds=2) for n in (2, 3)})
     assert batch.num_worlds == {2: 2, 3: 2}
@@ -390,10 +390,10 @@ def test_mixed_team_sizes_step_and_reset_in_one_batch():
 
 def test_the_exported_mjcf_keyframe_is_newtons_reference_state(tmp_path):
     # the keyframe "stand" holds Newton's reference coordinates: stance legs, bases at their spawn
-    # pose with MuJoCo's w-first quaternions (newtoncarry.export_mjcf.reference_qpos)
+    # pose with MuJoCo's w-first quaternions (newtoncarry.sim.export_mjcf.reference_qpos)
     import mujoco
 
-    from newtoncarry.export_mjcf import export_team_mjcf
+    from newtoncarry.sim.export_mjcf import export_team_mjcf
 
     m = mujoco.MjModel.from_xml_path(export_team_mjcf(str(tmp_path / "team.xml"), RobotConfig(),
                                                       TeamConfig(num_robots=2), SimConfig(), device="cpu"))

@@ -22,6 +22,7 @@ UPDATE_SCRIPT = textwrap.dedent(
     results = {}
     import jax, jax.numpy as jnp, numpy as np
     from algos import ppo, runner
+    from algos.ppo_config import make_networks_from_config
     from tests.toy_env import FAST_COMPILE, ToyCarryEnv, fast_jit, tiny_config
 
     # The runner calls below reuse the programs compiled here through the test run's
@@ -31,7 +32,7 @@ UPDATE_SCRIPT = textwrap.dedent(
     env = ToyCarryEnv(num_envs=W, num_robots=2, episode_length=5, arena=0.6)
     # 2 minibatches of 16 samples -> 8 per device; 2 epochs -> 4 Adam steps with adaptive LR.
     config = tiny_config(num_envs=W, num_steps=4, num_minibatches=2, update_epochs=2)
-    nets = ppo.make_networks_from_config(config, env.action_dim)
+    nets = make_networks_from_config(config, env.action_dim)
 
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
@@ -75,7 +76,7 @@ ENV_SCRIPT = textwrap.dedent(
     from algos.checkpoint import checkpoint_path
     from algos.rollout_group import RolloutGroup
     from newtoncarry.env import make_device_envs
-    from scenarios.teams import scenario
+    from newtoncarry.scenario import scenario
     from tests.toy_env import FAST_COMPILE, tiny_config
 
     W = 4
@@ -89,7 +90,7 @@ ENV_SCRIPT = textwrap.dedent(
 
     # The group on its own: each env keeps its carry on its device; the batch spans both.
     out["sims_distinct"] = e[0].sim is not e[1].sim and e[0].num_envs == e[1].num_envs == W // 2
-    nets = ppo.make_networks_from_config(config, e[0].action_dim)
+    nets = make_networks_from_config(config, e[0].action_dim)
     jit = lambda f: jax.jit(f, compiler_options=FAST_COMPILE)
     group = RolloutGroup(e, config, nets, jit, mesh)
     states, obs = group.place(*group.reset(jax.random.PRNGKey(0)))

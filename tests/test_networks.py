@@ -3,7 +3,7 @@ import jax
 import numpy as np
 import pytest
 
-from newtoncarry.observations import proprio_size
+from newtoncarry.mdp.observations import proprio_size
 from tests.toy_env import fast_jit
 from algos.networks import (
     CONV_SPECS,

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from algos import ppo
+from algos.ppo_config import make_networks_from_config
 from algos.policy_file import PolicyFileError, init_from, load_policy, save_policy
 from tests.toy_env import ToyCarryEnv, tiny_config
 
@@ -23,7 +24,7 @@ CONFIG = tiny_config(num_envs=4)
 def _train_state(num_robots=2, seed=0, config=CONFIG):
     env = ToyCarryEnv(num_envs=4, num_robots=num_robots)
     _, obs = env.reset(jax.random.PRNGKey(0))
-    networks = ppo.make_networks_from_config(config, env.action_dim)
+    networks = make_networks_from_config(config, env.action_dim)
     ts = ppo.init_train_state(jax.random.PRNGKey(seed), config, networks, obs)
     # give the normalizer some statistics so that the round trip has something to keep
     from algos.normalizer import update_normalizer
@@ -144,7 +145,7 @@ def test_init_from_with_another_critic_scan_keeps_the_actor_and_starts_the_criti
 
 
 def test_init_from_runs_start_at_the_policys_last_learning_rate(tmp_path):
-    from scenarios import train
+    import scenarios.train as train
     from tests.conftest import write_tiny_policy
 
     path = write_tiny_policy(tmp_path / "p", learning_rate=5e-5)
@@ -159,7 +160,7 @@ def test_init_from_runs_start_at_the_policys_last_learning_rate(tmp_path):
 
 
 def test_train_cli_refuses_a_policy_for_another_team_size(tmp_path):
-    from scenarios import train
+    import scenarios.train as train
 
     path, _, _ = _save(tmp_path, num_robots=2)
     with pytest.raises(SystemExit, match="policy for N = 2 robots, this run has --robots 3"):
@@ -171,7 +172,7 @@ def test_train_cli_refuses_a_policy_for_another_team_size(tmp_path):
 
 
 def test_progress_adds_up_over_resumed_calls_and_init_from_chains(tmp_path):
-    from scenarios.train import PROGRESS_FILE, earlier_progress
+    from algos.run import PROGRESS_FILE, earlier_progress
 
     out = tmp_path / "run"
     out.mkdir()
@@ -191,7 +192,7 @@ def test_a_policy_records_every_call_of_its_chain(tmp_path):
     """--init-from appends a call to the policy's list, --resume appends another to the run's."""
     from types import SimpleNamespace
 
-    from scenarios.train import PROGRESS_FILE, earlier_progress, training_progress
+    from algos.run import PROGRESS_FILE, earlier_progress, training_progress
 
     config = SimpleNamespace(num_steps=4, num_envs=2)
     init = SimpleNamespace(directory="policies/a", meta={"progress": {
@@ -228,7 +229,7 @@ def test_chained_metrics_number_steps_on_from_the_earlier_runs(tmp_path):
     assert [r["step"] for r in rows] == ["1", "2", "3", "4", "5"]
     assert [r["a"] for r in rows] == ["0.5", "0.6", "0.7", "0.8", "0.9"] and [r["b"] for r in rows] == ["", "", "", "1", "2"]
     assert chain_csv(None, run, out) == 2  # no earlier runs: the run's own rows
-    from scenarios.train import loop_seconds
+    from algos.run import loop_seconds
 
     (tmp_path / "times.csv").write_text("step,perf/rollout_time_s,perf/update_time_s\n1,1.0,0.5\n2,2.0,1.0\n3,4.0,\n")
     assert loop_seconds(str(tmp_path / "times.csv"), 2) == 7.0  # a resumed call's rows only, blanks as 0

@@ -5,6 +5,7 @@ import pytest
 
 from algos import normalizer as nz
 from algos import ppo
+from algos.ppo_config import validate_ppo_config, make_networks_from_config
 from tests.toy_env import ToyCarryEnv, fast_jit, tiny_config
 
 W, T = 16, 8
@@ -15,7 +16,7 @@ def setup():
     # Small arena and short episodes so one rollout sees terminations and truncations.
     env = ToyCarryEnv(num_envs=W, num_robots=2, episode_length=5, arena=0.6)
     config = tiny_config(num_envs=W, num_steps=T)
-    nets = ppo.make_networks_from_config(config, env.action_dim)
+    nets = make_networks_from_config(config, env.action_dim)
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
     rollout = fast_jit(ppo.make_rollout(env, config, nets))
@@ -198,7 +199,7 @@ def test_a_critic_warmup_trains_the_critic_alone_and_then_updates_as_without_it(
         assert not np.allclose(a, before)
         np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="critic_warmup_iterations"):
-        ppo.validate_ppo_config(dataclasses.replace(config, critic_warmup_iterations=-1))
+        validate_ppo_config(dataclasses.replace(config, critic_warmup_iterations=-1))
 
 
 def test_a_shared_critic_encoder_updates_as_the_two_separate_calls_would():
@@ -209,7 +210,7 @@ def test_a_shared_critic_encoder_updates_as_the_two_separate_calls_would():
 
     env = ToyCarryEnv(num_envs=W, num_robots=2, episode_length=5, arena=0.6)
     config = tiny_config(num_envs=W, num_steps=T, critic_scan="shared")
-    nets = ppo.make_networks_from_config(config, env.action_dim)
+    nets = make_networks_from_config(config, env.action_dim)
     assert nets.joint is not None
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)

@@ -13,7 +13,9 @@ import jax
 import numpy as np
 import pytest
 
-from eval import kernel_times, profile_iteration
+import eval.perf.kernel_times as kernel_times
+
+import eval.perf.profile_iteration as profile_iteration
 from tests.toy_env import FAST_COMPILE, TINY_PPO_SET as TINY
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -38,7 +40,7 @@ def test_profile_json_has_every_piece_positive_and_no_steady_state_compilation(t
     argv = ["--robots", "2", "--worlds", "2", "--device", "cpu", "--repeats", "1", "--json", str(path)]
     profile_iteration.main(argv + [a for s in TINY for a in ("--ppo-set", s)], compiler_options=FAST_COMPILE)
     out = json.loads(path.read_text())
-    assert out["command"].startswith("python -m eval.profile_iteration --robots 2 --worlds 2")
+    assert out["command"].startswith("python -m eval.perf.profile_iteration --robots 2 --worlds 2")
     assert out["device"].startswith("cpu") and out["versions"]["jax"] and out["robots"] == out["worlds"] == 2
     assert out["ppo"]["network"]["hidden_sizes"] == [32, 32] and out["ppo"]["update_epochs"] == 2  # --ppo-set reached it
     for section in ("iteration", "rollout", "update", "host_syncs", "shares"):
@@ -59,7 +61,8 @@ UPDATE_ONLY_SCRIPT = """
 import json, sys
 for name in ("warp", "newton", "mujoco", "mujoco_warp"):
     sys.modules[name] = None  # the GPU machine before its simulation stack is installed
-from eval import kernel_times, profile_iteration
+import eval.perf.kernel_times as kernel_times
+import eval.perf.profile_iteration as profile_iteration
 from tests.toy_env import FAST_COMPILE, TINY_PPO_SET
 argv = ["--update-only", "--policy", "policies/n2_flat", "--worlds", "2", "--repeats", "1", "--kernels", "3",
         "--json", sys.argv[1], "--keep-trace", sys.argv[1] + ".trace.json.gz"]
@@ -71,7 +74,7 @@ def test_update_only_times_the_update_without_the_simulator(tmp_path):
     """``--update-only`` imports no simulator package and times the update of a batch shaped
     like the policy's (N = 2: proprio 6 + 58 x 2, the scans [2, 24, 12]); ``--kernels 3`` adds
     the top 3 ops of the minibatch gradient and of the scan CNNs' gradient from a profiler trace,
-    and ``--keep-trace`` keeps the gradient's trace and HLO, which ``eval.kernel_times`` reads
+    and ``--keep-trace`` keeps the gradient's trace and HLO, which ``eval.perf.kernel_times`` reads
     offline into the same table."""
     path = tmp_path / "update.json"
     proc = subprocess.run([sys.executable, "-c", UPDATE_ONLY_SCRIPT, str(path)], cwd=REPO, capture_output=True,
@@ -151,7 +154,7 @@ def test_the_scan_cnns_share_of_the_gradient_is_their_forward_and_backward_pass(
     parameters need (no gradient into the scans themselves)."""
     import jax.numpy as jnp
 
-    from scenarios.train import ppo_config
+    from algos.ppo_config import resolve_ppo_config as ppo_config
 
     config = ppo_config(64, "per_robot", {})
     B, N = 64, 4

@@ -4,7 +4,7 @@ import csv
 
 import pytest
 
-from eval.recipe_ab import ARMS, markdown_table, train_command, training_tail
+from eval.studies.recipe_ab import ARMS, markdown_table, train_command, training_tail
 
 
 def test_training_tail_takes_medians_of_the_last_iterations_and_skips_gaps(tmp_path):
@@ -31,7 +31,7 @@ def test_training_tail_takes_medians_of_the_last_iterations_and_skips_gaps(tmp_p
 
 
 def test_the_table_of_earlier_runs_needs_no_training(tmp_path):
-    from eval.recipe_ab import main
+    from eval.studies.recipe_ab import main
 
     for arm, rmse in (("recipe", 0.2), ("table3", 0.7)):
         (tmp_path / "runs" / arm).mkdir(parents=True)
@@ -58,7 +58,7 @@ def test_each_arm_is_one_train_command_with_its_overrides():
 
 
 def test_every_arm_names_real_config_fields_with_values_they_take(monkeypatch):
-    from eval.recipe_ab import check_arms
+    from eval.studies.recipe_ab import check_arms
 
     check_arms(type("Every", (Args,), {"arms": list(ARMS), "eval_conditions": {}}))  # no SystemExit
     for change, message in (({"matmul_dtyp": "bfloat16"}, "matmul_dtyp"), ({"matmul_dtype": "bfloat61"}, "bfloat61")):
@@ -79,7 +79,7 @@ def test_a_resumed_ab_continues_each_arm_in_its_own_folder():
 
 
 def test_an_arm_can_continue_its_own_line_while_the_others_start_from_the_common_policy(tmp_path):
-    from eval.recipe_ab import init_from_of
+    from eval.studies.recipe_ab import init_from_of
 
     for name in ("common", "own"):
         (tmp_path / name).mkdir()
@@ -105,12 +105,12 @@ def test_an_arm_can_continue_its_own_line_while_the_others_start_from_the_common
 @pytest.mark.parametrize("policy, message", [("policies/n4_rough", "is a policy for N = 4 robots"),
                                              ("no/such/policy", "no policy folder")])
 def test_an_init_policy_that_cannot_start_an_arm_is_one_line_before_any_training(tmp_path, policy, message):
-    from eval.recipe_ab import main
+    from eval.studies.recipe_ab import main
 
     with pytest.raises(SystemExit, match=message) as e:
         main(["--arms", "recipe", "sigma0.1", "--robots", "2", "--envs", "4", "--out", str(tmp_path / "runs"),
               "--init-from", "policies/n2_flat", "--init-from", f"sigma0.1={policy}"])
-    assert str(e.value).startswith("eval.recipe_ab: ") and not (tmp_path / "runs").exists()
+    assert str(e.value).startswith("eval.studies.recipe_ab: ") and not (tmp_path / "runs").exists()
 
 
 def test_changes_for_every_arm_come_before_the_arms_own():
@@ -126,7 +126,7 @@ def test_changes_for_every_arm_come_before_the_arms_own():
 @pytest.mark.parametrize("flag, item", [("--set", "rewards.no_such_term=1"), ("--ppo-set", "no_such_field=1"),
                                         ("--eval-set", "model.terrain.no_such=1"), ("--eval-set", "no_equals")])
 def test_a_bad_change_is_one_line_before_any_training(tmp_path, flag, item):
-    from eval.recipe_ab import main
+    from eval.studies.recipe_ab import main
 
     with pytest.raises(SystemExit) as e:
         main(["--arms", "recipe", "--envs", "4", "--out", str(tmp_path / "runs"), flag, item])
@@ -139,7 +139,7 @@ def test_at_most_parallel_arms_train_at_once_and_a_failed_arm_names_its_error(tm
     import sys
     import time as _time
 
-    from eval.recipe_ab import failure_line, train_arms
+    from eval.studies.recipe_ab import failure_line, train_arms
 
     def command(arm, args, out):  # a stand-in for scenarios.train: logs its start and end times
         fail = "raise RuntimeError('RESOURCE_EXHAUSTED: Out of memory while trying to allocate 8.80GiB')"
@@ -165,7 +165,7 @@ def test_at_most_parallel_arms_train_at_once_and_a_failed_arm_names_its_error(tm
 
 
 def test_init_actor_only_without_a_policy_is_one_line(tmp_path):
-    from eval.recipe_ab import main
+    from eval.studies.recipe_ab import main
 
     with pytest.raises(SystemExit, match="--init-actor-only: needs --init-from"):
         main(["--arms", "recipe", "--envs", "4", "--out", str(tmp_path / "runs"), "--init-actor-only"])
@@ -173,7 +173,7 @@ def test_init_actor_only_without_a_policy_is_one_line(tmp_path):
 
 
 def test_parallel_below_one_is_one_line(capsys):
-    from eval.recipe_ab import main
+    from eval.studies.recipe_ab import main
 
     with pytest.raises(SystemExit, match="--parallel 0: at least 1"):
         main(["--parallel", "0", "--eval-worlds", "0"])

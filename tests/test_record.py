@@ -1,4 +1,4 @@
-"""eval.record: an MCAP file that Foxglove reads (channels, schemas, one message per step)."""
+"""eval.export.record: an MCAP file that Foxglove reads (channels, schemas, one message per step)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 import pytest
 from mcap.reader import make_reader
 
-from eval import record
+import eval.export.record as record
 
 STEPS = 12
 
@@ -48,12 +48,12 @@ def test_mcap_holds_one_message_per_step_on_every_channel(tiny_policy, tiny_env,
 
 
 def test_missing_policy_folder_is_one_line(tmp_path):
-    with pytest.raises(SystemExit, match=r"^eval.record: no policy folder"):
+    with pytest.raises(SystemExit, match=r"^eval.export.record: no policy folder"):
         record.main(["--policy", str(tmp_path / "nope"), "--out", str(tmp_path / "x.mcap")])
 
 
 def test_bad_set_is_one_line(tiny_policy_dir):
     with pytest.raises(SystemExit, match=r"^--set takes PATH=VALUE"):
         record.main(["--policy", tiny_policy_dir, "--set", "rewards.tracking_sigma"])
-    with pytest.raises(SystemExit, match=r"^eval.record: RewardConfig has no field 'nope'"):
+    with pytest.raises(SystemExit, match=r"^eval.export.record: RewardConfig has no field 'nope'"):
         record.main(["--policy", tiny_policy_dir, "--set", "rewards.nope=1"])

@@ -1,8 +1,8 @@
-"""eval.reward_signal on the real team: noise-free actions keep every step's clipped total
+"""eval.diagnose.reward_signal on the real team: noise-free actions keep every step's clipped total
 positive, and the exploration noise rsl_rl starts with (std 1.0) saturates the torques, so
 the torque-limit penalty appears and far fewer steps keep a signal (why the default std is 0.5)."""
 
-from eval import reward_signal
+import eval.diagnose.reward_signal as reward_signal
 
 
 def test_exploration_noise_costs_the_untrained_team_its_reward_signal(tmp_path):

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from newtoncarry import rewards as rw
+import newtoncarry.mdp.rewards as rw
 from newtoncarry.config import CommandConfig, CurriculumConfig, RewardConfig
 from newtoncarry.frames import quat_rotate_inverse
 from newtoncarry.env import (EpisodeStats, column_level_weights, world_columns, curriculum_tracking, terrain_curriculum_distance,

@@ -267,7 +267,7 @@ def test_an_observation_added_after_the_checkpoint_keeps_its_fresh_value():
 def test_peak_device_memory_is_logged_where_the_backend_reports_it(tmp_path, monkeypatch):
     """On a GPU each iteration's row carries the run's peak memory (JAX's allocator plus Warp's
     pool), which is what says how many arms or worlds fit on one card; the CPU reports none."""
-    from newtoncarry import device_memory
+    import newtoncarry.sim.device_memory as device_memory
 
     assert device_memory.peak_memory_gb() is None  # this CPU backend reports nothing
 

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from scenarios import scaling
+import eval.studies.scaling as scaling
 
 
 def test_a_one_team_size_policy_runs_at_its_n_and_declines_the_others(tiny_policy_dir, tmp_path):
@@ -59,7 +59,7 @@ def test_the_figure_script_redraws_every_policys_heat_maps_with_cost_of_transpor
 
     from paper_figs import scaling as figures
 
-    paths = figures.main(["eval/results/scaling_set_mixed_cpu_w8/scaling.json", "--out", str(tmp_path)])
+    paths = figures.main(["docs/results/scaling_set_mixed_cpu_w8/scaling.json", "--out", str(tmp_path)])
     assert sorted(Path(p).relative_to(tmp_path).parts[0] for p in paths) == [
         "n2_flat_flat", "n4_rough_flat", "set_mixed_flat"]
 
@@ -69,7 +69,7 @@ def test_the_figure_script_redraws_every_policys_heat_maps_with_cost_of_transpor
 
     from paper_figs.generalization import plot_heatmaps
 
-    result = json.loads(open("eval/results/scaling_set_mixed_cpu_w8/scaling.json").read())
+    result = json.loads(open("docs/results/scaling_set_mixed_cpu_w8/scaling.json").read())
     (two_panels,) = plot_heatmaps(result["policies"][0]["grids"]["flat"], str(tmp_path / "suite_style"))
     assert png_width(paths[0]) > 1.4 * png_width(two_panels)  # three panels of the same width against two
 

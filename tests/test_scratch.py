@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import warp as wp
 
-from newtoncarry.bridge import SimFunctions
+from newtoncarry.sim.bridge import SimFunctions
 from newtoncarry.config import ModelConfig, TeamConfig
-from newtoncarry.scratch import ScratchArena
-from newtoncarry.sim import TeamSim
+from newtoncarry.sim.scratch import ScratchArena
+from newtoncarry.sim.simulator import TeamSim
 
 
 class CountingAllocator:

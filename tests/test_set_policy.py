@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from algos import ppo
+from algos.ppo_config import make_networks_from_config
 from algos.policy_file import PolicyFileError, load_policy, save_policy
 from algos.set_networks import MASK_KEY, OBS_KEYS, ROBOT_INPUTS
 from tests.toy_env import ToyTeamEnv, fast_jit, tiny_config
@@ -26,7 +27,7 @@ def team_obs(n, batch=2, seed=0):
 @pytest.fixture(scope="module", params=ARCHS, ids=["-".join(a) for a in ARCHS])
 def model(request):
     arch, mixing = request.param
-    nets = ppo.make_networks_from_config(tiny_config(policy_arch=arch, set_mixing=mixing), 16 * 2)
+    nets = make_networks_from_config(tiny_config(policy_arch=arch, set_mixing=mixing), 16 * 2)
     params = fast_jit(nets.init)(jax.random.PRNGKey(0), team_obs(2))  # initialized at N = 2
     both = fast_jit(lambda p, o: (nets.actor(p, o)[0], nets.critic(p, o)))
     return dict(arch=arch, nets=nets, params=params, apply=lambda o: jax.device_get(both(params, o)))
@@ -102,7 +103,7 @@ def trained(request):
     config = tiny_config(num_envs=8, num_steps=4, update_epochs=1, policy_arch=request.param, set_layers=1,
                          set_mixing="pool" if request.param == "decentralized" else "attention")
     env = ToyTeamEnv(num_envs=8, num_robots=2, episode_length=3)
-    nets = ppo.make_networks_from_config(config, env.action_dim)
+    nets = make_networks_from_config(config, env.action_dim)
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
     ts, env_state, obs, batch, _ = fast_jit(ppo.make_rollout(env, config, nets))(ts, env_state, obs)
@@ -150,7 +151,7 @@ def test_a_set_critic_on_the_actors_scan_latents_has_no_cnn_and_leaves_the_actor
     permutation rules, and sends no value gradient into the actor."""
     import jax.numpy as jnp
 
-    own, on_actor = (ppo.make_networks_from_config(tiny_config(policy_arch=arch, critic_scan=c), 32)
+    own, on_actor = (make_networks_from_config(tiny_config(policy_arch=arch, critic_scan=c), 32)
                      for c in ("own", "actor"))
     p, q = (fast_jit(nets.init)(jax.random.PRNGKey(0), team_obs(2)) for nets in (own, on_actor))
     assert "ScanEncoders_0" in p["critic"] and "ScanEncoders_0" not in q["critic"]
@@ -170,7 +171,7 @@ def test_a_set_critic_on_the_actors_scan_latents_has_no_cnn_and_leaves_the_actor
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads["actor"]))
     assert any(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(grads["critic"]))
     # "shared": the same critic, whose value gradient reaches the actor's CNN and nothing else of it
-    shared = ppo.make_networks_from_config(tiny_config(policy_arch=arch, critic_scan="shared"), 32)
+    shared = make_networks_from_config(tiny_config(policy_arch=arch, critic_scan="shared"), 32)
     np.testing.assert_array_equal(fast_jit(shared.critic)(q, obs), value)
     grads = dict(fast_jit(jax.grad(lambda q: shared.critic(q, obs).sum()))(q)["actor"])
     assert all(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(grads.pop("ScanEncoders_0")))
@@ -181,7 +182,7 @@ def test_a_set_actor_and_critic_in_one_pass_is_the_two_calls_and_keeps_the_paddi
     """``actor_and_critic`` of a set policy with a shared encoder: the two calls' outputs and
     gradient, also on teams padded with NaN scans (no NaN reaches a gradient). ``"actor"`` is the
     same code with the critic's latents under ``stop_gradient`` (``tests/test_networks.py``)."""
-    nets = ppo.make_networks_from_config(tiny_config(policy_arch="set", critic_scan="shared"), 32)
+    nets = make_networks_from_config(tiny_config(policy_arch="set", critic_scan="shared"), 32)
     params = fast_jit(nets.init)(jax.random.PRNGKey(0), team_obs(2))
     for obs in (team_obs(3, seed=7), _padded({2: team_obs(2, seed=8), 3: team_obs(3, seed=9)}, 4, np.nan)):
         def objective(heads):

@@ -11,7 +11,7 @@ import pytest
 
 from algos.policy_file import load_policy
 from eval.walking import eval_overrides, evaluate, schedule, walks
-from scenarios.play import policy_env
+from eval.rollout import policy_env
 
 POLICIES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "policies")
 SHIPPED = sorted(d for d in os.listdir(POLICIES_DIR) if os.path.exists(os.path.join(POLICIES_DIR, d, "policy.json")))

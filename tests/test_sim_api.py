@@ -10,17 +10,17 @@ from pathlib import Path
 
 import numpy as np
 
-from newtoncarry.bridge import SimFunctions
+from newtoncarry.sim.bridge import SimFunctions
 from newtoncarry.config import ModelConfig, SimConfig, TeamConfig
-from newtoncarry.sim import TeamSim
+from newtoncarry.sim.simulator import TeamSim
 
 
 def test_importing_initialises_nothing_and_building_a_sim_prints_no_module_loads():
     script = (
-        "import newtoncarry.sim, newtoncarry.bridge, newtoncarry.env\n"
+        "import newtoncarry.sim.simulator, newtoncarry.sim.bridge, newtoncarry.env\n"
         "print('imported', flush=True)\n"
         "from newtoncarry.config import ModelConfig, SimConfig, TeamConfig\n"
-        "newtoncarry.sim.TeamSim(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=1,"
+        "newtoncarry.sim.simulator.TeamSim(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=1,"
         " sim=SimConfig(settle_time=0.0))).step()\n"
     )
     env = {k: v for k, v in os.environ.items() if k != "NEWTONCARRY_VERBOSE"}

@@ -1,4 +1,4 @@
-"""``eval.solver_load --policy``: solver load on the states a policy visits, per solver cap."""
+"""``eval.diagnose.solver_load --policy``: solver load on the states a policy visits, per solver cap."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from eval import solver_load
+import eval.diagnose.solver_load as solver_load
 
 
 def test_policy_mode_reports_each_cap_within_its_limits(tiny_policy_dir, tmp_path):

@@ -9,7 +9,7 @@ import math
 
 import pytest
 
-from eval import suite
+import eval.suite as suite
 
 EXPERIMENTS = {
     "tracking": ["condition", "counted_worlds", "survival", "phases", "series"],
@@ -156,7 +156,7 @@ def test_one_experiment_reruns_alone_and_the_summary_keeps_the_others(quick_suit
 
 
 def test_the_experiment_terrains_hold_the_tracking_run_and_quick_runs_keep_the_default_tile():
-    from eval import conditions as C
+    import eval.conditions as C
     from newtoncarry.config import TerrainConfig
 
     full = suite.Suite(None, 4, "cpu").overrides(C.TRACKING["overrides"])
@@ -168,9 +168,9 @@ def test_the_experiment_terrains_hold_the_tracking_run_and_quick_runs_keep_the_d
 
 
 def test_the_experiment_terrains_fit_a_policy_trained_on_a_weighted_mix_of_tile_types_and_high_rows():
-    from eval import conditions as C
+    import eval.conditions as C
     from newtoncarry.config import validate_env_config
-    from scenarios.teams import scenario
+    from newtoncarry.scenario import scenario
 
     # policies/n4_rough's own overrides: a weighted mix of tile types, worlds started on rows 5-9
     trained = {"model.terrain.column_weights": "1,3,1,1", "curriculum.initial_min_level": "5",

@@ -1,4 +1,4 @@
-"""eval.sweep on fake bench JSONs: the training and memory panels, the table and its per-N
+"""eval.perf.sweep on fake bench JSONs: the training and memory panels, the table and its per-N
 recommendation, failed points, and the resumable, time-bounded sweep loop (no bench runs)."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import shutil
 import struct
 import subprocess
 
-from eval import sweep
+import eval.perf.sweep as sweep
 
 GB = 1e9
 DEVICE = "NVIDIA H100 80GB HBM3"
@@ -24,7 +24,7 @@ OOM = "XlaRuntimeError: RESOURCE_EXHAUSTED: Out of memory allocating 21474836480
 
 
 def bench_json(n, w, samples=None, gb=None, error=None, memory=True):
-    run = {"command": "python -m eval.bench", "robots": n, "worlds": w, "device": DEVICE}
+    run = {"command": "python -m eval.perf.bench", "robots": n, "worlds": w, "device": DEVICE}
     if error:
         run["ppo"] = {"error": error}
     elif samples is not None:
@@ -148,7 +148,7 @@ def test_skip_existing_timeout_and_failed_exit_go_on(tmp_path, monkeypatch, caps
     assert [c[0] for c in calls] == [(2, 4096), (4, 2048), (4, 4096)]  # (2, 2048) exists
     assert all(t == 5.0 for _, t, _ in calls)
     cmd = calls[0][2]
-    assert cmd[1:3] == ["-m", "eval.bench"] and cmd[cmd.index("--sections") + 1] == "ppo"
+    assert cmd[1:3] == ["-m", "eval.perf.bench"] and cmd[cmd.index("--sections") + 1] == "ppo"
     printed = capsys.readouterr().out
     assert "[sweep] skip bench_n2_w2048.json: exists" in printed
     assert "[sweep] bench_n2_w4096.json: timed out after 5 s" in printed

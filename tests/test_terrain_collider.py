@@ -1,4 +1,4 @@
-"""The cell terrain collider (``newtoncarry/terrain_collider.py``): sphere contacts against
+"""The cell terrain collider (``newtoncarry/sim/terrain_collider.py``): sphere contacts against
 hand-made cell grids, the proxy spheres, the config switch, and a standing team on a flat
 heightfield against the ground plane."""
 
@@ -9,10 +9,10 @@ import pytest
 import warp as wp
 
 import newton
-from newtoncarry import warp_setup
+import newtoncarry.sim.warp_setup as warp_setup
 from newtoncarry.config import ModelConfig, SimConfig, TeamConfig, TerrainConfig, validate_model_config
-from newtoncarry.terrain import TerrainGrid
-from newtoncarry.terrain_collider import CellTerrainCollider, block_maxima, proxy_spheres
+from newtoncarry.sim.terrain import TerrainGrid
+from newtoncarry.sim.terrain_collider import CellTerrainCollider, block_maxima, proxy_spheres
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -182,7 +182,7 @@ def test_a_bad_terrain_collider_is_one_clear_error():
 
 
 def test_a_standing_team_holds_the_same_height_on_flat_cells_as_on_the_plane():
-    from newtoncarry.sim import TeamSim
+    from newtoncarry.sim.simulator import TeamSim
 
     def stand(kind: str):
         cfg = ModelConfig(team=TeamConfig(num_robots=2), num_worlds=2,
@@ -212,7 +212,7 @@ def test_a_standing_team_holds_the_same_height_on_flat_cells_as_on_the_plane():
 
 
 def test_mujocos_heightfield_collider_gets_every_terrain_sample():
-    from newtoncarry.builder import build_scene
+    from newtoncarry.sim.builder import build_scene
 
     cfg = ModelConfig(team=TeamConfig(num_robots=2), num_worlds=1,
                       terrain=TerrainConfig(kind="rough", num_levels=2, tile_size=6.0),

@@ -12,7 +12,7 @@ import numpy as np
 from algos import checkpoint as ckpt
 from algos import runner
 from newtoncarry.env import TeamCarryEnv
-from scenarios.teams import scenario
+from newtoncarry.scenario import scenario
 from tests.toy_env import FAST_COMPILE, tiny_config
 
 W, K = 2, 4

@@ -1,4 +1,4 @@
-"""eval.video: headless MuJoCo frames of the simulated team (not blank, moving) and an mp4."""
+"""eval.export.video: headless MuJoCo frames of the simulated team (not blank, moving) and an mp4."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import newton
 import numpy as np
 import pytest
 
-from eval import video
+import eval.export.video as video
 
 WIDTH, HEIGHT = 160, 120
 
@@ -57,5 +57,5 @@ def test_frames_show_the_moving_team_and_the_mp4_holds_them(tiny_policy, tiny_en
 
 
 def test_odd_size_is_one_line():
-    with pytest.raises(SystemExit, match=r"^eval.video: --width and --height must be even"):
+    with pytest.raises(SystemExit, match=r"^eval.export.video: --width and --height must be even"):
         video.main(["--policy", "unused", "--width", "161"])

@@ -8,7 +8,7 @@ import pytest
 
 from algos.policy_file import load_policy
 from eval.walking import eval_overrides, evaluate, schedule, walks
-from scenarios.play import policy_env
+from eval.rollout import policy_env
 from tests.conftest import write_tiny_policy
 
 
@@ -44,7 +44,7 @@ def test_evaluation_refuses_staggered_episodes(untrained_policy):
 def test_play_writes_one_row_per_world_and_step_at_the_fixed_command(untrained_policy, tmp_path):
     import csv
 
-    from scenarios import play
+    import scenarios.play as play
 
     out = tmp_path / "play.csv"
     play.main(["--policy", untrained_policy.directory, "--command", "0.4", "0", "0.1", "--seconds", "0.1",

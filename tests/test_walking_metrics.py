@@ -11,7 +11,7 @@ import pytest
 
 from newtoncarry.env import (along_command_sq_err, feet_air_time, swing_peaks, walking_episode_values,
                              walking_increments)
-from newtoncarry.metrics import (DISTANCE_RATIO, SWING_HEIGHT, SWING_PEAK_SUM, SWINGS, WALK_SUMS, XY_RMSE,
+from newtoncarry.mdp.metrics import (DISTANCE_RATIO, SWING_HEIGHT, SWING_PEAK_SUM, SWINGS, WALK_SUMS, XY_RMSE,
                                  XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS, walking_metrics)
 
 DT = 0.02

@@ -32,7 +32,7 @@ FAST_COMPILE = {"xla_backend_optimization_level": 0}
 MANY_ITERATIONS = FAST_COMPILE | {"xla_cpu_use_fusion_emitters": True}
 
 
-#: ``--ppo-set`` overrides of the CLIs (eval.bench, eval.profile_iteration) for a tiny PPO
+#: ``--ppo-set`` overrides of the CLIs (eval.perf.bench, eval.perf.profile_iteration) for a tiny PPO
 #: iteration: small networks, 4 steps, 2 epochs x 2 minibatches.
 TINY_PPO_SET = ["hidden_sizes=32,32", "latent_dim=8", "conv_channels=4,8", "num_steps=4", "num_minibatches=2",
                 "update_epochs=2"]
@@ -142,7 +142,7 @@ class ToyMixedEnv:
 
 def tiny_config(num_envs=16, **overrides):
     """A ``PPOConfig`` with the paper's layer structure but small widths (fast CPU tests)."""
-    from algos.ppo import PPOConfig
+    from algos.ppo_config import PPOConfig
 
     kw = dict(
         num_envs=num_envs,

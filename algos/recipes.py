@@ -1,0 +1,321 @@
+"""Training recipes as data: each shipped policy is one :class:`Recipe`, a team, an architecture, a
+world count and PPO settings, and a list of :class:`Stage` s, each with its overrides, its length
+in samples and an optional stop condition on the training log's walking metrics.
+
+    python -m scenarios.train --recipe n4_rough --out runs/n4_rough
+
+runs every stage from scratch; stage k > 0 starts from stage k - 1's policy (``init_from``: its
+parameters, normalizer, scenario and last learning rate, a fresh optimizer and fresh episodes), so
+a stage changes only what it names. The recipe folder holds ``recipe.json`` (the stages done, with
+their samples and seconds), one run folder per stage under ``stages/`` and ``policy/``, the newest
+stage's policy, whose ``policy.json`` names the recipe and the stage reached. Why each recipe's
+numbers are what they are: ``docs/results/README.md``, "Recipes".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from typing import Mapping, Optional
+
+from newtoncarry.mdp.metrics import DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS
+
+RECIPE_FILE = "recipe.json"
+STAGES_DIR = "stages"
+
+
+@dataclasses.dataclass(frozen=True)
+class StopWhen:
+    """A stage ends early once the median of each named training-log metric over the last
+    ``window`` iterations passes its bound (NaNs left out; iterations before any episode ended
+    have none). ``at_least`` / ``at_most``: ``{metric: bound}``; ``rmse_share``: the xy RMSE at
+    most this fraction of the motionless team's on the same commands."""
+
+    at_least: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    at_most: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    rmse_share: Optional[float] = None
+    window: int = 15
+
+    def metrics(self) -> list[str]:
+        extra = [XY_RMSE, XY_RMSE_MOTIONLESS] if self.rmse_share is not None else []
+        return list(dict.fromkeys([*self.at_least, *self.at_most, *extra]))
+
+    def met(self, columns: Mapping[str, list[float]]) -> bool:
+        """Whether the last ``window`` rows of ``columns`` (``{metric: per-iteration values}``,
+        oldest first) meet every bound."""
+        import numpy as np
+
+        def median(name):
+            values = np.asarray(columns.get(name, [])[-self.window:], dtype=float)
+            if len(values) < self.window or not np.isfinite(values).any():
+                return math.nan
+            return float(np.nanmedian(values))
+
+        checks = [median(k) >= v for k, v in self.at_least.items()]
+        checks += [median(k) <= v for k, v in self.at_most.items()]
+        if self.rmse_share is not None:
+            checks.append(median(XY_RMSE) <= self.rmse_share * median(XY_RMSE_MOTIONLESS))
+        return bool(checks) and all(checks)  # a NaN median compares False
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One stage: ``samples`` at most (rounded up to whole iterations), ended sooner by ``stop``.
+    ``robots`` / ``terrain`` change the team or terrain from this stage on; ``overrides`` and
+    ``ppo_overrides`` (dotted ``EnvConfig`` / ``PPOConfig`` paths) add to the earlier stages'."""
+
+    name: str
+    samples: int
+    overrides: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    ppo_overrides: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    robots: Optional[tuple[int, ...]] = None
+    terrain: Optional[str] = None
+    stop: Optional[StopWhen] = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    """A shipped policy's whole training: the first stage's team, terrain and arch, the PPO
+    settings and env changes of every stage, and the stages in order."""
+
+    name: str
+    summary: str
+    robots: tuple[int, ...]
+    terrain: str
+    envs: int
+    stages: tuple[Stage, ...]
+    policy_arch: str = "per_robot"
+    overrides: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    ppo_overrides: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    bar: str = ""
+    """The bar a retrained policy must pass to replace the shipped one (``eval.walking``)."""
+
+
+WALKS = StopWhen(at_least={DISTANCE_RATIO: 0.9}, rmse_share=0.2)
+"""Walks as a shipped flat policy does: 90 % of the commanded distance, xy RMSE a fifth of a
+motionless team's (0.13 of 0.65 m/s)."""
+
+WIDE_PAYLOAD = {"randomization.payload_mass_range": "5,45"}
+
+RECIPES: dict[str, Recipe] = {r.name: r for r in (
+    Recipe(
+        name="quickstart",
+        summary="N = 2 on flat ground, 32 teams, 10 s episodes: the CPU main job (its walking metrics move in "
+                "minutes; it does not learn to walk on a CPU)",
+        robots=(2,), terrain="flat", envs=32,
+        overrides={"episode_length": "10"},
+        stages=(Stage("flat", samples=32 * 24 * 60),),
+    ),
+    Recipe(
+        name="n2_flat",
+        summary="N = 2 on flat ground, full randomization (policies/n2_flat)",
+        robots=(2,), terrain="flat", envs=2048,
+        stages=(Stage("flat", samples=60_000_000, stop=WALKS),),
+        bar="eval.walking on 256 worlds: xy RMSE <= 0.105 m/s, distance ratio >= 0.91, survival >= 0.99",
+    ),
+    Recipe(
+        name="decentralized_n4",
+        summary="N = 4 on flat ground, each robot's actor on its own observations, payload 5-45 kg",
+        robots=(4,), terrain="flat", envs=2048, policy_arch="decentralized", overrides=WIDE_PAYLOAD,
+        stages=(Stage("flat", samples=40_000_000, stop=WALKS),),
+        bar="eval.walking on 256 worlds: xy RMSE <= 0.10 m/s, distance ratio >= 0.95, survival >= 0.99",
+    ),
+    Recipe(
+        name="set_mixed",
+        summary="one set policy for N = 2..6, trained on 2, 4 and 6 on flat ground, payload 5-45 kg",
+        robots=(2, 4, 6), terrain="flat", envs=3072, policy_arch="set", overrides=WIDE_PAYLOAD,
+        stages=(Stage("flat", samples=70_000_000, stop=WALKS),),
+        bar="eval.walking at N = 2, 4, 6 and held-out 3, 5: xy RMSE <= 0.13 / 0.16 m/s, survival >= 0.94",
+    ),
+    Recipe(
+        name="n4_rough",
+        summary="N = 4 on the paper's mixed terrain (flat, 10 cm rough cells, stairs), from a flat start",
+        robots=(4,), terrain="flat", envs=2048,
+        stages=(
+            # walk first: on the terrain from scratch the teams stand (docs/results, n4_rough)
+            Stage("flat", samples=40_000_000, stop=StopWhen(at_least={DISTANCE_RATIO: 0.85}, rmse_share=0.3)),
+            Stage("terrain_low", samples=35_000_000, terrain="mixed",
+                  overrides={"curriculum.initial_max_level": "5", "model.terrain.column_weights": "1,3,1,1",
+                             "model.sim.warmstart": "false"}),
+            Stage("terrain_high", samples=60_000_000, overrides={"curriculum.initial_max_level": "9"}),
+            # a sharper tracking reward and a fall penalty took the line past the bar
+            Stage("sharpen", samples=15_000_000,
+                  overrides={"rewards.tracking_sigma": "0.1", "rewards.termination": "-100",
+                             "curriculum.initial_min_level": "5"}),
+        ),
+        bar="eval.walking on the 10 cm cells, 512 worlds, seeds 0 and 1: xy RMSE <= 0.2 m/s, yaw <= 0.15 rad/s, "
+            "survival >= 0.95",
+    ),
+)}
+
+
+def get_recipe(name: str) -> Recipe:
+    """The recipe called ``name`` (``ValueError`` naming the known ones otherwise)."""
+    if name not in RECIPES:
+        raise ValueError(f"--recipe: no recipe {name!r}; known: {', '.join(RECIPES)}")
+    return RECIPES[name]
+
+
+def stage_dir(out: str, index: int, stage: Stage) -> str:
+    return os.path.join(out, STAGES_DIR, f"{index}_{stage.name}")
+
+
+def check_recipe(recipe: Recipe) -> None:
+    """``ValueError`` for a recipe whose overrides name an unknown field or value: every stage's
+    accumulated environment and PPO changes are applied to the default configs."""
+    from algos.ppo_config import resolve_ppo_config
+    from newtoncarry.config import EnvConfig, apply_overrides
+
+    env, ppo = dict(recipe.overrides), dict(recipe.ppo_overrides)
+    for stage in recipe.stages:
+        env.update(stage.overrides)
+        ppo.update(stage.ppo_overrides)
+        try:
+            apply_overrides(EnvConfig(), env)
+            resolve_ppo_config(recipe.envs, "per_robot", ppo)
+        except ValueError as e:
+            raise ValueError(f"recipe {recipe.name}, stage {stage.name}: {e}") from None
+        if stage.samples < 1:
+            raise ValueError(f"recipe {recipe.name}, stage {stage.name}: samples must be >= 1, got {stage.samples}")
+
+
+def load_state(out: str) -> dict:
+    path = os.path.join(out, RECIPE_FILE)
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return json.load(f)
+
+
+def save_state(out: str, state: dict) -> None:
+    from algos.checkpoint import atomic_write
+
+    os.makedirs(out, exist_ok=True)
+    atomic_write(os.path.join(out, RECIPE_FILE), json.dumps(state, indent=1).encode())
+
+
+def stage_columns(metrics_csv: str, stop: StopWhen) -> dict[str, list[float]]:
+    """The stop condition's metrics from a stage's log so far (empty without one)."""
+    from newtoncarry.logging import read_columns
+
+    if not os.path.exists(metrics_csv):
+        return {k: [] for k in stop.metrics()}
+    return read_columns(metrics_csv, stop.metrics())
+
+
+def _stage_record(k: int, stage: Stage, folder: str, before: dict, ended_by: Optional[str]) -> dict:
+    """What ``recipe.json`` and ``policy.json`` keep of a stage: its samples and seconds (this
+    stage's run alone, from its ``progress.json``), and what ended it (``None``: not yet)."""
+    from algos.run import PROGRESS_FILE
+
+    with open(os.path.join(folder, PROGRESS_FILE)) as f:
+        progress = json.load(f)
+    loop = sum(c.get("train_loop_s", 0.0) for c in progress["calls"])
+    return {"index": k, "name": stage.name, "folder": folder, "iterations": int(progress["iteration"]),
+            "samples": int(progress["samples"]),
+            "wall_s": round(progress["wall_s_total"] - before.get("wall_s_total", 0.0), 1),
+            "train_loop_s": round(loop - before.get("train_loop_s", 0.0), 1), "ended_by": ended_by,
+            "wall_s_total": progress["wall_s_total"], "train_loop_s_total": round(loop, 1)}
+
+
+def _stop_callback(stop: Optional[StopWhen], columns: dict):
+    if stop is None:
+        return None, lambda: False
+    fired = []
+
+    def stop_when(metrics: dict) -> bool:
+        for k in columns:
+            columns[k].append(metrics.get(k, math.nan))
+        if stop.met(columns):
+            fired.append(True)
+        return bool(fired)
+
+    return stop_when, lambda: bool(fired)
+
+
+def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: int = 0, resume: bool = False,
+                 overrides: Optional[Mapping[str, str]] = None, ppo_overrides: Optional[Mapping[str, str]] = None,
+                 time_budget_s: Optional[float] = None, started: Optional[float] = None, command: str = "",
+                 **run_options) -> dict:
+    """Run ``recipe``'s stages into ``out`` (``resume``: go on where ``recipe.json`` says it
+    stopped). ``overrides`` / ``ppo_overrides`` (the command line's ``--set`` / ``--ppo-set``)
+    apply to every stage, last; ``run_options``: further :class:`algos.run.RunSpec` fields
+    (device, checkpoint_every, report_every, policy_out, ...). Returns the recipe state, whose
+    ``complete`` says whether every stage ended; a time budget that runs out leaves it
+    ``False``, with everything checkpointed for ``resume``."""
+    import time
+
+    from algos.policy_file import update_progress
+    from algos.run import RunSpec, prepare_run, train_run
+
+    started = time.perf_counter() if started is None else started
+    check_recipe(recipe)
+    state = load_state(out)
+    if state and not resume:
+        raise ValueError(f"--recipe: {out} already holds a run of recipe {state['recipe']!r}; "
+                         "add --resume to go on, or pick another --out")
+    if state and state["recipe"] != recipe.name:
+        raise ValueError(f"--resume: {out} holds recipe {state['recipe']!r}, not {recipe.name!r}")
+    state = state or {"recipe": recipe.name, "stages": [], "complete": False}
+    cli_env, cli_ppo = dict(overrides or {}), dict(ppo_overrides or {})
+    policy_dir = os.path.join(out, "policy")
+    extra_outs = tuple(run_options.pop("policy_out", ()) or ())
+    for k, stage in enumerate(recipe.stages):
+        if k < len(state["stages"]) and state["stages"][k]["ended_by"]:
+            continue
+        if time_budget_s is not None and time.perf_counter() - started >= time_budget_s:
+            break
+        folder = stage_dir(out, k, stage)
+        previous = state["stages"][k - 1] if k else {}
+        first = k == 0
+        spec = RunSpec(
+            out=folder, envs=envs or recipe.envs, seed=seed, command=command, time_budget_s=time_budget_s,
+            resume=os.path.exists(os.path.join(folder, "checkpoints")),
+            robots=stage.robots or (recipe.robots if first else None),
+            terrain=stage.terrain or (recipe.terrain if first else None),
+            policy_arch=recipe.policy_arch if first else None,
+            overrides={**(recipe.overrides if first else {}), **stage.overrides, **cli_env},
+            ppo_overrides={**(recipe.ppo_overrides if first else {}), **stage.ppo_overrides, **cli_ppo},
+            init_from=None if first else os.path.join(previous["folder"], "policy"),
+            policy_out=(policy_dir, *extra_outs), **run_options)
+        run = prepare_run(spec)
+        per_iteration = run.config.num_steps * run.config.num_envs
+        target = math.ceil(stage.samples / per_iteration)
+        done = _iteration(folder) if spec.resume else 0
+        columns = stage_columns(os.path.join(folder, "metrics.csv"), stage.stop) if stage.stop and spec.resume else (
+            {m: [] for m in stage.stop.metrics()} if stage.stop else {})
+        stop_when, fired = _stop_callback(stage.stop, columns)
+        recipe_info = {"recipe": {"name": recipe.name, "stage": stage.name, "stage_index": k,
+                                  "stages": [s for s in state["stages"][:k]], "complete": False}}
+        already = stage.stop is not None and stage.stop.met(columns)
+        if done < target and not already:
+            train_run(dataclasses.replace(run, spec=dataclasses.replace(spec, iterations=target - done)),
+                      started=started, stop_when=stop_when, extra_progress=recipe_info)
+        reached = _iteration(folder)
+        ended_by = "stop" if (already or fired()) else "samples" if reached >= target else None
+        record = _stage_record(k, stage, folder, previous, ended_by)
+        state["stages"] = state["stages"][:k] + [record]
+        save_state(out, state)
+        if ended_by is None:
+            break
+    state["complete"] = len(state["stages"]) == len(recipe.stages) and all(s["ended_by"] for s in state["stages"])
+    save_state(out, state)
+    if state["stages"]:
+        last = state["stages"][-1]
+        info = {"name": recipe.name, "stage": last["name"], "stage_index": last["index"],
+                "stages": state["stages"], "complete": state["complete"]}
+        for directory in (policy_dir, *extra_outs):
+            update_progress(directory, recipe=info)
+    return state
+
+
+def _iteration(folder: str) -> int:
+    from algos.run import PROGRESS_FILE
+
+    path = os.path.join(folder, PROGRESS_FILE)
+    if not os.path.exists(path):
+        return 0
+    with open(path) as f:
+        return int(json.load(f)["iteration"])

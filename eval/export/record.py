@@ -1,0 +1,144 @@
+"""Record one world of a policy's rollout as MCAP for Foxglove.
+
+    python -m eval.export.record --policy policies/n2_flat --out rollout.mcap [--seconds 10]
+        [--command VX VY WZ] [--set PATH=VALUE ...] [--seed 0] [--device cpu]
+
+Open the file in Foxglove: the 3D panel shows every body as a frame (``/tf``,
+``foxglove.FrameTransforms``: one transform per body, parent frame ``world``, child frame the
+Newton body name such as ``robot0/base``), and the Plot panel plots the other channels, one
+message per control step (50 Hz) at the simulated time:
+
+- ``/command``: commanded ``vx``, ``vy`` [m/s], ``wz`` [rad/s] (payload frame);
+- ``/payload/velocity``: ``linear`` and ``angular`` payload velocity (payload frame);
+- ``/payload/force``: net arm force on the payload [N] (world frame);
+- ``/reward``: every weighted reward term of the step;
+- ``/tracking``: the step's tracking ``score`` and ``done`` (the world's episode ended).
+
+Messages are JSON with JSON schemas; chunks are LZ4-compressed (readers without zstandard
+open it too). The environment is the policy's own, with episodes starting at t = 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from eval.export.replay import add_rollout_arguments, body_labels, open_rollout, replay
+
+WORLD_FRAME = "world"
+TOPICS = ("/tf", "/command", "/payload/velocity", "/payload/force", "/reward", "/tracking")
+
+
+def json_schema(title: str, example) -> dict:
+    """The JSON schema of messages shaped like ``example`` (nested dicts, lists, numbers)."""
+
+    def of(value):
+        if isinstance(value, dict):
+            return {"type": "object", "properties": {k: of(v) for k, v in value.items()}}
+        if isinstance(value, list):
+            return {"type": "array", "items": of(value[0]) if value else {}}
+        if isinstance(value, bool):
+            return {"type": "boolean"}
+        if isinstance(value, int):
+            return {"type": "integer"}
+        if isinstance(value, float):
+            return {"type": "number"}
+        return {"type": "string"}
+
+    return {"title": title, **of(example)}
+
+
+def _num(x) -> float:
+    return float(f"{x:.7g}")  # float32 values: more digits are noise and bloat the JSON
+
+
+def _xyz(v) -> dict:
+    return {"x": _num(v[0]), "y": _num(v[1]), "z": _num(v[2])}
+
+
+def frame_transforms(time_ns: int, labels: list[str], poses: np.ndarray) -> dict:
+    """A ``foxglove.FrameTransforms`` message: each body's pose in the world frame."""
+    stamp = {"sec": time_ns // 10**9, "nsec": time_ns % 10**9}
+    return {"transforms": [
+        {"timestamp": stamp, "parent_frame_id": WORLD_FRAME, "child_frame_id": label,
+         "translation": _xyz(pose[:3]),
+         "rotation": {"x": _num(pose[3]), "y": _num(pose[4]), "z": _num(pose[5]), "w": _num(pose[6])}}
+        for label, pose in zip(labels, poses)]}
+
+
+def step_messages(time_ns: int, info: dict, labels: list[str], poses: np.ndarray) -> dict:
+    """``{topic: (schema name, message)}`` of one control step (world 0's ``info``)."""
+    cmd = info["command"]
+    return {
+        "/tf": ("foxglove.FrameTransforms", frame_transforms(time_ns, labels, poses)),
+        "/command": ("newtoncarry.Command", {"vx": _num(cmd[0]), "vy": _num(cmd[1]), "wz": _num(cmd[2])}),
+        "/payload/velocity": ("newtoncarry.PayloadVelocity",
+                              {"linear": _xyz(info["payload_lin_vel"]), "angular": _xyz(info["payload_ang_vel"])}),
+        "/payload/force": ("newtoncarry.Force", _xyz(info["payload_force"])),
+        "/reward": ("newtoncarry.RewardTerms",
+                    {k.removeprefix("reward/"): _num(v) for k, v in sorted(info.items()) if k.startswith("reward/")}),
+        "/tracking": ("newtoncarry.Tracking", {"score": _num(info["tracking"]), "done": bool(info["done"])}),
+    }
+
+
+class McapJsonWriter:
+    """JSON messages into an MCAP file; a topic's schema and channel are registered from its
+    first message."""
+
+    def __init__(self, stream, metadata: dict[str, str]):
+        from mcap.writer import CompressionType, Writer
+
+        self._writer = Writer(stream, compression=CompressionType.LZ4)
+        self._writer.start(profile="", library="newtoncarry eval.export.record")
+        self._writer.add_metadata("rollout", metadata)
+        self._channels: dict[str, int] = {}
+        self._sequence = 0
+
+    def write(self, topic: str, schema_name: str, message: dict, time_ns: int) -> None:
+        if topic not in self._channels:
+            schema = json.dumps(json_schema(schema_name, message)).encode()
+            schema_id = self._writer.register_schema(schema_name, "jsonschema", schema)
+            self._channels[topic] = self._writer.register_channel(topic, "json", schema_id)
+        self._sequence += 1
+        self._writer.add_message(self._channels[topic], time_ns, json.dumps(message).encode(), time_ns,
+                                 self._sequence)
+
+    def finish(self) -> None:
+        self._writer.finish()
+
+
+def record(policy, env, path: str, steps: int, command=None, seed: int = 0, progress: bool = True,
+           metadata: dict | None = None) -> str:
+    """Write ``steps`` control steps of world 0 to the MCAP file ``path``."""
+    labels = body_labels(env)
+    with open(path, "wb") as f:
+        writer = McapJsonWriter(f, {"policy": policy.directory, "robots": str(env.num_robots),
+                                    "dt": str(env.dt), **(metadata or {})})
+
+        def on_step(t, info, poses):
+            time_ns = int(round((t + 1) * env.dt * 1e9))
+            for topic, (schema, message) in step_messages(time_ns, info, labels, poses).items():
+                writer.write(topic, schema, message, time_ns)
+
+        replay(policy, env, steps, on_step, command, seed, desc="record", progress=progress)
+        writer.finish()
+    return path
+
+
+def main(argv=None) -> str:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_rollout_arguments(p, seconds=10.0)
+    p.add_argument("--out", default="rollout.mcap", help="MCAP file to write")
+    args = p.parse_args(argv)
+    policy, env, steps = open_rollout(args, "eval.export.record")
+    cli = "python -m eval.export.record " + " ".join(sys.argv[1:] if argv is None else argv)
+    record(policy, env, args.out, steps, args.command, args.seed, metadata={"cli": cli})
+    print(f"wrote {args.out}: {steps} steps, {len(body_labels(env))} bodies", file=sys.stderr)
+    return args.out
+
+
+if __name__ == "__main__":
+    main()
