@@ -262,10 +262,13 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
     cli_env, cli_ppo = dict(overrides or {}), dict(ppo_overrides or {})
     policy_dir = os.path.join(out, "policy")
     extra_outs = tuple(run_options.pop("policy_out", ()) or ())
+    trained = False
     for k, stage in enumerate(recipe.stages):
         if k < len(state["stages"]) and state["stages"][k]["ended_by"]:
             continue
-        if time_budget_s is not None and time.perf_counter() - started >= time_budget_s:
+        # a call always trains (as the runner runs at least one iteration); a spent budget
+        # stops it at the next stage boundary instead of building the next stage's simulator
+        if trained and time_budget_s is not None and time.perf_counter() - started >= time_budget_s:
             break
         folder = stage_dir(out, k, stage)
         previous = state["stages"][k - 1] if k else {}
@@ -293,6 +296,7 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
         if done < target and not already:
             train_run(dataclasses.replace(run, spec=dataclasses.replace(spec, iterations=target - done)),
                       started=started, stop_when=stop_when, extra_progress=recipe_info)
+            trained = True
         reached = _iteration(folder)
         ended_by = "stop" if (already or fired()) else "samples" if reached >= target else None
         record = _stage_record(k, stage, folder, previous, ended_by)

@@ -166,7 +166,7 @@ def main(argv=None):
                        time_budget_s=args.time_budget, report_every=args.report_every, command=command, **options)
         run = prepare_run(spec)
         for field, (theirs, ours) in run.changes.items():
-            print(f"--init-from: {field} {theirs} -> {ours} (the policy's: {theirs})")
+            print(f"--init-from: {field} is {ours} in this run (the policy's: {theirs})")
         state, history = train_run(run, started=started)
     except (ValueError, PolicyFileError) as e:
         raise SystemExit(f"scenarios.train: {e}") from None

@@ -1,0 +1,130 @@
+"""Recipes (``algos.recipes``): the shipped ones are well formed, a stop condition fires on a log
+that meets it and only then, a recipe's stages run in miniature and resume exactly across a
+stage boundary, and ``--init-from`` keeps what the policy was trained on (``algos.run``)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from algos import recipes
+from algos.recipes import Recipe, Stage, StopWhen
+from algos.run import RunSpec, prepare_run
+from newtoncarry.logging import write_csv
+from newtoncarry.mdp.metrics import DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS
+
+POLICIES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "policies")
+
+
+def test_every_shipped_recipe_names_only_known_fields_and_every_shipped_policy_has_one():
+    for recipe in recipes.RECIPES.values():
+        recipes.check_recipe(recipe)  # applies every stage's overrides to the default configs
+    shipped = {d for d in os.listdir(POLICIES) if os.path.exists(os.path.join(POLICIES, d, "policy.json"))}
+    assert shipped <= set(recipes.RECIPES)
+
+
+def test_a_stage_that_names_an_unknown_field_or_a_missing_recipe_is_one_line():
+    bad = Recipe("bad", "", robots=(2,), terrain="flat", envs=8,
+                 stages=(Stage("a", 10), Stage("b", 10, overrides={"rewards.no_such_term": "1"})))
+    with pytest.raises(ValueError, match=r"^recipe bad, stage b: .*no_such_term"):
+        recipes.check_recipe(bad)
+    with pytest.raises(ValueError, match=r"^--recipe: no recipe 'n9'; known: quickstart, "):
+        recipes.get_recipe("n9")
+    import scenarios.train as train
+
+    with pytest.raises(SystemExit, match=r"^scenarios.train: --recipe n2_flat: sets the run itself, drop --robots"):
+        train.main(["--recipe", "n2_flat", "--robots", "3"])
+
+
+def _log(rows: int, ratio: float, rmse: float, still: float = 0.65, gaps: int = 0) -> dict:
+    """A training log's walking columns: ``gaps`` NaN rows (iterations no episode ended in) first."""
+    col = lambda v: [math.nan] * gaps + [v] * rows  # noqa: E731
+    return {DISTANCE_RATIO: col(ratio), XY_RMSE: col(rmse), XY_RMSE_MOTIONLESS: col(still)}
+
+
+def test_a_stop_condition_fires_on_a_log_that_meets_it_and_not_on_one_that_does_not(tmp_path):
+    stop = StopWhen(at_least={DISTANCE_RATIO: 0.9}, rmse_share=0.2, window=5)
+    assert stop.met(_log(5, ratio=0.95, rmse=0.10))
+    assert not stop.met(_log(5, ratio=0.85, rmse=0.10))  # too little distance
+    assert not stop.met(_log(5, ratio=0.95, rmse=0.14))  # 0.14 > 0.2 x 0.65
+    assert not stop.met(_log(4, ratio=0.95, rmse=0.10))  # fewer rows than the window
+    assert not stop.met(_log(0, ratio=0.95, rmse=0.10, gaps=5))  # no episode ended: no data
+    # the median over the window: one bad iteration among five does not hold the stage back
+    one_bad = _log(5, ratio=0.95, rmse=0.10)
+    one_bad[XY_RMSE][2] = 5.0
+    assert stop.met(one_bad)
+    # read back from a metrics log as the recipe driver does on --resume
+    for name, log, expected in (("meets", _log(6, 0.95, 0.1), True), ("short", _log(6, 0.5, 0.1), False)):
+        path = str(tmp_path / f"{name}.csv")
+        write_csv(path, ["step", *log], [{"step": i + 1, **{k: v[i] for k, v in log.items()}} for i in range(6)])
+        assert stop.met(recipes.stage_columns(path, stop)) is expected
+
+
+def test_init_from_keeps_the_policys_team_terrain_and_overrides_and_names_what_the_flags_change(tmp_path):
+    spec = RunSpec(out=str(tmp_path / "run"), envs=4, init_from=os.path.join(POLICIES, "n4_rough"))
+    run = prepare_run(spec)  # nothing is built
+    assert run.env_kwargs["robots"] == 4 and run.env_kwargs["terrain"] == "mixed"
+    kept = run.env_kwargs["overrides"]
+    assert kept["rewards.tracking_sigma"] == "0.1" and kept["rewards.termination"] == "-100"
+    assert kept["model.sim.hinge_solref"] == "0.02,1" and run.changes == {}
+    changed = prepare_run(RunSpec(out=str(tmp_path / "run2"), envs=4, init_from=spec.init_from, terrain_levels=5,
+                                  overrides={"rewards.termination": "-50"}))
+    assert changed.env_kwargs["overrides"]["rewards.termination"] == "-50"
+    assert changed.env_kwargs["overrides"]["rewards.tracking_sigma"] == "0.1"  # untouched: kept
+    assert changed.changes == {"terrain_levels": (None, 5), "rewards.termination": ("-100", "-50")}
+    n2 = prepare_run(RunSpec(out=str(tmp_path / "run3"), envs=4, init_from=os.path.join(POLICIES, "n2_flat")))
+    assert n2.env_kwargs["overrides"]["model.sim.warmstart"] == "true" and n2.env_kwargs["robots"] == 2
+    # a per_robot policy refuses another team size, and the line says how to keep its own
+    with pytest.raises(ValueError, match=r"policy for N = 2 robots, this run has --robots 3 \(leave --robots out"):
+        prepare_run(RunSpec(out=str(tmp_path / "run4"), envs=4, init_from=os.path.join(POLICIES, "n2_flat"),
+                            robots=(3,)))
+
+
+TINY = {"network.hidden_sizes": "32,32", "network.latent_dim": "8", "network.conv_channels": "4,4",
+        "num_steps": "6", "num_minibatches": "2", "update_epochs": "2"}
+W, T = 2, 6
+
+MINI = Recipe("mini", "two stages in miniature", robots=(2,), terrain="flat", envs=W, ppo_overrides=TINY,
+              stages=(Stage("first", samples=2 * W * T),
+                      Stage("second", samples=2 * W * T, overrides={"rewards.termination": "-10"})))
+
+
+def _params(out):
+    from algos.policy_file import load_policy
+
+    import jax
+
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(load_policy(os.path.join(out, "policy")).params)]
+
+
+@pytest.mark.slow
+def test_a_recipe_runs_its_stages_and_resumes_exactly_across_a_stage_boundary(tmp_path):
+    straight = str(tmp_path / "straight")
+    state = recipes.train_recipe(MINI, straight, device="cpu", progress_bar=False, checkpoint_every=1)
+    assert state["complete"] and [s["ended_by"] for s in state["stages"]] == ["samples", "samples"]
+    assert [s["iterations"] for s in state["stages"]] == [2, 2]
+    meta = json.load(open(os.path.join(straight, "policy", "policy.json")))
+    assert meta["progress"]["recipe"]["stage"] == "second" and meta["progress"]["recipe"]["complete"]
+    assert meta["scenario"]["overrides"]["rewards.termination"] == "-10"  # the second stage's change
+    assert meta["progress"]["samples_total"] == 4 * W * T  # both stages' samples
+    # a budget spent before it starts: every call runs one iteration, so the calls stop inside
+    # the first stage, at the boundary (first done, second not begun) and inside the second
+    split = str(tmp_path / "split")
+    seen = []
+    for call in range(4):
+        state = recipes.train_recipe(MINI, split, device="cpu", progress_bar=False, checkpoint_every=1,
+                                     resume=call > 0, time_budget_s=1e-9)
+        seen.append([(s["name"], s["iterations"], s["ended_by"]) for s in state["stages"]])
+    assert seen[1] == [("first", 2, "samples")]  # stopped at the boundary
+    assert state["complete"] and seen[-1] == [("first", 2, "samples"), ("second", 2, "samples")]
+    for a, b in zip(_params(straight), _params(split)):
+        np.testing.assert_array_equal(a, b)
+    # and training moved the parameters: the second stage's policy is not the first's
+    first = [np.asarray(x) for x in _params(os.path.join(straight, "stages", "0_first"))]
+    assert any(not np.array_equal(a, b) for a, b in zip(first, _params(straight)))
+    with pytest.raises(ValueError, match="already holds a run of recipe 'mini'; add --resume"):
+        recipes.train_recipe(MINI, straight, device="cpu")
