@@ -45,7 +45,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from algos import losses
 from algos import set_networks
 from algos.networks import Networks
-from algos.ppo_config import PPOConfig, make_networks_from_config
+from algos.ppo_config import PPOConfig, check_minibatch_split, check_team_sizes, make_networks_from_config
 from algos.normalizer import NormalizerState, init_normalizer, normalize, update_normalizer
 import newtoncarry.mdp.metrics as metric_names
 from newtoncarry.joints import NUM_JOINTS

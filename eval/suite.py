@@ -62,7 +62,7 @@ class Suite:
 
     def run(self, name: str, condition_overrides: list[dict], seconds: float, command, then=None, then_at=None):
         from eval.walking import schedule
-        from eval.rollout import rollout
+        from eval.rollout import policy_env, rollout
 
         env = policy_env(self.policy, self.worlds, self.device, self.overrides(condition_overrides))
         steps = int(round(seconds * self.time_scale / env.dt))

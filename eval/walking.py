@@ -72,7 +72,7 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
     import jax.numpy as jnp
 
     from newtoncarry.env import TERMINATIONS, along_command_sq_err, speed_and_along, walking_increments
-    from eval.rollout import rollout
+    from eval.rollout import control_steps, rollout
 
     W, steps = env.num_envs, control_steps(seconds, env.dt)
     if env.cfg.random_initial_time:
