@@ -191,8 +191,8 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
 
     from algos.policy_file import PolicyFileError, load_policy
-    from eval.perf.bench import device_name, versions, write_json
-    from paper_figs.generalization import plot_heatmaps
+    from eval.provenance import command_line, device_name, versions, write_json
+    from eval.figures import plot_heatmaps
 
     try:
         policy = load_policy(args.policy)
@@ -206,7 +206,7 @@ def main(argv=None) -> dict:
     pushes = C.DISTURBANCES[:quick["disturbances"]] if quick else C.DISTURBANCES
     if quick:
         cells = [c for c in cells if c["label"] in quick["cells"]]
-    meta = {"command": "python -m eval.suite " + " ".join(sys.argv[1:] if argv is None else argv),
+    meta = {"command": command_line("eval.suite", argv),
             "policy": args.policy, "worlds": worlds, "quick": bool(quick), "time_scale": suite.time_scale,
             "device": device_name(args.device), "versions": versions()}
     run = {"tracking": lambda: tracking(suite), "disturbance": lambda: disturbance(suite, pushes),

@@ -35,11 +35,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 
 import numpy as np
 
+from eval.provenance import command_line, device_name, versions, write_json
 from newtoncarry.logging import progress_bar
 from newtoncarry.mdp.metrics import LEFT_TERRAIN, SWING_PEAK_SUM, SWINGS, TERMINATION, WALK_SUMS
 
@@ -221,12 +221,10 @@ def main(argv=None) -> dict:
                           args.seed, progress=True)
     except (PolicyFileError, ValueError) as e:
         raise SystemExit(f"eval.walking: {e}") from None
-    out = {"command": "python -m eval.walking " + " ".join(sys.argv[1:] if argv is None else argv),
+    out = {"command": command_line("eval.walking", argv),
            "policy": args.policy, "progress": policy.meta.get("progress", {}), **result}
     print(json.dumps({k: v for k, v in out.items() if k != "progress"}, indent=1))
     if args.json:
-        from eval.perf.bench import device_name, versions, write_json
-
         write_json(args.json, out | {"device": device_name(args.device), "versions": versions()})
     return out
 

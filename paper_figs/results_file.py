@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
+
+from eval.figures import save_figure  # noqa: F401 (re-exported: the figure scripts' writer)
 
 
 def read_results(argv, doc: str, name: str) -> tuple[dict, str]:
@@ -25,33 +26,6 @@ def draw_from_results(argv, doc: str, name: str, draw) -> list[str]:
     paths = draw(results, out)
     print("wrote " + ", ".join(paths))
     return paths
-
-
-def save_figure(fig, path: str, tight_layout: bool = True) -> str:
-    """Write ``fig`` as a PNG of at most 256 colours and close it (``tight_layout=False`` for a
-    figure with its own layout engine)."""
-    import io
-
-    import matplotlib.pyplot as plt
-
-    if tight_layout:
-        fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    buffer = io.BytesIO()
-    fig.savefig(buffer, dpi=110, format="png")
-    plt.close(fig)
-    write_palette_png(buffer, path)
-    return path
-
-
-def write_palette_png(source, path: str) -> None:
-    """Re-encode the PNG ``source`` (a path or file object) with a 256-colour palette: line plots
-    look the same at about a third of the bytes, which matters in a repository that carries many."""
-    from PIL import Image
-
-    with Image.open(source) as image:
-        palette = image.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
-    palette.save(path, optimize=True)
 
 
 def live_series(series: dict) -> dict:

@@ -1,4 +1,4 @@
-"""Heat maps of the scaling study from ``eval.studies.scaling``'s ``scaling.json``: per policy and
+"""Heat maps of the scaling study from ``scenarios.scaling``'s ``scaling.json``: per policy and
 terrain, survival, xy velocity RMSE and cost of transport over team size x payload mass.
 
     python -m paper_figs.scaling docs/results/scaling_set_mixed_cpu_w8/scaling.json \
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 
-from paper_figs.generalization import COST_OF_TRANSPORT, METRICS, plot_heatmaps
+from eval.figures import COST_OF_TRANSPORT, METRICS, plot_heatmaps
 from paper_figs.results_file import draw_from_results
 
 

@@ -73,7 +73,7 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
 
     from algos.policy_file import PolicyFileError, load_policy
-    from eval.studies.recipe_ab import training_tail
+    from eval.training_log import training_tail
     from newtoncarry.logging import METRICS_FILES, policy_metrics
     from newtoncarry.mdp.metrics import team_size_prefix
     from paper_figs import learning_curve

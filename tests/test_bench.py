@@ -61,7 +61,7 @@ def test_naming_the_device_initialises_warp_quietly():
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", "from eval.perf.bench import device_name; print(device_name('cpu'))"],
+    out = subprocess.run([sys.executable, "-c", "from eval.provenance import device_name; print(device_name('cpu'))"],
                          capture_output=True, text=True, check=True, env={**os.environ, "NEWTONCARRY_VERBOSE": "0"})
     assert out.stdout.startswith("cpu (")
     assert "initialized" not in out.stdout + out.stderr

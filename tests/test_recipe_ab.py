@@ -4,7 +4,8 @@ import csv
 
 import pytest
 
-from eval.studies.recipe_ab import ARMS, markdown_table, train_command, training_tail
+from eval.studies.recipe_ab import ARMS, markdown_table, train_command
+from eval.training_log import training_tail
 
 
 def test_training_tail_takes_medians_of_the_last_iterations_and_skips_gaps(tmp_path):

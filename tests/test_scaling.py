@@ -9,11 +9,13 @@ import json
 import pytest
 
 import eval.studies.scaling as scaling
+import scenarios.scaling as cli
 
 
 def test_a_one_team_size_policy_runs_at_its_n_and_declines_the_others(tiny_policy_dir, tmp_path):
-    result = scaling.main(["--policies", tiny_policy_dir, "--out", str(tmp_path), "--robots", "2", "3",
+    result = cli.main(["--policies", tiny_policy_dir, "--out", str(tmp_path), "--robots", "2", "3",
                            "--masses", "15", "--worlds", "2", "--seconds", "0.2"])
+    assert result["command"].startswith("python -m scenarios.scaling --policies ")
     (entry,) = result["policies"]
     assert entry["arch"] == "per_robot" and entry["trained_sizes"] == [2] and entry["samples_to_bar"] is None
     n2, n3 = entry["grids"]["flat"]["cells"]
@@ -30,7 +32,7 @@ def test_a_one_team_size_policy_runs_at_its_n_and_declines_the_others(tiny_polic
 
 def test_bad_team_sizes_are_one_line(tiny_policy_dir, tmp_path):
     with pytest.raises(SystemExit, match="--robots in 2..6"):
-        scaling.main(["--policies", tiny_policy_dir, "--out", str(tmp_path), "--robots", "7"])
+        cli.main(["--policies", tiny_policy_dir, "--out", str(tmp_path), "--robots", "7"])
 
 
 def test_samples_to_bar_is_the_first_window_whose_medians_clear_it(tmp_path):
@@ -67,7 +69,7 @@ def test_the_figure_script_redraws_every_policys_heat_maps_with_cost_of_transpor
         with open(path, "rb") as f:
             return struct.unpack(">I", f.read(24)[16:20])[0]
 
-    from paper_figs.generalization import plot_heatmaps
+    from eval.figures import plot_heatmaps
 
     result = json.loads(open("docs/results/scaling_set_mixed_cpu_w8/scaling.json").read())
     (two_panels,) = plot_heatmaps(result["policies"][0]["grids"]["flat"], str(tmp_path / "suite_style"))

@@ -111,7 +111,7 @@ def test_a_gait_oscillation_inside_the_band_on_average_counts_as_tracking():
 
 
 def test_a_heat_map_has_the_nominal_column_where_the_one_factor_cells_ran():
-    from paper_figs.generalization import pair_table
+    from eval.figures import pair_table
 
     grid = {"factors": {"m": [5, 15], "f": [0.3, 1.25]}, "nominal": {"m": 15, "f": 0.8, "t": "flat"},
             "cells": [{"factors": {"m": m, "f": f, "t": "flat"}, "survival": s}

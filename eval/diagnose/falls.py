@@ -17,8 +17,6 @@ episode first ends.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 
 import numpy as np
 
@@ -187,7 +185,7 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
 
     from algos.policy_file import PolicyFileError, load_policy
-    from eval.perf.bench import device_name, versions, write_json
+    from eval.provenance import command_line, device_name, versions, write_json
     from newtoncarry.scenario import parse_overrides
 
     if args.seconds <= 0:
@@ -198,7 +196,7 @@ def main(argv=None) -> dict:
         result = measure(policy, args.worlds, args.device, args.seconds, overrides, args.seed)
     except (PolicyFileError, ValueError) as e:
         raise SystemExit(f"eval.diagnose.falls: {e}") from None
-    out = {"command": "python -m eval.diagnose.falls " + " ".join(sys.argv[1:] if argv is None else argv),
+    out = {"command": command_line("eval.diagnose.falls", argv),
            "device": device_name(args.device), "versions": versions(), "policy": args.policy,
            "worlds": args.worlds, "seconds": args.seconds, "overrides": overrides, **result}
     print(human_summary(out))

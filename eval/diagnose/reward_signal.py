@@ -18,8 +18,6 @@ policy's training scenario with ``eval.walking``'s settings and the ``--set`` ch
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 
 import numpy as np
 
@@ -78,7 +76,7 @@ def main(argv=None) -> dict:
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
-    from eval.perf.bench import device_name, versions, write_json
+    from eval.provenance import command_line, device_name, versions, write_json
     from newtoncarry.env import TeamCarryEnv
     from newtoncarry.scenario import parse_overrides, scenario
 
@@ -102,7 +100,7 @@ def main(argv=None) -> dict:
         env = TeamCarryEnv(scenario(robots=args.robots, envs=args.envs, terrain=args.terrain, device=args.device))
         runs = [(f"std {std:g}", gaussian_actions(env, std), {"action_std": std}) for std in args.stds]
         setting = {"robots": args.robots, "terrain": args.terrain}
-    out = {"command": "python -m eval.diagnose.reward_signal " + " ".join(sys.argv[1:] if argv is None else argv),
+    out = {"command": command_line("eval.diagnose.reward_signal", argv),
            "device": device_name(args.device), "versions": versions(), **setting, "envs": args.envs,
            "only_positive_total": env.cfg.rewards.only_positive_total, "results": []}
     for label, act, fields in runs:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 
 import numpy as np
@@ -160,9 +159,9 @@ def main(argv=None) -> dict:
             return measure(robots, args.worlds, args.device, cap, ls, steps, args.seed)
     else:
         measure_setting, header = policy_measurer(args)
-    from eval.perf.bench import device_name, versions, write_json
+    from eval.provenance import command_line, device_name, versions, write_json
 
-    out = {"command": "python -m eval.diagnose.solver_load " + " ".join(sys.argv[1:] if argv is None else argv),
+    out = {"command": command_line("eval.diagnose.solver_load", argv),
            "device": device_name(args.device), "versions": versions(), **header, "results": []}
     for cap, ls in settings:
         out["results"].append(measure_setting(cap, ls))

@@ -246,14 +246,14 @@ def main(argv=None) -> int:
     p.add_argument("--standing", action="store_true",
                    help="only the standing team on the plane against the flat heightfield with the cell collider")
     args = p.parse_args(argv)
-    from eval.perf.bench import versions
+    from eval.provenance import command_line, versions
 
     if args.standing:
-        result = {"command": "python -m eval.diagnose.terrain_contacts " + " ".join(sys.argv[1:] if argv is None else argv),
+        result = {"command": command_line("eval.diagnose.terrain_contacts", argv),
                   "versions": versions(), **standing_heights(args.robots, args.worlds, args.steps)}
         return _write(result, args.json)
 
-    result = {"command": "python -m eval.diagnose.terrain_contacts " + " ".join(sys.argv[1:] if argv is None else argv),
+    result = {"command": command_line("eval.diagnose.terrain_contacts", argv),
               "versions": versions(), "robots": args.robots, "worlds": args.worlds, "steps": args.steps,
               "action_std": args.action_std, "surfaces": {}}
     for label in args.surfaces:

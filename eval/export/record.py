@@ -27,6 +27,7 @@ import sys
 import numpy as np
 
 from eval.export.replay import add_rollout_arguments, body_labels, open_rollout, replay
+from eval.provenance import command_line
 
 WORLD_FRAME = "world"
 TOPICS = ("/tf", "/command", "/payload/velocity", "/payload/force", "/reward", "/tracking")
@@ -134,7 +135,7 @@ def main(argv=None) -> str:
     p.add_argument("--out", default="rollout.mcap", help="MCAP file to write")
     args = p.parse_args(argv)
     policy, env, steps = open_rollout(args, "eval.export.record")
-    cli = "python -m eval.export.record " + " ".join(sys.argv[1:] if argv is None else argv)
+    cli = command_line("eval.export.record", argv)
     record(policy, env, args.out, steps, args.command, args.seed, metadata={"cli": cli})
     print(f"wrote {args.out}: {steps} steps, {len(body_labels(env))} bodies", file=sys.stderr)
     return args.out

@@ -36,12 +36,13 @@ import argparse
 import functools
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
 
 import numpy as np
+
+from eval.provenance import device_name, versions, write_json
 
 
 def _timed(fn, repeats: int, sync) -> float:
@@ -324,42 +325,6 @@ def bench_mixed(worlds, repeats, device):
     per_n = sum(bench_physics(sim(n, worlds // 2), repeats)["sec_per_control_step"] for n in (2, 6))
     padded = bench_physics(sim(6, worlds), repeats)["sec_per_control_step"]
     return {"per_team_size_models_sec": per_n, "padded_to_6_sec": padded, "padding_cost_ratio": padded / per_n}
-
-
-def versions() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": platform.python_version()}
-    dists = {"newton": "newton", "warp": "warp-lang", "mujoco": "mujoco", "mujoco_warp": "mujoco-warp",
-             "mujoco_mjx": "mujoco-mjx", "jax": "jax", "jaxlib": "jaxlib", "flax": "flax", "optax": "optax",
-             "numpy": "numpy"}
-    for name, dist in dists.items():
-        try:
-            out[name] = version(dist)
-        except PackageNotFoundError:  # e.g. unpacked onto PYTHONPATH without metadata
-            try:
-                out[name] = getattr(__import__(name), "__version__", "unknown")
-            except ImportError:
-                out[name] = "not installed"
-    return out
-
-
-def device_name(device) -> str:
-    import warp as wp
-
-    import newtoncarry.sim.warp_setup as warp_setup
-
-    warp_setup.init()  # else get_device initialises Warp with its banner before any simulation is built
-    d = wp.get_device(device)
-    return d.name if d.is_cuda else f"cpu ({platform.processor() or platform.machine()})"
-
-
-def write_json(path: str, results: dict) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(results, f, indent=2)
-    os.replace(tmp, path)
 
 
 def main(argv=None) -> dict:

@@ -2,7 +2,7 @@
 
     python -m eval.perf.graph_capture --robots 2 --worlds 256 --json PATH
 
-Issue 3 asks for the whole environment step as one CUDA graph. The environment step is a
+The question: can the whole environment step be one CUDA graph? The environment step is a
 jitted JAX program around one ``wp.jax_callable`` (``newtoncarry.sim.bridge``). With
 ``WARP_STAGED`` (the project's default) Warp captures the physics itself, so each control
 step is XLA's kernels plus one Warp graph launch, with no host sync. One graph for the
@@ -116,9 +116,8 @@ def run_variant(name: str, robots: int, worlds: int, steps: int, repeats: int, d
     def rollout(key):
         # Targets are drawn inside the loop: slices of one precomputed [steps, ...] array
         # would hand the callable a new input address every step. XLA re-records a callable
-        # whose buffers moved, and it still does so here on every step (121 of 123 body calls
-        # while capturing, docs/results/graph_capture_gpu_h100_n2_w256_fixed.json), most
-        # likely because the scan stacks the read-out itself, so each step's output lands in
+        # whose buffers moved, and it still does so here on nearly every step (the counts:
+        # docs/results/README.md, graph capture), most likely because the scan stacks the read-out itself, so each step's output lands in
         # a new slice. The environment's step is replayed instead (bench ``env_xla``).
         def body_fn(_, i):
             t = default_q + 0.3 * jax.random.normal(jax.random.fold_in(key, i), (worlds, robots, 16))
@@ -162,9 +161,9 @@ def main(argv=None) -> dict:
         print("RESULT " + json.dumps(res), flush=True)
         return res
 
-    from eval.perf.bench import device_name, versions, write_json
+    from eval.provenance import command_line, device_name, versions, write_json
 
-    out = {"command": "python -m eval.perf.graph_capture " + " ".join(sys.argv[1:] if argv is None else argv),
+    out = {"command": command_line("eval.perf.graph_capture", argv),
            "device": device_name(args.device), "versions": versions(), "robots": args.robots,
            "worlds": args.worlds, "variants": {}}
     tmp = tempfile.mkdtemp(prefix="graph_capture_")

@@ -530,7 +530,7 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
     from algos import ppo
 
     from algos.ppo_config import make_networks_from_config, validate_ppo_config
-    from eval.perf.bench import versions, write_json
+    from eval.provenance import versions, write_json
     from newtoncarry.sim.device_memory import peak_memory
     from algos.ppo_config import resolve_ppo_config as ppo_config
     from newtoncarry.scenario import parse_overrides
@@ -560,7 +560,7 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
             p.error(str(e))
         device, graph_mode = jax.devices()[0].device_kind, None
     else:
-        from eval.perf.bench import device_name
+        from eval.provenance import device_name
         from newtoncarry.env import TeamCarryEnv
         from newtoncarry.scenario import scenario
 

@@ -30,7 +30,7 @@ import re
 import subprocess
 import sys
 
-from paper_figs.results_file import save_figure
+from eval.figures import save_figure
 
 _POINT = re.compile(r"bench_n(\d+)_w(\d+)\.(?:json|err)$")
 
@@ -247,7 +247,7 @@ def main(argv=None):
                    help="a PPOConfig override for every point's ppo section (repeatable), e.g. "
                    "network.matmul_dtype=bfloat16; each point's file and table row record them")
     p.add_argument("--memory-budget-gb", type=float, default=20.0,
-                   help="the recommendation's limit on a point's peak memory (the issue's goal: 20 GB)")
+                   help="the recommendation's limit on a point's peak memory")
     args = p.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     if args.plot_only:  # the grid is what is on file unless asked for, so that only absent asked-for points fail

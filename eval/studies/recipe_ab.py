@@ -1,4 +1,4 @@
-"""Side-by-side training recipes on one card: the A/B runs behind the defaults.
+"""Side-by-side training recipes on one device: the A/B runs behind the defaults.
 
     python -m eval.studies.recipe_ab --arms recipe table3 --robots 2 --envs 2048 --budget 420 \
         --out runs/ab --export DIR [--eval-worlds 256] [--json docs/results/recipe/ab.json] \
@@ -16,7 +16,7 @@ evaluation of ``eval.walking`` (top-level commands, 30 s, on the policy's terrai
 ``--eval-set`` changes); it is written as JSON and markdown. ``--resume`` continues each arm from
 the last checkpoint in its ``--out`` folder (a second call on the same warm machine: an A/B longer
 than one call; an arm without one starts from ``--init-from``). ``--init-from ARM=POLICY`` starts that
-arm from its own policy (a line of its own continued across sessions), the others from the plain
+arm from its own policy (to continue each arm's own line), the others from the plain
 ``--init-from POLICY``. ``--from-runs DIR`` skips the
 training and builds the table from the arms' folders there (the unpacked ``.tgz`` files), for
 example to evaluate GPU-trained arms on the CPU.
@@ -33,10 +33,13 @@ import sys
 import tarfile
 import time
 
-#: name -> (EnvConfig overrides, PPOConfig overrides) relative to the defaults.
+from eval.training_log import training_tail
+
+#: name -> (EnvConfig overrides, PPOConfig overrides) relative to the defaults. What each arm's
+#: A/B found, with its numbers and files: docs/results/README.md.
 ARMS: dict[str, tuple[dict, dict]] = {
     "recipe": ({}, {}),
-    # Table III as written, with the choices main had before the recipe (curriculum from level 0,
+    # Table III as written, with the choices made before the recipe (curriculum from level 0,
     # 0.5 s air time, sums over robots, one arm/leg action scale, std 0.25, raw scan, normalized).
     "table3": ({"rewards.lin_vel_xy": 0, "rewards.lin_vel_x": 1, "rewards.lin_vel_y": 1, "rewards.ang_vel_z": 1,
                 "rewards.tracking_sigma": 1, "rewards.feet_air_time_target": 0.5,
@@ -48,44 +51,35 @@ ARMS: dict[str, tuple[dict, dict]] = {
     "sigma1": ({"rewards.tracking_sigma": 1}, {}),
     "curriculum": ({"commands.curriculum": "true"}, {}),
     "iters10": ({"model.sim.iterations": 10}, {}),
-    # a cap of 6 keeps the hinge p99 under 3 mm and makes a GPU step 0.81x, but teams fall 3.5x as
-    # often under it; trained at it, a policy learns alike (run 18: docs/throughput.md, "The settings")
+    # a lower solver cap: a faster step against more falls under it
     "iters6": ({"model.sim.iterations": 6, "model.sim.ls_iterations": 6}, {}),
-    # levers for the 10 cm cells and for N = 4 (docs/results/recipe/README.md, "Levers not tried")
+    # levers for the 10 cm cells and for N = 4
     "feet_clearance": ({"rewards.feet_clearance": -2}, {}),
     "ratio_per_robot": ({}, {"ratio_per_robot": "true"}),
-    # n4_rough runs 3-7: the entropy rose from 53 to 63 nats (the action std's geometric mean
-    # 0.55 -> 0.65) while the bar stood still, and on the cells run 7's sampled actions leave 42 % of
-    # the steps with a clipped (zero) total against 10 % for its mean (eval.diagnose.reward_signal --policy)
+    # against an entropy that rises while the walking bar stands still (eval.diagnose.reward_signal
+    # shows how often sampled actions clip the tracking reward to zero)
     "ent_coef0.0025": ({}, {"ent_coef": 0.0025}),
-    # n4_rough run 7 on the bar's cells: 0.210 of its 0.231 m/s xy RMSE is along the command (too
-    # slow); at sigma 0.25 closing that gap is worth 16 % of the tracking reward, at 0.1 it is 36 %
+    # a narrower tracking kernel pays more for closing the along-command error (a team too slow);
+    # a fall then costs little against it, hence the arm with a larger termination penalty
     "sigma0.1": ({"rewards.tracking_sigma": 0.1}, {}),
-    # the H200 A/B from run 8 (docs/results/recipe/README.md, "Run 9"): sigma 0.1 tracks 0.023 m/s
-    # better than the control but falls twice as often (base contact 0.070 against 0.031); a fall
-    # costs -1 x dt = -0.02 against a value of about 2 for staying up, so it is nearly free
     "sigma0.15": ({"rewards.tracking_sigma": 0.15}, {}),
     "sigma0.1_termination100": ({"rewards.tracking_sigma": 0.1, "rewards.termination": -100}, {}),
     # the critic on the actor's scan latents: half the update's CNN work (docs/design.md,
     # "Networks"); from a policy with its own critic CNNs the critic starts fresh
     "critic_on_actor": ({}, {"critic_scan": "actor"}),
-    # the same critic on the actor's latents, but the value loss trains the shared CNN too: run 11's
-    # critic_on_actor drifted to a slow gait, perhaps because its critic could not shape the features
+    # the same, but the value loss trains the shared CNN too, so the critic can shape the features
     "critic_shared": ({}, {"critic_scan": "shared"}),
-    # a trained actor's fresh critic trained alone first (run 17's actors unlearned without it)
+    # a trained actor's fresh critic trained alone first, so that its early values do not unlearn the actor
     "critic_warmup": ({}, {"critic_warmup_iterations": 50}),
-    # bf16 matmul inputs, float32 accumulation and parameters: the H100's update 0.371 -> 0.322 s
-    # (docs/results/profile_update_gpu_h100_n4_w2048_{plain,bf16}_counted.json); does it learn as well?
+    # bf16 matmul inputs, float32 accumulation and parameters: a faster update; does it learn as well?
     "bf16": ({}, {"matmul_dtype": "bfloat16"}),
-    # and bf16 activations in the height-scan CNNs: XLA counts 40 % fewer bytes, but the H100's update is
-    # no faster (0.327 against 0.313 s, profile_update_gpu_h100_n4_w2048_bf16_cnn.json); it learns alike (run 13)
+    # and bf16 activations in the height-scan CNNs (fewer bytes moved)
     "bf16_cnn": ({}, {"matmul_dtype": "bfloat16", "cnn_dtype": "bfloat16"}),
-    # those bf16 CNNs with banded row matmuls in place of im2col: no 9-fold patches; the H100's update
-    # 0.309 -> 0.157 s, and from n4_rough it learns as bf16 does (docs/results/recipe/README.md, run 16)
+    # those bf16 CNNs with banded row matmuls in place of im2col: no 9-fold patches in memory
     "banded": ({}, {"matmul_dtype": "bfloat16", "cnn_dtype": "bfloat16", "conv_impl": "banded"}),
-    # the hinges' CONNECT rows at MuJoCo's default time constant, 0.02 s, what every shipped policy trained
-    # with: the default 0.01 (2 dt) keeps n4_rough's hinge p99 at 2.5-2.6 mm against 6.7-7.3 (run 13's arm
-    # `hinge_stiff` trained with 0.01 before it was the default)
+    # (critic_shared, bf16, bf16_cnn and banded are today's defaults: from scratch they train as "recipe")
+    # the hinges' CONNECT rows at MuJoCo's default time constant, 0.02 s, against the default 0.01
+    # (2 dt), which keeps the hinge error lower
     "hinge_mujoco": ({"model.sim.hinge_solref": "0.02,1"}, {}),
 }
 
@@ -154,30 +148,6 @@ def pack(arm: str, run_dir: str, export: str) -> None:
             if os.path.exists(path):
                 tar.add(path, arcname=os.path.join(arm, name))
     os.replace(tmp, os.path.join(export, f"{arm}.tgz"))
-
-
-def training_tail(metrics_csv: str, tail: int, prefix: str = "") -> dict:
-    """Median of the walking metrics (and episode length, entropy, throughput) over the last
-    ``tail`` logged iterations, with the iteration and sample counts reached. ``prefix``: one
-    team size's own walking, episode and entropy columns of a mixed-size run
-    (``newtoncarry.mdp.metrics.team_size_prefix``); the throughput stays pooled."""
-    import numpy as np
-
-    from newtoncarry.mdp.metrics import WALKING_METRICS
-    from newtoncarry.logging import read_columns
-
-    keys = (*(prefix + k for k in (*WALKING_METRICS, "episode/length_s@done", "train/entropy")),
-            "perf/samples_per_s", "perf/rollout_time_s", "perf/update_time_s", "perf/peak_memory_gb")
-    cols = read_columns(metrics_csv, ["step", "perf/total_samples", *keys])
-    if not cols["step"]:
-        return {}
-
-    def median(key):  # the median: one world's solver blow-up can put an iteration's mean at 10^9 m/s
-        values = np.asarray(cols[key][-tail:])
-        return float(np.nanmedian(values)) if np.isfinite(values).any() else float("nan")
-
-    return {"iterations": int(cols["step"][-1]), "samples": cols["perf/total_samples"][-1],
-            **{k: median(k) for k in keys}}
 
 
 def init_from_of(items: list[str], arms: list[str]) -> dict:
@@ -297,8 +267,8 @@ def main(argv=None) -> dict:
     p.add_argument("--envs", type=int, default=2048)
     p.add_argument("--budget", type=float, default=420.0, help="[s] training time of each arm")
     p.add_argument("--parallel", type=int, default=None, metavar="K",
-                   help="train at most K arms at once (default: all; four N = 4 arms of 2048 worlds do not "
-                        "fit on one 80 GB H100; the call then takes ceil(arms / K) budgets)")
+                   help="train at most K arms at once (default: all, which may not fit in the device's memory; "
+                        "the call then takes ceil(arms / K) budgets)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--init-from", action="append", default=[], metavar="[ARM=]POLICY",
@@ -338,10 +308,9 @@ def main(argv=None) -> dict:
     run_dirs = {arm: os.path.join(args.from_runs or args.out, arm) for arm in args.arms}
     returncodes = {arm: None for arm in args.arms} if args.from_runs else train_arms(args, run_dirs, export)
     rows = [arm_row(arm, run_dirs[arm], returncodes[arm], args) for arm in args.arms]
-    result = {"command": "python -m eval.studies.recipe_ab " + " ".join(sys.argv[1:] if argv is None else argv),
-              "arms": rows}
-    from eval.perf.bench import device_name, versions, write_json
+    from eval.provenance import command_line, device_name, versions, write_json
 
+    result = {"command": command_line("eval.studies.recipe_ab", argv), "arms": rows}
     result.update(device=device_name(args.device), versions=versions())
     if args.training_device:
         result["training_device"] = args.training_device

@@ -1,11 +1,8 @@
-"""The scaling study: each policy over team sizes x payload masses (x terrains).
-
-    python -m eval.studies.scaling --policies policies/set_mixed policies/n2_flat --out DIR
-        [--robots 2 3 4 5 6] [--masses 5 15 30 45] [--terrains flat rough] [--worlds 32]
-        [--seconds 30] [--device cuda:0]
+"""The scaling study: each policy over team sizes x payload masses (x terrains). Its command
+line is ``scenarios.scaling``.
 
 Every cell is one ``eval.suite`` grid cell (``cell_result``: the team walks at a fixed 0.5 m/s
-forward for ``--seconds`` from rest; survival, xy velocity RMSE and a motionless team's, hinge
+forward for ``seconds`` from rest; survival, xy velocity RMSE and a motionless team's, hinge
 error, tilt, cost of transport), with the team size as one more ``EnvConfig`` override
 (``model.team.num_robots``). A policy built for one N (the paper's network) runs only at its
 own N; the other cells say so. Sizes a policy did not train on are marked held out.
@@ -15,17 +12,14 @@ Per policy it also reports the samples its training took to reach the walking ba
 each decentralized policy the cost of decentralization: its xy RMSE and survival in every cell
 against the best centralized policy's in the same cell (``decentralization_cost``).
 
-Writes ``scaling.json``, ``summary.md`` and per policy and terrain a heat map of survival, xy
-RMSE and cost of transport over N x payload mass (``paper_figs.scaling``, which redraws them from
-``scaling.json``: ``<policy>_<terrain>/heatmap_robots_x_payload_mass_kg.png``).
+:func:`write_results` writes ``scaling.json`` and ``summary.md``; the heat maps are drawn from
+``scaling.json`` by ``paper_figs.scaling``.
 """
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import os
-import sys
 
 import numpy as np
 
@@ -161,41 +155,11 @@ def summary_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--policies", nargs="+", required=True)
-    p.add_argument("--out", required=True)
-    p.add_argument("--robots", type=int, nargs="+", default=[2, 3, 4, 5, 6])
-    p.add_argument("--masses", type=float, nargs="+", default=[5.0, 15.0, 30.0, 45.0])
-    p.add_argument("--terrains", nargs="+", default=["flat"], choices=list(C.GRID_FACTORS["terrain"]))
-    p.add_argument("--worlds", type=int, default=32)
-    p.add_argument("--seconds", type=float, default=30.0)
-    p.add_argument("--device", default=None)
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    from algos.policy_file import MAX_ROBOTS, MIN_ROBOTS, PolicyFileError
-    from eval.perf.bench import device_name, versions, write_json
-    from paper_figs.scaling import plot_scaling
+def write_results(result: dict, out_dir: str) -> None:
+    """``scaling.json`` and ``summary.md`` of a study's result in ``out_dir``."""
+    from eval.provenance import write_json
 
-    bad = [n for n in args.robots if not MIN_ROBOTS <= n <= MAX_ROBOTS] + [m for m in args.masses if m <= 0]
-    if bad or args.worlds < 1 or args.seconds <= 0:
-        raise SystemExit(f"eval.studies.scaling: --robots in {MIN_ROBOTS}..{MAX_ROBOTS}, --masses, --worlds and "
-                         f"--seconds positive (got {bad or [args.worlds, args.seconds]})")
-    try:
-        result = study(args.policies, args.robots, args.masses, args.terrains, args.worlds, args.seconds,
-                       args.device, args.seed)
-    except (PolicyFileError, ValueError) as e:
-        raise SystemExit(f"eval.studies.scaling: {e}") from None
-    result = {"command": "python -m eval.studies.scaling " + " ".join(sys.argv[1:] if argv is None else argv),
-              "device": device_name(args.device), "versions": versions(), **result}
-    os.makedirs(args.out, exist_ok=True)
-    write_json(os.path.join(args.out, "scaling.json"), result)
-    with open(os.path.join(args.out, "summary.md"), "w") as f:
+    os.makedirs(out_dir, exist_ok=True)
+    write_json(os.path.join(out_dir, "scaling.json"), result)
+    with open(os.path.join(out_dir, "summary.md"), "w") as f:
         f.write(summary_markdown(result))
-    plot_scaling(result, args.out)
-    print(f"wrote {args.out}: scaling.json, summary.md, heat maps", file=sys.stderr)
-    return result
-
-
-if __name__ == "__main__":
-    main()
