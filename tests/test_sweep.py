@@ -114,7 +114,7 @@ def test_budget_that_nothing_fits_and_unreported_memory_say_so(tmp_path):
 
 
 def test_physics_only_sweep_still_plots_without_a_table(tmp_path):
-    committed = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "eval", "results",
+    committed = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "results",
                              "sweep_h100")
     files = glob.glob(os.path.join(committed, "bench_n*_w*.json"))
     assert len(files) == 9

@@ -124,7 +124,7 @@ def check_arms(args) -> None:
             check_init_policy(load_policy(path), [args.robots])
         except PolicyFileError as e:
             raise SystemExit(f"eval.studies.recipe_ab: --init-from: {e}") from None
-        except SystemExit as e:
+        except ValueError as e:  # the message names --init-from
             raise SystemExit(f"eval.studies.recipe_ab: {e}") from None
     common_env = parse_overrides(args.overrides)
     common_ppo = parse_overrides(args.ppo_overrides, "--ppo-set")
