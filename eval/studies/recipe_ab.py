@@ -14,8 +14,8 @@ gives each arm's walking metrics over its last ``--tail`` training iterations (s
 policy, training commands) and, unless ``--eval-worlds 0``, the deterministic
 evaluation of ``eval.walking`` (top-level commands, 30 s, on the policy's terrain with the
 ``--eval-set`` changes); it is written as JSON and markdown. ``--resume`` continues each arm from
-the last checkpoint in its ``--out`` folder (a second call on the same warm machine: an A/B longer
-than one call; an arm without one starts from ``--init-from``). ``--init-from ARM=POLICY`` starts that
+the last checkpoint in its ``--out`` folder (an A/B longer than one process may run; an arm
+without one starts from ``--init-from``). ``--init-from ARM=POLICY`` starts that
 arm from its own policy (to continue each arm's own line), the others from the plain
 ``--init-from POLICY``. ``--from-runs DIR`` skips the
 training and builds the table from the arms' folders there (the unpacked ``.tgz`` files), for
@@ -36,7 +36,8 @@ import time
 from eval.training_log import training_tail
 
 #: name -> (EnvConfig overrides, PPOConfig overrides) relative to the defaults. What each arm's
-#: A/B found, with its numbers and files: docs/results/README.md.
+#: A/B found, with its numbers and files: docs/results/README.md. ``critic_shared``, ``bf16``,
+#: ``bf16_cnn`` and ``banded`` are today's defaults: from scratch they train as ``recipe`` does.
 ARMS: dict[str, tuple[dict, dict]] = {
     "recipe": ({}, {}),
     # Table III as written, with the choices made before the recipe (curriculum from level 0,
@@ -51,7 +52,7 @@ ARMS: dict[str, tuple[dict, dict]] = {
     "sigma1": ({"rewards.tracking_sigma": 1}, {}),
     "curriculum": ({"commands.curriculum": "true"}, {}),
     "iters10": ({"model.sim.iterations": 10}, {}),
-    # a lower solver cap: a faster step against more falls under it
+    # a lower solver cap: a faster step against more falls under it (docs/throughput.md, "The settings")
     "iters6": ({"model.sim.iterations": 6, "model.sim.ls_iterations": 6}, {}),
     # levers for the 10 cm cells and for N = 4
     "feet_clearance": ({"rewards.feet_clearance": -2}, {}),
@@ -77,7 +78,6 @@ ARMS: dict[str, tuple[dict, dict]] = {
     "bf16_cnn": ({}, {"matmul_dtype": "bfloat16", "cnn_dtype": "bfloat16"}),
     # those bf16 CNNs with banded row matmuls in place of im2col: no 9-fold patches in memory
     "banded": ({}, {"matmul_dtype": "bfloat16", "cnn_dtype": "bfloat16", "conv_impl": "banded"}),
-    # (critic_shared, bf16, bf16_cnn and banded are today's defaults: from scratch they train as "recipe")
     # the hinges' CONNECT rows at MuJoCo's default time constant, 0.02 s, against the default 0.01
     # (2 dt), which keeps the hinge error lower
     "hinge_mujoco": ({"model.sim.hinge_solref": "0.02,1"}, {}),
