@@ -11,7 +11,7 @@ import os
 from paper_figs.results_file import draw_from_results, live_series, save_figure
 
 
-def plot_push(run: dict, path: str) -> str:
+def plot_push(run: dict, path: str, policy: str = "") -> str:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -33,12 +33,14 @@ def plot_push(run: dict, path: str) -> str:
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
     push = ", ".join(f"{v:.2f}" for v in run["push_velocity_mps"])
-    fig.suptitle(f"{run['name']}: push ({push}) m/s at {run['push_at_s']:.1f} s", fontsize=10)
+    fig.suptitle(f"{policy + ': ' if policy else ''}{run['name']}: push ({push}) m/s at {run['push_at_s']:.1f} s",
+                 fontsize=10)
     return save_figure(fig, path)
 
 
 def plot_pushes(results: dict, out_dir: str) -> list[str]:
-    return [plot_push(r, os.path.join(out_dir, f"fig7_8_{r['name']}.png")) for r in results["runs"]]
+    return [plot_push(r, os.path.join(out_dir, f"fig7_8_{r['name']}.png"), results.get("policy", ""))
+            for r in results["runs"]]
 
 
 def main(argv=None) -> list[str]:

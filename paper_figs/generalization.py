@@ -43,7 +43,9 @@ def pair_table(grid: dict, a: str, b: str, metric: str):
     return va, vb, table
 
 
-def plot_heatmaps(grid: dict, out_dir: str, metrics: tuple = METRICS) -> list[str]:
+def plot_heatmaps(grid: dict, out_dir: str, metrics: tuple = METRICS, title: str | None = None) -> list[str]:
+    """One figure of ``metrics`` panels per factor pair; ``title`` (default: the grid's policy)
+    names what it shows."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -54,16 +56,18 @@ def plot_heatmaps(grid: dict, out_dir: str, metrics: tuple = METRICS) -> list[st
     paths = []
     for a, b in grid["pairs"]:
         fig, axes = plt.subplots(1, len(metrics), figsize=(5.5 * len(metrics), 4))
-        for ax, (metric, title, cmap, limits) in zip(np.atleast_1d(axes), metrics):
+        for ax, (metric, heading, cmap, limits) in zip(np.atleast_1d(axes), metrics):
             va, vb, table = pair_table(grid, a, b, metric)
             vmin, vmax = limits if limits else (None, None)
             image = ax.imshow(table, cmap=cmap, vmin=vmin, vmax=vmax, origin="lower", aspect="auto")
             ax.set(xticks=range(len(vb)), xticklabels=[str(v) for v in vb], yticks=range(len(va)),
-                   yticklabels=[str(v) for v in va], xlabel=b, ylabel=a, title=title)
+                   yticklabels=[str(v) for v in va], xlabel=b, ylabel=a, title=heading)
             for i, j in np.ndindex(table.shape):
                 ax.text(j, i, "-" if np.isnan(table[i, j]) else f"{table[i, j]:.2f}", ha="center", va="center",
                         fontsize=8, path_effects=[withStroke(linewidth=2, foreground="w")])  # legible on dark cells
             fig.colorbar(image, ax=ax)
+        if title or grid.get("policy"):
+            fig.suptitle(title or grid["policy"], fontsize=10)
         paths.append(save_figure(fig, os.path.join(out_dir, f"heatmap_{a}_x_{b}.png")))
     return paths
 

@@ -16,13 +16,16 @@ from paper_figs.generalization import COST_OF_TRANSPORT, METRICS, plot_heatmaps
 from paper_figs.results_file import draw_from_results
 
 
+def plot_entry(entry: dict, out_dir: str) -> list[str]:
+    """The heat maps of one policy's entry of ``scaling.json``, one per terrain."""
+    name = os.path.basename(os.path.normpath(entry["policy"]))
+    return [path for terrain, grid in entry["grids"].items()
+            for path in plot_heatmaps(grid, os.path.join(out_dir, f"{name}_{terrain}"), METRICS + (COST_OF_TRANSPORT,),
+                                      title=f"{entry['policy']} on {terrain} ground")]
+
+
 def plot_scaling(result: dict, out_dir: str) -> list[str]:
-    paths = []
-    for entry in result["policies"]:
-        name = os.path.basename(os.path.normpath(entry["policy"]))
-        for terrain, grid in entry["grids"].items():
-            paths += plot_heatmaps(grid, os.path.join(out_dir, f"{name}_{terrain}"), METRICS + (COST_OF_TRANSPORT,))
-    return paths
+    return [path for entry in result["policies"] for path in plot_entry(entry, out_dir)]
 
 
 def main(argv=None) -> list[str]:

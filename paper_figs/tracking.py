@@ -39,7 +39,8 @@ def plot_tracking(result: dict, path: str) -> str:
         a.grid(alpha=0.3)
     ended = [x for x, ok in zip(t, s["live"]) if not ok]
     note = f", first episode ended at {ended[0]:.1f} s" if ended else ""
-    fig.suptitle(f"payload velocity tracking (world {s['world']}{note})", fontsize=10)
+    policy = f"{result['policy']}: " if result.get("policy") else ""
+    fig.suptitle(f"{policy}payload velocity tracking (world {s['world']}{note})", fontsize=10)
     return save_figure(fig, path)
 
 

@@ -68,7 +68,7 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("source", help="a policy folder (policy.json, policy.msgpack, metrics.csv)")
     p.add_argument("dest", help="where to keep it, e.g. policies/training/<name>")
-    p.add_argument("--title", default=None, help="the learning curve's title (default: dest)")
+    p.add_argument("--title", default=None, help="the learning curve's title (default: the policy, its samples and runs)")
     p.add_argument("--tail", type=int, default=20, help="last iterations whose medians are printed")
     args = p.parse_args(argv)
 
@@ -96,8 +96,8 @@ def main(argv=None) -> dict:
         shutil.copyfile(os.path.join(args.source, SCENARIO_FILE), os.path.join(args.dest, SCENARIO_FILE))
     else:
         save_scenario(args.dest, **scenario_arguments(policy))
-    learning_curve.main([kept, "--out", os.path.join(args.dest, "learning_curve.png"),
-                         "--title", args.title or args.dest])
+    learning_curve.main([args.dest, "--out", os.path.join(args.dest, "learning_curve.png"),
+                         *(["--title", args.title] if args.title else [])])  # the whole history, its runs marked
     sizes = policy.team_sizes
     prefixes = {"all sizes": ""} | ({f"N = {n}": team_size_prefix(n) for n in sizes} if len(sizes) > 1 else {})
     tails = {label: training_tail(kept, args.tail, prefix) for label, prefix in prefixes.items()}
