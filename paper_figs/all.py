@@ -1,6 +1,7 @@
 """Every figure of the shipped policies from their committed files (no simulation, no GPU).
 
     python -m paper_figs.all [--results docs/results] [--policies policies] [--out paper_figs/out]
+    python -m paper_figs.all --results docs/results/suite_n4_rough   # that suite's policy only
 
 For each policy folder under ``--policies`` (a folder with a ``policy.json``), Figs. 4 and 6, its
 learning curve over its whole training history (``paper_figs.learning_curve``); for each result
@@ -148,11 +149,13 @@ def figure_inputs(results: list[str], policies: list[str]) -> tuple[list[Figure]
 
 def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(prog="python -m paper_figs.all", description=__doc__.split("\n\n")[0])
-    p.add_argument("--results", nargs="+", default=["docs/results"], help="folders searched for result files")
-    p.add_argument("--policies", nargs="+", default=["policies"], help="policy folders, or folders holding them")
+    p.add_argument("--results", nargs="+", help="folders searched for result files (default: docs/results)")
+    p.add_argument("--policies", nargs="+", help="policy folders, or folders holding them, drawn with or without "
+                   "results (default: policies, or with --results only the policies its files name)")
     p.add_argument("--out", default="paper_figs/out")
     args = p.parse_args(argv)
-    figures, skipped = figure_inputs(args.results, args.policies)
+    policies = args.policies if args.policies is not None else [] if args.results else ["policies"]
+    figures, skipped = figure_inputs(args.results or ["docs/results"], policies)
     drawn = []
     for figure in figures:
         wrote = figure.draw(os.path.join(args.out, figure.folder))

@@ -71,12 +71,12 @@ def test_paper_figs_all_draws_every_figure_from_the_suite_files(quick_suite, tmp
     from paper_figs import all as all_figs
 
     out = tmp_path / "figs"
-    all_figs.main(["--results", str(quick_suite), "--metrics", str(tmp_path / "no_metrics.csv"), "--out", str(out)])
-    assert "skipped paper_figs.learning_curve" in capsys.readouterr().out  # one line for the missing input
-    pngs = sorted(p.name for p in out.glob("*.png"))
-    assert pngs == ["fig5_tracking.png", "fig7_8_push_horizontal_2.8_45deg.png",
-                    "heatmap_payload_mass_kg_x_friction.png"]
-    assert all((out / p).stat().st_size > 1000 for p in pngs)
+    all_figs.main(["--results", str(quick_suite), "--out", str(out)])  # the figures of the policy its files name
+    assert "skipped Figs. 4, 6 of" in capsys.readouterr().out  # one line: the tiny policy has no training log
+    pngs = sorted(out.rglob("*.png"))  # under OUT/<policy>/<results folder>/
+    assert [p.name for p in pngs] == ["fig5_tracking.png", "fig7_8_push_horizontal_2.8_45deg.png",
+                                      "heatmap_payload_mass_kg_x_friction.png"]
+    assert all(p.stat().st_size > 1000 for p in pngs)
 
 
 def test_settling_counts_only_the_worlds_own_episode():
