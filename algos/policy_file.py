@@ -195,8 +195,8 @@ def init_from(train_state: ppo.TrainState, policy: Policy, config: PPOConfig,
     if other_critic and not actor_only:
         warnings.warn(f"--init-from: the critic starts fresh (critic_scan {policy.config.network.critic_scan!r} "
                       f"-> {config.network.critic_scan!r}); the actor and normalizer are {policy.directory}'s. "
-                      "A fresh critic unlearned a trained actor's walking in run 17 "
-                      "(docs/results/recipe/README.md): to continue a trained policy, keep its critic_scan")
+                      "A fresh critic can unlearn a trained actor's walking (docs/results/README.md): "
+                      "to continue a trained policy, keep its critic_scan")
     try:
         _check_shapes(train_state.params, params)
         if jax.tree.structure(train_state.params) != jax.tree.structure(params):

@@ -1,23 +1,18 @@
-"""Centralized PPO (rsl_rl semantics, PureJaxRL structure).
+"""Centralized PPO (rsl_rl semantics, PureJaxRL structure): the train state, the policy, the loss
+and the update.
 
-One iteration = ``rollout`` (``lax.scan`` over ``num_steps`` env steps, all envs batched) followed
-by ``update`` (``update_epochs`` x ``num_minibatches`` Adam steps, ``lax.scan`` over both). Both
-are pure functions of explicit state and are meant to be ``jax.jit``-ed once.
+One iteration = ``rollout.make_rollout`` (``lax.scan`` over ``num_steps`` env steps, all envs
+batched) followed by ``make_update`` (``update_epochs`` x ``num_minibatches`` Adam steps,
+``lax.scan`` over both). Both are pure functions of explicit state, ``jax.jit``-ed once.
 
 Observation normalization timing: the rollout normalizes with the statistics in
 ``train_state.normalizer``; the update computes its losses with the *same* statistics (so the
 stored log-probs / values belong to the policy being evaluated) and only at its end folds the
 rollout's raw observations into the statistics for the next iteration.
 
-Data-parallel mode (``make_update(..., axis_name="data")`` + ``shard_update``): the batch is
-sharded along the env axis, parameters/optimizer/normalizer/LR are replicated. Each device
-computes GAE and normalizer statistics for its envs, then all-gathers the flat batch so that
-every device can apply the *same* global permutation and take its 1/G slice of every minibatch.
-Gradients, KL and loss metrics are ``pmean``-ed, normalizer statistics ``psum``-combined, and
-advantages normalized with global moments, so G devices compute the same update as one device
-on the full batch (up to float reduction order). After the all-gather every device holds the
-whole rollout batch (as a single device would); the forward/backward work is split G ways.
-``shard_map`` runs with ``check_vma=False`` (see ``shard_update``).
+Data-parallel mode: ``make_update(..., axis_name="data")`` under ``sharding.shard_update``
+(the batch sharded along the env axis, all-gathered so that every device takes its 1/G slice of
+the same global minibatches; gradients and statistics averaged across devices).
 
 Mixed-size training (set and decentralized archs only, ``check_team_sizes``): ``update`` also
 takes ``{N: Transition [T, W_N, ...]}``, one rollout per team size with no padding. Each size is
@@ -30,22 +25,19 @@ size; the normalizer folds in every size (its per-robot statistics fit any N). S
 
 from __future__ import annotations
 
-import dataclasses
-import math
+import functools
 from typing import Any, Callable, Mapping, Optional
 
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from jax import lax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from algos import losses
 from algos import set_networks
 from algos.networks import Networks
-from algos.ppo_config import PPOConfig, check_minibatch_split, check_team_sizes, make_networks_from_config
+from algos.ppo_config import PPOConfig, check_minibatch_split, check_team_sizes
 from algos.normalizer import NormalizerState, init_normalizer, normalize, update_normalizer
 import newtoncarry.mdp.metrics as metric_names
 from newtoncarry.joints import NUM_JOINTS
@@ -175,107 +167,6 @@ def make_policy(
         return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
 
     return policy
-
-
-def sample_action(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``(action, log_prob)`` of one draw from the diagonal Gaussian; ``log_std`` as ``mean``'s shape."""
-    # a = μ + σ ε, ε ~ N(0, I); the env is responsible for clipping/scaling actions.
-    action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
-    return action, losses.gaussian_log_prob(action, mean, log_std)
-
-
-def _info_step_metrics(info: Mapping[str, Any], done: jax.Array, num_envs: int) -> dict:
-    """Per-step reductions of ``info`` (all scalars):
-
-    - ``mean``: mean over envs of every ``[W]`` float entry (``final_obs`` excluded; entries of
-      other shapes are ignored), plus every ``info["log"]`` scalar as given;
-    - ``done_sum``: for ``episode/*`` ``[W]`` entries (per-episode values valid only where
-      done) the sum over the envs that are done at this step.
-    """
-    done_f = done.astype(jnp.float32)
-    means, done_sums = {}, {}
-    for k, v in info.items():
-        if k in (metric_names.FINAL_OBS, metric_names.LOG) or not isinstance(v, jax.Array):
-            continue
-        if v.shape == (num_envs,) and jnp.issubdtype(v.dtype, jnp.floating):
-            means[k] = jnp.mean(v)
-            if k.startswith(metric_names.EPISODE):
-                done_sums[k] = jnp.sum(v * done_f)
-    for k, v in info.get(metric_names.LOG, {}).items():
-        means[k] = jnp.asarray(v, jnp.float32)
-    return {"mean": means, "done_sum": done_sums}
-
-
-def _reduce_rollout_metrics(m: dict, done_count: jax.Array) -> dict:
-    """``m`` leaves are ``[T]`` per-step values; ``done_count`` ``[T]`` done envs per step.
-
-    Means are averaged over T; done sums become the mean over all episodes that finished in the
-    rollout, logged as ``<key>@done`` (NaN if none finished)."""
-    n_done = jnp.sum(done_count)
-    out = {k: jnp.mean(v) for k, v in m["mean"].items()}
-    for k, v in m["done_sum"].items():
-        out[k + metric_names.DONE] = jnp.where(n_done > 0, jnp.sum(v) / jnp.maximum(n_done, 1.0), jnp.nan)
-    return out
-
-
-def make_rollout(env, config: PPOConfig, networks: Networks) -> Callable:
-    """Build ``rollout(train_state, env_state, obs) -> (train_state, env_state, obs, batch, metrics)``.
-
-    ``batch`` is a ``Transition`` ``[T, W, ...]``; ``metrics`` a dict of scalars. Only
-    ``train_state.key`` changes. ``env.step`` is called inside a single ``lax.scan`` (no vmap).
-    """
-    num_envs, num_steps = env.num_envs, config.num_steps
-
-    def rollout(ts: TrainState, env_state, obs):
-        def step(carry, _):
-            key, env_state, obs = carry
-            key, action_key = jax.random.split(key)
-            net_obs = network_inputs(config, networks, ts.normalizer, obs)
-            mean, log_std = networks.actor(ts.params, net_obs)
-            value = networks.critic(ts.params, net_obs)
-            log_std = jnp.broadcast_to(log_std, mean.shape)
-            action, log_prob = sample_action(action_key, mean, log_std)
-            env_state, next_obs, reward, terminated, truncated, info = env.step(env_state, action)
-            # V of the pre-reset observation: exact bootstrap on time-outs (GAE uses it).
-            next_value = networks.critic(
-                ts.params, network_inputs(config, networks, ts.normalizer, info[metric_names.FINAL_OBS])
-            )
-            transition = Transition(
-                obs=networks.select_obs(obs),
-                action=action,
-                log_prob=log_prob,
-                value=value,
-                reward=reward.astype(jnp.float32),
-                terminated=terminated,
-                truncated=truncated,
-                next_value=next_value,
-                action_mean=mean,
-                action_log_std=log_std,
-            )
-            done = jnp.logical_or(terminated, truncated)
-            step_metrics = _info_step_metrics(info, done, num_envs)
-            step_metrics["mean"].update(
-                {
-                    "rollout/reward_mean": jnp.mean(reward),
-                    "rollout/terminated_frac": jnp.mean(terminated.astype(jnp.float32)),
-                    "rollout/truncated_frac": jnp.mean(truncated.astype(jnp.float32)),
-                }
-            )
-            done_count = jnp.sum(done.astype(jnp.float32))
-            return (key, env_state, next_obs), (transition, step_metrics, done_count)
-
-        (key, env_state, obs), (batch, step_metrics, done_count) = lax.scan(
-            step, (ts.key, env_state, obs), None, length=num_steps
-        )
-        metrics = _reduce_rollout_metrics(step_metrics, done_count)
-        # Renewal estimate of the mean episode length: env-steps per finished episode.
-        n_done = jnp.sum(done_count)
-        metrics["rollout/episode_length_est"] = jnp.where(
-            n_done > 0, num_steps * num_envs / jnp.maximum(n_done, 1.0), jnp.nan
-        )
-        return ts.replace(key=key), env_state, obs, batch, metrics
-
-    return rollout
 
 
 def _rollout_value_stats(advantages, returns, values, axis_name) -> dict:
@@ -457,97 +348,38 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
     Metrics are pooled, plus each size's under ``metrics.team_size_prefix(N)``.
 
     With ``axis_name`` the function must run under ``shard_map`` with ``batch`` sharded along W
-    (see ``shard_update``); ``W`` is then the per-device env count.
+    (see ``sharding.shard_update``); ``W`` is then the per-device env count.
 
     ``config.gradient_chunks`` K > 1 takes each minibatch's gradient (a device's share of it) in
     K chunks, after its advantages are normalized (``make_minibatch_grad``).
     """
     tx = make_optimizer(config)
-    num_mb, num_chunks = config.num_minibatches, config.gradient_chunks
-    minibatch_grad = make_minibatch_grad(config, networks)
+    minibatch_step = make_minibatch_step(config, networks, tx, axis_name)
 
     def update(ts: TrainState, batch):
         batches = batch if isinstance(batch, dict) else {None: batch}
         check_team_sizes(config, batches)
         samples = {n: gae_samples(config, b) for n, b in batches.items()}
         value_stats = _value_stats(samples, batches, axis_name)
-        if axis_name is None:
-            num_devices, device = 1, 0
-        else:
-            num_devices, device = lax.axis_size(axis_name), lax.axis_index(axis_name)
-            # [T, W/G, ...] -> [T, W, ...] in global env order on every device, so that all
-            # devices can index the same global permutation.
-            samples = jax.tree.map(lambda x: lax.all_gather(x, axis_name, axis=1, tiled=True), samples)
-        num_samples = {n: s.ret.size for n, s in samples.items()}
-        for n, count in num_samples.items():
-            check_minibatch_split(count, num_mb, num_devices, f"T*W={count}{'' if n is None else f' (team size {n})'}",
-                                  num_chunks)
-
+        samples, num_devices, device = _all_devices_samples(samples, axis_name)
+        num_samples = _checked_sample_counts(config, samples, num_devices)
         warming_up = ts.iteration < config.critic_warmup_iterations
-        opt_state = ts.opt_state
-        if config.critic_warmup_iterations:
-            # the actor's first steps after the warm-up from a fresh Adam: its moments are zero while
-            # the step count is not, so bias correction would make those steps several times too large
-            restart = ts.iteration == config.critic_warmup_iterations
-            opt_state = jax.tree.map(lambda fresh, kept: jnp.where(restart, fresh, kept), tx.init(ts.params), opt_state)
-
-        def minibatch_step(carry, idx):
-            params, opt_state, lr = carry
-            minibatches, advantages = {}, {}
-            for n, s in samples.items():
-                # Sample i is (t, w) = (i % T, i // T); gather in place, no flattened copy.
-                num_steps = s.ret.shape[0]
-                minibatches[n] = jax.tree.map(lambda x: x[idx[n] % num_steps, idx[n] // num_steps], s)
-                adv = minibatches[n].advantage
-                # Per size: team returns differ in scale between team sizes, pooled moments would
-                # shift gradient weight to the size with the wider spread beyond its sample share.
-                advantages[n] = losses.normalize_advantages(adv, axis_name) if config.normalize_advantage else adv
-            (_, (aux, aux_by_size)), grads = minibatch_grad(params, ts.normalizer, minibatches, advantages)
-            if axis_name is not None:
-                # Equal shard sizes: mean of per-device mean-loss gradients = full-minibatch gradient.
-                grads = lax.pmean(grads, axis_name)
-                aux, aux_by_size = lax.pmean((aux, aux_by_size), axis_name)
-            # warm-up: the critic alone (Adam, from zero moments, does not move a zero gradient)
-            if config.critic_warmup_iterations:
-                grads = {**grads, "actor": jax.tree.map(lambda g: jnp.where(warming_up, jnp.zeros_like(g), g),
-                                                        grads["actor"])}
-            aux["grad_norm"] = optax.tree.norm(grads)
-            # rsl_rl order: adapt the LR from this minibatch's KL, then step with the new LR.
-            adapted = adapt_learning_rate(
-                lr, aux["kl"], config.desired_kl, config.lr_factor, config.lr_min, config.lr_max
-            )
-            lr = jnp.where(warming_up, lr, adapted) if config.critic_warmup_iterations else adapted
-            opt_state = _set_learning_rate(opt_state, lr)
-            updates, opt_state = tx.update(grads, opt_state, params)
-            params = optax.apply_updates(params, updates)
-            return (params, opt_state, lr), (aux, aux_by_size)
+        opt_state = _opt_state_after_warmup(config, tx, ts)
+        step = functools.partial(minibatch_step, samples, ts.normalizer, warming_up)
 
         def epoch(carry, epoch_key):
-            keys = jax.random.split(epoch_key, len(samples)) if len(samples) > 1 else [epoch_key]
-            idx = {n: _minibatch_indices(k, num_samples[n], num_mb, num_devices, device)
-                   for n, k in zip(samples, keys)}
-            return lax.scan(minibatch_step, carry, idx)
+            return lax.scan(step, carry, _epoch_indices(config, epoch_key, num_samples, num_devices, device))
 
         key, perm_key = jax.random.split(ts.key)
         (params, opt_state, lr), (aux, aux_by_size) = lax.scan(
             epoch, (ts.params, opt_state, ts.lr), jax.random.split(perm_key, config.update_epochs)
         )
-        metrics = {f"train/{k}": jnp.mean(v) for k, v in aux.items()}
-        for n, size_aux in aux_by_size.items():
-            metrics.update({f"{metric_names.team_size_prefix(n)}train/{k}": jnp.mean(v) for k, v in size_aux.items()})
-        metrics["train/learning_rate"] = lr
-        if config.critic_warmup_iterations:
-            metrics["train/critic_warmup"] = warming_up.astype(jnp.float32)
+        metrics = _update_metrics(config, aux, aux_by_size, lr, warming_up)
         metrics.update(value_stats)
-        # Fold this rollout's raw observations into the stats used by the next rollout (every
-        # size into the same statistics: the set archs' are per robot, so they fit every N).
-        normalizer = ts.normalizer
-        for b in batches.values():
-            normalizer = update_normalizer(normalizer, b.obs, axis_name)
         new_ts = ts.replace(
             params=params,
             opt_state=opt_state,
-            normalizer=normalizer,
+            normalizer=_fold_in_observations(ts.normalizer, batches, axis_name),
             lr=lr,
             key=key,
             iteration=ts.iteration + 1,
@@ -557,46 +389,110 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
     return update
 
 
-def shard_update(update_fn: Callable, mesh: Mesh, compiler_options: Optional[dict] = None) -> Callable:
-    """Data-parallel ``update(train_state, batch)`` from ``make_update(..., axis_name=<mesh axis>)``.
+def make_minibatch_step(config: PPOConfig, networks: Networks, tx: optax.GradientTransformation,
+                        axis_name: Optional[str] = None) -> Callable:
+    """``step(samples, normalizer, warming_up, (params, opt_state, lr), idx) -> (carry, (aux,
+    aux_by_size))``: one optimizer step of ``make_update`` on minibatch ``idx`` (``{N: [B_N / G]}``
+    sample indices into ``samples``), the scan body of an epoch once its first three arguments
+    are bound."""
+    minibatch_grad = make_minibatch_grad(config, networks)
 
-    ``train_state`` is replicated, every ``Transition`` leaf ``[T, W, ...]`` is sharded along W
-    over the mesh's single axis (W must be divisible by the device count); outputs are
-    replicated. Inputs are ``device_put`` to those shardings first, so a batch produced on one
-    device (a single simulator) is scattered here. ``compiler_options`` go to ``jax.jit``.
-    """
-    (axis,) = mesh.axis_names
-    by_env = NamedSharding(mesh, P(None, axis))
-    # check_vma=False: with replication checking on, autodiff of a device-varying loss w.r.t.
-    # replicated params already psums the gradient (so our explicit pmean would see the *sum*
-    # over devices). Without it, gradients are per-device and the explicit pmean averages them
-    # (the classic pmap semantics, stable across JAX versions). Replication of the outputs is
-    # guaranteed by construction: they come from pmean/psum-ed or replicated inputs.
-    sharded = jax.jit(
-        jax.shard_map(
-            update_fn,
-            mesh=mesh,
-            in_specs=(P(), P(None, axis)),
-            out_specs=(P(), P()),
-            check_vma=False,
-        ),
-        compiler_options=compiler_options,
-    )
+    def step(samples: dict, normalizer: NormalizerState, warming_up: jax.Array, carry, idx: dict):
+        params, opt_state, lr = carry
+        minibatches, advantages = _minibatches(config, samples, idx, axis_name)
+        (_, (aux, aux_by_size)), grads = minibatch_grad(params, normalizer, minibatches, advantages)
+        if axis_name is not None:
+            # Equal shard sizes: mean of per-device mean-loss gradients = full-minibatch gradient.
+            grads = lax.pmean(grads, axis_name)
+            aux, aux_by_size = lax.pmean((aux, aux_by_size), axis_name)
+        # warm-up: the critic alone (Adam, from zero moments, does not move a zero gradient)
+        if config.critic_warmup_iterations:
+            grads = {**grads, "actor": jax.tree.map(lambda g: jnp.where(warming_up, jnp.zeros_like(g), g),
+                                                    grads["actor"])}
+        aux["grad_norm"] = optax.tree.norm(grads)
+        params, opt_state, lr = _optimizer_step(config, tx, params, opt_state, lr, grads, aux["kl"], warming_up)
+        return (params, opt_state, lr), (aux, aux_by_size)
 
-    def update(ts: TrainState, batch: Transition):
-        return sharded(replicate(ts, mesh), jax.device_put(batch, by_env))
-
-    return update
+    return step
 
 
-def replicate(tree, mesh: Mesh):
-    """``tree`` replicated over ``mesh``, typed as the sharded update's outputs are: a train
-    state placed otherwise makes every program that takes it compile twice (once for the
-    first iteration's placement, once for the update's)."""
-    return jax.device_put(tree, NamedSharding(mesh, P()))
+def _optimizer_step(config: PPOConfig, tx, params, opt_state, lr, grads, kl, warming_up):
+    """rsl_rl order: adapt the LR from this minibatch's KL (held during a critic warm-up), then
+    step with the new LR. Returns ``(params, opt_state, lr)``."""
+    adapted = adapt_learning_rate(lr, kl, config.desired_kl, config.lr_factor, config.lr_min, config.lr_max)
+    lr = jnp.where(warming_up, lr, adapted) if config.critic_warmup_iterations else adapted
+    opt_state = _set_learning_rate(opt_state, lr)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, lr
 
 
-def make_mesh(devices=None, axis_name: str = "data") -> Mesh:
-    """1-D device mesh over ``devices`` (default: all local devices)."""
-    devices = jax.devices() if devices is None else devices
-    return Mesh(np.asarray(devices), (axis_name,))
+def _minibatches(config: PPOConfig, samples: dict, idx: dict, axis_name) -> tuple[dict, dict]:
+    """``({N: Samples [B_N / G]}, {N: advantages})``: minibatch ``idx`` of every size and its
+    advantages as the loss takes them."""
+    minibatches, advantages = {}, {}
+    for n, s in samples.items():
+        # Sample i is (t, w) = (i % T, i // T); gather in place, no flattened copy.
+        num_steps = s.ret.shape[0]
+        minibatches[n] = jax.tree.map(lambda x: x[idx[n] % num_steps, idx[n] // num_steps], s)
+        adv = minibatches[n].advantage
+        # Per size: team returns differ in scale between team sizes, pooled moments would
+        # shift gradient weight to the size with the wider spread beyond its sample share.
+        advantages[n] = losses.normalize_advantages(adv, axis_name) if config.normalize_advantage else adv
+    return minibatches, advantages
+
+
+def _all_devices_samples(samples: dict, axis_name) -> tuple[dict, Any, Any]:
+    """``(samples, num_devices, device)``: with ``axis_name``, every device's ``[T, W/G, ...]``
+    samples all-gathered to ``[T, W, ...]`` in global env order on every device, so that all
+    devices index the same global permutation."""
+    if axis_name is None:
+        return samples, 1, 0
+    num_devices, device = lax.axis_size(axis_name), lax.axis_index(axis_name)
+    return jax.tree.map(lambda x: lax.all_gather(x, axis_name, axis=1, tiled=True), samples), num_devices, device
+
+
+def _checked_sample_counts(config: PPOConfig, samples: dict, num_devices) -> dict:
+    """``{N: T W_N}``, each checked to split into the minibatches, devices and gradient chunks."""
+    num_samples = {n: s.ret.size for n, s in samples.items()}
+    for n, count in num_samples.items():
+        check_minibatch_split(count, config.num_minibatches, num_devices,
+                              f"T*W={count}{'' if n is None else f' (team size {n})'}", config.gradient_chunks)
+    return num_samples
+
+
+def _epoch_indices(config: PPOConfig, epoch_key: jax.Array, num_samples: dict, num_devices, device) -> dict:
+    """``{N: [num_minibatches, B_N / G]}``: this device's share of one epoch's minibatches, every
+    size from its own split of ``epoch_key``."""
+    keys = jax.random.split(epoch_key, len(num_samples)) if len(num_samples) > 1 else [epoch_key]
+    return {n: _minibatch_indices(k, num_samples[n], config.num_minibatches, num_devices, device)
+            for n, k in zip(num_samples, keys)}
+
+
+def _opt_state_after_warmup(config: PPOConfig, tx, ts: TrainState):
+    """The optimizer state to step from: a fresh Adam at the update that ends a critic warm-up
+    (the actor's moments are zero there while the step count is not, so bias correction would
+    make its first steps several times too large), else the train state's."""
+    if not config.critic_warmup_iterations:
+        return ts.opt_state
+    restart = ts.iteration == config.critic_warmup_iterations
+    return jax.tree.map(lambda fresh, kept: jnp.where(restart, fresh, kept), tx.init(ts.params), ts.opt_state)
+
+
+def _update_metrics(config: PPOConfig, aux: dict, aux_by_size: dict, lr: jax.Array, warming_up) -> dict:
+    """The update's scalars: every loss term's mean over the minibatch steps (pooled, and each
+    size's under its prefix), the final LR and whether the critic warmed up alone."""
+    metrics = {f"train/{k}": jnp.mean(v) for k, v in aux.items()}
+    for n, size_aux in aux_by_size.items():
+        metrics.update({f"{metric_names.team_size_prefix(n)}train/{k}": jnp.mean(v) for k, v in size_aux.items()})
+    metrics["train/learning_rate"] = lr
+    if config.critic_warmup_iterations:
+        metrics["train/critic_warmup"] = warming_up.astype(jnp.float32)
+    return metrics
+
+
+def _fold_in_observations(normalizer: NormalizerState, batches: dict, axis_name) -> NormalizerState:
+    """The statistics for the next rollout: this rollout's raw observations folded in, every
+    size into the same statistics (the set archs' are per robot, so they fit every N)."""
+    for b in batches.values():
+        normalizer = update_normalizer(normalizer, b.obs, axis_name)
+    return normalizer

@@ -38,7 +38,7 @@ class PPOConfig:
     ratio_per_robot: bool = False
     """Clip one probability ratio per robot (its 16 joints, MAPPO's per-agent ratio) instead of
     one for the team's 16 N: the team's log-ratio is the sum of N robots', about sqrt(N) times as
-    wide, so it leaves the clip range sooner (n4_rough: clip fraction 0.23 at KL 0.015)."""
+    wide, so it leaves the clip range sooner (``docs/results/README.md``)."""
     clip_value_loss: bool = True
     """Use the rsl_rl clipped value loss (else plain squared error)."""
     value_clip_eps: float = 0.2
@@ -66,8 +66,8 @@ class PPOConfig:
     adaptive learning rate held (the actor's KL is zero, which would raise it K times); update K + 1
     restarts Adam. Counted by the train state's iteration, so a run from ``--init-from`` starts it
     and a resumed one goes on.
-    For a trained actor given a fresh critic, which unlearned its walking without one (run 17,
-    ``docs/results/recipe/README.md``; whether K updates prevent that is unmeasured). 0 = off."""
+    For a trained actor given a fresh critic, which can unlearn its walking without one
+    (``docs/results/README.md``; whether K updates prevent that is unmeasured). 0 = off."""
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
     """Actor and critic (``NetworkConfig``); ``--ppo-set network.hidden_sizes=256,128``."""
     normalize_obs: bool = True
@@ -86,8 +86,7 @@ class PPOConfig:
     @classmethod
     def from_flat(cls, **kwargs) -> "PPOConfig":
         """A config from flat keyword arguments, network fields (``hidden_sizes=...``) included."""
-        net_names = {f.name for f in dataclasses.fields(NetworkConfig)}
-        net = {k: kwargs.pop(k) for k in list(kwargs) if k in net_names}
+        net, kwargs = split_network_settings(kwargs)
         base = kwargs.pop("network", NetworkConfig())
         return cls(network=dataclasses.replace(base, **net), **kwargs)
 
@@ -98,13 +97,20 @@ class PPOConfig:
         tupled = lambda items: {k: tuple(v) if isinstance(v, list) else v for k, v in items}  # noqa: E731
         d = dict(d)
         network = d.pop("network", {})
-        net_names = {f.name for f in dataclasses.fields(NetworkConfig)}
-        names = {f.name for f in dataclasses.fields(cls)} | net_names
-        unknown = (set(d) | set(network)) - names
+        flat_network, d = split_network_settings(d)
+        unknown = (set(d) - {f.name for f in dataclasses.fields(cls)}) | set(split_network_settings(network)[1])
         if unknown:
             raise ValueError(f"unknown PPOConfig fields: {sorted(unknown)}")
-        saved_net = {**SAVED_BEFORE_FAST_DEFAULTS, **{k: d.pop(k) for k in list(d) if k in net_names}, **network}
+        saved_net = {**SAVED_BEFORE_FAST_DEFAULTS, **flat_network, **network}
         return cls.from_flat(network=NetworkConfig(**tupled(saved_net.items())), **tupled(d.items()))
+
+
+def split_network_settings(settings: Mapping[str, Any]) -> tuple[dict, dict]:
+    """``(network, others)``: the entries of ``settings`` named (by their first dotted part) after a
+    ``NetworkConfig`` field, which flat settings may give without their ``network`` section, and the rest."""
+    names = {f.name for f in dataclasses.fields(NetworkConfig)}
+    network = {k: v for k, v in settings.items() if k.partition(".")[0] in names}
+    return network, {k: v for k, v in settings.items() if k not in network}
 
 
 def make_networks_from_config(config: PPOConfig, action_dim: int) -> Networks:
@@ -174,6 +180,6 @@ def resolve_ppo_config(envs: int, encoder: str, overrides: Mapping[str, str], ba
     this encoder, the env count of this run, then ``overrides`` (dotted paths; network fields may
     be named without their section: ``init_log_std=0``)."""
     base = PPOConfig.from_flat(encoder_mode=encoder) if base is None else base
-    net_names = {f.name for f in dataclasses.fields(NetworkConfig)}
-    overrides = {("network." + k if k.partition(".")[0] in net_names else k): v for k, v in overrides.items()}
+    network, _ = split_network_settings(overrides)
+    overrides = {("network." + k if k in network else k): v for k, v in overrides.items()}
     return apply_overrides(replace(base, num_envs=envs), overrides)

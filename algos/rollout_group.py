@@ -4,7 +4,7 @@ With G devices each holds its own simulator of W/G worlds (built on that GPU, se
 ``newtoncarry.env.make_device_envs``) and a replica of the policy. ``RolloutGroup.rollout``
 dispatches the G jitted rollouts without waiting (JAX runs them concurrently, one per
 device) and joins their batches into global arrays sharded along the env axis of the mesh,
-without a copy: exactly the layout ``ppo.shard_update`` consumes, so gradients and
+without a copy: exactly the layout ``sharding.shard_update`` consumes, so gradients and
 normalizer statistics are averaged by JAX collectives inside the update.
 
 G = 1 is the plain single-device case (the rollout uses the train state's key as it is,
@@ -27,6 +27,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from algos import ppo
+from algos.rollout import make_rollout
 from algos.ppo_config import PPOConfig, check_team_sizes
 from newtoncarry.mdp.metrics import team_size_prefix
 
@@ -45,7 +46,7 @@ class RolloutGroup:
         self.envs = list(envs)
         self.mesh = mesh
         self.devices = self._devices(mesh)
-        self._rollouts = [jit(ppo.make_rollout(e, config, networks)) for e in self.envs]
+        self._rollouts = [jit(make_rollout(e, config, networks)) for e in self.envs]
         self._resets = [jit(e.reset) for e in self.envs]
 
     def _devices(self, mesh: Optional[Mesh]) -> list:
@@ -83,10 +84,11 @@ class RolloutGroup:
         return ([self._put(s, g) for g, s in enumerate(env_states)], [self._put(o, g) for g, o in enumerate(obs)])
 
     def rollout(self, ts: ppo.TrainState, env_states, obs):
-        """-> (train_state, env_states, obs, batch, metrics); ``batch`` spans all W envs."""
+        """-> (train_state, env_states, obs, batch, metrics); ``batch`` spans all W envs. One device's
+        metrics stay on it (the caller reads them); several devices' are read and averaged here."""
         if not self.multi:
             ts, s, o, batch, metrics = self._rollouts[0](self._put(ts, 0), env_states[0], obs[0])
-            return ts, [s], [o], batch, jax.device_get(metrics)
+            return ts, [s], [o], batch, metrics
         keys = jax.random.split(ts.key, len(self.envs) + 1)
         outs = [roll(self._put(ts.replace(key=keys[g + 1]), g), env_states[g], obs[g])
                 for g, roll in enumerate(self._rollouts)]  # dispatched, not awaited

@@ -254,11 +254,11 @@ def train_run(run: PreparedRun, started: Optional[float] = None,
     at every checkpoint. ``started``: the command's start (``time.perf_counter``), from which the
     spec's time budget counts; ``stop_when(metrics) -> bool`` ends the run after an iteration
     (a recipe stage's condition); ``extra_progress`` joins ``policy.json``'s progress (the recipe
-    and its stages). Returns ``(train_state, history)``; raises ``runner.TrainingDiverged`` and
-    ``runner.OutOfDeviceMemory`` with one-line messages."""
+    and its stages). Returns ``(train_state, history)``; raises ``guards.TrainingDiverged`` and
+    ``guards.OutOfDeviceMemory`` with one-line messages."""
     import jax
 
-    from algos import policy_file, ppo, runner
+    from algos import policy_file, runner, sharding
     from newtoncarry.env import MixedTeamEnv, TeamCarryEnv, make_device_envs
     from newtoncarry.logging import chain_csv, policy_metrics
 
@@ -283,7 +283,7 @@ def train_run(run: PreparedRun, started: Optional[float] = None,
     elif len(devices) > 1:
         # one simulator per device (Warp's device of the same ordinal), policy replicated
         env = make_device_envs(scenario(**env_kwargs), [warp_device_of(d) for d in devices])
-        mesh = ppo.make_mesh(devices)
+        mesh = sharding.make_mesh(devices)
     else:
         env, mesh = TeamCarryEnv(scenario(**env_kwargs)), None
     first_env = env[0] if isinstance(env, list) else next(iter(env.envs.values())) if mixed else env

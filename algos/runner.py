@@ -1,7 +1,9 @@
 """Host training loop (rsl_rl ``OnPolicyRunner`` style, JAX-jitted inside).
 
-Each iteration is exactly one jitted ``rollout`` call and one jitted ``update`` call; the host
-only times them, logs, and checkpoints. Outputs in ``out_dir``:
+Each iteration is exactly one jitted ``rollout`` call and one jitted ``update`` call
+(``run_iteration``, which ``eval.perf.profile_iteration`` times as it is); the host only times
+them, logs (``algos.train_logger``), checks (``algos.guards``) and checkpoints. Outputs in
+``out_dir``:
 
 - ``config.json``: resolved ``PPOConfig`` + env sizes + seed,
 - ``checkpoints/ckpt_<it>.msgpack``: train state, last obs, and (if the env supports it) the
@@ -17,27 +19,32 @@ env is reset on resume (training continues, but not bit-identically).
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
-import math
 import os
-import re
 import time
 import warnings
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import serialization
 
 from algos import checkpoint as ckpt
-from algos import ppo
+from algos import ppo, sharding
+from algos.guards import check_finite, check_finite_params, one_line_out_of_memory
 from algos.ppo_config import PPOConfig, make_networks_from_config
 from algos.policy_file import Policy, init_from
 from algos.rollout_group import MixedSizeGroup, RolloutGroup
-from newtoncarry.sim.device_memory import peak_memory_gb
-from newtoncarry.logging import RunLogger, progress_bar
-from newtoncarry.mdp.metrics import walking_metrics
+from algos.train_logger import TrainLogger
+
+#: The device->host reads of one iteration (``run_iteration``), in its order; its two
+#: ``jax.block_until_ready`` calls wait for the device but copy nothing.
+HOST_READS = {
+    "rollout_metrics": "jax.device_get of the rollout's metrics",
+    "iteration_counter": "int(ts.iteration)",
+    "update_metrics": "jax.device_get of the update's metrics",
+}
 
 
 def env_info(env) -> dict:
@@ -103,6 +110,120 @@ def _restore(path: str, envs, ts, env_states, obs):
     return ts, env_states, obs, meta
 
 
+
+def _env_list(env) -> list:
+    """The envs that roll out: a mixed-size env's sizes, the per-device list, or ``[env]``."""
+    sizes = _team_envs(env)
+    return list(sizes.values()) if sizes is not None else list(env) if isinstance(env, (list, tuple)) else [env]
+
+
+def iteration_parts(env, config: PPOConfig, networks, jit: Callable = jax.jit, mesh: Optional[jax.sharding.Mesh] = None,
+                    compiler_options: Optional[dict] = None) -> tuple[RolloutGroup, Callable]:
+    """``(group, update)`` of ``train`` for ``env`` (one env, a list of one per mesh device, or a
+    mixed-size env): its rollout group and its jitted update, data-parallel over ``mesh`` when given
+    (``compiler_options`` go to that sharded update; ``jit`` compiles everything else)."""
+    sizes = _team_envs(env)
+    group = (RolloutGroup(_env_list(env), config, networks, jit, mesh) if sizes is None
+             else MixedSizeGroup(env, config, networks, jit))
+    if mesh is None:
+        return group, jit(ppo.make_update(config, networks))
+    return group, sharding.shard_update(ppo.make_update(config, networks, mesh.axis_names[0]), mesh, compiler_options)
+
+
+def initial_state(group: RolloutGroup, config: PPOConfig, networks, jit: Callable = jax.jit, seed: int = 0):
+    """``(train_state, env_states, obs)`` of a fresh run from ``seed``: the envs reset, the
+    parameters initialized on the first device's observations."""
+    init_key, env_key = jax.random.split(jax.random.PRNGKey(seed))
+    env_states, obs = group.reset(env_key)
+    ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs[0])
+    return ts, env_states, obs
+
+
+class Iteration(NamedTuple):
+    """What ``run_iteration`` gives: the carries for the next iteration, the rollout's batch, the
+    completed update count, both halves' scalars, and seconds (``rollout_s``, ``update_s`` and
+    ``<read>_s`` for each of ``HOST_READS``)."""
+
+    ts: ppo.TrainState
+    env_states: list
+    obs: list
+    batch: object
+    iteration: int
+    rollout_metrics: dict
+    update_metrics: dict
+    times: dict
+
+
+def _no_guard(stage: str):
+    return contextlib.nullcontext()
+
+
+def run_iteration(group: RolloutGroup, update: Callable, ts: ppo.TrainState, env_states, obs,
+                  guard: Callable[[str], contextlib.AbstractContextManager] = _no_guard) -> Iteration:
+    """One training iteration: ``group.rollout``, then ``update`` on its batch, each waited for,
+    then the host reads of ``HOST_READS``, each timed on its own. ``guard(stage)`` wraps the
+    rollout ("rollout") and the update ("PPO update"): ``train``'s one-line out-of-memory errors."""
+    t0 = time.perf_counter()
+    with guard("rollout"):
+        ts, env_states, obs, batch, rollout_metrics = group.rollout(ts, env_states, obs)
+        jax.block_until_ready(batch)
+    t1 = time.perf_counter()
+    with guard("PPO update"):
+        ts, update_metrics = update(ts, batch)
+        jax.block_until_ready(ts)
+    t2 = time.perf_counter()
+    rollout_metrics = _scalars(rollout_metrics)
+    t3 = time.perf_counter()
+    iteration = int(ts.iteration)
+    t4 = time.perf_counter()
+    update_metrics = _scalars(update_metrics)
+    t5 = time.perf_counter()
+    times = {"rollout_s": t1 - t0, "update_s": t2 - t1, "rollout_metrics_s": t3 - t2, "iteration_counter_s": t4 - t3,
+             "update_metrics_s": t5 - t4}
+    return Iteration(ts, env_states, obs, batch, iteration, rollout_metrics, update_metrics, times)
+
+
+class _Checkpoints:
+    """``train``'s checkpoint writer: the train state with the envs' carries and the run's info,
+    after the parameters are checked finite; ``last_saved`` is the newest iteration written."""
+
+    def __init__(self, directory: str, envs: list, run_info: dict, keep: Optional[int],
+                 on_save: Optional[Callable[[ppo.TrainState], None]], last_saved: Optional[int]):
+        self.directory, self.envs, self.run_info, self.keep, self.on_save = directory, envs, run_info, keep, on_save
+        self.last_saved = last_saved
+
+    def save(self, ts: ppo.TrainState, env_states, obs) -> None:
+        check_finite_params(int(ts.iteration), ts.params, self.last_saved)
+        self.last_saved = int(ts.iteration)
+        tree = {"train_state": ts, **_carry_tree(self.envs, env_states, obs)}
+        meta = dict(self.run_info, iteration=int(ts.iteration), has_env_state="env_state" in tree)
+        ckpt.save_checkpoint(self.directory, int(ts.iteration), tree, meta, keep=self.keep)
+        if self.on_save is not None:
+            self.on_save(ts)
+
+
+def _starting_point(ckpt_dir: str, resume: bool, envs: list, config: PPOConfig, ts, env_states, obs,
+                    init_policy: Optional[Policy], init_actor_only: bool):
+    """``(ts, env_states, obs, resumed)``: the run's latest checkpoint when resuming from one, else
+    the fresh state, from ``init_policy``'s parameters when given."""
+    latest = ckpt.latest_checkpoint(ckpt_dir) if resume else None
+    if latest is None:
+        if init_policy is not None:
+            ts = init_from(ts, init_policy, config, actor_only=init_actor_only)
+        if resume:
+            start_from = "the initial policy" if init_policy is not None else "fresh"
+            warnings.warn(f"resume requested but no checkpoint in {ckpt_dir}: starting from {start_from}")
+        return ts, env_states, obs, False
+    ts, env_states, obs, meta = _restore(latest, envs, ts, env_states, obs)
+    diff = config_diff(meta.get("config", {}), config.to_dict())
+    # The restored train state carries the rate the run had reached; the config's is only a
+    # starting rate (an --init-from run saves its policy's), so a difference there is no news.
+    diff.pop("learning_rate", None)
+    if diff:
+        warnings.warn(f"resuming with a config that differs from the checkpoint: {diff}")
+    return ts, env_states, obs, True
+
+
 def train(
     env,
     config: PPOConfig,
@@ -127,17 +248,15 @@ def train(
 
     Args:
         env: protocol env (``num_envs``, ``num_robots``, ``action_dim``, ``reset``, ``step``),
-            or a list of G such envs, one per device of ``mesh`` (each with its own simulator;
-            ``config.num_envs`` is then their total), see ``algos.rollout_group``; or a
-            ``MixedTeamEnv`` (``envs``: ``{N: env}``) for mixed-size training of a set or
-            decentralized policy on one device: one rollout per N, one update over all of them
-            (``ppo.make_update``), metrics pooled and per size under ``n<N>/``.
+            or a list of G such envs, one per device of ``mesh`` (``config.num_envs`` is then
+            their total, see ``algos.rollout_group``); or a ``MixedTeamEnv`` (``envs``: ``{N: env}``)
+            for mixed-size training of a set or decentralized policy on one device (metrics
+            pooled and per size under ``n<N>/``).
         config: ``PPOConfig``; ``config.num_envs`` must equal ``env.num_envs``.
         out_dir: run directory.
-        iterations: number of iterations to run in this call (rsl_rl ``learn`` semantics);
-            0 only writes a checkpoint of the initial state.
-        seed: PRNG seed for parameters, env reset and sampling (ignored state-wise on resume,
-            where everything comes from the checkpoint).
+        iterations: iterations to run in this call (rsl_rl ``learn`` semantics); 0 only writes
+            a checkpoint of the initial state.
+        seed: PRNG seed for parameters, env reset and sampling (unused on resume).
         resume: continue from ``latest_checkpoint(out_dir/checkpoints)`` if there is one.
         checkpoint_every: save every M iterations (and always at the end).
         log_every: write a logger row every k iterations (history keeps every iteration).
@@ -146,26 +265,24 @@ def train(
             (with one env its rollout stays on the first device; with G envs each device
             rolls out its own).
         keep_checkpoints: keep only the newest k checkpoint files.
-        compiler_options: XLA options for every ``jax.jit`` here (e.g. the tests use
-            ``{"xla_backend_optimization_level": 0}`` to cut CPU compile time).
+        compiler_options: XLA options for every ``jax.jit`` here (the tests cut CPU compile time).
         time_budget_s: stop after the iteration that passes this many seconds of training
-            (checkpointing as at the end), so that a job with a hard wall-clock limit ends
-            cleanly and the next one resumes; ``None`` runs all ``iterations``.
+            (checkpointed as at the end), so that a job with a wall-clock limit ends cleanly
+            and the next one resumes; ``None`` runs all ``iterations``.
         init_policy: start a fresh run from this policy's parameters and normalizer (fresh
             optimizer and episodes); ignored when resuming from a checkpoint.
         init_actor_only: take only ``init_policy``'s actor and normalizer; the critic starts fresh.
         on_save: called with the train state whenever a checkpoint is written (the training
             CLI exports its compact policy file there).
-        report_every: print one plain progress line every k iterations (for logs that are
-            read later, where the progress bar's redraws are noise).
+        report_every: print one plain progress line every k iterations (for logs read later).
         stop_when: called with every iteration's metrics; ``True`` ends the run after that
             iteration, checkpointed as at the end (a recipe stage's stop condition).
     Returns:
         final train state and the list of per-iteration metric dicts (``"iteration"`` = step).
-        The first iteration's timings include compilation.
+        The first iteration's timings include compilation. Raises ``guards.TrainingDiverged``
+        and ``guards.OutOfDeviceMemory`` with one-line messages.
     """
-    sizes = _team_envs(env)
-    envs = list(sizes.values()) if sizes is not None else list(env) if isinstance(env, (list, tuple)) else [env]
+    sizes, envs = _team_envs(env), _env_list(env)
     total_envs = sum(e.num_envs for e in envs)
     if config.num_envs != total_envs:
         raise ValueError(f"config.num_envs={config.num_envs} != env.num_envs={total_envs}")
@@ -175,29 +292,13 @@ def train(
 
     jit = lambda f: jax.jit(f, compiler_options=compiler_options)  # noqa: E731
     networks = make_networks_from_config(config, envs[0].action_dim)
-    group = (RolloutGroup(envs, config, networks, jit, mesh) if sizes is None
-             else MixedSizeGroup(env, config, networks, jit))
-    init_key, env_key = jax.random.split(jax.random.PRNGKey(seed))
-    env_states, obs = group.reset(env_key)
-    ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs[0])
-
-    latest = ckpt.latest_checkpoint(ckpt_dir) if resume else None
-    if init_policy is not None and latest is None:
-        ts = init_from(ts, init_policy, config, actor_only=init_actor_only)
-    if resume and latest is None:
-        start_from = "the initial policy" if init_policy is not None else "fresh"
-        warnings.warn(f"resume requested but no checkpoint in {ckpt_dir}: starting from {start_from}")
-    if latest is not None:
-        ts, env_states, obs, meta = _restore(latest, envs, ts, env_states, obs)
-        diff = config_diff(meta.get("config", {}), config.to_dict())
-        # The restored train state carries the rate the run had reached; the config's is only a
-        # starting rate (an --init-from run saves its policy's), so a difference there is no news.
-        diff.pop("learning_rate", None)
-        if diff:
-            warnings.warn(f"resuming with a config that differs from the checkpoint: {diff}")
+    group, update = iteration_parts(env, config, networks, jit, mesh, compiler_options)
+    ts, env_states, obs = initial_state(group, config, networks, jit, seed)
+    ts, env_states, obs, resumed = _starting_point(ckpt_dir, resume, envs, config, ts, env_states, obs,
+                                                   init_policy, init_actor_only)
     env_states, obs = group.place(env_states, obs)
     if mesh is not None:
-        ts = ppo.replicate(ts, mesh)
+        ts = sharding.replicate(ts, mesh)
     start = int(ts.iteration)
 
     run_info = {"config": config.to_dict(), "seed": seed,
@@ -205,181 +306,30 @@ def train(
                             num_devices=len(envs) if sizes is None else 1)}
     with open(os.path.join(out_dir, "config.json"), "w") as f:
         json.dump(run_info, f, indent=2, sort_keys=True)
-
-    robots = list(sizes) if sizes is not None else envs[0].num_robots
-    out_of_memory_in = lambda stage: one_line_out_of_memory(stage, config, robots)  # noqa: E731
-    if mesh is None:
-        update = jit(ppo.make_update(config, networks))
-    else:
-        update = ppo.shard_update(
-            ppo.make_update(config, networks, mesh.axis_names[0]), mesh, compiler_options
-        )
-
-    last_saved = start if latest is not None else None
-
-    def save(ts, env_states, obs):
-        nonlocal last_saved
-        # on the host, once per checkpoint: a reduction inside the update would add to every compile
-        if not all(np.isfinite(x).all() for x in jax.tree.leaves(jax.device_get(ts.params))):
-            check_finite(int(ts.iteration), {}, last_saved, params_finite=False)
-        last_saved = int(ts.iteration)
-        tree = {"train_state": ts, **_carry_tree(envs, env_states, obs)}
-        meta = dict(run_info, iteration=int(ts.iteration), has_env_state="env_state" in tree)
-        ckpt.save_checkpoint(ckpt_dir, int(ts.iteration), tree, meta, keep=keep_checkpoints)
-        if on_save is not None:
-            on_save(ts)
-
-    samples_per_iter = config.num_steps * total_envs
-    history: list[dict] = []
-    logger = RunLogger(out_dir, resume_step=start if latest is not None else None)
-    bar = progress_bar(range(start, start + iterations), desc="ppo", unit="it", enabled=progress)
+    guard = functools.partial(one_line_out_of_memory, config=config,
+                              robots=list(sizes) if sizes is not None else envs[0].num_robots)
+    checkpoints = _Checkpoints(ckpt_dir, envs, run_info, keep_checkpoints, on_save, start if resumed else None)
+    log = TrainLogger(out_dir, start, iterations, resumed, config.num_steps * total_envs, group.metric_prefixes,
+                      log_every, report_every, progress)
     t_start = time.perf_counter()
     try:
-        for _ in bar:
-            t0 = time.perf_counter()
-            with out_of_memory_in("rollout"):
-                ts, env_states, obs, batch, rollout_metrics = group.rollout(ts, env_states, obs)
-                jax.block_until_ready(batch)
-            t1 = time.perf_counter()
-            with out_of_memory_in("PPO update"):
-                ts, update_metrics = update(ts, batch)
-                jax.block_until_ready(ts)
-            t2 = time.perf_counter()
-
-            it = int(ts.iteration)
-            metrics = {**_scalars(rollout_metrics), **_scalars(update_metrics)}
-            for prefix in group.metric_prefixes:  # pooled, and each team size's in a mixed run
-                own = {k[len(prefix):]: v for k, v in metrics.items() if k.startswith(prefix)}
-                metrics.update({prefix + k: v for k, v in walking_metrics(own).items()})
-            metrics.update(
-                {
-                    "perf/rollout_time_s": t1 - t0,
-                    "perf/update_time_s": t2 - t1,
-                    "perf/samples_per_s": samples_per_iter / (t2 - t0),
-                    "perf/total_samples": float(it * samples_per_iter),
-                }
-            )
-            memory_gb = peak_memory_gb()  # GPU only: what a run of this size needs on a card
-            if memory_gb is not None:
-                metrics["perf/peak_memory_gb"] = memory_gb
-            history.append({"iteration": it, **metrics})
-            if (it - start) % log_every == 0:
-                logger.log(metrics, step=it)
-            check_finite(it, metrics, last_saved)
-            bar.set_postfix(
-                reward=f"{metrics['rollout/reward_mean']:.3f}",
-                kl=f"{metrics['train/kl']:.4f}",
-                lr=f"{metrics['train/learning_rate']:.1e}",
-                refresh=False,  # shown at the bar's next redraw, so a log gets no line per iteration
-            )
-            if report_every and it % report_every == 0:
-                bar.write(report_line(it, metrics))  # its own line, not glued to the bar's
+        for _ in log.iterations():
+            step = run_iteration(group, update, ts, env_states, obs, guard)
+            ts, env_states, obs, it = step.ts, step.env_states, step.obs, step.iteration
+            metrics = log.record(it, step.rollout_metrics, step.update_metrics, step.times)
+            del step  # its batch: not held through the next iteration
+            check_finite(it, metrics, checkpoints.last_saved)
+            log.show(it, metrics)
             if it % checkpoint_every == 0:
-                save(ts, env_states, obs)
+                checkpoints.save(ts, env_states, obs)
             if stop_when is not None and stop_when(metrics):
-                bar.write(f"stop condition met after iteration {it}")
+                log.write(f"stop condition met after iteration {it}")
                 break
             if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
                 print(f"time budget of {time_budget_s:.0f} s reached after iteration {it}", flush=True)
                 break
-        if not history or history[-1]["iteration"] % checkpoint_every != 0:
-            save(ts, env_states, obs)
+        if not log.history or log.history[-1]["iteration"] % checkpoint_every != 0:
+            checkpoints.save(ts, env_states, obs)
     finally:
-        logger.close()
-        bar.close()
-    return ts, history
-
-
-class TrainingDiverged(RuntimeError):
-    """The update produced non-finite parameters or losses; the run stopped without saving them."""
-
-
-class OutOfDeviceMemory(RuntimeError):
-    """JAX ran out of device memory in the rollout or the update; the message is one line that
-    says where, at what size, and what to try (``out_of_memory_line``)."""
-
-
-def out_of_memory_line(exc: BaseException, stage: str, worlds: int, robots, gradient_chunks: int = 1,
-                       worlds_flag: str = "--envs") -> Optional[str]:
-    """One line for an XLA ``RESOURCE_EXHAUSTED`` error in ``stage`` ("rollout", "PPO update"), None
-    for any other error. ``robots``: N, or the team sizes of a mixed run. Only the update's
-    activations shrink with ``gradient_chunks`` and bf16 matmuls, so the rollout's line offers
-    fewer worlds alone. It starts with XLA's "Out of memory", which log readers look for
-    (``eval.studies.recipe_ab.failure_line``), and fits the sweep table's 200 characters."""
-    message = str(exc)
-    if "RESOURCE_EXHAUSTED" not in message:
-        return None
-    size = re.search(r"allocate (\d[\d.]*\s*[KMGT]?i?B)", message)
-    teams = ",".join(map(str, robots)) if isinstance(robots, (list, tuple)) else robots
-    levers = "" if stage == "rollout" else (f"--ppo-set gradient_chunks={2 * gradient_chunks} (same update, less "
-                                             "memory), network.matmul_dtype=bfloat16, or ")
-    return (f"Out of memory in the {stage} at W={worlds}, N={teams}"
-            f"{f' (allocating {size.group(1)})' if size else ''}: try {levers}fewer worlds ({worlds_flag})")
-
-
-@contextlib.contextmanager
-def one_line_out_of_memory(stage: str, config: PPOConfig, robots):
-    """Re-raise XLA's out-of-memory error inside the block as ``OutOfDeviceMemory`` (one line)."""
-    try:
-        yield
-    except jax.errors.JaxRuntimeError as e:
-        line = out_of_memory_line(e, stage, config.num_envs, robots, config.gradient_chunks)
-        if line is None:
-            raise
-        raise OutOfDeviceMemory(line) from e
-
-
-def check_finite(iteration: int, metrics: dict, last_saved: Optional[int], params_finite: bool = True) -> None:
-    """``TrainingDiverged`` when this iteration's update gave a non-finite loss (``metrics``) or
-    left non-finite parameters (``params_finite``, checked before every checkpoint)."""
-    bad = sorted(k for k in ("train/loss", "train/policy_loss", "train/value_loss")
-                 if not math.isfinite(metrics.get(k, 0.0)))
-    if not params_finite or bad:
-        what = "non-finite parameters" if not params_finite else "a non-finite " + ", ".join(bad)
-        kept = f"checkpoint of iteration {last_saved} kept" if last_saved is not None else "no checkpoint was written"
-        raise TrainingDiverged(f"iteration {iteration}: the update gave {what}; training stopped ({kept}). "
-                               "A smaller --ppo-set learning_rate / lr_max or max_grad_norm usually helps.")
-
-
-def report_line(iteration: int, metrics: dict) -> str:
-    """One line of the walking metrics and throughput for a log file ("-" for a value with no
-    data yet, such as the walking metrics before any episode ended)."""
-    def get(key: str, spec: str, scale: float = 1.0) -> str:
-        value = metrics.get(key, float("nan")) * scale
-        return format(value, spec) if math.isfinite(value) else "-"
-
-    return (f"it {iteration}: xy rmse {get('walk/xy_vel_rmse', '.3f')} m/s (motionless "
-            f"{get('walk/xy_vel_rmse_motionless', '.3f')}), yaw rmse {get('walk/yaw_rate_rmse', '.3f')} rad/s "
-            f"({get('walk/yaw_rate_rmse_motionless', '.3f')}), distance ratio {get('walk/distance_ratio', '.2f')}, "
-            f"swing {get('walk/swing_height_m', '.1f', 100.0)} cm, "
-            f"episode {get('episode/length_s@done', '.1f')} s, reward {get('rollout/reward_mean', '.4f')}, "
-            f"entropy {get('train/entropy', '.2f')}, lr {get('train/learning_rate', '.1e')}, "
-            f"{get('perf/samples_per_s', '.0f')} samples/s")
-
-
-def load_policy(
-    checkpoint_path: str,
-    example_obs: dict,
-    deterministic: bool = True,
-    compiler_options: Optional[dict] = None,
-):
-    """Rebuild a policy from a checkpoint for evaluation.
-
-    ``example_obs``: an observation batch with the run's shapes (e.g. from ``env.reset``).
-    Returns ``(act, train_state, metadata)`` where ``act(obs, key=None) -> action`` is jitted
-    (deterministic = Gaussian mean).
-    """
-    raw, meta = ckpt.restore_checkpoint(checkpoint_path)
-    config = PPOConfig.from_dict(meta["config"])
-    networks = make_networks_from_config(config, meta["env"]["action_dim"])
-    template = jax.eval_shape(
-        lambda o: ppo.init_train_state(jax.random.PRNGKey(0), config, networks, o), example_obs
-    )
-    ts = jax.tree.map(jnp.asarray, serialization.from_state_dict(template, raw["train_state"]))
-    # Parameters are arguments, not closure constants, so they are not baked into the program.
-    policy = jax.jit(ppo.make_policy(config, networks, deterministic), compiler_options=compiler_options)
-
-    def act(obs, key=None):
-        return policy(ts.params, ts.normalizer, obs, key)
-
-    return act, ts, meta
+        log.close()
+    return ts, log.history

@@ -39,8 +39,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from algos.layers import dense
 from algos.networks import (CRITIC_SCANS, SCAN_LATENTS, Networks, Obs, ScanEncoders, actor_critic_functions,
-                            check_choice, check_dtypes, critic_on_actor_latents, dense)
+                            check_choice, check_dtypes, critic_on_actor_latents)
 from newtoncarry.joints import NUM_JOINTS
 
 SET_ARCHS = ("set", "decentralized")
@@ -117,7 +118,7 @@ class _TeamHead(nn.Module):
     encode_scans: bool = True
     """False: no CNN of its own; the scan latents come in as ``obs[SCAN_LATENTS]`` (``critic_scan="actor"``)."""
     matmul_dtype: str = "float32"
-    """The CNN's and the token MLP's matmul operands (``networks.matmul``): they are nearly all of the
+    """The CNN's and the token MLP's matmul operands (``layers.matmul``): they are nearly all of the
     flops and bytes; the mixing blocks, LayerNorms and heads stay float32."""
     cnn_dtype: str = "float32"
     """The CNN's activations (``networks.HeightScanEncoder``); its latents are float32."""

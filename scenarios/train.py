@@ -130,7 +130,7 @@ def main(argv=None):
     started = time.perf_counter()
     args = parse_args(argv)
     warnings.formatwarning = one_line_warning
-    from algos import recipes, runner
+    from algos import guards, recipes
     from algos.policy_file import PolicyFileError
     from algos.run import RunSpec, prepare_run, train_run
     from newtoncarry.scenario import parse_overrides
@@ -170,7 +170,7 @@ def main(argv=None):
         state, history = train_run(run, started=started)
     except (ValueError, PolicyFileError) as e:
         raise SystemExit(f"scenarios.train: {e}") from None
-    except (runner.TrainingDiverged, runner.OutOfDeviceMemory) as e:
+    except (guards.TrainingDiverged, guards.OutOfDeviceMemory) as e:
         raise SystemExit(f"scenarios.train: {e}") from None
     print(summary(os.path.join(args.out, "policy")))
     return state, history

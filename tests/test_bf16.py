@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from algos import losses, ppo
+from algos.rollout import make_rollout
 from algos.ppo_config import PPOConfig, make_networks_from_config
 from tests.toy_env import ToyCarryEnv, fast_jit, tiny_config
 
@@ -24,7 +25,7 @@ def toy_rollout(config, networks):
     env = ToyCarryEnv(num_envs=config.num_envs, num_robots=2, episode_length=5, arena=0.6)
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(jax.random.PRNGKey(1), obs)
-    ts, _, _, batch, _ = fast_jit(ppo.make_rollout(env, config, networks))(ts, env_state, obs)
+    ts, _, _, batch, _ = fast_jit(make_rollout(env, config, networks))(ts, env_state, obs)
     return ts, batch
 
 

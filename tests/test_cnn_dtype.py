@@ -282,7 +282,7 @@ def test_bf16_lax_and_banded_convolutions_are_as_close_to_the_float32_cnn_as_im2
 def test_the_bf16_lax_convolution_gradient_is_the_float32_convolutions_on_rounded_operands(stride):
     """``low_precision_conv3x3``'s kernel gradient (its own convolution of ``x`` with the dilated
     cotangent) is the float32 conv's gradient on the same bf16-rounded ``x``, kernel and cotangent."""
-    from algos.networks import low_precision_conv3x3
+    from algos.layers import low_precision_conv3x3
 
     rng = np.random.default_rng(5)
     x = jnp.asarray(rng.normal(size=(3, 24, 12, 4)), jnp.bfloat16)

@@ -11,7 +11,8 @@ import jax
 import numpy as np
 import pytest
 
-from algos import ppo, runner
+from algos import guards, ppo
+from algos.rollout import make_rollout
 from algos.ppo_config import PPOConfig, make_networks_from_config, resolve_ppo_config, validate_ppo_config
 from algos.rollout_group import MixedSizeGroup
 from tests.toy_env import FAST_COMPILE, TINY_PPO_SET, ToyCarryEnv, ToyMixedEnv, fast_jit, tiny_config
@@ -26,7 +27,7 @@ def rollout_batch(env, config, group=None):
     if group is None:
         env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
         ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
-        ts, _, _, batch, _ = fast_jit(ppo.make_rollout(env, config, nets))(ts, env_state, obs)
+        ts, _, _, batch, _ = fast_jit(make_rollout(env, config, nets))(ts, env_state, obs)
     else:
         group = group(env, config, nets, fast_jit)
         env_states, obs = group.reset(jax.random.PRNGKey(0))
@@ -81,13 +82,14 @@ def test_chunked_gradients_give_the_same_update_over_several_team_sizes():
 DATA_PARALLEL_SCRIPT = """
 import dataclasses, json, jax, numpy as np
 from algos import ppo
+from algos.sharding import make_mesh, shard_update
 from tests.toy_env import FAST_COMPILE, ToyCarryEnv, fast_jit, tiny_config
 from tests.test_gradient_chunks import rollout_batch
 config = tiny_config(num_envs=8, num_steps=4)  # minibatches of 16 samples, 8 a device, 4 a chunk
 nets, ts, batch = rollout_batch(ToyCarryEnv(num_envs=8, num_robots=2, episode_length=5, arena=0.6), config)
 one, _ = fast_jit(ppo.make_update(config, nets))(ts, batch)
 chunked = dataclasses.replace(config, gradient_chunks=2)
-two, _ = ppo.shard_update(ppo.make_update(chunked, nets, "data"), ppo.make_mesh(), FAST_COMPILE)(ts, batch)
+two, _ = shard_update(ppo.make_update(chunked, nets, "data"), make_mesh(), FAST_COMPILE)(ts, batch)
 diff = lambda a, b: max(float(np.max(np.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 print("RESULT" + json.dumps({"devices": jax.device_count(), "err": diff(one.params, two.params),
                              "moved": diff(one.params, ts.params)}))
@@ -152,15 +154,15 @@ def test_the_memory_report_compiles_the_update_and_chunks_shrink_its_temp(tmp_pa
 
 def test_out_of_memory_is_one_line_with_what_to_try():
     oom = jax.errors.JaxRuntimeError(OOM)
-    assert runner.out_of_memory_line(oom, "PPO update", 8192, 4) == (
+    assert guards.out_of_memory_line(oom, "PPO update", 8192, 4) == (
         "Out of memory in the PPO update at W=8192, N=4 (allocating 35.19GiB): try --ppo-set gradient_chunks=2 "
         "(same update, less memory), network.matmul_dtype=bfloat16, or fewer worlds (--envs)")
     # already chunked: the next step; a mixed run names its sizes; the rollout has one lever
-    assert "gradient_chunks=4" in runner.out_of_memory_line(oom, "PPO update", 8192, 4, gradient_chunks=2)
-    assert runner.out_of_memory_line(oom, "rollout", 4096, [2, 4]) == (
+    assert "gradient_chunks=4" in guards.out_of_memory_line(oom, "PPO update", 8192, 4, gradient_chunks=2)
+    assert guards.out_of_memory_line(oom, "rollout", 4096, [2, 4]) == (
         "Out of memory in the rollout at W=4096, N=2,4 (allocating 35.19GiB): try fewer worlds (--envs)")
-    assert runner.out_of_memory_line(RuntimeError("INVALID_ARGUMENT: bad shape"), "PPO update", 8, 2) is None
-    assert "\n" not in runner.out_of_memory_line(RuntimeError(OOM + "\nBuffer assignment:\n..."), "PPO update", 8, 2)
+    assert guards.out_of_memory_line(RuntimeError("INVALID_ARGUMENT: bad shape"), "PPO update", 8, 2) is None
+    assert "\n" not in guards.out_of_memory_line(RuntimeError(OOM + "\nBuffer assignment:\n..."), "PPO update", 8, 2)
 
 
 def test_the_bench_and_the_sweep_record_the_same_line(tmp_path):

@@ -22,6 +22,8 @@ UPDATE_SCRIPT = textwrap.dedent(
     results = {}
     import jax, jax.numpy as jnp, numpy as np
     from algos import ppo, runner
+    from algos.rollout import make_rollout
+    from algos.sharding import make_mesh, shard_update
     from algos.ppo_config import make_networks_from_config
     from tests.toy_env import FAST_COMPILE, ToyCarryEnv, fast_jit, tiny_config
 
@@ -36,10 +38,10 @@ UPDATE_SCRIPT = textwrap.dedent(
 
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
-    rollout = fast_jit(ppo.make_rollout(env, config, nets))
+    rollout = fast_jit(make_rollout(env, config, nets))
     one = fast_jit(ppo.make_update(config, nets))
-    mesh = ppo.make_mesh()
-    two = ppo.shard_update(ppo.make_update(config, nets, axis_name="data"), mesh, FAST_COMPILE)
+    mesh = make_mesh()
+    two = shard_update(ppo.make_update(config, nets, axis_name="data"), mesh, FAST_COMPILE)
     ts, env_state, obs, batch, _ = rollout(ts, env_state, obs)
     ts, _ = one(ts, batch)  # non-trivial normalizer / Adam state / LR before the comparison
     ts, env_state, obs, batch, _ = rollout(ts, env_state, obs)
@@ -81,7 +83,7 @@ ENV_SCRIPT = textwrap.dedent(
 
     W = 4
     config = tiny_config(num_envs=W, num_steps=4, num_minibatches=2, update_epochs=2)
-    mesh = ppo.make_mesh()
+    mesh = make_mesh()
     out = {"device_count": jax.device_count()}
 
     # One simulator per device, built once: the group check, the straight run and the resumed

@@ -5,13 +5,8 @@ import pytest
 
 from newtoncarry.mdp.observations import proprio_size
 from tests.toy_env import fast_jit
-from algos.networks import (
-    CONV_SPECS,
-    banded_conv3x3,
-    Conv3x3,
-    ScanEncoders,
-    make_networks,
-)
+from algos.layers import CONV_SPECS, Conv3x3, banded_conv3x3
+from algos.networks import ScanEncoders, make_networks
 
 
 def _obs(n, batch=3, seed=0):

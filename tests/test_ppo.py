@@ -5,6 +5,7 @@ import pytest
 
 from algos import normalizer as nz
 from algos import ppo
+from algos.rollout import make_rollout
 from algos.ppo_config import validate_ppo_config, make_networks_from_config
 from tests.toy_env import ToyCarryEnv, fast_jit, tiny_config
 
@@ -19,7 +20,7 @@ def setup():
     nets = make_networks_from_config(config, env.action_dim)
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
-    rollout = fast_jit(ppo.make_rollout(env, config, nets))
+    rollout = fast_jit(make_rollout(env, config, nets))
     update = fast_jit(ppo.make_update(config, nets))
     # Give the normalizer real statistics so the rollout exercises normalization.
     ts = ts.replace(normalizer=fast_jit(nz.update_normalizer)(ts.normalizer, obs))
@@ -205,16 +206,16 @@ def test_a_critic_warmup_trains_the_critic_alone_and_then_updates_as_without_it(
 def test_a_shared_critic_encoder_updates_as_the_two_separate_calls_would():
     """``critic_scan="shared"``: one PPO update through the loss's ``actor_and_critic`` (one
     backward pass through the CNNs) moves every parameter as the actor's and the critic's separate
-    calls do, the actor's CNNs by both losses."""
+    calls do, the actor's CNNs by both losses (in float32: bf16 roundings of the two paths' sums differ)."""
     import dataclasses
 
     env = ToyCarryEnv(num_envs=W, num_robots=2, episode_length=5, arena=0.6)
-    config = tiny_config(num_envs=W, num_steps=T, critic_scan="shared")
+    config = tiny_config(num_envs=W, num_steps=T, critic_scan="shared", matmul_dtype="float32", cnn_dtype="float32")
     nets = make_networks_from_config(config, env.action_dim)
     assert nets.joint is not None
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
-    ts, _, _, batch, _ = fast_jit(ppo.make_rollout(env, config, nets))(ts, env_state, obs)
+    ts, _, _, batch, _ = fast_jit(make_rollout(env, config, nets))(ts, env_state, obs)
     one_pass, _ = fast_jit(ppo.make_update(config, nets))(ts, batch)
     two_calls, _ = fast_jit(ppo.make_update(config, dataclasses.replace(nets, joint=None)))(ts, batch)
     for a, b, before in zip(jax.tree.leaves(one_pass.params), jax.tree.leaves(two_calls.params),

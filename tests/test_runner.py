@@ -9,9 +9,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import serialization
 
 from algos import checkpoint as ckpt
-from algos import runner
+from algos import guards, ppo, runner, train_logger
+from algos.ppo_config import make_networks_from_config
 from newtoncarry.logging import RunLogger, progress_bar
 from tests.toy_env import FAST_COMPILE, MANY_ITERATIONS, ToyCarryEnv, fast_jit, tiny_config
 
@@ -45,28 +47,56 @@ def _csv_rows(path):
         return list(csv.DictReader(f))
 
 
-def _evaluate(checkpoint_path, steps=32):
-    """Mean reward of the deterministic policy from a fixed reset."""
+def _evaluate(ts, steps=32):
+    """Mean reward of the train state's deterministic policy from a fixed reset."""
     env = _env()
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(123))
-    act, _, _ = runner.load_policy(checkpoint_path, obs, compiler_options=FAST_COMPILE)
+    policy = fast_jit(ppo.make_policy(CONFIG, make_networks_from_config(CONFIG, env.action_dim)))
     step = fast_jit(env.step)
     total = 0.0
     for _ in range(steps):
-        env_state, obs, reward, *_ = step(env_state, act(obs))
+        env_state, obs, reward, *_ = step(env_state, policy(ts.params, ts.normalizer, obs))
         total += float(reward.mean())
     return total / steps
+
+
+def _checkpointed_params(run_dir):
+    raw, _ = ckpt.restore_checkpoint(ckpt.latest_checkpoint(run_dir / "checkpoints"))
+    return raw["train_state"]["params"]
 
 
 def test_training_improves_reward(straight, tmp_path):
     out, _, history = straight
     rewards = np.array([h["rollout/reward_mean"] for h in history])
     assert rewards[-4:].mean() > rewards[:4].mean() + 0.05, rewards
-    # Deterministic policy: trained vs untrained (0 iterations, same seed -> same initial params).
-    runner.train(_env(), CONFIG, tmp_path, 0, seed=3, progress=False, compiler_options=MANY_ITERATIONS)
-    untrained = _evaluate(ckpt.latest_checkpoint(tmp_path / "checkpoints"))
-    trained = _evaluate(ckpt.latest_checkpoint(out / "checkpoints"))
+    # Deterministic policy: trained vs untrained (0 iterations, same seed -> same initial params),
+    # each the state its run returned and checkpointed last.
+    ts_untrained, _ = runner.train(_env(), CONFIG, tmp_path, 0, seed=3, progress=False,
+                                   compiler_options=MANY_ITERATIONS)
+    ts_trained = straight[1]
+    for ts, run_dir in ((ts_untrained, tmp_path), (ts_trained, out)):
+        jax.tree.map(np.testing.assert_array_equal, _checkpointed_params(run_dir),
+                     serialization.to_state_dict(jax.device_get(ts.params)))
+    untrained, trained = _evaluate(ts_untrained), _evaluate(ts_trained)
     assert trained > untrained + 0.1, (untrained, trained)
+
+
+def test_the_profiled_iteration_is_the_trained_one(straight):
+    """``runner.run_iteration`` (what ``eval.perf.profile_iteration`` times) from the run's initial
+    state gives the train state and metrics of the run's first iteration."""
+    env = _env()
+    jit = lambda f: jax.jit(f, compiler_options=MANY_ITERATIONS)  # noqa: E731
+    networks = make_networks_from_config(CONFIG, env.action_dim)
+    group, update = runner.iteration_parts(env, CONFIG, networks, jit)
+    ts, env_states, obs = runner.initial_state(group, CONFIG, networks, jit, seed=3)
+    step = runner.run_iteration(group, update, ts, env_states, obs)
+    assert step.iteration == 1 and set(step.times) == {f"{k}_s" for k in ("rollout", "update", *runner.HOST_READS)}
+    first = straight[2][0]
+    for k, v in {**step.rollout_metrics, **step.update_metrics}.items():
+        assert v == first[k] or (np.isnan(v) and np.isnan(first[k])), k
+    ts_two = runner.run_iteration(group, update, step.ts, step.env_states, step.obs).ts
+    assert int(ts_two.iteration) == 2 and not np.array_equal(ts_two.params["actor"]["log_std"],
+                                                              step.ts.params["actor"]["log_std"])
 
 
 def test_resume_matches_straight_run(straight, tmp_path):
@@ -137,16 +167,16 @@ class _NaNRewardEnv(ToyCarryEnv):
 
 def test_a_non_finite_update_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
     finite = {"train/loss": 1.0, "train/policy_loss": 0.1, "train/value_loss": 0.5}
-    runner.check_finite(3, finite, None)
-    with pytest.raises(runner.TrainingDiverged, match=r"^iteration 3: the update gave non-finite parameters; "
+    guards.check_finite(3, finite, None)
+    with pytest.raises(guards.TrainingDiverged, match=r"^iteration 3: the update gave non-finite parameters; "
                                                       r"training stopped \(no checkpoint was written\)"):
-        runner.check_finite(3, finite, None, params_finite=False)
-    with pytest.raises(runner.TrainingDiverged, match="a non-finite train/value_loss"):
-        runner.check_finite(3, finite | {"train/value_loss": float("nan")}, 2)
+        guards.check_finite(3, finite, None, params_finite=False)
+    with pytest.raises(guards.TrainingDiverged, match="a non-finite train/value_loss"):
+        guards.check_finite(3, finite | {"train/value_loss": float("nan")}, 2)
     # a healthy run keeps its checkpoint; the continuation whose rewards turn NaN (iteration 2,
     # steps 1-8 of each episode) stops there and leaves it the newest
     runner.train(_env(), CONFIG, tmp_path / "run", 1, seed=3, progress=False, compiler_options=MANY_ITERATIONS)
-    with pytest.raises(runner.TrainingDiverged, match="iteration 2: .*checkpoint of iteration 1 kept"):
+    with pytest.raises(guards.TrainingDiverged, match="iteration 2: .*checkpoint of iteration 1 kept"):
         runner.train(_NaNRewardEnv(num_envs=W, num_robots=2), CONFIG, tmp_path / "run", K, seed=3, resume=True,
                      progress=False, compiler_options=MANY_ITERATIONS)
     assert os.path.basename(ckpt.latest_checkpoint(tmp_path / "run" / "checkpoints")) == "ckpt_000000001.msgpack"
@@ -178,7 +208,7 @@ def test_training_into_a_log_draws_its_bar_only_at_the_start_and_the_end(tmp_pat
 
 
 def test_a_report_line_shows_no_data_as_a_dash():
-    line = runner.report_line(3, {"walk/xy_vel_rmse": float("nan"), "walk/swing_height_m": 0.0375,
+    line = train_logger.report_line(3, {"walk/xy_vel_rmse": float("nan"), "walk/swing_height_m": 0.0375,
                                   "perf/samples_per_s": 51234.4})
     assert line.startswith("it 3: xy rmse - m/s") and "swing 3.8 cm" in line and "51234 samples/s" in line
     assert "nan" not in line
@@ -279,7 +309,7 @@ def test_peak_device_memory_is_logged_where_the_backend_reports_it(tmp_path, mon
         patched.setattr(jax, "devices", lambda *backend: [Card()])
         assert device_memory.peak_memory() == {"jax_peak_bytes": 6_000_000_000}
         assert device_memory.peak_memory_gb() == pytest.approx(6.0)
-    monkeypatch.setattr(runner, "peak_memory_gb", lambda: 6.0)  # the runner's reading, as on a card
+    monkeypatch.setattr(train_logger, "peak_memory_gb", lambda: 6.0)  # the runner's reading, as on a card
     _, history = runner.train(_env(), CONFIG, tmp_path, 2, seed=3, progress=False, compiler_options=FAST_COMPILE)
     assert all(row["perf/peak_memory_gb"] == pytest.approx(6.0) for row in history)
     assert float(_csv_rows(tmp_path / "metrics.csv")[-1]["perf/peak_memory_gb"]) == pytest.approx(6.0)

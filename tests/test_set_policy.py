@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from algos import ppo
+from algos.rollout import make_rollout
 from algos.ppo_config import make_networks_from_config
 from algos.policy_file import PolicyFileError, load_policy, save_policy
 from algos.set_networks import MASK_KEY, OBS_KEYS, ROBOT_INPUTS
@@ -106,7 +107,7 @@ def trained(request):
     nets = make_networks_from_config(config, env.action_dim)
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
-    ts, env_state, obs, batch, _ = fast_jit(ppo.make_rollout(env, config, nets))(ts, env_state, obs)
+    ts, env_state, obs, batch, _ = fast_jit(make_rollout(env, config, nets))(ts, env_state, obs)
     new_ts, metrics = fast_jit(ppo.make_update(config, nets))(ts, batch)
     return dict(config=config, env=env, nets=nets, ts=ts, new_ts=new_ts, batch=batch, metrics=metrics)
 

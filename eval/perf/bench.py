@@ -186,7 +186,6 @@ def _timed_env(env, call, repeats: int, steps: int, sync) -> dict:
 
 def bench_env(env, repeats, steps=24):
     import jax
-    import jax.numpy as jnp
 
     from algos.networks import make_networks
 
@@ -287,7 +286,6 @@ def bench_ppo(env, ppo_overrides=(), iterations=3):
     runner iterations (the first, compiling, left out)."""
     import jax
 
-    from algos import ppo
     from algos.ppo_config import make_networks_from_config
     from eval.perf.profile_iteration import profile_iterations
     from algos.ppo_config import resolve_ppo_config as ppo_config
@@ -303,9 +301,9 @@ def bench_ppo(env, ppo_overrides=(), iterations=3):
 
 def section_error(section: str, exc: Exception, args) -> str:
     """What a failed section records: the exception, or for the ppo section out of device memory
-    the training CLI's one line with what to try (``algos.runner.out_of_memory_line``)."""
+    the training CLI's one line with what to try (``algos.guards.out_of_memory_line``)."""
     if section == "ppo":
-        from algos.runner import out_of_memory_line
+        from algos.guards import out_of_memory_line
         from newtoncarry.scenario import parse_overrides
 
         chunks = int(parse_overrides(list(args.ppo_overrides)).get("gradient_chunks", 1))

@@ -10,8 +10,9 @@ the training CLI's (Table IV defaults, ``--ppo-set`` overrides). Every timing is
 call that compiles and warms it up. A piece is timed for one iteration's worth of its work
 (T = ``num_steps`` env steps, E x M = ``update_epochs`` x ``num_minibatches`` minibatches):
 
-``iteration``  the runner's loop (``algos.runner.train``): ``ppo.make_rollout``, ``ppo.make_update``
-               and the host reads; one iteration compiles, ``repeats`` more are timed while
+``iteration``  the runner's own iteration (``algos.runner.run_iteration``, which ``runner.train``
+               loops over): ``rollout.make_rollout``, ``ppo.make_update`` and the host reads
+               (``runner.HOST_READS``); one iteration compiles, ``repeats`` more are timed while
                ``jax.monitoring`` counts backend compilations and traces (both must stay 0);
 ``rollout``    ``physics``: ``env.fns.step`` alone in a T-step ``lax.scan`` (``eval.perf.bench``'s
                ``env_bare`` without the policy); ``env_step``: the full ``env.step``
@@ -80,18 +81,9 @@ TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
 #: (``.../Actor.features/Trunk_0/ScanEncoders_0/...``): the part of the traced gradient in them.
 SCAN_SCOPES = ("ScanEncoders",)
 
-#: The device->host reads of one ``runner.train`` iteration (read from ``algos/runner.py``), in
-#: its order; its two ``jax.block_until_ready`` calls wait for the device but copy nothing.
-HOST_READS = {
-    "rollout_metrics": "jax.device_get of the rollout's metrics (RolloutGroup.rollout)",
-    "iteration_counter": "int(ts.iteration)",
-    "update_metrics": "jax.device_get of the update's metrics (runner's scalar read)",
-}
-
-
 class SyntheticObsEnv:
     """Random observations, rewards and episode ends of a policy's shapes (the env protocol of
-    ``ppo.make_rollout``): a batch for timing the update where no simulator runs. About one
+    ``rollout.make_rollout``): a batch for timing the update where no simulator runs. About one
     world in 100 ends its episode each step, a fifth of them by the time limit."""
 
     def __init__(self, num_envs: int, obs_shapes: dict, action_dim: int):
@@ -162,50 +154,25 @@ def count_compilations():
 
 
 def profile_iterations(env, config, networks, repeats: int, jit: Callable) -> tuple[dict, dict]:
-    """Runner iterations: one that compiles, then ``repeats`` timed ones. Returns the medians
-    and what the pieces are timed on: the last rollout's batch and the train state it was
-    updated from."""
-    import jax
+    """Runner iterations (``algos.runner.run_iteration``, as ``runner.train`` runs them): one that
+    compiles, then ``repeats`` timed ones. Returns the medians and what the pieces are timed on:
+    the last rollout's batch and the train state it was updated from (its parameters, optimizer
+    and normalizer; only its key differs, which the pieces do not read)."""
+    from algos import runner
 
-    from algos import ppo
-
-    from algos.ppo_config import make_networks_from_config, validate_ppo_config
-
-    reset_key, init_key = jax.random.split(jax.random.PRNGKey(0))
-    env_state, obs = jit(env.reset)(reset_key)
-    ts = jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(init_key, obs)
-    rollout, update = jit(ppo.make_rollout(env, config, networks)), jit(ppo.make_update(config, networks))
-
-    def iteration(ts, env_state, obs):
-        t0 = time.perf_counter()
-        ts, env_state, obs, batch, rollout_metrics = rollout(ts, env_state, obs)
-        jax.block_until_ready(batch)
-        t1 = time.perf_counter()
-        new_ts, update_metrics = update(ts, batch)
-        jax.block_until_ready(new_ts)
-        t2 = time.perf_counter()
-        # The runner's reads, each timed on its own after the device is done.
-        jax.device_get(rollout_metrics)
-        t3 = time.perf_counter()
-        int(new_ts.iteration)
-        t4 = time.perf_counter()
-        jax.device_get(update_metrics)
-        t5 = time.perf_counter()
-        times = {"rollout_s": t1 - t0, "update_s": t2 - t1, "rollout_metrics_s": t3 - t2,
-                 "iteration_counter_s": t4 - t3, "update_metrics_s": t5 - t4}
-        arrays = len(rollout_metrics) + 1 + len(update_metrics)
-        return (new_ts, env_state, obs), (ts, batch), times, arrays
-
+    group, update = runner.iteration_parts(env, config, networks, jit)
+    ts, env_states, obs = runner.initial_state(group, config, networks, jit, seed=0)
     t0 = time.perf_counter()
-    carry, _, _, arrays = iteration(ts, env_state, obs)
+    step = runner.run_iteration(group, update, ts, env_states, obs)
     warmup_s = time.perf_counter() - t0
     runs = []
     with count_compilations() as compilations:
         for _ in range(repeats):
-            carry, (ts_before_update, batch), times, arrays = iteration(*carry)
-            runs.append(times)
+            ts_before_update = step.ts
+            step = runner.run_iteration(group, update, step.ts, step.env_states, step.obs)
+            runs.append(step.times)
     med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
-    host_s = med["rollout_metrics_s"] + med["iteration_counter_s"] + med["update_metrics_s"]
+    host_s = sum(med[f"{name}_s"] for name in runner.HOST_READS)
     samples = config.num_steps * env.num_envs
     out = {
         "iteration": {"rollout_s": med["rollout_s"], "update_s": med["update_s"], "host_reads_s": host_s,
@@ -213,12 +180,13 @@ def profile_iterations(env, config, networks, repeats: int, jit: Callable) -> tu
                       "samples_per_iteration": samples,
                       # as the runner reports it: samples over rollout + update
                       "samples_per_s": samples / (med["rollout_s"] + med["update_s"])},
-        "host_syncs": {"transfers_per_iteration": len(HOST_READS), "arrays_per_iteration": arrays,
+        "host_syncs": {"transfers_per_iteration": len(runner.HOST_READS),
+                       "arrays_per_iteration": len(step.rollout_metrics) + 1 + len(step.update_metrics),
                        "seconds_per_iteration": host_s,
-                       **{f"{name}_s": med[f"{name}_s"] for name in HOST_READS}},
+                       **{f"{name}_s": med[f"{name}_s"] for name in runner.HOST_READS}},
         "recompilations": {"steady_state_iterations": repeats, **compilations},
     }
-    return out, {"ts": ts_before_update, "env_state": carry[1], "batch": batch}
+    return out, {"ts": ts_before_update, "env_state": step.env_states[0], "batch": step.batch}
 
 
 def profile_rollout(env, config, networks, state: dict, repeats: int, jit: Callable) -> dict:
@@ -228,9 +196,7 @@ def profile_rollout(env, config, networks, state: dict, repeats: int, jit: Calla
     import warp as wp
     from jax import lax
 
-    from algos import ppo
-
-    from algos.ppo_config import make_networks_from_config, validate_ppo_config
+    from algos import ppo, rollout
 
     T, W = config.num_steps, env.num_envs
     ts, batch = state["ts"], state["batch"]
@@ -268,7 +234,7 @@ def profile_rollout(env, config, networks, state: dict, repeats: int, jit: Calla
     def action_sampling(key, mean, log_std):
         def body(key, x):
             key, sample_key = jax.random.split(key)
-            return key, ppo.sample_action(sample_key, *x)
+            return key, rollout.sample_action(sample_key, *x)
 
         return lax.scan(body, key, (mean, log_std))[1]
 
@@ -400,13 +366,12 @@ def update_memory(env, config, networks, jit: Callable) -> dict:
     import jax.numpy as jnp
 
     from algos import ppo
-
-    from algos.ppo_config import make_networks_from_config, validate_ppo_config
+    from algos.rollout import make_rollout
 
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
     env_state, obs = jax.eval_shape(env.reset, key)
     ts = jax.eval_shape(lambda k, o: ppo.init_train_state(k, config, networks, o), key, obs)
-    batch = jax.eval_shape(ppo.make_rollout(env, config, networks), ts, env_state, obs)[3]
+    batch = jax.eval_shape(make_rollout(env, config, networks), ts, env_state, obs)[3]
     t0 = time.perf_counter()
     stats = jit(ppo.make_update(config, networks)).lower(ts, batch).compile().memory_analysis()
     out = {f"{name}_bytes": int(getattr(stats, f"{name}_size_in_bytes")) for name in MEMORY_FIELDS}
@@ -527,13 +492,11 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
 
     import jax
 
-    from algos import ppo
-
-    from algos.ppo_config import make_networks_from_config, validate_ppo_config
+    from algos import runner
+    from algos.ppo_config import make_networks_from_config, resolve_ppo_config, validate_ppo_config
     from eval.provenance import versions, write_json
-    from newtoncarry.sim.device_memory import peak_memory
-    from algos.ppo_config import resolve_ppo_config as ppo_config
     from newtoncarry.scenario import parse_overrides
+    from newtoncarry.sim.device_memory import peak_memory
 
     def jit(f):
         return jax.jit(f, compiler_options=compiler_options)
@@ -554,23 +517,22 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
                     "(another N needs a set or decentralized policy)")
         env = SyntheticObsEnv(args.worlds, *team_shapes(policy.meta["env"], robots))
         try:
-            config = ppo_config(args.worlds, "per_robot", overrides, base=policy.config)
+            config = resolve_ppo_config(args.worlds, "per_robot", overrides, base=policy.config)
             validate_ppo_config(config, {robots: args.worlds})
         except ValueError as e:
             p.error(str(e))
         device, graph_mode = jax.devices()[0].device_kind, None
     else:
         from eval.provenance import device_name
+        from newtoncarry.config import validate_env_config
         from newtoncarry.env import TeamCarryEnv
         from newtoncarry.scenario import scenario
-
-        from newtoncarry.config import validate_env_config
 
         args.robots = 4 if args.robots is None else args.robots
         try:
             env_cfg = scenario(robots=args.robots, envs=args.worlds, device=args.device)
             validate_env_config(env_cfg)
-            config = ppo_config(args.worlds, "per_robot", overrides)
+            config = resolve_ppo_config(args.worlds, "per_robot", overrides)
             validate_ppo_config(config, {args.robots: args.worlds})
         except ValueError as e:
             p.error(str(e))
@@ -581,7 +543,7 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
     out = {"command": command, "robots": robots, "worlds": args.worlds, "device": device,
            "jax_device": jax.devices()[0].device_kind, "versions": versions(), "graph_mode": graph_mode,
            "update_only": args.update_only, "repeats": args.repeats, "ppo": config.to_dict(), "build_s": build_s,
-           "host_reads": HOST_READS}
+           "host_reads": runner.HOST_READS}
     if args.memory_only:
         out.update(memory_only=True, update_memory=update_memory(env, config, networks, jit))
         if jax.devices()[0].platform == "cpu":
