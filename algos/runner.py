@@ -110,7 +110,6 @@ def _restore(path: str, envs, ts, env_states, obs):
     return ts, env_states, obs, meta
 
 
-
 def _env_list(env) -> list:
     """The envs that roll out: a mixed-size env's sizes, the per-device list, or ``[env]``."""
     sizes = _team_envs(env)

@@ -31,7 +31,9 @@ def toy_rollout(config, networks):
 
 @pytest.fixture(scope="module")
 def setup():
-    configs = {d: tiny_config(num_envs=W, num_steps=T, matmul_dtype=d) for d in ("float32", "bfloat16")}
+    # float32 CNN activations and im2col convs: every matmul of the network is one matmul_dtype decides
+    configs = {d: tiny_config(num_envs=W, num_steps=T, matmul_dtype=d, cnn_dtype="float32", conv_impl="im2col")
+               for d in ("float32", "bfloat16")}
     nets = {d: make_networks_from_config(c, 16 * 2) for d, c in configs.items()}
     ts, batch = toy_rollout(configs["float32"], nets["float32"])
     return dict(configs=configs, nets=nets, ts=ts, batch=batch)

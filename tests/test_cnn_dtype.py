@@ -4,6 +4,7 @@ float32 CNN on the same parameters, and in the traced program."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -11,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from algos import ppo
 from algos.ppo_config import PPOConfig, make_networks_from_config
 from algos.networks import NetworkConfig, ScanEncoders
 from tests.test_bf16 import full_batch_loss, scaled_close, toy_rollout
@@ -54,11 +54,13 @@ def _params(mode):
                                             params)
 
 
-def test_the_default_is_the_float32_cnn_and_old_configs_load_with_it():
-    assert NetworkConfig().cnn_dtype == "float32" and PPOConfig().network.cnn_dtype == "float32"
+def test_a_config_saved_before_the_field_loads_the_float32_cnn():
+    """The fast default is the bf16 CNN; a policy.json written before the field trained in float32."""
+    assert NetworkConfig().cnn_dtype == "bfloat16"
     saved = PPOConfig().to_dict()
-    del saved["network"]["cnn_dtype"]  # a policy.json written before the field
-    assert PPOConfig.from_dict(saved) == PPOConfig()
+    del saved["network"]["cnn_dtype"]
+    float32_cnn = dataclasses.replace(PPOConfig().network, cnn_dtype="float32")
+    assert PPOConfig.from_dict(saved) == dataclasses.replace(PPOConfig(), network=float32_cnn)
     # the module built without the field (as before it) is the explicit float32 one, bit for bit
     params = _params("per_robot")
     before = fast_jit(ScanEncoders("per_robot", (4, 8), 8).apply)(params, SCANS)
@@ -66,7 +68,8 @@ def test_the_default_is_the_float32_cnn_and_old_configs_load_with_it():
     # and it casts nothing: float32 products of float32 operands; bf16 only where matmul_dtype asks
     assert _ops(_encoders("per_robot", "float32").apply, params, SCANS, name="dot_general") == [((F32, F32), F32)] * 3
     for matmul_dtype in ("float32", "bfloat16"):
-        nets = make_networks_from_config(tiny_config(matmul_dtype=matmul_dtype), 32)
+        nets = make_networks_from_config(tiny_config(matmul_dtype=matmul_dtype, cnn_dtype="float32",
+                                                     conv_impl="im2col"), 32)
         obs = {"proprio": np.ones((2, 6 + 58 * 2), np.float32), "height_scan": SCANS[:2, :2]}
         abstract = jax.eval_shape(nets.init, jax.random.PRNGKey(0), obs)
         jaxpr = str(jax.make_jaxpr(lambda p, o: (nets.actor(p, o), nets.critic(p, o)))(abstract, obs))
@@ -112,9 +115,13 @@ def test_bf16_cnn_activations_products_and_cotangents_are_bf16():
     assert dots == [((BF16, BF16), F32)] * 3
 
 
+#: the float32 network the bf16 CNNs are compared with: float32 matmuls, the critic's own CNNs
+FLOAT32_REST = dict(num_envs=8, num_steps=4, matmul_dtype="float32", critic_scan="own")
+
+
 @pytest.fixture(scope="module")
 def rollout():
-    configs = {d: tiny_config(num_envs=8, num_steps=4, cnn_dtype=d) for d in ("float32", "bfloat16")}
+    configs = {d: tiny_config(cnn_dtype=d, **FLOAT32_REST) for d in ("float32", "bfloat16")}
     nets = {d: make_networks_from_config(c, 16 * 2) for d, c in configs.items()}
     ts, batch = toy_rollout(configs["float32"], nets["float32"])
     return dict(configs=configs, nets=nets, ts=ts, batch=batch)
@@ -141,8 +148,7 @@ def test_the_banded_cnns_ppo_gradient_is_im2cols_and_in_bf16_points_the_same_way
     im2col's up to float rounding; with bf16 CNNs every leaf is float32 and points as the float32
     gradient does."""
     ts, batch, config = rollout["ts"], rollout["batch"], rollout["configs"]["float32"]
-    nets = {(impl, d): make_networks_from_config(tiny_config(num_envs=8, num_steps=4, cnn_dtype=d,
-                                                                 conv_impl=impl), 16 * 2)
+    nets = {(impl, d): make_networks_from_config(tiny_config(cnn_dtype=d, conv_impl=impl, **FLOAT32_REST), 16 * 2)
             for impl, d in (("im2col", "float32"), ("banded", "float32"), ("banded", "bfloat16"))}
     grads = {k: jax.tree.leaves(fast_jit(jax.grad(lambda p, n=n: full_batch_loss(config, n, p, ts, batch)))(ts.params))
              for k, n in nets.items()}
@@ -221,8 +227,8 @@ def test_a_bf16_cnn_policy_loads_acts_and_exports_its_float32_graph(tmp_path):
 
     policy = load_policy(write_tiny_policy(tmp_path / "bf16_cnn", cnn_dtype="bfloat16"))
     assert policy.config.network.cnn_dtype == "bfloat16"
-    as_float32 = dataclasses.replace(policy.config, network=dataclasses.replace(policy.config.network,
-                                                                                cnn_dtype="float32"))
+    as_float32 = dataclasses.replace(policy.config, network=dataclasses.replace(
+        policy.config.network, cnn_dtype="float32", matmul_dtype="float32"))
     policy32 = dataclasses.replace(policy, config=as_float32,
                                    networks=make_networks_from_config(as_float32, 16 * policy.num_robots))
     obs = random_observations(policy, 9)  # a batch assert_onnx_acts_as_jax takes: one float32 program

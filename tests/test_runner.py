@@ -209,7 +209,7 @@ def test_training_into_a_log_draws_its_bar_only_at_the_start_and_the_end(tmp_pat
 
 def test_a_report_line_shows_no_data_as_a_dash():
     line = train_logger.report_line(3, {"walk/xy_vel_rmse": float("nan"), "walk/swing_height_m": 0.0375,
-                                  "perf/samples_per_s": 51234.4})
+                                        "perf/samples_per_s": 51234.4})
     assert line.startswith("it 3: xy rmse - m/s") and "swing 3.8 cm" in line and "51234 samples/s" in line
     assert "nan" not in line
 

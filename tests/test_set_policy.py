@@ -183,7 +183,9 @@ def test_a_set_actor_and_critic_in_one_pass_is_the_two_calls_and_keeps_the_paddi
     """``actor_and_critic`` of a set policy with a shared encoder: the two calls' outputs and
     gradient, also on teams padded with NaN scans (no NaN reaches a gradient). ``"actor"`` is the
     same code with the critic's latents under ``stop_gradient`` (``tests/test_networks.py``)."""
-    nets = make_networks_from_config(tiny_config(policy_arch="set", critic_scan="shared"), 32)
+    # float32: bf16 roundings of the two paths' sums differ
+    nets = make_networks_from_config(tiny_config(policy_arch="set", critic_scan="shared", matmul_dtype="float32",
+                                                 cnn_dtype="float32"), 32)
     params = fast_jit(nets.init)(jax.random.PRNGKey(0), team_obs(2))
     for obs in (team_obs(3, seed=7), _padded({2: team_obs(2, seed=8), 3: team_obs(3, seed=9)}, 4, np.nan)):
         def objective(heads):
