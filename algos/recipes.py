@@ -238,13 +238,15 @@ def _stop_callback(stop: Optional[StopWhen], columns: dict):
 def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: int = 0, resume: bool = False,
                  overrides: Optional[Mapping[str, str]] = None, ppo_overrides: Optional[Mapping[str, str]] = None,
                  time_budget_s: Optional[float] = None, started: Optional[float] = None, command: str = "",
-                 **run_options) -> dict:
+                 continue_from: Optional[str] = None, **run_options) -> dict:
     """Run ``recipe``'s stages into ``out`` (``resume``: go on where ``recipe.json`` says it
     stopped). ``overrides`` / ``ppo_overrides`` (the command line's ``--set`` / ``--ppo-set``)
     apply to every stage, last; ``run_options``: further :class:`algos.run.RunSpec` fields
     (device, checkpoint_every, report_every, policy_out, ...). Returns the recipe state, whose
     ``complete`` says whether every stage ended; a time budget that runs out leaves it
-    ``False``, with everything checkpointed for ``resume``."""
+    ``False``, with everything checkpointed for ``resume``. ``continue_from``: a policy folder
+    this recipe wrote (a committed stage policy, say): a new run goes on from its stage
+    (:func:`continuation`)."""
     import time
 
     from algos.policy_file import update_progress
@@ -258,7 +260,14 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
                          "add --resume to go on, or pick another --out")
     if state and state["recipe"] != recipe.name:
         raise ValueError(f"--resume: {out} holds recipe {state['recipe']!r}, not {recipe.name!r}")
+    start, done_in_start = 0, 0
+    if continue_from is not None and not state:
+        finished, start, done_in_start = continuation(recipe, continue_from)
+        state = {"recipe": recipe.name, "stages": finished, "complete": False,
+                 "continued_from": {"policy": continue_from, "stage_index": start, "samples": done_in_start}}
     state = state or {"recipe": recipe.name, "stages": [], "complete": False}
+    if "continued_from" in state:  # also on --resume of such a run
+        continue_from, start, done_in_start = (state["continued_from"][k] for k in ("policy", "stage_index", "samples"))
     cli_env, cli_ppo = dict(overrides or {}), dict(ppo_overrides or {})
     policy_dir = os.path.join(out, "policy")
     extra_outs = tuple(run_options.pop("policy_out", ()) or ())
@@ -272,7 +281,8 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
             break
         folder = stage_dir(out, k, stage)
         previous = state["stages"][k - 1] if k else {}
-        first = k == 0
+        continuing = continue_from is not None and k == start
+        first = k == 0 and not continuing
         spec = RunSpec(
             out=folder, envs=envs or recipe.envs, seed=seed, command=command, time_budget_s=time_budget_s,
             resume=os.path.exists(os.path.join(folder, "checkpoints")),
@@ -281,11 +291,11 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
             policy_arch=recipe.policy_arch if first else None,
             overrides={**(recipe.overrides if first else {}), **stage.overrides, **cli_env},
             ppo_overrides={**(recipe.ppo_overrides if first else {}), **stage.ppo_overrides, **cli_ppo},
-            init_from=None if first else os.path.join(previous["folder"], "policy"),
+            init_from=None if first else continue_from if continuing else os.path.join(previous["folder"], "policy"),
             policy_out=(policy_dir, *extra_outs), **run_options)
         run = prepare_run(spec)
         per_iteration = run.config.num_steps * run.config.num_envs
-        target = math.ceil(stage.samples / per_iteration)
+        target = math.ceil(stage.samples / per_iteration) - (done_in_start // per_iteration if continuing else 0)
         done = _iteration(folder) if spec.resume else 0
         columns = stage_columns(os.path.join(folder, "metrics.csv"), stage.stop) if stage.stop and spec.resume else (
             {m: [] for m in stage.stop.metrics()} if stage.stop else {})
@@ -313,6 +323,38 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
         for directory in (policy_dir, *extra_outs):
             update_progress(directory, recipe=info)
     return state
+
+
+def continuation(recipe: Recipe, policy_dir: str) -> tuple[list[dict], int, int]:
+    """Where a run of ``recipe`` goes on from ``policy_dir``, a policy it wrote: (the records of
+    the stages that policy finished, marked ``from_policy``; the index of the stage to run next;
+    the samples that stage already had). A policy cut mid-stage continues that stage for the
+    samples it lacks; its stop condition starts a fresh window."""
+    path = os.path.join(policy_dir, "policy.json")
+    if not os.path.exists(path):
+        raise ValueError(f"--init-from {policy_dir}: no policy.json there")
+    with open(path) as f:
+        progress = json.load(f).get("progress", {})
+    info = progress.get("recipe")
+    if not info or info.get("name") != recipe.name:
+        named = f"recipe {info['name']!r}" if info else "no recipe"
+        raise ValueError(f"--init-from {policy_dir}: its policy.json names {named}, not {recipe.name!r}")
+    finished = [dict(r, from_policy=True) for r in info["stages"] if r.get("ended_by")]
+    _, start, _ = continuation_checked(recipe, policy_dir, finished)
+    mid_stage = info.get("stage_index") == start and not info.get("complete")
+    samples = int(progress.get("samples", 0)) if mid_stage else 0
+    if samples >= recipe.stages[start].samples:  # cut after its last iteration, before it was marked
+        finished.append({"index": start, "name": recipe.stages[start].name, "folder": policy_dir,
+                         "iterations": int(progress.get("iteration", 0)), "samples": samples,
+                         "ended_by": "samples", "from_policy": True})
+        return continuation_checked(recipe, policy_dir, finished)
+    return finished, start, samples
+
+
+def continuation_checked(recipe: Recipe, policy_dir: str, finished: list[dict]) -> tuple[list[dict], int, int]:
+    if len(finished) >= len(recipe.stages):
+        raise ValueError(f"--init-from {policy_dir}: every stage of recipe {recipe.name!r} is done there")
+    return finished, len(finished), 0
 
 
 def _iteration(folder: str) -> int:

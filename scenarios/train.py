@@ -1,6 +1,7 @@
 """Train a team with PPO, from a named recipe or from flags.
 
     python -m scenarios.train --recipe n4_rough --out runs/n4_rough [--time-budget S] [--resume]
+    python -m scenarios.train --recipe n4_rough --out runs/n4_rough --init-from STAGE_POLICY  # on from a policy it wrote
     python -m scenarios.train --robots N --terrain {flat,rough,stairs,mixed} --envs W --iterations K --out DIR
     python -m scenarios.train ... --init-from policies/NAME     # go on from a policy, on what it trained on
 
@@ -87,7 +88,7 @@ def recipe_of(args):
     from algos import recipes
 
     if args.recipe is not None:
-        given = [f"--{f.replace('_', '-')}" for f in RUN_FLAGS if getattr(args, f) is not None]
+        given = [f"--{f.replace('_', '-')}" for f in RUN_FLAGS if f != "init_from" and getattr(args, f) is not None]
         if given:
             raise ValueError(f"--recipe {args.recipe}: sets the run itself, drop {' '.join(given)} "
                              "(--set / --ppo-set / --envs change it)")
@@ -149,7 +150,7 @@ def main(argv=None):
         if recipe is not None:
             state = recipes.train_recipe(recipe, args.out, envs=args.envs, resume=args.resume, overrides=overrides,
                                          ppo_overrides=ppo_overrides, time_budget_s=args.time_budget,
-                                         started=started, command=command,
+                                         started=started, command=command, continue_from=args.init_from,
                                          report_every=args.report_every or 10, **options)
             stages = ", ".join(f"{s['name']} {s['samples'] / 1e6:.1f} M ({s['ended_by'] or 'cut'})"
                                for s in state["stages"])

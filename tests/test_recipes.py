@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -119,6 +120,8 @@ def test_a_recipe_runs_its_stages_and_resumes_exactly_across_a_stage_boundary(tm
         state = recipes.train_recipe(MINI, split, device="cpu", progress_bar=False, checkpoint_every=1,
                                      resume=call > 0, time_budget_s=1e-9)
         seen.append([(s["name"], s["iterations"], s["ended_by"]) for s in state["stages"]])
+        if call == 1:  # a policy committed at the boundary, to go on from in another folder
+            shutil.copytree(os.path.join(split, "policy"), tmp_path / "committed")
     assert seen[1] == [("first", 2, "samples")]  # stopped at the boundary
     assert state["complete"] and seen[-1] == [("first", 2, "samples"), ("second", 2, "samples")]
     for a, b in zip(_params(straight), _params(split)):
@@ -128,3 +131,16 @@ def test_a_recipe_runs_its_stages_and_resumes_exactly_across_a_stage_boundary(tm
     assert any(not np.array_equal(a, b) for a, b in zip(first, _params(straight)))
     with pytest.raises(ValueError, match="already holds a run of recipe 'mini'; add --resume"):
         recipes.train_recipe(MINI, straight, device="cpu")
+    # a new run from the committed policy goes on at its stage and ends where the straight run did
+    cont = str(tmp_path / "continued")
+    state = recipes.train_recipe(MINI, cont, device="cpu", progress_bar=False, checkpoint_every=1,
+                                 continue_from=str(tmp_path / "committed"))
+    assert state["complete"] and [s.get("from_policy", False) for s in state["stages"]] == [True, False]
+    assert not os.path.exists(os.path.join(cont, "stages", "0_first"))  # the first stage did not run again
+    for a, b in zip(_params(straight), _params(cont)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="every stage of recipe 'mini' is done there"):
+        recipes.train_recipe(MINI, str(tmp_path / "again"), device="cpu", continue_from=os.path.join(straight, "policy"))
+    with pytest.raises(ValueError, match="names no recipe, not 'mini'"):
+        recipes.train_recipe(MINI, str(tmp_path / "other"), device="cpu",
+                             continue_from=os.path.join(POLICIES, "n2_flat"))
