@@ -8,7 +8,7 @@ from typing import Any, Mapping, Optional
 
 from algos import set_networks
 from algos.networks import SAVED_BEFORE_FAST_DEFAULTS, NetworkConfig, Networks, make_networks
-from newtoncarry.config import apply_overrides, replace
+from newtoncarry.overrides import apply_overrides, replace
 
 POLICY_ARCHS = ("per_robot",) + set_networks.SET_ARCHS
 

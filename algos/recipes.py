@@ -166,7 +166,8 @@ def check_recipe(recipe: Recipe) -> None:
     """``ValueError`` for a recipe whose overrides name an unknown field or value: every stage's
     accumulated environment and PPO changes are applied to the default configs."""
     from algos.ppo_config import resolve_ppo_config
-    from newtoncarry.config import EnvConfig, apply_overrides
+    from newtoncarry.config import EnvConfig
+    from newtoncarry.overrides import apply_overrides
 
     env, ppo = dict(recipe.overrides), dict(recipe.ppo_overrides)
     for stage in recipe.stages:

@@ -266,7 +266,8 @@ def train_run(run: PreparedRun, started: Optional[float] = None,
     spec, config, env_kwargs, sizes, init_policy = run.spec, run.config, run.env_kwargs, run.sizes, run.init_policy
     mixed = len(sizes) > 1
     devices = jax.devices()[: spec.gpus] if spec.gpus else jax.devices()
-    if env_kwargs["terrain"] != "flat" and env_kwargs["overrides"].get("model.sim.terrain_collider") == "mujoco":
+    collider = scenario(**dict(env_kwargs, robots=min(sizes))).model.sim.contacts.terrain_collider
+    if env_kwargs["terrain"] != "flat" and collider == "mujoco":
         # MuJoCo Warp's heightfield collider throws teams through the terrain (docs/terrain-contacts.md)
         warnings.warn(f"--terrain {env_kwargs['terrain']} with MuJoCo Warp's heightfield collider: its contacts "
                       "are unsound in 3.17 (docs/terrain-contacts.md); the default cell collider is not")

@@ -92,7 +92,7 @@ def survival(a) -> float:
 
 
 def sim_failures(a) -> float:
-    """Share of the counted worlds whose first episode the solver ended (``env.SIM_FAILURES``)."""
+    """Share of the counted worlds whose first episode the solver ended (``terminations.SIM_FAILURES``)."""
     return float(np.any((a["sim_failure"] > 0) & a["alive"], axis=0)[a["counted"]].mean())
 
 

@@ -17,9 +17,9 @@ counted world-steps:
   add up to its square;
 - ``distance_ratio``: distance covered along the commanded direction / commanded distance;
 - ``survival``: share of worlds whose episode ended without a termination;
-- ``sim_failures``: share of worlds ended by the solver failing (``env.SIM_FAILURES``; they
+- ``sim_failures``: share of worlds ended by the solver failing (``terminations.SIM_FAILURES``; they
   count against survival, and their failed step is left out of the RMSEs);
-- ``ended_by``: per termination (``env.TERMINATIONS``), the share of worlds it ended;
+- ``ended_by``: per termination (``terminations.TERMINATIONS``), the share of worlds it ended;
 - ``left_terrain``: share of worlds truncated at the terrain's edge (not a failure);
 - ``swing_height_m``: mean peak clearance of a foot's swing (of at least 0.1 s) above the
   terrain under it, its sphere's lowest point (null without a swing);
@@ -71,7 +71,8 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
     import jax
     import jax.numpy as jnp
 
-    from newtoncarry.env import TERMINATIONS, along_command_sq_err, speed_and_along, walking_increments
+    from newtoncarry.mdp.metrics import along_command_sq_err, speed_and_along, walking_increments
+    from newtoncarry.mdp.terminations import TERMINATIONS
     from eval.rollout import control_steps, rollout
 
     W, steps = env.num_envs, control_steps(seconds, env.dt)
@@ -212,7 +213,7 @@ def main(argv=None) -> dict:
 
     from algos.policy_file import PolicyFileError, load_policy
     from eval.rollout import policy_env
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
 
     try:
         policy = load_policy(args.policy)

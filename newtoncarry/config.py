@@ -1,8 +1,9 @@
-"""Configuration of the team simulation: flat, frozen dataclasses.
+"""Configuration of the team simulation: frozen dataclasses, one per concern.
 
 Every number a user may want to change lives here, with a line saying what it is and
-why it has its default. Scenarios are instances built with ``dataclasses.replace``;
-the resolved config is written into every run folder (see ``scenarios/train.py``).
+why it has its default. Scenarios are instances changed by dotted path
+(``newtoncarry.overrides``); a run folder's ``scenario.json`` rebuilds its config
+(``newtoncarry.scenario``).
 
 Data flows one way through the package::
 
@@ -12,7 +13,6 @@ Data flows one way through the package::
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -122,49 +122,53 @@ class TerrainConfig:
 
 
 @dataclass(frozen=True)
-class SimConfig:
-    """Solver settings of ``SolverMuJoCo`` (MuJoCo Warp)."""
+class MujocoConfig:
+    """Options of Newton's ``SolverMuJoCo`` (MuJoCo Warp) and of the hinges' constraint rows."""
 
-    dt: float = 0.005
-    """Physics timestep [s]."""
-    substeps: int = 4
-    """Physics steps per control step: 4 x 5 ms = 50 Hz control."""
     iterations: int = 20
-    """Newton-solver iterations (a cap: a world stops when it converges). 6 makes a GPU step 0.81x
-    on a trained team's states, but its teams fall 3.5x as often (``docs/throughput.md``)."""
+    """Newton-solver iterations (a cap: a world stops when it converges). Fewer make a step
+    cheaper and the teams fall more often (``docs/results/README.md``)."""
     ls_iterations: int = 10
     """Line-search iterations."""
     solver: str = "newton"
     integrator: str = "implicitfast"
     cone: str = "pyramidal"
     impratio: float = 10.0
-    """Ratio of frictional to normal constraint impedance (MuJoCo ``impratio``). With
-    MuJoCo's default of 1 the soft friction lets loaded feet creep: a standing N = 2
-    team sinks several centimetres in 2 s; 10 keeps it within about 1 cm
+    """Ratio of frictional to normal constraint impedance (MuJoCo ``impratio``). At MuJoCo's
+    default of 1 the soft friction lets loaded feet creep and a standing team sinks; 10 holds it
     (``tests/test_model.py::test_default_impratio_stops_the_loaded_feet_from_creeping``)."""
     tolerance: float | None = None
-    """Newton-solver convergence tolerance (None: SolverMuJoCo's 1e-6). 1e-3 barely shortens the
-    solves on a policy's states: the method converges quadratically at the end (``docs/design.md``)."""
+    """Newton-solver convergence tolerance (None: SolverMuJoCo's 1e-6). A looser one barely
+    shortens the solves: the method converges quadratically at the end (``docs/design.md``)."""
     ls_tolerance: float | None = None
     """Line-search tolerance (None: SolverMuJoCo's 0.01)."""
     warmstart: bool = False
     """Start each step's solver from the previous step's accelerations (MuJoCo's warm start;
-    False sets ``mjDSBL_WARMSTART``). Off: on a trained N = 4 policy's states on the H100 the solver
-    needs 4.4 instead of 5.7 iterations (a mean), 4 % less time a control step, at the same hinge
-    gaps and walking, and n4_rough's runs 3-8 trained with it off (``docs/design.md``)."""
+    False sets ``mjDSBL_WARMSTART``). Off: on trained policies' states the solver then needs fewer
+    iterations at the same hinge gaps and walking (``docs/design.md``, ``docs/results/README.md``)."""
     hinge_solref: tuple[float, float] = (0.01, 1.0)
     """MuJoCo ``solref`` (time constant [s], damping ratio) of the two CONNECT rows of every
     arm-to-payload hinge (``builder.set_hinge_solver_params``). The stiffness goes as
     1 / timeconst^2, and MuJoCo Warp raises a time constant below 2 dt to 2 dt, so validation
-    refuses one. 0.01 = 2 dt, not MuJoCo's 0.02: on ``policies/n4_rough``'s states (CPU, 16 worlds,
-    two seeds) it cuts the hinge gap's p99 from 6.7-7.3 to 2.5-2.6 mm, under #17's 5 mm, at the same
-    solver iterations and walking (``docs/results/solver_load_cpu_n4_rough_policy_w16_hinge_solref.json``),
-    and N = 2 trained with it from scratch learns at least as fast (run 13, the recipe README). The
-    shipped policies trained at 0.02 and keep it in their scenario."""
+    refuses one. 0.01 = 2 dt, stiffer than MuJoCo's 0.02: smaller hinge gaps at the same solver
+    iterations and walking (``docs/results/README.md``). The shipped policies trained at 0.02 and
+    keep it in their scenario."""
     hinge_solimp: tuple[float, float, float, float, float] = (0.9, 0.95, 0.001, 0.5, 2.0)
     """MuJoCo ``solimp`` (d0, d_width, width [m], midpoint, power) of the same rows; MuJoCo's
-    default. A d closer to 1 regularizes the rows less: (0.95, 0.99, ...) lowers the mean gap
-    by 12-19 % but not its p99 on the same states (the same file)."""
+    default."""
+
+    def solver_options(self) -> dict:
+        """Keyword arguments of ``newton.solvers.SolverMuJoCo`` for the solver itself (the
+        simulator and the exported MJCF share them)."""
+        return {"solver": self.solver, "integrator": self.integrator, "cone": self.cone,
+                "iterations": self.iterations, "ls_iterations": self.ls_iterations, "impratio": self.impratio,
+                "tolerance": self.tolerance, "ls_tolerance": self.ls_tolerance}
+
+
+@dataclass(frozen=True)
+class ContactConfig:
+    """Contact detection and the solver's per-world room for constraint rows and contacts."""
+
     njmax_per_robot: int = 60
     """Constraint rows per robot (plus ``njmax_base``); the default njmax of
     MuJoCo Warp (64 per world) overflows and the team collapses."""
@@ -174,7 +178,7 @@ class SimConfig:
     nconmax_base: int = 16
     contact_gap: float = 0.01
     """Contact detection gap [m]. Newton's default of 0.1 lets bodies fall through
-    heightfields finer than twice their radius (see shared notes)."""
+    heightfields finer than twice their radius."""
     terrain_collider: str = "cells"
     """Contacts with non-flat terrain. ``"cells"``: computed from the known cell heights
     (``newtoncarry/sim/terrain_collider.py``: spheres exact, other geoms by proxy spheres) and fed
@@ -190,29 +194,6 @@ class SimConfig:
     """Distance [m] between the proxy spheres of a box with ``"cells"`` (capsules and
     cylinders: at most their radius and this): the cell size, so that no cell fits between
     two spheres unseen."""
-    settle_time: float = 1.0
-    """[s] At build, the team settles this long under the default targets; resets then
-    spawn in that equilibrium. 0 spawns in the nominal stance (which sags under load)."""
-    use_graph: bool = True
-    """Capture the control step (all substeps) in a Warp graph. On CPU this is 5-20x
-    faster than eager stepping and bit-identical to it."""
-    graph_mode: str = "warp"
-    """Who captures the physics callable on CUDA (``newtoncarry.sim.bridge``). ``"warp"``: Warp
-    captures it and the jitted step launches that graph (MuJoCo Warp's solver stops early
-    per step). ``"xla"``: XLA records it into its own command buffer, so the whole jitted
-    step is one CUDA graph; the solver then runs all ``iterations`` and MuJoCo Warp's scratch
-    stays allocated. On the H100 at N = 4, W = 2048 the environment runs at 0.97 of
-    ``"warp"``'s speed in ``"xla"`` mode (``docs/results/gpu_h100_n4_w2048_graph_modes.json``).
-    Ignored on CPU."""
-    device: str | None = None
-    """Warp device ('cpu', 'cuda:0', ...); None picks Warp's default."""
-
-    def solver_options(self) -> dict:
-        """Keyword arguments of ``newton.solvers.SolverMuJoCo`` for the solver itself (the
-        simulator and the exported MJCF share them)."""
-        return {"solver": self.solver, "integrator": self.integrator, "cone": self.cone,
-                "iterations": self.iterations, "ls_iterations": self.ls_iterations, "impratio": self.impratio,
-                "tolerance": self.tolerance, "ls_tolerance": self.ls_tolerance}
 
     def njmax(self, num_robots: int) -> int:
         return self.njmax_per_robot * num_robots + self.njmax_base
@@ -223,6 +204,40 @@ class SimConfig:
     def terrain_contacts(self, num_robots: int) -> int:
         return self.terrain_contacts_per_robot * num_robots + self.terrain_contacts_base
 
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """How the control step is captured as a graph (``newtoncarry.sim.bridge``)."""
+
+    use_graph: bool = True
+    """Capture the control step (all substeps) in a Warp graph; on CPU it is faster than eager
+    stepping and bit-identical to it."""
+    graph_mode: str = "warp"
+    """Who captures the physics callable on CUDA. ``"warp"``: Warp captures it and the jitted step
+    launches that graph (MuJoCo Warp's solver stops early per step). ``"xla"``: XLA records it into
+    its own command buffer, so the whole jitted step is one CUDA graph; the solver then runs all
+    ``iterations`` and MuJoCo Warp's scratch stays allocated. Their speeds:
+    ``docs/results/README.md``. Ignored on CPU."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The simulation: time stepping and device, with the solver, contacts and graph capture in
+    sections (``model.sim.mujoco.iterations``; the keys from before the split still load, see
+    ``newtoncarry.overrides.MOVED``)."""
+
+    dt: float = 0.005
+    """Physics timestep [s]."""
+    substeps: int = 4
+    """Physics steps per control step: 4 x 5 ms = 50 Hz control."""
+    settle_time: float = 1.0
+    """[s] At build, the team settles this long under the default targets; resets then
+    spawn in that equilibrium. 0 spawns in the nominal stance (which sags under load)."""
+    device: str | None = None
+    """Warp device ('cpu', 'cuda:0', ...); None picks Warp's default."""
+    mujoco: MujocoConfig = field(default_factory=MujocoConfig)
+    contacts: ContactConfig = field(default_factory=ContactConfig)
+    capture: CaptureConfig = field(default_factory=CaptureConfig)
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -263,89 +278,28 @@ def validate_model_config(cfg: ModelConfig) -> None:
     if cfg.sim.substeps < 1 or cfg.sim.dt <= 0.0:
         raise ValueError(f"need substeps >= 1 and dt > 0, got {cfg.sim.substeps}, {cfg.sim.dt}")
     _validate_hinge_params(cfg.sim)
-    if cfg.sim.graph_mode not in GRAPH_MODES:
-        raise ValueError(f"sim.graph_mode must be one of {tuple(GRAPH_MODES)}, got {cfg.sim.graph_mode!r}")
-    if cfg.sim.terrain_collider not in TERRAIN_COLLIDERS:
-        raise ValueError(f"sim.terrain_collider must be one of {TERRAIN_COLLIDERS}, got {cfg.sim.terrain_collider!r}")
-    if cfg.sim.use_graph and cfg.sim.substeps % 2:
+    capture, contacts = cfg.sim.capture, cfg.sim.contacts
+    if capture.graph_mode not in GRAPH_MODES:
+        raise ValueError(f"sim.capture.graph_mode must be one of {tuple(GRAPH_MODES)}, got {capture.graph_mode!r}")
+    if contacts.terrain_collider not in TERRAIN_COLLIDERS:
+        raise ValueError(f"sim.contacts.terrain_collider must be one of {TERRAIN_COLLIDERS}, "
+                         f"got {contacts.terrain_collider!r}")
+    if capture.use_graph and cfg.sim.substeps % 2:
         # Graph replay must end on the state buffer it started from (double buffering).
         raise ValueError(f"use_graph needs an even number of substeps, got {cfg.sim.substeps}")
 
 
 def _validate_hinge_params(sim: SimConfig) -> None:
-    ref, imp = tuple(sim.hinge_solref), tuple(sim.hinge_solimp)
+    ref, imp = tuple(sim.mujoco.hinge_solref), tuple(sim.mujoco.hinge_solimp)
     # MuJoCo's direct format (negative values) is not supported: time constant and damping ratio only.
     if len(ref) != 2 or not ref[0] >= 2.0 * sim.dt or not ref[1] > 0.0 or not all(map(math.isfinite, ref)):
-        raise ValueError(f"sim.hinge_solref must be (timeconst, dampratio) with timeconst >= 2 dt = {2.0 * sim.dt:g} s "
-                         f"(MuJoCo Warp raises a smaller one to 2 dt) and dampratio > 0, got {sim.hinge_solref!r}")
+        raise ValueError(f"sim.mujoco.hinge_solref must be (timeconst, dampratio) with timeconst >= 2 dt = "
+                         f"{2.0 * sim.dt:g} s (MuJoCo Warp raises a smaller one to 2 dt) and dampratio > 0, "
+                         f"got {sim.mujoco.hinge_solref!r}")
     if (len(imp) != 5 or not all(0.0 < d < 1.0 for d in (imp[0], imp[1], imp[3]))
             or not imp[2] > 0.0 or not 1.0 <= imp[4] < math.inf):
-        raise ValueError(f"sim.hinge_solimp must be (d0, d_width, width, midpoint, power) with d0, d_width and "
-                         f"midpoint in (0, 1), width > 0 and power >= 1, got {sim.hinge_solimp!r}")
-
-
-def replace(cfg, **changes):
-    """``dataclasses.replace`` re-exported so scenarios read naturally."""
-    return dataclasses.replace(cfg, **changes)
-
-
-def override(cfg, path: str, value):
-    """``cfg`` with the field at dotted ``path`` (``"rewards.tracking_sigma"``,
-    ``"model.sim.iterations"``) set to ``value``. Strings, as typed on a command line,
-    are converted to the type of the current value; unknown names raise ``ValueError``
-    listing the valid ones."""
-    head, _, rest = path.partition(".")
-    names = [f.name for f in dataclasses.fields(cfg)]
-    if head not in names:
-        raise ValueError(f"{type(cfg).__name__} has no field {head!r} (in {path!r}); fields: {', '.join(names)}")
-    current = getattr(cfg, head)
-    if rest:
-        if not dataclasses.is_dataclass(current):
-            raise ValueError(f"{head!r} is a value, not a section, in {path!r}")
-        return dataclasses.replace(cfg, **{head: override(current, rest, value)})
-    if dataclasses.is_dataclass(current):
-        fields = ", ".join(f.name for f in dataclasses.fields(current))
-        raise ValueError(f"{path!r} is a section; set one of its fields: {fields}")
-    field = next(f for f in dataclasses.fields(cfg) if f.name == head)
-    optional = any(word in str(field.type) for word in ("None", "Optional"))
-    if optional and isinstance(value, str) and value.strip().lower() == "none":
-        return dataclasses.replace(cfg, **{head: None})
-    return dataclasses.replace(cfg, **{head: _coerce(value, current, path)})
-
-
-def _coerce(value, current, path: str):
-    if not isinstance(value, str) or isinstance(current, str):
-        return value
-    try:
-        if isinstance(current, bool):
-            lowered = value.strip().lower()
-            if lowered not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
-                raise ValueError(value)
-            return lowered in ("true", "1", "yes", "on")
-        if isinstance(current, int):
-            return int(value)
-        if isinstance(current, float):
-            return float(value)
-        if isinstance(current, tuple):
-            kind = type(current[0]) if current else float
-            return tuple(kind(v) for v in value.strip("()[] ").split(",") if v.strip())
-        if current is None:  # optional fields (e.g. the device): numbers stay numbers
-            for kind in (int, float):
-                try:
-                    return kind(value)
-                except ValueError:
-                    pass
-            return value
-    except ValueError:
-        raise ValueError(f"cannot set {path!r} to {value!r}: expected {type(current).__name__}") from None
-    raise ValueError(f"cannot set {path!r} from a string (its value is a {type(current).__name__})")
-
-
-def apply_overrides(cfg, overrides: dict):
-    """Apply ``{dotted path: value}`` in order (see :func:`override`)."""
-    for path, value in overrides.items():
-        cfg = override(cfg, path, value)
-    return cfg
+        raise ValueError(f"sim.mujoco.hinge_solimp must be (d0, d_width, width, midpoint, power) with d0, d_width "
+                         f"and midpoint in (0, 1), width > 0 and power >= 1, got {sim.mujoco.hinge_solimp!r}")
 
 
 # ----------------------------------------------------------------------------------------
@@ -360,7 +314,7 @@ class RewardConfig:
     lin_vel_xy: float = 1.0
     """exp(-|e_xy|^2 / sigma), x and y in one term (legged_gym, Isaac Lab, Playground). Table III
     writes one term per axis (``lin_vel_x``, ``lin_vel_y`` at 1, 0 here): with them a motionless
-    team keeps most of the tracking reward (``docs/design.md``, recipe A/B)."""
+    team keeps most of the tracking reward (``docs/design.md``)."""
     lin_vel_x: float = 0.0
     lin_vel_y: float = 0.0
     ang_vel_z: float = 0.5

@@ -9,11 +9,11 @@ one of the old episode (PPO bootstraps time-outs from it).
 
 The pieces are declared as terms, like Isaac Lab's manager-based envs: observations in
 ``newtoncarry.mdp.observations`` (Table II), rewards in ``newtoncarry.mdp.rewards`` (Table III),
-terminations in :data:`TERMINATIONS` here, curricula in ``update_command_level`` and
-``update_terrain_level``. ``step`` runs the stages in order: actions to joint targets (legs
-and arm scaled separately) and the push at 15 s; physics; the non-finite guard (a world whose
+terminations in ``newtoncarry.mdp.terminations``, curricula in ``newtoncarry.mdp.curricula``,
+the walking sums and feet timers in ``newtoncarry.mdp.metrics``. ``step`` runs the stages in
+order: actions to joint targets (legs and arm scaled separately) and the push at 15 s; physics; the non-finite guard (a world whose
 state turns non-finite is zeroed, terminated and counted in ``info["nan_resets"]``);
-terminations and the 30 s truncation (a solver failure, :data:`SIM_FAILURES`, also leaves
+terminations and the 30 s truncation (a solver failure, ``terminations.SIM_FAILURES``, also leaves
 the walking metrics); feet air time; rewards; episode statistics; curricula; command
 resampling at 20 s; the reset of the done worlds with freshly sampled tile, heading, friction,
 payload mass, command and push.
@@ -27,17 +27,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import newtoncarry.mdp.metrics as metrics
 import newtoncarry.mdp.observations as observations
 import newtoncarry.mdp.rewards as rw
-from newtoncarry.sim.bridge import SimFunctions
-from newtoncarry.config import EnvConfig, replace, validate_env_config
+from newtoncarry.config import EnvConfig, validate_env_config
 from newtoncarry.frames import GRAVITY, quat_rotate_inverse
-import newtoncarry.mdp.metrics as metrics
-from newtoncarry.mdp.metrics import WALK_SUMS
 from newtoncarry.joints import NUM_JOINTS, NUM_LEG_JOINTS
+from newtoncarry.mdp.curricula import (column_level_weights, curriculum_tracking, terrain_curriculum_distance,
+                                       update_command_level, update_terrain_level, world_columns)
+from newtoncarry.mdp.metrics import WALK_SUMS, feet_air_time, swing_peaks, walking_episode_values, walking_increments
+from newtoncarry.mdp.terminations import (TERMINATIONS, contact_capacity_overflow, guard_non_finite, left_terrain,
+                                          sim_failure, terrain_bounds)
+from newtoncarry.overrides import replace
+from newtoncarry.sim.bridge import SimFunctions
 from newtoncarry.sim.robot import effort_limits
 from newtoncarry.sim.simulator import MixedTeamSim, TeamSim
-from newtoncarry.sim.terrain import SPAWN_PAD
 
 observation_size = observations.proprio_size  # Table II without the scans: 6 + 58 N
 
@@ -72,7 +76,7 @@ class TeamCarryEnv:
         validate_env_config(cfg)
         self.cfg = cfg
         self.sim = sim if sim is not None else TeamSim(cfg.model, friction_floor=cfg.randomization.friction_range[0])
-        self.fns = SimFunctions(self.sim, graph_mode=cfg.model.sim.graph_mode)
+        self.fns = SimFunctions(self.sim, graph_mode=cfg.model.sim.capture.graph_mode)
         self.num_envs = W = self.sim.num_worlds
         self.num_robots = N = self.sim.num_robots
         self.action_dim = NUM_JOINTS * N
@@ -216,7 +220,7 @@ class TeamCarryEnv:
                                                          cfg.contact_threshold, self.dt)
         q = self.quantities(ro, state, actions, terminated, first_contact, air_time)
         terms = rw.weighted_terms(q, cfg.rewards)
-        reward = total_reward(terms, cfg.rewards.only_positive_total)
+        reward = rw.total_reward(terms, cfg.rewards.only_positive_total)
         landed, landed_peak, swing_peak = swing_peaks(state.swing_peak, ro["foot_clearance"], first_contact,
                                                       air_time, contact | state.last_contact)
         air_time = air_time * ~(contact | state.last_contact)  # feet on the ground start a new swing
@@ -320,7 +324,7 @@ class TeamCarryEnv:
             "curriculum/terrain_level": terrain_level.astype(jnp.float32),
             "curriculum/command_level": command_level.astype(jnp.float32),
             "done": done.astype(jnp.float32),
-            "sim_failure": sim_failure(ended).astype(jnp.float32),  # [W] see SIM_FAILURES
+            "sim_failure": sim_failure(ended).astype(jnp.float32),  # [W] see terminations.SIM_FAILURES
             "nan_resets": state.nan_resets + jnp.sum(~finite),
             "overflow_resets": state.overflow_resets + jnp.sum(ended["constraint_overflow"]),
             "contact_overflow_steps": jnp.any(contact_capacity_overflow(ro)).astype(jnp.int32),
@@ -370,223 +374,6 @@ class EpisodeStats(NamedTuple):
     travelled: jnp.ndarray  # payload xy displacement from the spawn point [m]
 
 
-# ---------------------------------------------------------------------------- step stages
-def guard_non_finite(ro: dict) -> tuple[dict, jnp.ndarray]:
-    """``(ro, finite)``: every float read-out of a world with a non-finite value is zeroed, so
-    nothing downstream sees a NaN; ``finite`` ``[W]`` flags the worlds that were clean."""
-    W = ro["payload_pose"].shape[0]
-    floats = [k for k, v in ro.items() if jnp.issubdtype(v.dtype, jnp.floating)]
-    finite = jnp.ones(W, dtype=bool)
-    for k in floats:
-        finite &= jnp.all(jnp.isfinite(ro[k].reshape(W, -1)), axis=1)
-    return {k: jnp.where(finite.reshape((W,) + (1,) * (v.ndim - 1)), v, 0) if k in floats else v
-            for k, v in ro.items()}, finite
-
-
-def swing_peaks(swing_peak, clearance, first_contact, air_time, on_ground):
-    """Each foot's highest clearance over its swing: ``(landed, landed_peak, swing_peak)``
-    ([W, N, 4] each): the feet whose swing of at least ``metrics.MIN_SWING_S`` ends in this
-    step's touch-down (``air_time`` includes the step, as :func:`feet_air_time` returns it), that
-    swing's peak clearance (0 for other feet), and the peaks carried on (feet ``on_ground`` start
-    a new swing)."""
-    peak = jnp.maximum(swing_peak, clearance)
-    landed = first_contact & (air_time >= metrics.MIN_SWING_S)
-    return landed, jnp.where(landed, peak, 0.0), jnp.where(on_ground, 0.0, peak)
-
-
-def feet_air_time(air_time, last_contact, foot_force, threshold: float, dt: float):
-    """Rudin et al.'s feet air time: ``(contact, first_contact, air_time)`` with the air time of
-    each foot including this step (what a touch-down is rewarded for). A contact counts if seen
-    this step or the last, which filters MuJoCo's contact flicker."""
-    contact = foot_force > threshold
-    first_contact = (air_time > 0.0) & (contact | last_contact)
-    return contact, first_contact, air_time + dt
-
-
-# Terminations, one small function each: (read-out, finite [W], cfg) -> [W] bool.
-def base_contact(ro, finite, cfg: EnvConfig):
-    """A robot's base touches the ground."""
-    return jnp.any(ro["base_contact"] > cfg.contact_threshold, axis=1)
-
-
-def payload_contact(ro, finite, cfg: EnvConfig):
-    """The payload touches the ground."""
-    return ro["payload_contact"] > cfg.contact_threshold
-
-
-def hinge_torn(ro, finite, cfg: EnvConfig):
-    """An arm's tip is farther than ``hinge_break_distance`` from its payload anchor."""
-    return jnp.any(ro["hinge_error"] > cfg.hinge_break_distance, axis=1)
-
-
-def non_finite(ro, finite, cfg: EnvConfig):
-    """The world's state turned non-finite (it is reset and counted)."""
-    return ~finite
-
-
-def constraint_overflow(ro, finite, cfg: EnvConfig):
-    """MuJoCo Warp's NEFC overflow bit: the world lost constraint rows, so its physics is wrong."""
-    return (ro["overflow"] & 1) != 0
-
-
-def diverged(ro, finite, cfg: EnvConfig):
-    """The payload or a base moves faster than ``divergence_speed``: the solver blew up (seen
-    in the first GPU training run as single worlds whose payload read up to 10^9 m/s before
-    any value turned non-finite). Like a fall it is terminal and penalized: the policy drove it there."""
-    payload = jnp.linalg.norm(ro["payload_vel"][:, :3], axis=1)
-    bases = jnp.max(jnp.linalg.norm(ro["base_vel"][..., :3], axis=-1), axis=1)
-    return jnp.maximum(payload, bases) > cfg.divergence_speed
-
-
-def left_terrain(ro, bounds):
-    """``[W]`` The payload or a base is outside ``bounds`` (``[2, 2]`` xy low and high; None: a
-    ground plane, no edge). A truncation, not a termination: see ``terrain_edge_margin``."""
-    if bounds is None:
-        return jnp.zeros(ro["payload_pose"].shape[0], dtype=bool)
-    xy = jnp.concatenate([ro["payload_pose"][:, None, :2], ro["base_pose"][..., :2]], axis=1)  # [W, 1 + N, 2]
-    return jnp.any((xy < bounds[0]) | (xy > bounds[1]), axis=(1, 2))
-
-
-def terrain_bounds(grid, margin: float) -> jnp.ndarray:
-    """:func:`left_terrain`'s bounds for ``grid``; a margin that leaves a tile's spawn pad
-    outside them is a ``ValueError``."""
-    edge = grid.inner_bounds(0.0)
-    centers = grid.tile_centers.reshape(-1, 2)
-    room = min((centers.min(axis=0) - edge[0]).min(), (edge[1] - centers.max(axis=0)).min()) - SPAWN_PAD / 2
-    if margin > room:
-        raise ValueError(f"terrain_edge_margin {margin} m leaves the outer tiles' spawn pads off the terrain; "
-                         f"use at most {room:.2f} m")
-    bounds = grid.inner_bounds(margin)
-    return jnp.asarray(bounds, jnp.float32)
-
-
-def contact_capacity_overflow(ro):
-    """Contact and broadphase overflow bits (2-5): global buffers shared by all worlds, so they
-    are counted and reported, not held against one world."""
-    return (ro["overflow"] & 0b111110) != 0
-
-
-TERMINATIONS = {f.__name__: f for f in (base_contact, payload_contact, hinge_torn, non_finite, constraint_overflow,
-                                         diverged)}
-SIM_FAILURES = ("non_finite", "constraint_overflow", "diverged")
-"""Terminations where the physics, not the policy, failed: the step's read-out is not a state of
-the team, so it is left out of the walking metrics (the episode still counts as ended)."""
-
-
-def sim_failure(ended: dict):
-    """[W] bool: the step ended by one of :data:`SIM_FAILURES`."""
-    return jnp.any(jnp.stack([ended[name] for name in SIM_FAILURES]), axis=0)
-
-
-def total_reward(terms: dict, only_positive: bool):
-    """Sum of the weighted terms; with ``only_positive`` the sum without ``termination`` is
-    clipped at zero first and the termination penalty added after (legged_gym's order, so
-    that the clip cannot hide the penalty for falling)."""
-    if not only_positive:
-        return sum(terms.values())
-    rest = sum(v for k, v in terms.items() if k != "termination")
-    return jnp.maximum(rest, 0.0) + terms.get("termination", 0.0)
-
-
-# ---------------------------------------------------------------------------- walking metrics
-def speed_and_along(command, payload_lin_vel):
-    """The commanded xy speed and the payload's xy velocity along the commanded direction ([W] each)."""
-    cmd_xy = command[:, :2]
-    speed = jnp.linalg.norm(cmd_xy, axis=1)
-    return speed, jnp.sum(payload_lin_vel[:, :2] * cmd_xy, axis=1) / jnp.maximum(speed, 1e-6)
-
-
-def walking_increments(command, payload_lin_vel, payload_ang_vel, dt: float) -> dict:
-    """This step's contribution to each of ``metrics.WALK_SUMS`` ([W] each) from the command and
-    the payload's velocity (payload frame): squared errors, the same for a motionless team (the
-    command itself), and the distance covered along the commanded direction [m] (in the payload
-    frame, so that turning does not shorten it)."""
-    cmd_xy, vel_xy = command[:, :2], payload_lin_vel[:, :2]
-    speed, along = speed_and_along(command, payload_lin_vel)
-    return {
-        "xy_sq_err": jnp.sum(jnp.square(cmd_xy - vel_xy), axis=1),
-        "yaw_sq_err": jnp.square(command[:, 2] - payload_ang_vel[:, 2]),
-        "xy_sq_motionless": jnp.sum(jnp.square(cmd_xy), axis=1),
-        "yaw_sq_motionless": jnp.square(command[:, 2]),
-        "progress_m": jnp.where(speed > 0.0, along, 0.0) * dt,
-    }
-
-
-def along_command_sq_err(command, payload_lin_vel):
-    """The part of this step's ``xy_sq_err`` ([W]) along the command's direction, (|v*| - v . v*/|v*|)^2:
-    walking too slow (or too fast) on the commanded line; the rest is sideways drift (all of it
-    for a zero command)."""
-    speed, along = speed_and_along(command, payload_lin_vel)
-    return jnp.where(speed > 0.0, jnp.square(speed - along), 0.0)
-
-
-def walking_episode_values(walk_sums: dict, steps) -> dict:
-    """Per-episode walking values logged as ``episode/<name>`` (mean squared errors over the
-    steps run, and the distance covered along the command)."""
-    n = jnp.maximum(steps, 1).astype(jnp.float32)
-    return {
-        metrics.EPISODE + "xy_vel_mse": walk_sums["xy_sq_err"] / n,
-        metrics.EPISODE + "yaw_rate_mse": walk_sums["yaw_sq_err"] / n,
-        metrics.EPISODE + "xy_vel_mse_motionless": walk_sums["xy_sq_motionless"] / n,
-        metrics.EPISODE + "yaw_rate_mse_motionless": walk_sums["yaw_sq_motionless"] / n,
-        metrics.EPISODE + "progress_m": walk_sums["progress_m"],
-    }
-
-
-# ---------------------------------------------------------------------------- curricula
-def curriculum_tracking(tracking_sum, steps, max_steps: int, cfg):
-    """The episode's mean tracking score as the command curriculum judges it: over the full
-    episode length (``cfg.mean_over_full_episode``, legged_gym) or over the steps run."""
-    return tracking_sum / (max_steps if cfg.mean_over_full_episode else jnp.maximum(steps, 1))
-
-
-def update_command_level(level, mean_tracking, done, cfg):
-    """Promote above ``promote_threshold`` x max tracking reward (1), demote below
-    ``demote_threshold``; only for worlds whose episode just ended."""
-    up = done & (mean_tracking > cfg.promote_threshold)
-    down = done & (mean_tracking < cfg.demote_threshold)
-    return jnp.clip(level + up.astype(jnp.int32) - down.astype(jnp.int32), 0, cfg.num_levels - 1)
-
-
-def world_columns(num_worlds: int, num_columns: int, weights: tuple[float, ...] = ()) -> np.ndarray:
-    """[W] int32 column of each world: shares as ``weights`` (equal when empty), interleaved so
-    that any run of consecutive worlds mixes the types; equal weights give ``i % num_columns``."""
-    share = np.full(num_columns, 1.0 / num_columns) if not weights else np.asarray(weights, float) / sum(weights)
-    counts = np.zeros(num_columns)
-    column = np.empty(num_worlds, np.int32)
-    for i in range(num_worlds):  # each world goes to the column furthest below its share so far
-        column[i] = np.argmax((i + 1) * share - counts)
-        counts[column[i]] += 1
-    return column
-
-
-def column_level_weights(columns: tuple[str, ...], terrain_column: np.ndarray) -> dict[str, jnp.ndarray]:
-    """``{tile type: [W] weights}`` whose dot product with the worlds' terrain levels is the mean
-    level of that type's worlds (``terrain_column[i]``: world i's column). A mixed grid's overall
-    mean hides which type holds the teams back, so the curriculum logs one per type; empty for a
-    one-type grid, and types with no world are left out."""
-    if len(columns) < 2:
-        return {}
-    on_column = np.arange(len(columns))[:, None] == np.asarray(terrain_column)[None, :]
-    return {name: jnp.asarray(row / row.sum(), jnp.float32) for name, row in zip(columns, on_column) if row.any()}
-
-
-def terrain_curriculum_distance(episode: EpisodeStats, cfg) -> jnp.ndarray:
-    """[W] the distance the terrain curriculum judges (``cfg.terrain_distance``): covered along
-    the command, or the displacement from the spawn point."""
-    return episode.walk_sums["progress_m"] if cfg.terrain_distance == "along_command" else episode.travelled
-
-
-def update_terrain_level(level, travelled, command_distance, done, cfg, num_levels):
-    """Next row when the payload travelled more than ``terrain_promote`` x the commanded
-    distance, previous row below ``terrain_demote``; short commanded distances keep the row.
-    ``travelled``: the distance that ``cfg.terrain_distance`` names."""
-    judged = done & (command_distance >= cfg.min_command_distance)
-    up = judged & (travelled > cfg.terrain_promote * command_distance)
-    down = judged & (travelled < cfg.terrain_demote * command_distance)
-    return jnp.clip(level + up.astype(jnp.int32) - down.astype(jnp.int32), 0, num_levels - 1)
-
-
 def make_device_envs(cfg: EnvConfig, devices: list[str]) -> list[TeamCarryEnv]:
     """One environment per device for data-parallel training: W = ``cfg.model.num_worlds``
     is split evenly, and each share gets its own simulator built on its device (its own
@@ -606,7 +393,7 @@ def make_device_envs(cfg: EnvConfig, devices: list[str]) -> list[TeamCarryEnv]:
 
 class MixedTeamEnv:
     """Several team sizes in one batch, on a :class:`sim.MixedTeamSim` (one model and
-    solver per N, measured cheaper than padding; see ``eval/perf/bench.py --sections mixed``).
+    solver per N, cheaper than padding: ``eval/perf/bench.py --sections mixed``).
     Observations, actions, rewards and infos are dicts keyed by N."""
 
     def __init__(self, cfgs: dict[int, EnvConfig]):

@@ -27,7 +27,7 @@ from typing import Mapping, Optional
 
 try:
     from tensorboardX import SummaryWriter
-except ImportError:  # e.g. the GPU machine's kit: CSV only, said once below
+except ImportError:  # an install without tensorboardX: CSV only, said once below
     SummaryWriter = None
 
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 import json
 import os
 
-from newtoncarry.config import EnvConfig, ModelConfig, SimConfig, TeamConfig, TerrainConfig, apply_overrides, replace
+from newtoncarry.config import EnvConfig, ModelConfig, SimConfig, TeamConfig, TerrainConfig
+from newtoncarry.overrides import apply_overrides, replace
 
 SCENARIO_FILE = "scenario.json"
 
@@ -46,14 +47,3 @@ def load_scenario(run_dir: str, **overrides) -> tuple[dict, EnvConfig]:
     robots = kwargs.get("robots", 2)
     return kwargs, scenario(**dict(kwargs, robots=min(robots) if isinstance(robots, list) else robots))
 
-
-def parse_overrides(items: list[str], flag: str = "--set") -> dict[str, str]:
-    """``["path=value", ...]`` from ``--set`` / ``--ppo-set`` as ``{path: value}``; a malformed
-    item is one ``SystemExit`` line naming ``flag``."""
-    out = {}
-    for item in items:
-        path, sep, value = item.partition("=")
-        if not sep or not path.strip():
-            raise SystemExit(f"{flag} takes PATH=VALUE, got {item!r}")
-        out[path.strip()] = value.strip()
-    return out

@@ -45,7 +45,7 @@ def main(argv=None):
     from algos.policy_file import PolicyFileError, load_policy
     from eval.rollout import control_steps, policy_env, rollout
 
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
 
     try:
         policy = load_policy(args.policy)

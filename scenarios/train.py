@@ -133,7 +133,7 @@ def main(argv=None):
     from algos import recipes, runner
     from algos.policy_file import PolicyFileError
     from algos.run import RunSpec, prepare_run, train_run
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
 
     if args.list_recipes:
         for r in recipes.RECIPES.values():

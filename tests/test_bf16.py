@@ -101,7 +101,7 @@ def test_one_bf16_update_reaches_the_float32_update_loss(setup):
 
 def test_training_cli_ppo_set_reaches_the_networks():
     from algos.ppo_config import resolve_ppo_config as ppo_config
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
     from scenarios.train import parse_args
 
     args = parse_args(["--ppo-set", "matmul_dtype=bfloat16"])

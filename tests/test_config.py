@@ -5,21 +5,64 @@ import gzip
 
 import pytest
 
-from newtoncarry.config import EnvConfig, override
+from newtoncarry.config import EnvConfig
 from newtoncarry.scenario import load_scenario, save_scenario, scenario
 from algos.ppo_config import resolve_ppo_config as ppo_config
-from newtoncarry.scenario import parse_overrides
+from newtoncarry.overrides import override, parse_overrides
 
 
 def test_dotted_overrides_convert_to_the_field_type():
     cfg = scenario(robots=3, overrides={"rewards.tracking_sigma": "0.5", "model.sim.iterations": "10",
                                          "commands.mean_over_full_episode": "false",
                                          "randomization.payload_mass_range": "10, 20"})
-    assert cfg.rewards.tracking_sigma == 0.5 and cfg.model.sim.iterations == 10
+    assert cfg.rewards.tracking_sigma == 0.5 and cfg.model.sim.mujoco.iterations == 10
     assert cfg.commands.mean_over_full_episode is False
     assert cfg.randomization.payload_mass_range == (10.0, 20.0)
     assert cfg.model.team.num_robots == 3  # the scenario's own arguments are kept
     assert EnvConfig().rewards.tracking_sigma == 0.25  # frozen defaults untouched
+
+
+# SimConfig's 26 fields before its split into sections, with their defaults and a value to set
+# (the keys that saved scenario.json / policy.json files and the docs use).
+OLD_SIM_FIELDS = {
+    "dt": (0.005, "0.0025"), "substeps": (4, "2"), "iterations": (20, "6"), "ls_iterations": (10, "6"),
+    "solver": ("newton", "cg"), "integrator": ("implicitfast", "euler"), "cone": ("pyramidal", "elliptic"),
+    "impratio": (10.0, "1"), "tolerance": (None, "1e-3"), "ls_tolerance": (None, "0.1"),
+    "warmstart": (False, "true"), "hinge_solref": ((0.01, 1.0), "0.02,1"),
+    "hinge_solimp": ((0.9, 0.95, 0.001, 0.5, 2.0), "0.95,0.99,0.001,0.5,2"),
+    "njmax_per_robot": (60, "70"), "njmax_base": (40, "50"), "nconmax_per_robot": (16, "20"),
+    "nconmax_base": (16, "20"), "contact_gap": (0.01, "0.02"), "terrain_collider": ("cells", "mujoco"),
+    "terrain_contacts_per_robot": (32, "40"), "terrain_contacts_base": (16, "20"), "proxy_spacing": (0.1, "0.05"),
+    "settle_time": (1.0, "0"), "use_graph": (True, "false"), "graph_mode": ("warp", "xla"), "device": (None, "cpu"),
+}
+
+
+def test_every_old_sim_key_reads_and_sets_its_field_in_the_sections():
+    from newtoncarry.config import SimConfig
+    from newtoncarry.overrides import MOVED, lookup
+
+    assert len(OLD_SIM_FIELDS) == 26
+    assert set(MOVED[SimConfig]) | {"dt", "substeps", "settle_time", "device"} == set(OLD_SIM_FIELDS)
+    for name, (default, value) in OLD_SIM_FIELDS.items():
+        old, new = f"model.sim.{name}", f"model.sim.{MOVED[SimConfig].get(name, name)}"
+        assert lookup(EnvConfig(), old) == default, old
+        changed = override(EnvConfig(), old, value)
+        assert changed == override(EnvConfig(), new, value) != EnvConfig(), old
+        assert lookup(changed, old) == lookup(changed, new) != default, old
+        # relative to a ModelConfig, as tests and tools write them
+        assert override(changed.model, f"sim.{name}", str(default)) == EnvConfig().model, old
+
+
+def test_the_shipped_policies_scenarios_load_with_their_old_keys():
+    from newtoncarry.scenario import scenario
+
+    cfg = scenario(overrides={"model.sim.hinge_solref": "0.02,1", "model.sim.warmstart": "true",
+                              "model.sim.iterations": 10, "model.sim.terrain_collider": "mujoco"})
+    mj = cfg.model.sim.mujoco
+    assert (mj.hinge_solref, mj.warmstart, mj.iterations) == ((0.02, 1.0), True, 10)
+    assert cfg.model.sim.contacts.terrain_collider == "mujoco"
+    loaded, cfg = load_scenario("policies/n2_flat")  # saved before the split
+    assert loaded["overrides"] == {"model.sim.warmstart": "true"} and cfg.model.sim.mujoco.warmstart is True
 
 
 @pytest.mark.parametrize("path, value, message", [

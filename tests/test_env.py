@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from newtoncarry.config import (EnvConfig, ModelConfig, RandomizationConfig, CommandConfig, TeamConfig, replace)
+from newtoncarry.config import EnvConfig, ModelConfig, RandomizationConfig, CommandConfig, TeamConfig
+from newtoncarry.overrides import replace
 from newtoncarry.env import MixedTeamEnv, TeamCarryEnv, observation_size
 from newtoncarry.mdp.metrics import ROBOTS
 from newtoncarry.sim.team import team_layout
@@ -180,7 +181,7 @@ def test_a_fixed_push_direction_gives_every_world_the_same_impulse():
 
 def test_terrain_bounds_are_the_grid_edge_less_the_margin():
     from newtoncarry.config import TerrainConfig
-    from newtoncarry.env import left_terrain, terrain_bounds
+    from newtoncarry.mdp.terminations import left_terrain, terrain_bounds
     from newtoncarry.sim.terrain import build_terrain
 
     grid = build_terrain(TerrainConfig(kind="rough", num_levels=2))

@@ -1,4 +1,4 @@
-"""``SimConfig.hinge_solref`` / ``hinge_solimp``: the solver parameters of the hinges' CONNECT rows
+"""``MujocoConfig.hinge_solref`` / ``hinge_solimp``: the solver parameters of the hinges' CONNECT rows
 (``builder.set_hinge_solver_params``)."""
 
 from __future__ import annotations
@@ -11,7 +11,8 @@ import warp as wp
 import newton
 from newton.solvers import mujoco as newton_mujoco
 import newtoncarry.sim.builder as builder
-from newtoncarry.config import ModelConfig, SimConfig, TeamConfig, override, validate_model_config
+from newtoncarry.config import ModelConfig, MujocoConfig, SimConfig, TeamConfig, validate_model_config
+from newtoncarry.overrides import override
 from newtoncarry.sim.simulator import TeamSim
 
 wp.config.quiet = True
@@ -29,8 +30,8 @@ def test_mujocos_values_leave_newtons_rows_bit_identical_and_the_default_is_2_dt
     adds nothing of its own); the default time constant is 2 dt, half MuJoCo's."""
     eq = mujoco.MjSpec().add_equality()
     mujoco_ref, mujoco_imp = tuple(eq.solref), tuple(eq.solimp)
-    assert mujoco_ref == (0.02, 1.0) and SimConfig().hinge_solimp == mujoco_imp
-    assert SimConfig().hinge_solref == (2 * SimConfig().dt, 1.0) == STIFF_REF
+    assert mujoco_ref == (0.02, 1.0) and MujocoConfig().hinge_solimp == mujoco_imp
+    assert MujocoConfig().hinge_solref == (2 * SimConfig().dt, 1.0) == STIFF_REF
     built = []
     monkeypatch.setattr(builder, "set_hinge_solver_params", lambda solver, rows, ref, imp: built.append((solver, rows)))
     scene = builder.build_scene(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=2, sim=SimConfig(device="cpu")))
@@ -88,7 +89,7 @@ def test_a_setting_lands_in_exactly_the_hinge_rows_of_every_world_and_stays_ther
 @pytest.fixture(scope="module")
 def stiff_sim():
     return TeamSim(ModelConfig(team=TeamConfig(num_robots=2, payload_mass=25.0), num_worlds=2,
-                               sim=SimConfig(hinge_solref=STIFF_REF, hinge_solimp=STIFF_IMP)))
+                               sim=SimConfig(mujoco=MujocoConfig(hinge_solref=STIFF_REF, hinge_solimp=STIFF_IMP))))
 
 
 def test_the_team_keeps_the_setting_through_resets_randomization_and_steps(stiff_sim, tmp_path):
@@ -114,7 +115,7 @@ def test_the_team_keeps_the_setting_through_resets_randomization_and_steps(stiff
     from newtoncarry.sim.export_mjcf import export_team_mjcf
 
     m = mujoco.MjModel.from_xml_path(export_team_mjcf(str(tmp_path / "team.xml"), team=TeamConfig(num_robots=2),
-                                                      sim=SimConfig(hinge_solref=STIFF_REF, hinge_solimp=STIFF_IMP)))
+                                                      sim=SimConfig(mujoco=MujocoConfig(hinge_solref=STIFF_REF, hinge_solimp=STIFF_IMP))))
     np.testing.assert_allclose(m.eq_solref, [STIFF_REF] * 4)
     np.testing.assert_allclose(m.eq_solimp, [STIFF_IMP] * 4)
 
@@ -122,7 +123,7 @@ def test_the_team_keeps_the_setting_through_resets_randomization_and_steps(stiff
 def test_a_stiffer_hinge_closes_the_gap_of_a_loaded_standing_team():
     def gaps(solref):
         sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=2, payload_mass=25.0), num_worlds=2,
-                                  sim=SimConfig(hinge_solref=solref)))  # settled for 1 s at build
+                                  sim=SimConfig(mujoco=MujocoConfig(hinge_solref=solref))))  # settled for 1 s at build
         out = []
         for _ in range(25):
             sim.step()
@@ -137,21 +138,22 @@ def test_a_stiffer_hinge_closes_the_gap_of_a_loaded_standing_team():
 
 
 @pytest.mark.parametrize("sim, message", [
-    (SimConfig(hinge_solref=(0.0, 1.0)), "hinge_solref"),
-    (SimConfig(hinge_solref=(0.005, 1.0)), r"timeconst >= 2 dt = 0.01 s"),
-    (SimConfig(hinge_solref=(0.02,)), "hinge_solref"),
-    (SimConfig(hinge_solref=(0.02, 0.0)), "hinge_solref"),
-    (SimConfig(hinge_solref=(float("nan"), 1.0)), "hinge_solref"),
-    (SimConfig(hinge_solimp=(1.0, 0.95, 0.001, 0.5, 2.0)), "hinge_solimp"),
-    (SimConfig(hinge_solimp=(0.9, 0.0, 0.001, 0.5, 2.0)), "hinge_solimp"),
-    (SimConfig(hinge_solimp=(0.9, 0.95, 0.001)), "hinge_solimp"),
-    (SimConfig(hinge_solimp=(0.9, 0.95, 0.0, 0.5, 2.0)), "hinge_solimp"),
-    (SimConfig(hinge_solimp=(0.9, 0.95, 0.001, 0.5, 0.5)), "hinge_solimp"),
+    (SimConfig(mujoco=MujocoConfig(hinge_solref=(0.0, 1.0))), "hinge_solref"),
+    (SimConfig(mujoco=MujocoConfig(hinge_solref=(0.005, 1.0))), r"timeconst >= 2 dt = 0.01 s"),
+    (SimConfig(mujoco=MujocoConfig(hinge_solref=(0.02,))), "hinge_solref"),
+    (SimConfig(mujoco=MujocoConfig(hinge_solref=(0.02, 0.0))), "hinge_solref"),
+    (SimConfig(mujoco=MujocoConfig(hinge_solref=(float("nan"), 1.0))), "hinge_solref"),
+    (SimConfig(mujoco=MujocoConfig(hinge_solimp=(1.0, 0.95, 0.001, 0.5, 2.0))), "hinge_solimp"),
+    (SimConfig(mujoco=MujocoConfig(hinge_solimp=(0.9, 0.0, 0.001, 0.5, 2.0))), "hinge_solimp"),
+    (SimConfig(mujoco=MujocoConfig(hinge_solimp=(0.9, 0.95, 0.001))), "hinge_solimp"),
+    (SimConfig(mujoco=MujocoConfig(hinge_solimp=(0.9, 0.95, 0.0, 0.5, 2.0))), "hinge_solimp"),
+    (SimConfig(mujoco=MujocoConfig(hinge_solimp=(0.9, 0.95, 0.001, 0.5, 0.5))), "hinge_solimp"),
 ])
 def test_bad_hinge_values_are_one_clear_value_error(sim, message):
     with pytest.raises(ValueError, match=message):
         validate_model_config(ModelConfig(sim=sim))
-    validate_model_config(ModelConfig(sim=SimConfig(hinge_solref=(0.005, 1.0), dt=0.0025)))  # 2 dt scales with dt
+    # 2 dt scales with dt
+    validate_model_config(ModelConfig(sim=SimConfig(mujoco=MujocoConfig(hinge_solref=(0.005, 1.0)), dt=0.0025)))
 
 
 def test_the_command_line_parses_the_setting_and_names_a_bad_one_in_one_line(tmp_path, monkeypatch):
@@ -162,8 +164,8 @@ def test_the_command_line_parses_the_setting_and_names_a_bad_one_in_one_line(tmp
     monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)  # train.main replaces it
     cfg = override(ModelConfig(), "sim.hinge_solref", "0.01,1")
     cfg = override(cfg, "sim.hinge_solimp", "(0.95, 0.99, 0.001, 0.5, 2)")
-    assert cfg.sim.hinge_solref == STIFF_REF and cfg.sim.hinge_solimp == STIFF_IMP
-    with pytest.raises(SystemExit, match=r"^scenarios.train: .*sim.hinge_solref must be") as e:
+    assert cfg.sim.mujoco.hinge_solref == STIFF_REF and cfg.sim.mujoco.hinge_solimp == STIFF_IMP
+    with pytest.raises(SystemExit, match=r"^scenarios.train: .*sim.mujoco.hinge_solref must be") as e:
         train.main(["--set", "model.sim.hinge_solref=0,1", "--out", str(tmp_path / "run")])
     assert "\n" not in str(e.value)
     assert not (tmp_path / "run").exists()

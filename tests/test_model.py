@@ -10,7 +10,7 @@ import warp as wp
 
 import newton
 import newtoncarry.sim.robot as rb
-from newtoncarry.config import ModelConfig, RobotConfig, SimConfig, TeamConfig, TerrainConfig
+from newtoncarry.config import CaptureConfig, ModelConfig, MujocoConfig, RobotConfig, SimConfig, TeamConfig, TerrainConfig
 from newtoncarry.sim.heightscan import HeightScanner, SCAN_X, SCAN_Y
 from newtoncarry.joints import JOINT_NAMES, NUM_JOINTS
 from newtoncarry.sim.simulator import TeamSim
@@ -65,13 +65,13 @@ def test_team_holds_pose_for_two_seconds(n):
 
 def test_default_impratio_stops_the_loaded_feet_from_creeping():
     def sink(impratio):
-        sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=1, sim=SimConfig(impratio=impratio)))
+        sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=1, sim=SimConfig(mujoco=MujocoConfig(impratio=impratio))))
         z0 = sim.numpy_readout()["base_pose"][0, :, 2].mean()
         for _ in range(100):
             sim.step()
         return z0 - sim.numpy_readout()["base_pose"][0, :, 2].mean()
 
-    assert SimConfig().impratio == 10.0
+    assert MujocoConfig().impratio == 10.0
     soft, stiff = sink(1.0), sink(10.0)
     assert soft > 0.03 and stiff < 0.015  # MuJoCo's default lets the team sink several cm in 2 s
 
@@ -223,7 +223,7 @@ def test_per_world_friction_is_written_to_the_solver():
         (dict(team=TeamConfig(payload_mass=0.0)), "payload_mass"),
         (dict(team=TeamConfig(payload_mass=-3.0)), "payload_mass"),
         (dict(terrain=TerrainConfig(kind="lava")), "unknown terrain"),
-        (dict(sim=SimConfig(graph_mode="jax")), "graph_mode must be one of"),
+        (dict(sim=SimConfig(capture=CaptureConfig(graph_mode="jax"))), "graph_mode must be one of"),
     ],
 )
 def test_bad_configurations_raise_one_clear_value_error(kwargs, message):
@@ -300,8 +300,8 @@ def test_solver_settings_reach_mujoco_warp_and_the_exported_mjcf(tmp_path):
 
     from newtoncarry.sim.export_mjcf import export_team_mjcf
 
-    def solver_iterations(sim_cfg):  # mean solver iterations under random joint targets (seeded)
-        sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=4, sim=sim_cfg))
+    def solver_iterations(mujoco_cfg):  # mean solver iterations under random joint targets (seeded)
+        sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=2), num_worlds=4, sim=SimConfig(mujoco=mujoco_cfg)))
         rng, counts = np.random.default_rng(0), []
         for _ in range(15):
             sim.set_inputs(targets=sim.default_q + 0.5 * rng.normal(size=(4, 2, 16)))
@@ -309,17 +309,17 @@ def test_solver_settings_reach_mujoco_warp_and_the_exported_mjcf(tmp_path):
             counts.append(float(sim.solver.mjw_data.solver_niter.numpy().mean()))
         return sim.solver.mjw_model.opt, np.mean(counts)
 
-    opt, warm = solver_iterations(SimConfig(warmstart=True))
+    opt, warm = solver_iterations(MujocoConfig(warmstart=True))
     assert not opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART
     assert opt.tolerance.numpy()[0] == pytest.approx(1e-6)  # SolverMuJoCo's default
-    opt, cold = solver_iterations(SimConfig())  # the default: no warm start
+    opt, cold = solver_iterations(MujocoConfig())  # the default: no warm start
     assert opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART
     assert cold != warm  # the solve starts elsewhere (from the unconstrained accelerations)
-    opt, loose = solver_iterations(SimConfig(warmstart=True, tolerance=1e-2, ls_tolerance=0.1))
+    opt, loose = solver_iterations(MujocoConfig(warmstart=True, tolerance=1e-2, ls_tolerance=0.1))
     assert opt.tolerance.numpy()[0] == pytest.approx(1e-2) and opt.ls_tolerance.numpy()[0] == pytest.approx(0.1)
     assert loose < warm  # the loop ends sooner
     m = mujoco.MjModel.from_xml_path(export_team_mjcf(str(tmp_path / "team.xml"), team=TeamConfig(num_robots=2),
-                                                      sim=SimConfig(warmstart=False, tolerance=1e-4)))
+                                                      sim=SimConfig(mujoco=MujocoConfig(warmstart=False, tolerance=1e-4))))
     assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_WARMSTART and m.opt.tolerance == pytest.approx(1e-4)
 
 

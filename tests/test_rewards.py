@@ -11,8 +11,11 @@ import pytest
 import newtoncarry.mdp.rewards as rw
 from newtoncarry.config import CommandConfig, CurriculumConfig, RewardConfig
 from newtoncarry.frames import quat_rotate_inverse
-from newtoncarry.env import (EpisodeStats, column_level_weights, world_columns, curriculum_tracking, terrain_curriculum_distance,
-                             total_reward, update_command_level, update_terrain_level, walking_increments)
+from newtoncarry.env import EpisodeStats
+from newtoncarry.mdp.metrics import walking_increments
+from newtoncarry.mdp.curricula import (column_level_weights, curriculum_tracking, terrain_curriculum_distance,
+                                       update_command_level, update_terrain_level, world_columns)
+from newtoncarry.mdp.rewards import total_reward
 
 W, N = 1, 2
 CFG = RewardConfig()

@@ -30,7 +30,7 @@ def test_a_shipped_policy_tracks_a_fixed_command_on_the_cpu(name):
     # the policies trained before the hinges' 0.01 default (run 13) keep MuJoCo's 0.02 in their
     # scenario, and are played with the time constant they trained with
     pinned = policy.scenario["overrides"].get("model.sim.hinge_solref", "0.01,1")
-    assert env.cfg.model.sim.hinge_solref == tuple(float(v) for v in pinned.split(","))
+    assert env.cfg.model.sim.mujoco.hinge_solref == tuple(float(v) for v in pinned.split(","))
     result = evaluate(policy, env, seconds=12.0, command_at=schedule((0.5, 0.0, 0.0), (0.0, 0.3, 0.0), 6.0, env.dt))
     assert walks(result), result
     assert result["sim_failures"] == 0.0

@@ -10,7 +10,7 @@ import warp as wp
 
 import newton
 import newtoncarry.sim.warp_setup as warp_setup
-from newtoncarry.config import ModelConfig, SimConfig, TeamConfig, TerrainConfig, validate_model_config
+from newtoncarry.config import ContactConfig, ModelConfig, SimConfig, TeamConfig, TerrainConfig, validate_model_config
 from newtoncarry.sim.terrain import TerrainGrid
 from newtoncarry.sim.terrain_collider import CellTerrainCollider, block_maxima, proxy_spheres
 
@@ -177,8 +177,8 @@ def test_proxy_spheres_stay_inside_their_geom_and_reach_its_extent(geo_type, sca
 
 
 def test_a_bad_terrain_collider_is_one_clear_error():
-    with pytest.raises(ValueError, match=r"^sim.terrain_collider must be one of \('mujoco', 'cells'\), got 'gjk'$"):
-        validate_model_config(ModelConfig(sim=SimConfig(terrain_collider="gjk")))
+    with pytest.raises(ValueError, match=r"^sim.contacts.terrain_collider must be one of \('mujoco', 'cells'\), got 'gjk'$"):
+        validate_model_config(ModelConfig(sim=SimConfig(contacts=ContactConfig(terrain_collider="gjk"))))
 
 
 def test_a_standing_team_holds_the_same_height_on_flat_cells_as_on_the_plane():
@@ -216,7 +216,7 @@ def test_mujocos_heightfield_collider_gets_every_terrain_sample():
 
     cfg = ModelConfig(team=TeamConfig(num_robots=2), num_worlds=1,
                       terrain=TerrainConfig(kind="rough", num_levels=2, tile_size=6.0),
-                      sim=SimConfig(terrain_collider="mujoco"))
+                      sim=SimConfig(contacts=ContactConfig(terrain_collider="mujoco")))
     scene = build_scene(cfg)
     ny, nx = scene.terrain.heights.shape
     assert tuple(scene.solver.mj_model.hfield_nrow) == (ny,) and tuple(scene.solver.mj_model.hfield_ncol) == (nx,)

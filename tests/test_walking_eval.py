@@ -29,7 +29,7 @@ def test_an_untrained_team_does_not_walk_the_commanded_distance(untrained_policy
     assert result["xy_vel_rmse_along"] ** 2 + result["xy_vel_rmse_across"] ** 2 == pytest.approx(
         result["xy_vel_rmse"] ** 2, rel=1e-4)
     assert result["xy_vel_rmse_along"] > 2 * result["xy_vel_rmse_across"]
-    from newtoncarry.env import TERMINATIONS
+    from newtoncarry.mdp.terminations import TERMINATIONS
 
     assert result["ended_by"] == {name: 0.0 for name in TERMINATIONS}  # every cause reported, none hit
     assert not walks(result)

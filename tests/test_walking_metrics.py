@@ -9,10 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from newtoncarry.env import (along_command_sq_err, feet_air_time, swing_peaks, walking_episode_values,
-                             walking_increments)
 from newtoncarry.mdp.metrics import (DISTANCE_RATIO, SWING_HEIGHT, SWING_PEAK_SUM, SWINGS, WALK_SUMS, XY_RMSE,
-                                 XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS, walking_metrics)
+                                     XY_RMSE_MOTIONLESS, YAW_RMSE, YAW_RMSE_MOTIONLESS, along_command_sq_err,
+                                     feet_air_time, swing_peaks, walking_episode_values, walking_increments,
+                                     walking_metrics)
 
 DT = 0.02
 

@@ -39,7 +39,7 @@ class FallRecorder:
     first episode end; :meth:`summary` turns it into the report."""
 
     def __init__(self, env):
-        from newtoncarry.env import TERMINATIONS
+        from newtoncarry.mdp.terminations import TERMINATIONS
 
         self.env, self.sim, self.dt = env, env.sim, env.dt
         self.causes = tuple(TERMINATIONS)
@@ -186,7 +186,7 @@ def main(argv=None) -> dict:
 
     from algos.policy_file import PolicyFileError, load_policy
     from eval.provenance import command_line, device_name, versions, write_json
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
 
     if args.seconds <= 0:
         raise SystemExit(f"eval.diagnose.falls: --seconds must be positive, got {args.seconds}")

@@ -78,7 +78,8 @@ def main(argv=None) -> dict:
 
     from eval.provenance import command_line, device_name, versions, write_json
     from newtoncarry.env import TeamCarryEnv
-    from newtoncarry.scenario import parse_overrides, scenario
+    from newtoncarry.overrides import parse_overrides
+    from newtoncarry.scenario import scenario
 
     runs = []  # (label, act, the row's own fields)
     if args.policy:

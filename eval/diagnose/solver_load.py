@@ -30,11 +30,11 @@ import numpy as np
 def measure(robots: int, worlds: int, device: str, iterations: int, ls_iterations: int, steps: int, seed: int) -> dict:
     import mujoco_warp as mjw
 
-    from newtoncarry.config import ModelConfig, SimConfig, TeamConfig
+    from newtoncarry.config import ModelConfig, MujocoConfig, SimConfig, TeamConfig
     from newtoncarry.sim.simulator import TeamSim
 
     sim = TeamSim(ModelConfig(team=TeamConfig(num_robots=robots), num_worlds=worlds,
-                              sim=SimConfig(device=device, iterations=iterations, ls_iterations=ls_iterations)))
+                              sim=SimConfig(device=device, mujoco=MujocoConfig(iterations=iterations, ls_iterations=ls_iterations))))
     niter = sim.solver.mjw_data.solver_niter
     shape = (worlds, robots, 16)
 
@@ -90,7 +90,7 @@ def measure_policy(policy, worlds: int, device: str, iterations: int, ls_iterati
     from eval.walking import eval_overrides, evaluate
     from eval.rollout import policy_env
 
-    caps = {"model.sim.iterations": str(iterations), "model.sim.ls_iterations": str(ls_iterations)}
+    caps = {"model.sim.mujoco.iterations": str(iterations), "model.sim.mujoco.ls_iterations": str(ls_iterations)}
     env = policy_env(policy, worlds, device, eval_overrides(overrides) | caps)
     sim = env.sim
     alive = np.ones(worlds, dtype=bool)
@@ -177,7 +177,7 @@ def policy_measurer(args):
     built (the first setting's ``policy_env`` applies the overrides before it builds one)."""
     from algos.policy_file import PolicyFileError, load_policy
     from eval.walking import schedule
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
 
     if args.seconds <= 0:
         raise SystemExit(f"eval.diagnose.solver_load: --seconds must be positive, got {args.seconds}")

@@ -47,7 +47,7 @@ team reaches about 1.2 m from its centre, so it stands on the tile's cells."""
 
 
 def collider_overrides(collider: str) -> dict:
-    return {"model.sim.terrain_collider": collider}
+    return {"model.sim.contacts.terrain_collider": collider}
 
 
 def terminations(robots: int, terrain: str, worlds: int, steps: int, action_std: float, seed: int,
@@ -112,7 +112,7 @@ def sim_terminations(robots: int, terrain: str, worlds: int, steps: int, action_
     respawn. Also the contact-overflow steps (bits 2-5, not a termination)."""
     import jax.numpy as jnp
 
-    from newtoncarry.env import TERMINATIONS, contact_capacity_overflow, guard_non_finite
+    from newtoncarry.mdp.terminations import TERMINATIONS, contact_capacity_overflow, guard_non_finite
 
     cfg, sim, spawn, draw_targets = random_target_team(robots, terrain, worlds, action_std, seed, collider, spawn_at)
     sim.reset_worlds(range(worlds), spawn=spawn)
@@ -210,10 +210,10 @@ def mujoco_c_contacts(robots: int, terrain: str, episodes: int, steps: int, acti
     import newton
 
     cfg, sim, spawn, draw_targets = random_target_team(robots, terrain, 1, action_std, seed)
-    sc = cfg.model.sim
-    solver = newton.solvers.SolverMuJoCo(sim.model, use_mujoco_cpu=True, solver=sc.solver, integrator=sc.integrator,
-                                         cone=sc.cone, iterations=sc.iterations, ls_iterations=sc.ls_iterations,
-                                         impratio=sc.impratio, njmax=sc.njmax(robots), nconmax=sc.nconmax(robots))
+    sc, mj, cc = cfg.model.sim, cfg.model.sim.mujoco, cfg.model.sim.contacts
+    solver = newton.solvers.SolverMuJoCo(sim.model, use_mujoco_cpu=True, solver=mj.solver, integrator=mj.integrator,
+                                         cone=mj.cone, iterations=mj.iterations, ls_iterations=mj.ls_iterations,
+                                         impratio=mj.impratio, njmax=cc.njmax(robots), nconmax=cc.nconmax(robots))
     model, data = solver.mj_model, solver.mj_data
     dist, tilted, fell = [], 0, 0
     for _ in range(episodes):

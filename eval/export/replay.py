@@ -47,7 +47,7 @@ def open_rollout(args: argparse.Namespace, tool: str):
     the control steps of ``--seconds``. Bad input is one ``SystemExit`` line."""
     from algos.policy_file import PolicyFileError, load_policy
     from eval.rollout import control_steps
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
 
     overrides = parse_overrides(args.overrides)
     try:

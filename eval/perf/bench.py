@@ -291,7 +291,7 @@ def bench_ppo(env, ppo_overrides=(), iterations=3):
     from algos.ppo_config import make_networks_from_config
     from eval.perf.profile_iteration import profile_iterations
     from algos.ppo_config import resolve_ppo_config as ppo_config
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
 
     cfg = ppo_config(env.num_envs, "per_robot", parse_overrides(list(ppo_overrides)))
     timed, _ = profile_iterations(env, cfg, make_networks_from_config(cfg, env.action_dim), iterations, jax.jit)
@@ -306,7 +306,7 @@ def section_error(section: str, exc: Exception, args) -> str:
     the training CLI's one line with what to try (``algos.runner.out_of_memory_line``)."""
     if section == "ppo":
         from algos.runner import out_of_memory_line
-        from newtoncarry.scenario import parse_overrides
+        from newtoncarry.overrides import parse_overrides
 
         chunks = int(parse_overrides(list(args.ppo_overrides)).get("gradient_chunks", 1))
         line = out_of_memory_line(exc, "PPO iteration", args.worlds, args.robots, chunks, worlds_flag="--worlds")
@@ -351,13 +351,14 @@ def main(argv=None) -> dict:
     if "env" in sections and "physics" in sections:
         sections.add("physics_after_env")
 
-    from newtoncarry.config import EnvConfig, ModelConfig, SimConfig, TeamConfig, override, validate_model_config
+    from newtoncarry.config import EnvConfig, ModelConfig, MujocoConfig, SimConfig, TeamConfig, validate_model_config
+    from newtoncarry.overrides import override
 
     device = {"cuda": "cuda:0", "cpu": "cpu", None: None}.get(args.device, args.device)
     solver = {k: v for k, v in (("iterations", args.solver_iterations), ("ls_iterations", args.ls_iterations))
               if v is not None}
     model_cfg = ModelConfig(team=TeamConfig(num_robots=args.robots), num_worlds=args.worlds,
-                            sim=SimConfig(device=device, **solver))
+                            sim=SimConfig(device=device, mujoco=MujocoConfig(**solver)))
     try:
         validate_model_config(model_cfg)
     except ValueError as e:
@@ -371,7 +372,7 @@ def main(argv=None) -> dict:
                else "python -m eval.perf.bench " + " ".join(argv),
                "robots": args.robots, "worlds": args.worlds, "device": device_name(device), "versions": versions(),
                "substeps": model_cfg.sim.substeps, "dt": model_cfg.sim.dt,
-               "solver_iterations": model_cfg.sim.iterations, "ls_iterations": model_cfg.sim.ls_iterations,
+               "solver_iterations": model_cfg.sim.mujoco.iterations, "ls_iterations": model_cfg.sim.mujoco.ls_iterations,
                "ppo_overrides": list(args.ppo_overrides)}
     t0 = time.perf_counter()
     env = TeamCarryEnv(EnvConfig(model=model_cfg))
@@ -412,11 +413,11 @@ def main(argv=None) -> dict:
         run("mixed", bench_mixed, args.worlds, args.repeats, device)
         # The same simulation stepped from inside XLA's graph (config sim.graph_mode="xla"). Its
         # fixed solver loop holds for its own calls only, so no other section sees it.
-        xla_env = functools.cache(lambda: TeamCarryEnv(override(env.cfg, "model.sim.graph_mode", "xla"), sim=sim))
+        xla_env = functools.cache(lambda: TeamCarryEnv(override(env.cfg, "model.sim.capture.graph_mode", "xla"), sim=sim))
         run("env_xla", lambda: bench_env(xla_env(), few))
         run("env_bare_xla", lambda: bench_env_bare(xla_env(), few))
         run("mjx", bench_mjx, xml, args.worlds, model_cfg.sim.substeps, few,
-            None if args.mjx_all_contacts else model_cfg.sim.nconmax(args.robots))
+            None if args.mjx_all_contacts else model_cfg.sim.contacts.nconmax(args.robots))
     from newtoncarry.sim.device_memory import peak_memory
 
     results["memory"] = peak_memory()

@@ -533,7 +533,7 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
     from eval.provenance import versions, write_json
     from newtoncarry.sim.device_memory import peak_memory
     from algos.ppo_config import resolve_ppo_config as ppo_config
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
 
     def jit(f):
         return jax.jit(f, compiler_options=compiler_options)

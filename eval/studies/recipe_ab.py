@@ -115,7 +115,8 @@ def check_arms(args) -> None:
     starts, instead of each arm's process failing on its own."""
     from algos.policy_file import PolicyFileError, load_policy
     from algos.ppo_config import validate_ppo_config
-    from newtoncarry.scenario import parse_overrides, scenario
+    from newtoncarry.overrides import parse_overrides
+    from newtoncarry.scenario import scenario
     from algos.ppo_config import resolve_ppo_config as ppo_config
     from algos.run import check_init_policy
 
@@ -294,7 +295,7 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     if args.parallel is not None and args.parallel < 1:
         raise SystemExit(f"eval.studies.recipe_ab: --parallel {args.parallel}: at least 1 arm at once")
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
 
     args.eval_conditions = parse_overrides(args.eval_overrides, "--eval-set")
     args.init_from_of = init_from_of(args.init_from, args.arms)

@@ -174,6 +174,16 @@ def tracking_score(q: TeamQuantities, cfg: RewardConfig) -> jnp.ndarray:
     return (lin_vel_x(q, cfg) + lin_vel_y(q, cfg) + ang_vel_z(q, cfg)) / 3.0
 
 
+def total_reward(terms: dict, only_positive: bool):
+    """Sum of the weighted terms; with ``only_positive`` the sum without ``termination`` is
+    clipped at zero first and the termination penalty added after (legged_gym's order, so
+    that the clip cannot hide the penalty for falling)."""
+    if not only_positive:
+        return sum(terms.values())
+    rest = sum(v for k, v in terms.items() if k != "termination")
+    return jnp.maximum(rest, 0.0) + terms.get("termination", 0.0)
+
+
 def motionless_tracking(command_level, commands, sigma: float) -> float:
     """Expected ``tracking_score`` of a team that does not move, for commands drawn
     uniformly from the ranges of ``command_level`` (``CommandConfig`` semantics): the

@@ -5,17 +5,17 @@ frozen :class:`TeamLayout` that tells the simulator where everything sits.
 
 - Model: the one-world team of ``team.build_team`` replicated W times, then one terrain
   shared by every world (a ground plane, or a heightfield; ``terrain.py``).
-- Solver rows: ``njmax``/``nconmax`` grow with N (``SimConfig``); MuJoCo Warp's default
+- Solver rows: ``njmax``/``nconmax`` grow with N (``ContactConfig``); MuJoCo Warp's default
   overflows and the team collapses. Overflow is reported per world by the simulator, so
   MuJoCo Warp's own warning is off.
-- Terrain contacts: on non-flat terrain with ``sim.terrain_collider == "cells"`` the solver
+- Terrain contacts: on non-flat terrain with ``sim.contacts.terrain_collider == "cells"`` the solver
   takes Newton contacts (``use_mujoco_contacts=False``), filled each substep by
   :class:`terrain_collider.CellTerrainCollider`; the heightfield stays in the model as the
   terrain's geom (contacts name it), but MuJoCo Warp no longer collides with it.
 - Friction: MuJoCo takes the larger friction of a contact pair, so the terrain carries
   the lowest value of the randomization range (``friction_floor``) and each robot and
   payload geom of a world carries that world's sampled value.
-- Hinges: the two CONNECT rows of each arm-to-payload hinge get ``SimConfig.hinge_solref`` and
+- Hinges: the two CONNECT rows of each arm-to-payload hinge get ``MujocoConfig.hinge_solref`` and
   ``hinge_solimp`` in every world (:func:`set_hinge_solver_params`); Newton leaves them at MuJoCo's
   defaults.
 - Per-world randomization writes MuJoCo Warp's ``geom_friction``, ``body_mass``,
@@ -100,19 +100,20 @@ def build_scene(cfg: ModelConfig, friction_floor: float = 0.5) -> Scene:
     ``friction_floor`` is the terrain's friction."""
     validate_model_config(cfg)
     device = wp.get_device(cfg.sim.device)
-    team_builder, team = build_team(cfg.robot, cfg.team, gap=cfg.sim.contact_gap, device=device)
+    team_builder, team = build_team(cfg.robot, cfg.team, gap=cfg.sim.contacts.contact_gap, device=device)
     terrain = build_terrain(cfg.terrain)
-    cells = not terrain.is_flat and cfg.sim.terrain_collider == "cells"
+    cells = not terrain.is_flat and cfg.sim.contacts.terrain_collider == "cells"
     model = _build_model(cfg, team_builder, terrain, friction_floor, device, stand_in_heights=cells)
     solver = _build_solver(cfg, model, cells)
     set_hinge_solver_params(solver, hinge_eq_rows(solver, team.hinges, team_builder.joint_count),
-                            cfg.sim.hinge_solref, cfg.sim.hinge_solimp)
+                            cfg.sim.mujoco.hinge_solref, cfg.sim.mujoco.hinge_solimp)
     layout = _build_layout(cfg, team_builder, team, model, solver)
     collider = None
     if cells:
         n = cfg.team.num_robots
         collider = CellTerrainCollider(model, terrain, contact_max=solver.mjw_data.naconmax,
-                                       contacts_per_world=cfg.sim.terrain_contacts(n), max_spacing=cfg.sim.proxy_spacing)
+                                       contacts_per_world=cfg.sim.contacts.terrain_contacts(n),
+                                       max_spacing=cfg.sim.contacts.proxy_spacing)
     return Scene(model=model, solver=solver, terrain=terrain, team=team, layout=layout, terrain_contacts=collider)
 
 
@@ -125,7 +126,7 @@ def _build_model(cfg: ModelConfig, team_builder: newton.ModelBuilder, grid: Terr
     scene = newton.ModelBuilder()
     newton.solvers.SolverMuJoCo.register_custom_attributes(scene)
     scene.replicate(team_builder, cfg.num_worlds)
-    ground = shape_config(cfg.sim.contact_gap)
+    ground = shape_config(cfg.sim.contacts.contact_gap)
     ground.mu = friction_floor
     if grid.is_flat:
         scene.add_ground_plane(cfg=ground)
@@ -142,16 +143,16 @@ def _build_model(cfg: ModelConfig, team_builder: newton.ModelBuilder, grid: Terr
 
 
 def _build_solver(cfg: ModelConfig, model: newton.Model, cell_contacts: bool) -> newton.solvers.SolverMuJoCo:
-    sim, n = cfg.sim, cfg.team.num_robots
+    mujoco_cfg, contacts, n = cfg.sim.mujoco, cfg.sim.contacts, cfg.team.num_robots
     # With cell contacts the solver holds Newton's contacts for the other pairs plus the terrain's.
-    nconmax = sim.nconmax(n) + (sim.terrain_contacts(n) if cell_contacts else 0)
+    nconmax = contacts.nconmax(n) + (contacts.terrain_contacts(n) if cell_contacts else 0)
     solver = newton.solvers.SolverMuJoCo(
-        model, **sim.solver_options(), njmax=sim.njmax(n), nconmax=nconmax,
+        model, **mujoco_cfg.solver_options(), njmax=contacts.njmax(n), nconmax=nconmax,
         kinematic_switchable_roots=False, use_mujoco_contacts=not cell_contacts,
     )
     mw = solver.mjw_model
     mw.opt.warn_overflow = 0  # reported per world through Readout.overflow
-    if not sim.warmstart:
+    if not mujoco_cfg.warmstart:
         mw.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
     if cfg.num_worlds > 1:
         for name in PER_WORLD_MODEL_FIELDS:

@@ -6,7 +6,7 @@ The file is what ``SolverMuJoCo`` itself compiles from the Newton model (so the 
 is the same): bodies and collision primitives, 16 N position actuators with the PD gains
 and force limits, the 2 N CONNECT equalities of the hinges and a ground plane; this
 module adds a ``stand`` keyframe (holding pose, actuator targets at the default pose) and
-the solver settings of ``SimConfig`` (the hinge rows' ``hinge_solref`` and ``hinge_solimp``
+the solver settings of ``SimConfig.mujoco`` (the hinge rows' ``hinge_solref`` and ``hinge_solimp``
 included). It feeds the benchmark (the same model in raw MuJoCo Warp and MJX) and the
 MuJoCo viewer.
 """
@@ -54,25 +54,25 @@ def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConf
     warp_setup.init()
     robot, team, sim = robot or RobotConfig(), team or TeamConfig(), sim or SimConfig()
     validate_model_config(ModelConfig(robot=robot, team=team, sim=sim, num_worlds=1))
-    builder, handles = build_team(robot, team, gap=sim.contact_gap, device=device)
-    builder.add_ground_plane(cfg=newton.ModelBuilder.ShapeConfig(mu=1.0, gap=sim.contact_gap))
+    builder, handles = build_team(robot, team, gap=sim.contacts.contact_gap, device=device)
+    builder.add_ground_plane(cfg=newton.ModelBuilder.ShapeConfig(mu=1.0, gap=sim.contacts.contact_gap))
     model = builder.finalize(device=device)
     with tempfile.TemporaryDirectory() as tmp:
         raw = os.path.join(tmp, "team.xml")
         # Newton's MuJoCo converter writes the MJCF of the model it builds (the simulator's own)
         solver = newton.solvers.SolverMuJoCo(
-            model, use_mujoco_cpu=True, save_to_mjcf=raw, **sim.solver_options(),
-            njmax=sim.njmax(team.num_robots), nconmax=sim.nconmax(team.num_robots),
+            model, use_mujoco_cpu=True, save_to_mjcf=raw, **sim.mujoco.solver_options(),
+            njmax=sim.contacts.njmax(team.num_robots), nconmax=sim.contacts.nconmax(team.num_robots),
         )
         spec = mujoco.MjSpec.from_file(raw)
         # the hinge rows' solver parameters, as the simulator sets them (builder.set_hinge_solver_params)
         for i in np.flatnonzero(hinge_eq_rows(solver, handles.hinges, builder.joint_count)[0]):
-            spec.equalities[i].solref, spec.equalities[i].solimp = sim.hinge_solref, sim.hinge_solimp
+            spec.equalities[i].solref, spec.equalities[i].solimp = sim.mujoco.hinge_solref, sim.mujoco.hinge_solimp
         # The keyframe is Newton's reference state (stance legs, holding arms), not qpos0 (all zero).
         qpos = reference_qpos(model, spec.compile())
     spec.modelname = f"newtoncarry_team_{team.num_robots}"
     spec.option.timestep = sim.dt
-    if not sim.warmstart:
+    if not sim.mujoco.warmstart:
         spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
     compiled = spec.compile()
     # Position actuators: ctrl is the joint target; at the stand pose the targets equal

@@ -2,8 +2,7 @@
 robot's yaw, giving terrain height minus base height.
 
 Computed on the device by bilinear lookup in the terrain's known sample array (no ray
-casts: a probe measured 2.9 ms for 128 robots this way against 34 ms with
-``newton.intersect_ray``). Points: x_k = (k - 11.5) * 0.1 forward, y_l = (l - 5.5) * 0.1
+casts, which ``newton.intersect_ray`` makes several times slower). Points: x_k = (k - 11.5) * 0.1 forward, y_l = (l - 5.5) * 0.1
 left of the base, rotated by the base yaw only (roll and pitch ignored, as legged_gym).
 The output is ``[W, N, 24, 12]`` (x index, then y index).
 """

@@ -43,7 +43,7 @@ from newtoncarry.joints import LEG_NAMES, NUM_JOINTS, NUM_LEG_JOINTS
 
 FOOT_RADIUS = 0.03
 
-# Shape categories, used to classify ground contacts (see ``sim.py``).
+# Shape categories, used to classify ground contacts (see ``simulator.py``).
 CAT_NONE, CAT_BASE, CAT_LEG, CAT_FOOT, CAT_ARM, CAT_PAYLOAD, CAT_TERRAIN = range(7)
 
 # ----------------------------------------------------------------------------------------
@@ -151,8 +151,8 @@ def effort_limits(cfg: RobotConfig) -> np.ndarray:
 
 def stand_height(cfg: RobotConfig, device=None) -> float:
     """Base height [m] at which the feet of the default pose touch flat ground.
-    ``device``: where to run the forward kinematics (the GPU machine's Warp cannot
-    compile CPU kernels, so this follows the simulation's device)."""
+    ``device``: where to run the forward kinematics (a Warp build without a CPU compiler
+    cannot run it on the CPU, so this follows the simulation's device)."""
     b = newton.ModelBuilder()
     h = add_robot(b, cfg, wp.transform_identity(), "probe", newton.ModelBuilder.ShapeConfig())
     q = np.array(b.joint_q, dtype=np.float32)
@@ -182,120 +182,169 @@ def add_robot(
     shape_cfg: newton.ModelBuilder.ShapeConfig,
 ) -> RobotHandles:
     """Add one robot as an articulation with a free base; returns its indices."""
-    b = builder
-    shapes: dict[int, tuple[int, int]] = {}
-    # Made here, not at import: calling a Warp builtin initialises Warp.
-    along_x = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), math.pi / 2)  # shape z -> body x
-    along_y = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi / 2)  # shape z -> body y
-    identity = wp.quat_identity()
+    parts = _RobotParts(builder, cfg, prefix, shape_cfg)
+    base = parts.add_base(base_xform)
+    joints = [builder.add_joint_free(base, label=f"{prefix}/root")]
+    feet = []
+    for k, leg in enumerate(LEG_NAMES):
+        leg_joints, foot = parts.add_leg(base, k, leg)
+        joints += leg_joints
+        feet.append(foot)
+    arm_joints, arm_bodies = parts.add_arm(base)
+    joints += arm_joints
+    builder.add_articulation(joints, label=prefix)
+    parts.filter_collisions(base, joints)
+    return RobotHandles(
+        base=base, joints=joints, fore=arm_bodies[-1], tip_local=(0.0, 0.0, FORE_LENGTH), feet=feet,
+        arm_bodies=arm_bodies, shape_category=parts.shapes,
+    )
 
-    def shape(kind, body, category, foot=-1, **kw):
-        cfg_ = shape_cfg
+
+class _RobotParts:
+    """Adds one robot's links, shapes and joints to ``builder`` (the order of the calls is the
+    order of the model's indices) and records each shape's category."""
+
+    def __init__(self, builder: newton.ModelBuilder, cfg: RobotConfig, prefix: str,
+                 shape_cfg: newton.ModelBuilder.ShapeConfig):
+        self.b, self.cfg, self.prefix, self.shape_cfg = builder, cfg, prefix, shape_cfg
+        self.shapes: dict[int, tuple[int, int]] = {}
+        # Made here, not at import: calling a Warp builtin initialises Warp.
+        self.along_x = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), math.pi / 2)  # shape z -> body x
+        self.along_y = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi / 2)  # shape z -> body y
+        self.identity = wp.quat_identity()
+
+    def shape(self, kind, body, category, foot=-1, **kw):
+        cfg_ = self.shape_cfg
         if category == CAT_FOOT:
-            cfg_ = shape_cfg.copy()
-            cfg_.mu = cfg.foot_friction
-        s = getattr(b, f"add_shape_{kind}")(body, cfg=cfg_, **kw)
-        shapes[s] = (category, foot)
+            cfg_ = self.shape_cfg.copy()
+            cfg_.mu = self.cfg.foot_friction
+        s = getattr(self.b, f"add_shape_{kind}")(body, cfg=cfg_, **kw)
+        self.shapes[s] = (category, foot)
         return s
 
-    def xf(pos, quat=None):
-        return wp.transform(wp.vec3(*pos), identity if quat is None else quat)
+    def xf(self, pos, quat=None):
+        return wp.transform(wp.vec3(*pos), self.identity if quat is None else quat)
 
-    def revolute(parent, child, pos, quat, axis, name, kp, kd, effort, limits=None):
+    def revolute(self, parent, child, pos, quat, axis, name, kp, kd, effort, limits=None):
         lo, hi = limits if limits is not None else (None, None)
-        return b.add_joint_revolute(
-            parent, child, parent_xform=xf(pos, quat), axis=axis, target_ke=kp, target_kd=kd,
-            effort_limit=effort, armature=cfg.armature, damping=cfg.joint_damping,
-            limit_lower=lo, limit_upper=hi, label=f"{prefix}/{name}",
+        return self.b.add_joint_revolute(
+            parent, child, parent_xform=self.xf(pos, quat), axis=axis, target_ke=kp, target_kd=kd,
+            effort_limit=effort, armature=self.cfg.armature, damping=self.cfg.joint_damping,
+            limit_lower=lo, limit_upper=hi, label=f"{self.prefix}/{name}",
         )
 
-    base = b.add_link(
-        xform=base_xform, mass=BASE_MASS, com=wp.vec3(*BASE_COM),
-        inertia=_rotated_inertia(BASE_PRINCIPAL_INERTIA, BASE_INERTIA_QUAT), label=f"{prefix}/base",
-    )
-    shape("box", base, CAT_BASE, hx=0.29, hy=0.07, hz=0.09, label=f"{prefix}/base_box")
-    for sx in (-1.0, 1.0):
-        shape("box", base, CAT_BASE, xform=xf((sx * 0.4695, 0.0, 0.0)), hx=0.055, hy=0.07, hz=0.09)
-        for sy in (-1.0, 1.0):
-            shape("cylinder", base, CAT_BASE, xform=xf((sx * 0.2175, sy * 0.07, 0.0), along_y), radius=0.09, half_height=0.0725)
-            shape("cylinder", base, CAT_BASE, xform=xf((sx * 0.4695, sy * 0.07, 0.0), along_y), radius=0.09, half_height=0.055)
-    shape("cylinder", base, CAT_BASE, xform=xf((-0.364, 0.0, 0.1335)), radius=0.07, half_height=0.06)
-    joints = [b.add_joint_free(base, label=f"{prefix}/root")]
+    def add_base(self, base_xform: wp.transform) -> int:
+        """The base link and its collision shapes (box, bumpers, drive housings, the top cylinder)."""
+        b, shape, xf, prefix = self.b, self.shape, self.xf, self.prefix
+        base = b.add_link(
+            xform=base_xform, mass=BASE_MASS, com=wp.vec3(*BASE_COM),
+            inertia=_rotated_inertia(BASE_PRINCIPAL_INERTIA, BASE_INERTIA_QUAT), label=f"{prefix}/base",
+        )
+        shape("box", base, CAT_BASE, hx=0.29, hy=0.07, hz=0.09, label=f"{prefix}/base_box")
+        for sx in (-1.0, 1.0):
+            shape("box", base, CAT_BASE, xform=xf((sx * 0.4695, 0.0, 0.0)), hx=0.055, hy=0.07, hz=0.09)
+            for sy in (-1.0, 1.0):
+                shape("cylinder", base, CAT_BASE, xform=xf((sx * 0.2175, sy * 0.07, 0.0), self.along_y), radius=0.09,
+                      half_height=0.0725)
+                shape("cylinder", base, CAT_BASE, xform=xf((sx * 0.4695, sy * 0.07, 0.0), self.along_y), radius=0.09,
+                      half_height=0.055)
+        shape("cylinder", base, CAT_BASE, xform=xf((-0.364, 0.0, 0.1335)), radius=0.07, half_height=0.06)
+        return base
 
-    feet = []
-    kp, kd, eff = cfg.leg_kp, cfg.leg_kd, cfg.leg_effort_limit
-    for k, leg in enumerate(LEG_NAMES):
+    def add_leg(self, base: int, k: int, leg: str) -> tuple[list[int], int]:
+        """Hip, thigh and shank of leg ``k`` with their HAA, HFE and KFE joints: ``(joints, foot shape)``."""
+        b, shape, xf, prefix, along_x = self.b, self.shape, self.xf, self.prefix, self.along_x
+        kp, kd, eff = self.cfg.leg_kp, self.cfg.leg_kd, self.cfg.leg_effort_limit
         hip_pos, hip_quat, haa_sign, haa_range, thigh_quat, fe_sign = _LEGS[leg]
         mirror = 1.0 if leg in ("RF", "LH") else -1.0  # facts: "the y sign flips for RF and LH"
         com, inertia = HIP_INERTIAL
-        hip = b.add_link(mass=HIP_MASS, com=wp.vec3(*_flip_y(com, mirror)), inertia=_diag(inertia), label=f"{prefix}/{leg}_HIP")
-        shape("cylinder", hip, CAT_LEG, xform=xf(_flip_y((0.0599, -0.01196, -0.0069), mirror), along_x), radius=0.05, half_height=0.07)
-        joints.append(revolute(base, hip, hip_pos, wxyz(hip_quat), (haa_sign, 0.0, 0.0), f"{leg}_HAA", kp, kd, eff, haa_range))
+        hip = b.add_link(mass=HIP_MASS, com=wp.vec3(*_flip_y(com, mirror)), inertia=_diag(inertia),
+                         label=f"{prefix}/{leg}_HIP")
+        shape("cylinder", hip, CAT_LEG, xform=xf(_flip_y((0.0599, -0.01196, -0.0069), mirror), along_x), radius=0.05,
+              half_height=0.07)
+        haa = self.revolute(base, hip, hip_pos, wxyz(hip_quat), (haa_sign, 0.0, 0.0), f"{leg}_HAA", kp, kd, eff,
+                            haa_range)
 
         com, inertia = THIGH_INERTIAL
-        thigh = b.add_link(mass=THIGH_MASS, com=wp.vec3(*_flip_y(com, mirror)), inertia=_diag(inertia), label=f"{prefix}/{leg}_THIGH")
+        thigh = b.add_link(mass=THIGH_MASS, com=wp.vec3(*_flip_y(com, mirror)), inertia=_diag(inertia),
+                           label=f"{prefix}/{leg}_THIGH")
         shape("cylinder", thigh, CAT_LEG, xform=xf((0.04, 0.0, 0.0), along_x), radius=0.065, half_height=0.04)
         shape("box", thigh, CAT_LEG, xform=xf((0.03, 0.0, -0.141314)), hx=0.0375, hy=0.03, hz=0.141314)
         shape("cylinder", thigh, CAT_LEG, xform=xf((0.0303, 0.0, -0.285), along_x), radius=0.05, half_height=0.07)
         thigh_pos = (THIGH_POS[0], THIGH_POS[1] * (1.0 if mirror > 0 else -1.0), THIGH_POS[2])
-        joints.append(revolute(hip, thigh, thigh_pos, wxyz(thigh_quat), (fe_sign, 0.0, 0.0), f"{leg}_HFE", kp, kd, eff,
-                               (-HFE_KFE_RANGE, HFE_KFE_RANGE)))
+        hfe = self.revolute(hip, thigh, thigh_pos, wxyz(thigh_quat), (fe_sign, 0.0, 0.0), f"{leg}_HFE", kp, kd, eff,
+                            (-HFE_KFE_RANGE, HFE_KFE_RANGE))
 
         com, inertia = SHANK_INERTIAL
-        shank = b.add_link(mass=SHANK_MASS, com=wp.vec3(*_flip_y(com, mirror)), inertia=_diag(inertia), label=f"{prefix}/{leg}_SHANK")
+        shank = b.add_link(mass=SHANK_MASS, com=wp.vec3(*_flip_y(com, mirror)), inertia=_diag(inertia),
+                           label=f"{prefix}/{leg}_SHANK")
         shape("cylinder", shank, CAT_LEG, xform=xf((0.02, 0.0, 0.0), along_x), radius=0.06, half_height=0.02)
         shape("box", shank, CAT_LEG, xform=xf(_flip_y((0.02, -0.0575, 0.0), mirror)), hx=0.0575, hy=0.03375, hz=0.019)
-        shape("cylinder", shank, CAT_LEG, xform=xf(_flip_y((0.01305, -0.08795, -0.168985), mirror)), radius=0.0175, half_height=0.141252)
-        feet.append(shape("sphere", shank, CAT_FOOT, foot=k, xform=xf(_flip_y(FOOT_POS, mirror)), radius=FOOT_RADIUS,
-                          label=f"{prefix}/{leg}_foot"))
-        joints.append(revolute(thigh, shank, SHANK_POS, identity, (fe_sign, 0.0, 0.0), f"{leg}_KFE", kp, kd, eff,
-                               (-HFE_KFE_RANGE, HFE_KFE_RANGE)))
+        shape("cylinder", shank, CAT_LEG, xform=xf(_flip_y((0.01305, -0.08795, -0.168985), mirror)), radius=0.0175,
+              half_height=0.141252)
+        foot = shape("sphere", shank, CAT_FOOT, foot=k, xform=xf(_flip_y(FOOT_POS, mirror)), radius=FOOT_RADIUS,
+                     label=f"{prefix}/{leg}_foot")
+        kfe = self.revolute(thigh, shank, SHANK_POS, self.identity, (fe_sign, 0.0, 0.0), f"{leg}_KFE", kp, kd, eff,
+                            (-HFE_KFE_RANGE, HFE_KFE_RANGE))
+        return [haa, hfe, kfe], foot
 
-    kp, kd, eff = cfg.arm_kp, cfg.arm_kd, cfg.arm_effort_limit
-    turret = b.add_link(mass=TURRET_MASS, com=wp.vec3(0.0, 0.0, TURRET_HEIGHT / 2),
-                        inertia=_cylinder_inertia(TURRET_MASS, 0.06, TURRET_HEIGHT / 2), label=f"{prefix}/arm_turret")
-    shape("cylinder", turret, CAT_ARM, xform=xf((0.0, 0.0, TURRET_HEIGHT / 2)), radius=0.06, half_height=TURRET_HEIGHT / 2 - 0.005)
-    joints.append(revolute(base, turret, ARM_MOUNT, identity, (0.0, 0.0, 1.0), "arm_yaw", kp, kd, eff, (-math.pi, math.pi)))
+    def add_arm(self, base: int) -> tuple[list[int], list[int]]:
+        """Turret, shoulder, upper arm and forearm with the yaw, pitch, roll and elbow joints, the
+        holding pose baked into their frames: ``(joints, bodies)``."""
+        b, shape, xf, prefix, identity = self.b, self.shape, self.xf, self.prefix, self.identity
+        kp, kd, eff = self.cfg.arm_kp, self.cfg.arm_kd, self.cfg.arm_effort_limit
+        turret = b.add_link(mass=TURRET_MASS, com=wp.vec3(0.0, 0.0, TURRET_HEIGHT / 2),
+                            inertia=_cylinder_inertia(TURRET_MASS, 0.06, TURRET_HEIGHT / 2), label=f"{prefix}/arm_turret")
+        shape("cylinder", turret, CAT_ARM, xform=xf((0.0, 0.0, TURRET_HEIGHT / 2)), radius=0.06,
+              half_height=TURRET_HEIGHT / 2 - 0.005)
+        yaw = self.revolute(base, turret, ARM_MOUNT, identity, (0.0, 0.0, 1.0), "arm_yaw", kp, kd, eff,
+                            (-math.pi, math.pi))
 
-    shoulder = b.add_link(mass=SHOULDER_MASS, inertia=_cylinder_inertia(SHOULDER_MASS, 0.05, 0.05), label=f"{prefix}/arm_shoulder")
-    joints.append(revolute(turret, shoulder, (0.0, 0.0, TURRET_HEIGHT), identity, (0.0, 1.0, 0.0), "arm_pitch", kp, kd, eff, (-1.5, 1.5)))
+        shoulder = b.add_link(mass=SHOULDER_MASS, inertia=_cylinder_inertia(SHOULDER_MASS, 0.05, 0.05),
+                              label=f"{prefix}/arm_shoulder")
+        pitch = self.revolute(turret, shoulder, (0.0, 0.0, TURRET_HEIGHT), identity, (0.0, 1.0, 0.0), "arm_pitch", kp,
+                              kd, eff, (-1.5, 1.5))
 
-    tilt = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), HOLD_TILT)
-    upper = b.add_link(mass=UPPER_MASS, com=wp.vec3(0.0, 0.0, UPPER_LENGTH / 2),
-                       inertia=_cylinder_inertia(UPPER_MASS, 0.04, UPPER_LENGTH / 2), label=f"{prefix}/arm_upper")
-    shape("capsule", upper, CAT_ARM, xform=xf((0.0, 0.0, UPPER_LENGTH / 2)), radius=0.04, half_height=UPPER_LENGTH / 2 - 0.04)
-    joints.append(revolute(shoulder, upper, (0.0, 0.0, 0.0), tilt, (0.0, 0.0, 1.0), "arm_roll", kp, kd, eff, (-math.pi, math.pi)))
+        tilt = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), HOLD_TILT)
+        upper = b.add_link(mass=UPPER_MASS, com=wp.vec3(0.0, 0.0, UPPER_LENGTH / 2),
+                           inertia=_cylinder_inertia(UPPER_MASS, 0.04, UPPER_LENGTH / 2), label=f"{prefix}/arm_upper")
+        shape("capsule", upper, CAT_ARM, xform=xf((0.0, 0.0, UPPER_LENGTH / 2)), radius=0.04,
+              half_height=UPPER_LENGTH / 2 - 0.04)
+        roll = self.revolute(shoulder, upper, (0.0, 0.0, 0.0), tilt, (0.0, 0.0, 1.0), "arm_roll", kp, kd, eff,
+                             (-math.pi, math.pi))
 
-    bend = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), -2.0 * HOLD_TILT)
-    fore = b.add_link(mass=FORE_MASS, com=wp.vec3(0.0, 0.0, FORE_LENGTH / 2),
-                      inertia=_cylinder_inertia(FORE_MASS, 0.035, FORE_LENGTH / 2), label=f"{prefix}/arm_fore")
-    shape("capsule", fore, CAT_ARM, xform=xf((0.0, 0.0, FORE_LENGTH / 2)), radius=0.035, half_height=FORE_LENGTH / 2 - 0.035)
-    joints.append(revolute(upper, fore, (0.0, 0.0, UPPER_LENGTH), bend, (0.0, 1.0, 0.0), "arm_elbow", kp, kd, eff, (-2.0, 2.0)))
+        bend = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), -2.0 * HOLD_TILT)
+        fore = b.add_link(mass=FORE_MASS, com=wp.vec3(0.0, 0.0, FORE_LENGTH / 2),
+                          inertia=_cylinder_inertia(FORE_MASS, 0.035, FORE_LENGTH / 2), label=f"{prefix}/arm_fore")
+        shape("capsule", fore, CAT_ARM, xform=xf((0.0, 0.0, FORE_LENGTH / 2)), radius=0.035,
+              half_height=FORE_LENGTH / 2 - 0.035)
+        elbow = self.revolute(upper, fore, (0.0, 0.0, UPPER_LENGTH), bend, (0.0, 1.0, 0.0), "arm_elbow", kp, kd, eff,
+                              (-2.0, 2.0))
+        return [yaw, pitch, roll, elbow], [turret, shoulder, upper, fore]
 
-    b.add_articulation(joints, label=prefix)
-    arm_shapes = [sh for sh, (cat, _) in shapes.items() if cat == CAT_ARM]
-    for i, sa in enumerate(arm_shapes):
-        # The upper arm's root sits inside the turret (through the shoulder link):
-        # links of the arm chain never collide with each other.
-        for sb in arm_shapes[i + 1:]:
-            b.add_shape_collision_filter_pair(sa, sb)
-    if not cfg.self_collisions:
-        bodies = [base] + [b.joint_child[j] for j in joints[1:]]
-        robot_shapes = [s for s in shapes if b.shape_body[s] in bodies]
-        for i, sa in enumerate(robot_shapes):
-            for sb in robot_shapes[i + 1:]:
-                if b.shape_body[sa] != b.shape_body[sb]:
-                    b.add_shape_collision_filter_pair(sa, sb)
-    else:
-        # The public model excludes base-thigh contacts: the thigh drive housings
-        # overlap the base at rest.
-        thighs = [b.joint_child[j] for j in joints[2::3][:4]]
-        base_shapes = [s for s in shapes if b.shape_body[s] == base]
-        for s in shapes:
-            if b.shape_body[s] in thighs:
-                for sb in base_shapes:
-                    b.add_shape_collision_filter_pair(s, sb)
-    return RobotHandles(
-        base=base, joints=joints, fore=fore, tip_local=(0.0, 0.0, FORE_LENGTH), feet=feet,
-        arm_bodies=[turret, shoulder, upper, fore], shape_category=shapes,
-    )
+    def filter_collisions(self, base: int, joints: list[int]) -> None:
+        """No contacts within the arm chain; without ``self_collisions`` none between any two of the
+        robot's bodies, with them none between the base and the thighs."""
+        b, shapes = self.b, self.shapes
+        arm_shapes = [sh for sh, (cat, _) in shapes.items() if cat == CAT_ARM]
+        for i, sa in enumerate(arm_shapes):
+            # The upper arm's root sits inside the turret (through the shoulder link):
+            # links of the arm chain never collide with each other.
+            for sb in arm_shapes[i + 1:]:
+                b.add_shape_collision_filter_pair(sa, sb)
+        if not self.cfg.self_collisions:
+            bodies = [base] + [b.joint_child[j] for j in joints[1:]]
+            robot_shapes = [s for s in shapes if b.shape_body[s] in bodies]
+            for i, sa in enumerate(robot_shapes):
+                for sb in robot_shapes[i + 1:]:
+                    if b.shape_body[sa] != b.shape_body[sb]:
+                        b.add_shape_collision_filter_pair(sa, sb)
+        else:
+            # The public model excludes base-thigh contacts: the thigh drive housings
+            # overlap the base at rest.
+            thighs = [b.joint_child[j] for j in joints[2::3][:4]]
+            base_shapes = [s for s in shapes if b.shape_body[s] == base]
+            for s in shapes:
+                if b.shape_body[s] in thighs:
+                    for sb in base_shapes:
+                        b.add_shape_collision_filter_pair(s, sb)

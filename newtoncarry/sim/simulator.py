@@ -272,7 +272,7 @@ class TeamSim:
             wp.capture_launch(graph)
             return
         body()
-        if self.cfg.sim.use_graph:
+        if self.cfg.sim.capture.use_graph:
             with wp.ScopedCapture(device=self.device) as cap:
                 body()
             self._graphs[key] = cap.graph
@@ -379,8 +379,8 @@ class MixedTeamSim:
     """A batch that holds several team sizes: one :class:`TeamSim` (model and solver)
     per N. ``SolverMuJoCo`` needs structurally identical worlds, so the other option
     pads every world to the largest team and parks the unused robots; parked robots
-    still cost their full compute, and the measured padding cost (half N=2, half N=6,
-    ``docs/results/mixed_cpu_w16.json``) was 1.55x this layout's.
+    still cost their full compute, so padding is slower than this layout (``eval/perf/bench.py
+    --sections mixed``; the numbers: ``docs/results/README.md``).
 
     ``configs`` maps N to the ``ModelConfig`` of that group (its ``num_worlds`` worlds).
     Inputs and read-outs are those of each group's simulation: ``sims[N].targets``,

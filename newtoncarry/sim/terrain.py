@@ -15,7 +15,7 @@ six-robot team at any yaw, so that a reset never drops a team onto cells.
 
 Collision: all-flat grids use a ground plane (cheapest). Anything else is a single
 ``newton.Heightfield`` sampled ``samples_per_cell`` times per 10 cm cell; it is the terrain's
-geom in the model, and its contacts come from ``terrain_collider.py`` (``sim.terrain_collider
+geom in the model, and its contacts come from ``terrain_collider.py`` (``sim.contacts.terrain_collider
 = "cells"``: the cells as boxes, from :meth:`TerrainGrid.cells`) or from MuJoCo Warp's
 heightfield collider (``"mujoco"``, unsound in 3.17: ``docs/terrain-contacts.md``).
 The same sample array serves the height scan (``heightscan.py``): scans are exact

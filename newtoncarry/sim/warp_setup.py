@@ -3,7 +3,7 @@
 :func:`init` initialises Warp quietly: Warp otherwise prints a line for every kernel
 module it loads (hundreds per simulation). ``NEWTONCARRY_VERBOSE=1`` keeps Warp's own
 log level. Kernels are built without their adjoints (no gradients are taken through the
-simulation). On a Warp build without a CPU compiler (the GPU machine's), it also gives
+simulation). On a Warp build without a CPU compiler, it also gives
 Newton a numpy version of the one CPU kernel step it needs (graph colouring groups).
 """
 
