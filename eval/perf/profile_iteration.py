@@ -495,7 +495,7 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
     from algos import runner
     from algos.ppo_config import make_networks_from_config, resolve_ppo_config, validate_ppo_config
     from eval.provenance import versions, write_json
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
     from newtoncarry.sim.device_memory import peak_memory
 
     def jit(f):
