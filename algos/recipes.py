@@ -191,8 +191,12 @@ def load_state(out: str) -> dict:
 
 
 def save_state(out: str, state: dict) -> None:
+    """``recipe.json`` (written by process 0 alone in a distributed run)."""
     from algos.checkpoint import atomic_write
+    from algos.distributed import is_lead
 
+    if not is_lead():
+        return
     os.makedirs(out, exist_ok=True)
     atomic_write(os.path.join(out, RECIPE_FILE), json.dumps(state, indent=1).encode())
 

@@ -27,6 +27,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from algos import ppo
+from algos.distributed import gather_trees
 from algos.rollout import make_rollout
 from algos.ppo_config import PPOConfig, check_team_sizes
 from newtoncarry.mdp.metrics import team_size_prefix
@@ -51,13 +52,24 @@ class RolloutGroup:
 
     def _devices(self, mesh: Optional[Mesh]) -> list:
         G = len(self.envs)
-        if G > 1:
-            if mesh is None or mesh.devices.size != G:
-                raise ValueError(f"{G} environments need a mesh of {G} devices, got "
-                                 f"{None if mesh is None else mesh.devices.size}")
-            return list(mesh.devices.flat)
+        if G > 1 or jax.process_count() > 1:
+            local = [] if mesh is None else [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
+            if len(local) != G:
+                raise ValueError(f"{G} environments need a mesh of {G} devices of this process, got "
+                                 f"{None if mesh is None else len(local)}")
+            return local
         # a sharded update replicates the train state: keep the single rollout on one device
         return [mesh.devices.flat[0]] if mesh is not None else [None]
+
+    @property
+    def global_devices(self) -> int:
+        """Devices that roll out in the run, over all its processes (this one's are ``devices``)."""
+        return self.mesh.devices.size if self.mesh is not None and self.multi else len(self.envs)
+
+    @property
+    def first_index(self) -> int:
+        """The position of this process's first device among the run's: its envs' global index."""
+        return list(self.mesh.devices.flat).index(self.devices[0]) if self.mesh is not None and self.multi else 0
 
     @property
     def metric_prefixes(self) -> tuple[str, ...]:
@@ -66,14 +78,15 @@ class RolloutGroup:
 
     @property
     def multi(self) -> bool:
-        return len(self.envs) > 1
+        """Whether the rollout is spread over several devices (of this process or of several)."""
+        return len(self.envs) > 1 or (self.mesh is not None and jax.process_count() > 1)
 
     def _put(self, tree, g):
         return tree if self.devices[g] is None else jax.tree.map(lambda x: _on_device(x, self.devices[g]), tree)
 
     def reset(self, key):
-        """Per-device (env_states, obs) lists; device g resets from ``fold_in(key, g)`` (G > 1)."""
-        keys = [key] if not self.multi else [jax.random.fold_in(key, g) for g in range(len(self.envs))]
+        """Per-device (env_states, obs) lists; the run's device g resets from ``fold_in(key, g)`` (G > 1)."""
+        keys = [key] if not self.multi else [jax.random.fold_in(key, self.first_index + g) for g in range(len(self.envs))]
         out = [reset(self._put(k, g)) for g, (reset, k) in enumerate(zip(self._resets, keys))]
         return [s for s, _ in out], [o for _, o in out]
 
@@ -89,22 +102,28 @@ class RolloutGroup:
         if not self.multi:
             ts, s, o, batch, metrics = self._rollouts[0](self._put(ts, 0), env_states[0], obs[0])
             return ts, [s], [o], batch, metrics
-        keys = jax.random.split(ts.key, len(self.envs) + 1)
-        outs = [roll(self._put(ts.replace(key=keys[g + 1]), g), env_states[g], obs[g])
+        ts = jax.tree.map(_local_copy, ts)  # a replicated train state: this process's copy of it
+        keys = jax.random.split(ts.key, self.global_devices + 1)  # the same on every process
+        outs = [roll(self._put(ts.replace(key=keys[self.first_index + g + 1]), g), env_states[g], obs[g])
                 for g, roll in enumerate(self._rollouts)]  # dispatched, not awaited
         batch, merged = self._combine([out[3] for out in outs], [jax.device_get(out[4]) for out in outs])
         return ts.replace(key=keys[0]), [out[1] for out in outs], [out[2] for out in outs], batch, merged
 
     def _combine(self, batches: list, metrics: list[dict]):
-        """The G devices' batches as one sharded batch, their metrics averaged."""
+        """The G devices' batches as one sharded batch, their metrics averaged (over the devices of
+        every process: each holds as many envs)."""
+        metrics = [{k: float(v) for k, v in m.items()} for m in metrics]
+        if jax.process_count() > 1:
+            metrics = [m for ms in gather_trees(metrics) for m in ms]
         return self._join(batches), {k: _mean_of_defined([m[k] for m in metrics]) for k in metrics[0]}
 
     def _join(self, parts):
-        """[T, W/G, ...] arrays on devices 0..G-1 -> one [T, W, ...] array sharded over the mesh."""
+        """[T, W/G, ...] arrays on this process's devices -> one [T, W, ...] array sharded over the
+        mesh (of all processes: each gives its own shards)."""
         sharding = NamedSharding(self.mesh, P(None, self.mesh.axis_names[0]))
 
         def join(*xs):
-            shape = (xs[0].shape[0], sum(x.shape[1] for x in xs)) + xs[0].shape[2:]
+            shape = (xs[0].shape[0], xs[0].shape[1] * self.global_devices) + xs[0].shape[2:]
             return jax.make_array_from_single_device_arrays(shape, sharding, list(xs))
 
         return jax.tree.map(join, *parts)
@@ -137,6 +156,14 @@ class MixedSizeGroup(RolloutGroup):
         for n, m in zip(self.sizes, metrics):
             merged.update({team_size_prefix(n) + k: float(v) for k, v in m.items()})
         return dict(zip(self.sizes, batches)), merged
+
+
+def _local_copy(x):
+    """A replicated array spanning other processes as this process's own copy of it (eager
+    operations on such arrays are the multi-process ones); anything else as it is."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable and x.sharding.is_fully_replicated:
+        return x.addressable_data(0)
+    return x
 
 
 def _on_device(x, device):

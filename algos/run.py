@@ -19,6 +19,7 @@ import time
 import warnings
 from typing import Callable, Mapping, Optional, Sequence
 
+from algos.checkpoint import atomic_write
 from newtoncarry.scenario import SCENARIO_FILE, load_scenario, save_scenario, scenario
 
 PROGRESS_FILE = "progress.json"
@@ -237,15 +238,33 @@ def prepare_run(spec: RunSpec) -> PreparedRun:
                       terrain_levels=args["terrain_levels"], overrides=args["overrides"])
     config = resolve_ppo_config(spec.envs, spec.encoder, ppo_overrides,
                                 base=None if init_policy is None else init_policy.config)
-    num_devices = 1 if len(sizes) > 1 else _device_count(spec.gpus)
+    num_devices = 1 if len(sizes) > 1 else len(run_devices(spec.gpus))
+    check_layout(spec.envs, sizes, num_devices)
     check_run_config(config, env_kwargs, sizes, num_devices)
     return PreparedRun(spec, config, env_kwargs, sizes, init_policy, changes)
 
 
-def _device_count(gpus: Optional[int]) -> int:
+def run_devices(gpus: Optional[int]) -> list:
+    """The devices of the run, over all its processes (``jax.distributed``): each process's
+    first ``gpus`` (all by default), process by process."""
     import jax
 
-    return len(jax.devices()[:gpus] if gpus else jax.devices())
+    per_process = [[d for d in jax.devices() if d.process_index == p] for p in range(jax.process_count())]
+    return [d for own in per_process for d in (own[:gpus] if gpus else own)]
+
+
+def check_layout(envs: int, sizes: dict, num_devices: int) -> None:
+    """``ValueError`` for worlds that do not split evenly over the run's devices and processes,
+    or a mixed-size run over several processes."""
+    import jax
+
+    processes = jax.process_count()
+    if len(sizes) > 1 and processes > 1:
+        raise ValueError(f"--robots {' '.join(map(str, sizes))}: mixed-size training runs on one device, "
+                         f"not over {processes} processes")
+    if envs % num_devices:
+        raise ValueError(f"--envs {envs}: the worlds do not split evenly over the run's {num_devices} devices "
+                         f"({processes} process(es)); use a multiple of {num_devices}")
 
 
 def train_run(run: PreparedRun, started: Optional[float] = None,
@@ -265,7 +284,9 @@ def train_run(run: PreparedRun, started: Optional[float] = None,
     started = time.perf_counter() if started is None else started
     spec, config, env_kwargs, sizes, init_policy = run.spec, run.config, run.env_kwargs, run.sizes, run.init_policy
     mixed = len(sizes) > 1
-    devices = jax.devices()[: spec.gpus] if spec.gpus else jax.devices()
+    devices = run_devices(spec.gpus)
+    local = [d for d in devices if d.process_index == jax.process_index()]
+    lead = jax.process_index() == 0
     collider = scenario(**dict(env_kwargs, robots=min(sizes))).model.sim.contacts.terrain_collider
     if env_kwargs["terrain"] != "flat" and collider == "mujoco":
         # MuJoCo Warp's heightfield collider throws teams through the terrain (docs/terrain-contacts.md)
@@ -276,14 +297,16 @@ def train_run(run: PreparedRun, started: Optional[float] = None,
         changed = runner.config_diff(saved, env_kwargs)
         if changed:
             warnings.warn(f"resuming with scenario arguments that differ from the run's: {changed}")
-    save_scenario(spec.out, **env_kwargs)
+    if lead:
+        save_scenario(spec.out, **env_kwargs)
     if mixed:
         if spec.gpus and spec.gpus > 1:
             raise ValueError(f"--gpus {spec.gpus}: mixed-size training runs on one device (one MixedTeamSim)")
         env, mesh = MixedTeamEnv({n: scenario(**dict(env_kwargs, robots=n, envs=w)) for n, w in sizes.items()}), None
     elif len(devices) > 1:
-        # one simulator per device (Warp's device of the same ordinal), policy replicated
-        env = make_device_envs(scenario(**env_kwargs), [warp_device_of(d) for d in devices])
+        # one simulator per device of this process (Warp's device of the same ordinal), policy replicated
+        own = dict(env_kwargs, envs=spec.envs * len(local) // len(devices))
+        env = make_device_envs(scenario(**own), [warp_device_of(d) for d in local])
         mesh = sharding.make_mesh(devices)
     else:
         env, mesh = TeamCarryEnv(scenario(**env_kwargs)), None
@@ -303,7 +326,7 @@ def train_run(run: PreparedRun, started: Optional[float] = None,
     device = devices[0].device_kind
     # the policy folder carries the metrics of its whole chain of runs, the init_from ones first
     earlier_metrics = os.path.join(spec.out, EARLIER_METRICS_FILE)
-    if not before["resumed"]:
+    if lead and not before["resumed"]:
         init_metrics = None if init_policy is None else policy_metrics(init_policy.directory)
         if init_metrics is not None:
             chain_csv(init_metrics, None, earlier_metrics)  # a plain copy of a kept policy's gzipped log
@@ -320,8 +343,7 @@ def train_run(run: PreparedRun, started: Optional[float] = None,
                 policy_out, ts, config, runner.env_info(env if mixed else first_env), obs_shapes,
                 scenario=policy_scenario, progress=progress)
             chain_csv(earlier_metrics, run_metrics, os.path.join(policy_out, "metrics.csv"))
-        with open(os.path.join(spec.out, PROGRESS_FILE), "w") as f:
-            json.dump(progress, f, indent=1)
+        atomic_write(os.path.join(spec.out, PROGRESS_FILE), json.dumps(progress, indent=1).encode())
 
     budget = None if spec.time_budget_s is None else spec.time_budget_s - (time.perf_counter() - started)
     try:

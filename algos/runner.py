@@ -32,6 +32,7 @@ from flax import serialization
 
 from algos import checkpoint as ckpt
 from algos import ppo, sharding
+from algos.distributed import agree, barrier, gather_trees, is_lead
 from algos.guards import check_finite, check_finite_params, one_line_out_of_memory
 from algos.ppo_config import PPOConfig, make_networks_from_config
 from algos.policy_file import Policy, init_from
@@ -76,13 +77,23 @@ def config_diff(saved: dict, current: dict) -> dict:
     return {k: (saved.get(k), v) for k, v in current.items() if saved.get(k) != v}
 
 
-def _carry_tree(envs, env_states, obs) -> dict:
-    """What a checkpoint stores of the environments: one entry per device (unwrapped for one)."""
-    tree = {"obs": obs if len(envs) > 1 else obs[0]}
+def _local_carries(envs, env_states, obs) -> dict:
+    """This process's carries: ``{"obs": [per device], "env_state": [per device]}`` (the env state
+    when the envs can save it)."""
+    tree = {"obs": list(obs)}
     if all(hasattr(e, "save_state") for e in envs):
-        saved = [e.save_state(s) for e, s in zip(envs, env_states)]
-        tree["env_state"] = saved if len(envs) > 1 else saved[0]
+        tree["env_state"] = [e.save_state(s) for e, s in zip(envs, env_states)]
     return tree
+
+
+def _carry_tree(envs, env_states, obs) -> dict:
+    """What a checkpoint stores of the environments: one entry per device of the run, those of
+    every process in device order (a collective when there are several); unwrapped for one."""
+    tree = _local_carries(envs, env_states, obs)
+    if jax.process_count() > 1:
+        parts = gather_trees(tree)
+        tree = {k: [x for part in parts for x in part[k]] for k in tree}
+    return {k: v if len(v) > 1 else v[0] for k, v in tree.items()}
 
 
 def _restore_obs(fresh: dict, saved: dict) -> dict:
@@ -92,19 +103,20 @@ def _restore_obs(fresh: dict, saved: dict) -> dict:
     return {**fresh, **serialization.from_state_dict(kept, {k: saved[k] for k in kept})}
 
 
-def _restore(path: str, envs, ts, env_states, obs):
+def _restore(path: str, envs, ts, env_states, obs, first: int = 0, total: Optional[int] = None):
     """Rebuild (train_state, env_states, obs, metadata) from a checkpoint, using freshly
-    initialized objects as structure templates."""
+    initialized objects as structure templates; ``envs`` are the run's devices ``first`` ..
+    of ``total`` (this process's, in a distributed run)."""
     raw, meta = ckpt.restore_checkpoint(path)
     to_jax = lambda tree: jax.tree.map(jnp.asarray, tree)  # noqa: E731
-    one = len(envs) == 1
+    total = len(envs) if total is None else total
+    mine = lambda entries: [entries] if total == 1 else [entries[str(first + g)] for g in range(len(envs))]  # noqa: E731
     ts = to_jax(serialization.from_state_dict(ts, raw["train_state"]))
-    saved_obs = [raw["obs"]] if one else [raw["obs"][str(g)] for g in range(len(envs))]
-    obs = [to_jax(_restore_obs(fresh, saved)) for fresh, saved in zip(obs, saved_obs)]
-    template = _carry_tree(envs, env_states, obs).get("env_state")
+    obs = [to_jax(_restore_obs(fresh, saved)) for fresh, saved in zip(obs, mine(raw["obs"]))]
+    template = _local_carries(envs, env_states, obs).get("env_state")
     if "env_state" in raw and template is not None:
-        saved = serialization.from_state_dict(template, raw["env_state"])
-        env_states = [e.restore_state(s) for e, s in zip(envs, [saved] if one else saved)]
+        env_states = [e.restore_state(serialization.from_state_dict(t, s))
+                      for e, t, s in zip(envs, template, mine(raw["env_state"]))]
     else:
         warnings.warn("checkpoint has no env state (or env cannot restore): env was reset")
     return ts, env_states, obs, meta
@@ -194,14 +206,27 @@ class _Checkpoints:
     def save(self, ts: ppo.TrainState, env_states, obs) -> None:
         check_finite_params(int(ts.iteration), ts.params, self.last_saved)
         self.last_saved = int(ts.iteration)
-        tree = {"train_state": ts, **_carry_tree(self.envs, env_states, obs)}
+        tree = {"train_state": ts, **_carry_tree(self.envs, env_states, obs)}  # every process's carries
+        if not is_lead():  # process 0 writes the run's files
+            return
         meta = dict(self.run_info, iteration=int(ts.iteration), has_env_state="env_state" in tree)
         ckpt.save_checkpoint(self.directory, int(ts.iteration), tree, meta, keep=self.keep)
         if self.on_save is not None:
             self.on_save(ts)
 
 
-def _starting_point(ckpt_dir: str, resume: bool, envs: list, config: PPOConfig, ts, env_states, obs,
+def _check_layout(meta: dict, devices: int) -> None:
+    """``ValueError`` when a checkpoint comes from a run over other devices or processes: its
+    carries are per device, so ``--resume`` needs the same layout."""
+    saved = meta.get("env", {})
+    theirs = (int(saved.get("num_devices", 1)), int(saved.get("num_processes", 1)))
+    ours = (devices, jax.process_count())
+    if theirs != ours:
+        raise ValueError(f"--resume: the checkpoint is of a run over {theirs[0]} device(s) in {theirs[1]} "
+                         f"process(es), this one has {ours[0]} in {ours[1]}: resume with the same layout")
+
+
+def _starting_point(ckpt_dir: str, resume: bool, group: RolloutGroup, config: PPOConfig, ts, env_states, obs,
                     init_policy: Optional[Policy], init_actor_only: bool):
     """``(ts, env_states, obs, resumed)``: the run's latest checkpoint when resuming from one, else
     the fresh state, from ``init_policy``'s parameters when given."""
@@ -213,7 +238,9 @@ def _starting_point(ckpt_dir: str, resume: bool, envs: list, config: PPOConfig, 
             start_from = "the initial policy" if init_policy is not None else "fresh"
             warnings.warn(f"resume requested but no checkpoint in {ckpt_dir}: starting from {start_from}")
         return ts, env_states, obs, False
-    ts, env_states, obs, meta = _restore(latest, envs, ts, env_states, obs)
+    _check_layout(ckpt.restore_checkpoint(latest)[1], 1 if isinstance(group, MixedSizeGroup) else group.global_devices)
+    ts, env_states, obs, meta = _restore(latest, group.envs, ts, env_states, obs, group.first_index,
+                                         group.global_devices)
     diff = config_diff(meta.get("config", {}), config.to_dict())
     # The restored train state carries the rate the run had reached; the config's is only a
     # starting rate (an --init-from run saves its policy's), so a difference there is no news.
@@ -282,7 +309,7 @@ def train(
         and ``guards.OutOfDeviceMemory`` with one-line messages.
     """
     sizes, envs = _team_envs(env), _env_list(env)
-    total_envs = sum(e.num_envs for e in envs)
+    total_envs = sum(e.num_envs for e in envs) * jax.process_count()  # every process holds as many
     if config.num_envs != total_envs:
         raise ValueError(f"config.num_envs={config.num_envs} != env.num_envs={total_envs}")
     out_dir = os.fspath(out_dir)
@@ -293,7 +320,7 @@ def train(
     networks = make_networks_from_config(config, envs[0].action_dim)
     group, update = iteration_parts(env, config, networks, jit, mesh, compiler_options)
     ts, env_states, obs = initial_state(group, config, networks, jit, seed)
-    ts, env_states, obs, resumed = _starting_point(ckpt_dir, resume, envs, config, ts, env_states, obs,
+    ts, env_states, obs, resumed = _starting_point(ckpt_dir, resume, group, config, ts, env_states, obs,
                                                    init_policy, init_actor_only)
     env_states, obs = group.place(env_states, obs)
     if mesh is not None:
@@ -302,14 +329,15 @@ def train(
 
     run_info = {"config": config.to_dict(), "seed": seed,
                 "env": dict(env_info(envs[0] if sizes is None else env), num_envs=total_envs,
-                            num_devices=len(envs) if sizes is None else 1)}
-    with open(os.path.join(out_dir, "config.json"), "w") as f:
-        json.dump(run_info, f, indent=2, sort_keys=True)
+                            num_devices=group.global_devices if sizes is None else 1,
+                            num_processes=jax.process_count())}
+    if is_lead():
+        ckpt.atomic_write(os.path.join(out_dir, "config.json"), json.dumps(run_info, indent=2, sort_keys=True).encode())
     guard = functools.partial(one_line_out_of_memory, config=config,
                               robots=list(sizes) if sizes is not None else envs[0].num_robots)
     checkpoints = _Checkpoints(ckpt_dir, envs, run_info, keep_checkpoints, on_save, start if resumed else None)
     log = TrainLogger(out_dir, start, iterations, resumed, config.num_steps * total_envs, group.metric_prefixes,
-                      log_every, report_every, progress)
+                      log_every, report_every, progress, enabled=is_lead())
     t_start = time.perf_counter()
     try:
         for _ in log.iterations():
@@ -321,14 +349,17 @@ def train(
             log.show(it, metrics)
             if it % checkpoint_every == 0:
                 checkpoints.save(ts, env_states, obs)
-            if stop_when is not None and stop_when(metrics):
+            # every process stops together, on process 0's decisions (its clock, the pooled metrics)
+            if agree(stop_when is not None and stop_when(metrics)):
                 log.write(f"stop condition met after iteration {it}")
                 break
-            if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
-                print(f"time budget of {time_budget_s:.0f} s reached after iteration {it}", flush=True)
+            if agree(time_budget_s is not None and time.perf_counter() - t_start > time_budget_s):
+                if is_lead():
+                    print(f"time budget of {time_budget_s:.0f} s reached after iteration {it}", flush=True)
                 break
         if not log.history or log.history[-1]["iteration"] % checkpoint_every != 0:
             checkpoints.save(ts, env_states, obs)
+        barrier("checkpoint written")  # the other processes read process 0's files after this
     finally:
         log.close()
     return ts, log.history

@@ -53,8 +53,21 @@ def shard_update(update_fn: Callable, mesh: Mesh, compiler_options: Optional[dic
 def replicate(tree, mesh: Mesh):
     """``tree`` replicated over ``mesh``, typed as the sharded update's outputs are: a train
     state placed otherwise makes every program that takes it compile twice (once for the
-    first iteration's placement, once for the update's)."""
-    return jax.device_put(tree, NamedSharding(mesh, P()))
+    first iteration's placement, once for the update's). Over several processes every one holds
+    the same value and gives its own devices' copies (JAX moves no data between hosts here)."""
+    sharding = NamedSharding(mesh, P())
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+    local = [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
+
+    def put(x):
+        if isinstance(x, jax.Array) and x.sharding == sharding:
+            return x
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            x = x.addressable_data(0)
+        return jax.make_array_from_single_device_arrays(np.shape(x), sharding, [jax.device_put(x, d) for d in local])
+
+    return jax.tree.map(put, tree)
 
 
 def make_mesh(devices=None, axis_name: str = "data") -> Mesh:

@@ -17,16 +17,18 @@ class TrainLogger:
     """Logs iterations ``start + 1 .. start + iterations`` of a run in ``out_dir``. ``resumed``:
     the run continues from its checkpoint at ``start`` (the CSV drops rows logged after it).
     ``metric_prefixes``: where each team size's metrics come (``RolloutGroup.metric_prefixes``),
-    each of which gets its walking metrics."""
+    each of which gets its walking metrics. ``enabled=False`` (a distributed run's processes other
+    than 0) keeps the history and writes nothing."""
 
     def __init__(self, out_dir: str | os.PathLike, start: int, iterations: int, resumed: bool,
                  samples_per_iteration: int, metric_prefixes: Sequence[str] = ("",), log_every: int = 1,
-                 report_every: Optional[int] = None, progress: bool = True):
+                 report_every: Optional[int] = None, progress: bool = True, enabled: bool = True):
         self.start, self.samples_per_iteration = start, samples_per_iteration
         self.metric_prefixes, self.log_every, self.report_every = tuple(metric_prefixes), log_every, report_every
         self.history: list[dict] = []
-        self._writer = RunLogger(out_dir, resume_step=start if resumed else None)
-        self._bar = progress_bar(range(start, start + iterations), desc="ppo", unit="it", enabled=progress)
+        self.enabled = enabled
+        self._writer = RunLogger(out_dir, resume_step=start if resumed else None) if enabled else None
+        self._bar = progress_bar(range(start, start + iterations), desc="ppo", unit="it", enabled=progress and enabled)
 
     def iterations(self) -> Iterator[int]:
         """The run's iteration slots, drawn as the progress bar."""
@@ -50,7 +52,7 @@ class TrainLogger:
         if memory_gb is not None:
             metrics["perf/peak_memory_gb"] = memory_gb
         self.history.append({"iteration": iteration, **metrics})
-        if (iteration - self.start) % self.log_every == 0:
+        if self._writer is not None and (iteration - self.start) % self.log_every == 0:
             self._writer.log(metrics, step=iteration)
         return metrics
 
@@ -62,15 +64,17 @@ class TrainLogger:
             lr=f"{metrics['train/learning_rate']:.1e}",
             refresh=False,  # shown at the bar's next redraw, so a log gets no line per iteration
         )
-        if self.report_every and iteration % self.report_every == 0:
+        if self.enabled and self.report_every and iteration % self.report_every == 0:
             self.write(report_line(iteration, metrics))
 
     def write(self, line: str) -> None:
         """``line`` on its own line, not glued to the bar's."""
-        self._bar.write(line)
+        if self.enabled:
+            self._bar.write(line)
 
     def close(self) -> None:
-        self._writer.close()
+        if self._writer is not None:
+            self._writer.close()
         self._bar.close()
 
 

@@ -66,7 +66,25 @@ def parse_args(argv=None):
                    help="print a plain line of walking metrics every K iterations (default: 10 for a recipe)")
     p.add_argument("--gpus", type=int, default=None,
                    help="data-parallel training over this many devices (default: all visible)")
+    g = p.add_argument_group("several processes or hosts (jax.distributed; docs/gpu.md)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="process 0's address, the same for all")
+    g.add_argument("--num-processes", type=int, default=None, metavar="P", help="processes of the run")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process, 0..P-1 (0 writes the files)")
+    g.add_argument("--distributed", choices=("auto",), default=None,
+                   help="auto: take the three above from SLURM or Open MPI (as jax.distributed.initialize does)")
+    g.add_argument("--join-timeout", type=float, default=120.0, metavar="S",
+                   help="give up when the processes have not all joined within S seconds")
+    g.add_argument("--peer-timeout", type=float, default=60.0, metavar="S",
+                   help="end the run when a process has not answered for S seconds (killed, crashed)")
     args = p.parse_args(argv)
+    given = [f for f in ("coordinator", "num_processes", "process_id") if getattr(args, f) is not None]
+    if given and len(given) < 3 and args.distributed is None:
+        p.error("--coordinator, --num-processes and --process-id go together (or --distributed auto)")
+    if args.num_processes is not None and not 0 <= (args.process_id or 0) < args.num_processes:
+        p.error(f"--process-id must be in 0..{args.num_processes - 1}, got {args.process_id}")
+    for flag, value in (("--join-timeout", args.join_timeout), ("--peer-timeout", args.peer_timeout)):
+        if value <= 0:
+            p.error(f"{flag} must be > 0 s, got {value}")
     for flag, value, least in (("--iterations", args.iterations, 0), ("--checkpoint-every", args.checkpoint_every, 1),
                                ("--report-every", args.report_every, 1), ("--gpus", args.gpus, 1),
                                ("--envs", args.envs, 1)):
@@ -75,6 +93,19 @@ def parse_args(argv=None):
     if args.time_budget is not None and args.time_budget <= 0:
         p.error(f"--time-budget must be > 0 s, got {args.time_budget}")
     return args
+
+
+def join_processes(args) -> None:
+    """Join the run's other processes (before JAX starts a backend) when the flags ask for it."""
+    if args.distributed is None and args.coordinator is None:
+        return
+    from algos import distributed
+
+    try:
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id, auto=args.distributed == "auto",
+                               timeout_s=args.join_timeout, peer_timeout_s=args.peer_timeout)
+    except distributed.DistributedError as e:
+        raise SystemExit(f"scenarios.train: {e}") from None
 
 
 def one_line_warning(message, category, filename, lineno, line=None) -> str:
@@ -131,6 +162,7 @@ def main(argv=None):
     started = time.perf_counter()
     args = parse_args(argv)
     warnings.formatwarning = one_line_warning
+    join_processes(args)
     from algos import guards, recipes
     from algos.policy_file import PolicyFileError
     from algos.run import RunSpec, prepare_run, train_run
