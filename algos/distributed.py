@@ -13,6 +13,7 @@ others' stamps; a stamp older than ``peer_timeout_s`` (or a lost coordinator) ex
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import threading
@@ -24,6 +25,9 @@ import numpy as np
 
 #: What a dead peer leaves behind: the process exits with this status after its one line.
 PEER_LOST_EXIT = 75
+
+
+_WATCHDOG: Optional["PeerWatchdog"] = None
 
 
 class DistributedError(ValueError):
@@ -60,9 +64,10 @@ def initialize(coordinator: Optional[str] = None, num_processes: Optional[int] =
         raise DistributedError(f"process {process_id} of {num_processes} could not join {where}: {first[:200]}") from None
     finally:
         deadline.cancel()
-    watchdog = PeerWatchdog(peer_timeout_s)
-    watchdog.start()
-    return watchdog
+    global _WATCHDOG
+    _WATCHDOG = PeerWatchdog(peer_timeout_s)
+    _WATCHDOG.start()
+    return _WATCHDOG
 
 
 def is_lead() -> bool:
@@ -88,6 +93,19 @@ def agree(flag: bool) -> bool:
     from jax.experimental import multihost_utils
 
     return bool(multihost_utils.broadcast_one_to_all(np.asarray(bool(flag))))
+
+
+@contextlib.contextmanager
+def peer_errors():
+    """Where collectives run: an error there (a collective whose peer is gone fails in its own
+    words) waits until every other process has been heard from since; a dead one is not, and the
+    watchdog ends this process with its one line instead."""
+    try:
+        yield
+    except Exception:
+        if _WATCHDOG is not None:
+            _WATCHDOG.wait_for_peers(time.monotonic())
+        raise
 
 
 def barrier(name: str) -> None:
@@ -124,6 +142,12 @@ class PeerWatchdog(threading.Thread):
                     self._check(p, stamps.get(f"newtoncarry/alive/{p}"))
             beat += 1
             time.sleep(self.period_s)
+
+    def wait_for_peers(self, since: float) -> None:
+        """Return once every other process has stamped after ``since`` (the watchdog exits
+        the process first when one has stopped)."""
+        while any(self.seen[p] <= since for p in range(self.count) if p != self.me):
+            time.sleep(0.1)
 
     def _check(self, p: int, stamp: Optional[str]) -> None:
         now = time.monotonic()

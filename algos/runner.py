@@ -32,7 +32,7 @@ from flax import serialization
 
 from algos import checkpoint as ckpt
 from algos import ppo, sharding
-from algos.distributed import agree, barrier, gather_trees, is_lead
+from algos.distributed import agree, barrier, gather_trees, is_lead, peer_errors
 from algos.guards import check_finite, check_finite_params, one_line_out_of_memory
 from algos.ppo_config import PPOConfig, make_networks_from_config
 from algos.policy_file import Policy, init_from
@@ -339,7 +339,7 @@ def train(
     log = TrainLogger(out_dir, start, iterations, resumed, config.num_steps * total_envs, group.metric_prefixes,
                       log_every, report_every, progress, enabled=is_lead())
     t_start = time.perf_counter()
-    try:
+    with peer_errors(), contextlib.closing(log):  # a collective with a dead peer ends in the watchdog's line
         for _ in log.iterations():
             step = run_iteration(group, update, ts, env_states, obs, guard)
             ts, env_states, obs, it = step.ts, step.env_states, step.obs, step.iteration
@@ -360,6 +360,4 @@ def train(
         if not log.history or log.history[-1]["iteration"] % checkpoint_every != 0:
             checkpoints.save(ts, env_states, obs)
         barrier("checkpoint written")  # the other processes read process 0's files after this
-    finally:
-        log.close()
     return ts, log.history
