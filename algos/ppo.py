@@ -12,7 +12,8 @@ rollout's raw observations into the statistics for the next iteration.
 
 Data-parallel mode: ``make_update(..., axis_name="data")`` under ``sharding.shard_update``
 (the batch sharded along the env axis, all-gathered so that every device takes its 1/G slice of
-the same global minibatches; gradients and statistics averaged across devices).
+the same global minibatches; gradients and statistics averaged across devices). With
+``config.local_minibatches`` each device takes its slice from its own samples: no all-gather.
 
 Mixed-size training (set and decentralized archs only, ``check_team_sizes``): ``update`` also
 takes ``{N: Transition [T, W_N, ...]}``, one rollout per team size with no padding. Each size is
@@ -361,7 +362,7 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
         check_team_sizes(config, batches)
         samples = {n: gae_samples(config, b) for n, b in batches.items()}
         value_stats = _value_stats(samples, batches, axis_name)
-        samples, num_devices, device = _all_devices_samples(samples, axis_name)
+        samples, num_devices, device = _all_devices_samples(samples, None if config.local_minibatches else axis_name)
         num_samples = _checked_sample_counts(config, samples, num_devices)
         warming_up = ts.iteration < config.critic_warmup_iterations
         opt_state = _opt_state_after_warmup(config, tx, ts)
@@ -371,6 +372,8 @@ def make_update(config: PPOConfig, networks: Networks, axis_name: Optional[str] 
             return lax.scan(step, carry, _epoch_indices(config, epoch_key, num_samples, num_devices, device))
 
         key, perm_key = jax.random.split(ts.key)
+        if config.local_minibatches and axis_name is not None:  # each device its own permutation
+            perm_key = jax.random.fold_in(perm_key, lax.axis_index(axis_name))
         (params, opt_state, lr), (aux, aux_by_size) = lax.scan(
             epoch, (ts.params, opt_state, ts.lr), jax.random.split(perm_key, config.update_epochs)
         )

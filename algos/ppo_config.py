@@ -29,6 +29,11 @@ class PPOConfig:
     """Split each minibatch's gradient into this many equal sequential chunks whose gradients are
     averaged: the same update for less peak memory at large W (the activations of one chunk
     live at a time); 1 = off. Every size's per-device minibatch must divide by it."""
+    local_minibatches: bool = False
+    """Over several devices, draw every device's share of a minibatch from its own envs' samples
+    (its own permutation) instead of all-gathering the whole batch onto every device first: no
+    all-gather and 1/G of the batch in memory, the same update in distribution (not bit-equal to
+    one device's). For many devices over slow links (``docs/gpu.md``, several hosts)."""
     gamma: float = 0.99
     """Discount factor γ."""
     gae_lambda: float = 0.95

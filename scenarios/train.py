@@ -205,7 +205,10 @@ def main(argv=None):
         raise SystemExit(f"scenarios.train: {e}") from None
     except (guards.TrainingDiverged, guards.OutOfDeviceMemory) as e:
         raise SystemExit(f"scenarios.train: {e}") from None
-    print(summary(os.path.join(args.out, "policy")))
+    from algos.distributed import is_lead
+
+    if is_lead():  # process 0 wrote the policy
+        print(summary(os.path.join(args.out, "policy")))
     return state, history
 
 

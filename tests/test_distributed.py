@@ -192,3 +192,48 @@ def test_killed_writes_leave_the_previous_files_loadable(tmp_path):
         with open(tmp_path / "progress.json") as f:
             assert json.load(f)["iteration"] >= 1
     assert iterations  # at least one kill came after the first files
+
+
+LOCAL_MINIBATCHES = """
+import json
+import jax, numpy as np
+from algos import ppo
+from algos.rollout import make_rollout
+from algos.sharding import make_mesh, replicate, shard_update
+from algos.ppo_config import make_networks_from_config
+from tests.toy_env import FAST_COMPILE, ToyCarryEnv, fast_jit, tiny_config
+
+W = 8
+env = ToyCarryEnv(num_envs=W, num_robots=2, episode_length=5, arena=0.6)
+out, mesh = {}, make_mesh()
+for local in (False, True):
+    config = tiny_config(num_envs=W, num_steps=4, num_minibatches=2, update_epochs=2, local_minibatches=local)
+    nets = make_networks_from_config(config, env.action_dim)
+    state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
+    ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
+    ts, state, obs, batch, _ = fast_jit(make_rollout(env, config, nets))(ts, state, obs)
+    update = jax.jit(jax.shard_map(ppo.make_update(config, nets, "data"), mesh=mesh,
+                                   in_specs=(jax.sharding.PartitionSpec(), jax.sharding.PartitionSpec(None, "data")),
+                                   out_specs=(jax.sharding.PartitionSpec(), jax.sharding.PartitionSpec()), check_vma=False))
+    hlo = update.lower(replicate(ts, mesh), batch).as_text()
+    new, metrics = shard_update(ppo.make_update(config, nets, "data"), mesh, FAST_COMPILE)(ts, batch)
+    change = [np.asarray(a, np.float64) - np.asarray(b, np.float64)
+              for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(ts.params))]
+    out[str(local)] = {"all_gathers": hlo.count("all_gather"), "value_loss": float(metrics["train/value_loss"]),
+                       "change": float(np.sqrt(sum(np.sum(c * c) for c in change))),
+                       "finite": bool(all(np.isfinite(c).all() for c in change))}
+print("RESULT" + json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_local_minibatches_skip_the_all_gather():
+    """``local_minibatches``: every device draws its minibatch share from its own samples, so the
+    update has no all-gather of the batch, and takes a step of the same size on the same data."""
+    from tests.host_devices import run_on_two_host_devices
+
+    out = run_on_two_host_devices(LOCAL_MINIBATCHES)
+    gathered, local = out["False"], out["True"]
+    assert gathered["all_gathers"] > 0 and local["all_gathers"] == 0
+    assert local["finite"] and 0.5 < local["change"] / gathered["change"] < 2.0
+    assert abs(local["value_loss"] - gathered["value_loss"]) < 0.2 * abs(gathered["value_loss"])
