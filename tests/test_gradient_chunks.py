@@ -122,7 +122,7 @@ def test_the_training_cli_sets_and_checks_gradient_chunks(tmp_path):
     assert resolve_ppo_config(8, "per_robot", {"gradient_chunks": "2"}).gradient_chunks == 2
     # defaults: T*W = 24*8 in 4 minibatches of 48 samples
     with pytest.raises(SystemExit, match=r"^scenarios.train: .*48 samples .* gradient_chunks=5 equal chunks$"):
-        train.main(["--ppo-set", "gradient_chunks=5", "--out", str(tmp_path / "run")])
+        train.main(["--ppo-set", "gradient_chunks=5", "--iterations", "1", "--out", str(tmp_path / "run")])
     # a policy file written before the field loads with it off
     saved = PPOConfig().to_dict()
     del saved["gradient_chunks"]

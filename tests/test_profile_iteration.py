@@ -156,7 +156,9 @@ def test_the_scan_cnns_share_of_the_gradient_is_their_forward_and_backward_pass(
 
     from algos.ppo_config import resolve_ppo_config as ppo_config
 
-    config = ppo_config(64, "per_robot", {})
+    from algos.networks import SAVED_BEFORE_FAST_DEFAULTS
+
+    config = ppo_config(64, "per_robot", SAVED_BEFORE_FAST_DEFAULTS)  # two float32 im2col CNNs
     B, N = 64, 4
     out = profile_iteration.scan_encoders_cost(config, jnp.ones((B, N, 24, 12)), jax.jit)
     conv1, conv2, dense = 24 * 12 * 16 * 9, 12 * 6 * 32 * 16 * 9, 12 * 6 * 32 * 64  # multiply-adds
