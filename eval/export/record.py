@@ -3,10 +3,13 @@
     python -m eval.export.record --policy policies/n2_flat --out rollout.mcap [--seconds 10]
         [--command VX VY WZ] [--set PATH=VALUE ...] [--seed 0] [--device cpu]
 
-Open the file in Foxglove: the 3D panel shows every body as a frame (``/tf``,
-``foxglove.FrameTransforms``: one transform per body, parent frame ``world``, child frame the
-Newton body name such as ``robot0/base``), and the Plot panel plots the other channels, one
-message per control step (50 Hz) at the simulated time:
+Open the file in Foxglove: the 3D panel shows the team walking: every body is a frame
+(``/tf``, ``foxglove.FrameTransforms``: one transform per body, parent frame ``world``, child
+frame the Newton body name such as ``robot0/base``) and ``/scene`` (``foxglove.SceneUpdate``,
+written once) holds the collision primitives of each body (``eval.export.scene.primitives``:
+boxes, spheres, cylinders; a capsule as a cylinder and two spheres), locked to its frame, and
+the terrain as triangles. The Plot panel plots the other channels, one message per control
+step (50 Hz) at the simulated time:
 
 - ``/command``: commanded ``vx``, ``vy`` [m/s], ``wz`` [rad/s] (payload frame);
 - ``/payload/velocity``: ``linear`` and ``angular`` payload velocity (payload frame);
@@ -22,15 +25,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 import numpy as np
 
 from eval.export.replay import add_rollout_arguments, body_labels, open_rollout, replay
+from eval.cli import parse, wrote
 from eval.provenance import command_line
 
 WORLD_FRAME = "world"
-TOPICS = ("/tf", "/command", "/payload/velocity", "/payload/force", "/reward", "/tracking")
+TOPICS = ("/tf", "/scene", "/command", "/payload/velocity", "/payload/force", "/reward", "/tracking")
+#: the Foxglove primitive lists an entity holds (all present, most empty)
+ENTITY_LISTS = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")
 
 
 def json_schema(title: str, example) -> dict:
@@ -68,6 +73,60 @@ def frame_transforms(time_ns: int, labels: list[str], poses: np.ndarray) -> dict
          "translation": _xyz(pose[:3]),
          "rotation": {"x": _num(pose[3]), "y": _num(pose[4]), "z": _num(pose[5]), "w": _num(pose[6])}}
         for label, pose in zip(labels, poses)]}
+
+
+def _pose(pose) -> dict:
+    return {"position": _xyz(pose[:3]),
+            "orientation": {"x": _num(pose[3]), "y": _num(pose[4]), "z": _num(pose[5]), "w": _num(pose[6])}}
+
+
+def _color(rgb, a: float = 1.0) -> dict:
+    return {"r": _num(rgb[0]), "g": _num(rgb[1]), "b": _num(rgb[2]), "a": a}
+
+
+def primitive_shapes(p) -> dict:
+    """``{list name: [Foxglove primitive]}`` of one ``eval.export.scene.Primitive`` in its body's
+    frame (a capsule: a cylinder and its two end spheres)."""
+    from eval.export.scene import compose
+
+    color = _color(p.color)
+    if p.kind == "box":
+        return {"cubes": [{"pose": _pose(p.pose), "size": _xyz([2 * s for s in p.size]), "color": color}]}
+    if p.kind == "sphere":
+        return {"spheres": [{"pose": _pose(p.pose), "size": _xyz([2 * p.size[0]] * 3), "color": color}]}
+    r, h = p.size
+    out = {"cylinders": [{"pose": _pose(p.pose), "size": _xyz([2 * r, 2 * r, 2 * h]), "bottom_scale": 1.0,
+                          "top_scale": 1.0, "color": color}]}
+    if p.kind == "capsule":
+        ends = [compose(p.pose, np.array([0.0, 0.0, z, 0.0, 0.0, 0.0, 1.0])) for z in (-h, h)]
+        out["spheres"] = [{"pose": _pose(e), "size": _xyz([2 * r] * 3), "color": color} for e in ends]
+    return out
+
+
+def entity(time_ns: int, frame_id: str, entity_id: str, shapes: dict) -> dict:
+    """A ``foxglove.SceneEntity`` locked to ``frame_id`` that stays until replaced."""
+    stamp = {"sec": time_ns // 10**9, "nsec": time_ns % 10**9}
+    return {"timestamp": stamp, "frame_id": frame_id, "id": entity_id, "lifetime": {"sec": 0, "nsec": 0},
+            "frame_locked": True, "metadata": [], **{k: shapes.get(k, []) for k in ENTITY_LISTS}}
+
+
+def scene_update(time_ns: int, env, max_cells: int = 100) -> dict:
+    """A ``foxglove.SceneUpdate``: one entity per body (frame: its ``/tf`` child frame) with
+    its primitives (``eval.export.scene.primitives``) and the terrain in the world frame."""
+    from eval.export.scene import COLORS, primitives, terrain_mesh
+
+    labels = body_labels(env)
+    by_body: dict[int, dict] = {}
+    for p in primitives(env):
+        shapes = by_body.setdefault(p.body, {})
+        for k, v in primitive_shapes(p).items():
+            shapes.setdefault(k, []).extend(v)
+    vertices, triangles = terrain_mesh(env.sim.terrain, max_cells)
+    terrain = {"triangles": [{"pose": _pose([0, 0, 0, 0, 0, 0, 1]), "points": [_xyz(v) for v in vertices],
+                              "color": _color(COLORS["terrain"]), "colors": [],
+                              "indices": [int(i) for i in triangles.ravel()]}]}
+    return {"deletions": [], "entities": [entity(time_ns, labels[b], labels[b], shapes) for b, shapes in
+                                          sorted(by_body.items())] + [entity(time_ns, WORLD_FRAME, "terrain", terrain)]}
 
 
 def step_messages(time_ns: int, info: dict, labels: list[str], poses: np.ndarray) -> dict:
@@ -121,6 +180,8 @@ def record(policy, env, path: str, steps: int, command=None, seed: int = 0, prog
 
         def on_step(t, info, poses):
             time_ns = int(round((t + 1) * env.dt * 1e9))
+            if t == 0:  # the bodies' entities follow their /tf frames from here on
+                writer.write("/scene", "foxglove.SceneUpdate", scene_update(time_ns, env), time_ns)
             for topic, (schema, message) in step_messages(time_ns, info, labels, poses).items():
                 writer.write(topic, schema, message, time_ns)
 
@@ -131,13 +192,12 @@ def record(policy, env, path: str, steps: int, command=None, seed: int = 0, prog
 
 def main(argv=None) -> str:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_rollout_arguments(p, seconds=10.0)
-    p.add_argument("--out", default="rollout.mcap", help="MCAP file to write")
-    args = p.parse_args(argv)
-    policy, env, steps = open_rollout(args, "eval.export.record")
+    add_rollout_arguments(p, seconds=10.0, out="rollout.mcap", out_help="MCAP file to write")
+    args = parse(p, "eval.export.record", argv)
+    policy, env, steps = open_rollout(args)
     cli = command_line("eval.export.record", argv)
     record(policy, env, args.out, steps, args.command, args.seed, metadata={"cli": cli})
-    print(f"wrote {args.out}: {steps} steps, {len(body_labels(env))} bodies", file=sys.stderr)
+    wrote(f"{args.out} ({steps} steps, {len(body_labels(env))} bodies)")
     return args.out
 
 

@@ -1,9 +1,9 @@
 """One world of a policy's rollout, step by step, for the tools that replay it (``eval.export.record``,
 ``eval.export.video``).
 
-A tool adds the shared flags (:func:`add_rollout_arguments`), opens the policy, a one-world
-environment with evaluation settings and the step count (:func:`open_rollout`; a bad folder
-or ``--set`` is one ``SystemExit`` line) and runs :func:`replay`, which calls
+A tool adds the shared flags (:func:`add_rollout_arguments`, ``eval.cli``'s), opens the policy,
+a one-world environment with evaluation settings and the step count (:func:`open_rollout`; a
+bad folder or ``--set`` is one ``SystemExit`` line) and runs :func:`replay`, which calls
 ``on_step(t, info, poses)`` after every control step with world 0's ``info`` as numpy and the
 pose of every body (:func:`body_poses`).
 """
@@ -21,41 +21,37 @@ from newtoncarry.logging import progress_bar
 INFO_KEYS = ("command", "payload_lin_vel", "payload_ang_vel", "payload_force", "tracking", "done")
 
 
-def add_rollout_arguments(parser: argparse.ArgumentParser, seconds: float) -> None:
-    parser.add_argument("--policy", required=True, help="policy folder (policies/<name>, or a run's policy/)")
-    parser.add_argument("--seconds", type=float, default=seconds, help="rollout length [s]")
-    parser.add_argument("--command", type=float, nargs=3, default=None, metavar=("VX", "VY", "WZ"),
-                        help="fixed payload command [m/s, m/s, rad/s] (default: sampled as in evaluation)")
-    parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
-                        help="override any EnvConfig field, e.g. --set model.team.payload_mass=30")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--device", default=None, help="Warp device (cpu, cuda:0)")
+def add_rollout_arguments(parser: argparse.ArgumentParser, seconds: float, out: str, out_help: str) -> None:
+    """The flags of ``eval.cli`` less ``--worlds`` (one world is replayed)."""
+    from eval.cli import Defaults, add_policy_flags
+
+    add_policy_flags(parser, Defaults(seconds=(seconds, seconds), out=out, out_help=out_help), omit=("worlds",))
 
 
-def replay_env(policy, device: Optional[str] = None, overrides: Optional[dict] = None):
+def replay_env(policy, device: Optional[str] = None, overrides: Optional[dict] = None, robots: Optional[int] = None):
     """The policy's training environment with one world, episodes starting at t = 0
-    (``eval.walking.eval_overrides``) and ``overrides`` on top; raises ``PolicyFileError``
-    when the policy does not fit it (``ValueError`` for a bad override)."""
+    (``eval.walking.eval_overrides``), ``overrides`` on top and ``robots`` robots (default:
+    the policy's); raises ``PolicyFileError`` when the policy does not fit it (``ValueError``
+    for a bad override)."""
     from eval.walking import eval_overrides
     from eval.rollout import policy_env
 
-    return policy_env(policy, 1, device, eval_overrides(overrides or {}))
+    return policy_env(policy, 1, device, eval_overrides(overrides or {}), **({} if robots is None else {"robots": robots}))
 
 
-def open_rollout(args: argparse.Namespace, tool: str):
-    """``(policy, env, steps)`` from the shared flags: the policy, its :func:`replay_env` and
-    the control steps of ``--seconds``. Bad input is one ``SystemExit`` line."""
-    from algos.policy_file import PolicyFileError, load_policy
+def open_rollout(args: argparse.Namespace):
+    """``(policy, env, steps)`` from the flags as ``eval.cli.parse`` gives them: the policy,
+    its :func:`replay_env` and the control steps of ``--seconds``. Bad input is one
+    ``SystemExit`` line."""
+    from eval.cli import open_policy_env
     from eval.rollout import control_steps
-    from newtoncarry.overrides import parse_overrides
+    from eval.walking import eval_overrides
 
-    overrides = parse_overrides(args.overrides)
+    policy, env = open_policy_env(args, worlds=1, overrides=eval_overrides({}))
     try:
-        policy = load_policy(args.policy)
-        env = replay_env(policy, args.device, overrides)
         steps = control_steps(args.seconds, env.dt)
-    except (PolicyFileError, ValueError) as e:
-        raise SystemExit(f"{tool}: {e}") from None
+    except ValueError as e:
+        raise SystemExit(f"{args.tool}: {e}") from None
     return policy, env, steps
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes.util
+import logging
 import os
 import sys
 import tempfile
@@ -32,6 +33,8 @@ if "MUJOCO_GL" not in os.environ:
 
 import numpy as np  # noqa: E402
 
+from eval.cli import parse, wrote  # noqa: E402
+from eval.export.scene import ARMS_NOTE  # noqa: E402
 from eval.export.replay import add_rollout_arguments, body_labels, open_rollout, replay  # noqa: E402
 
 
@@ -46,10 +49,17 @@ def team_spec(env):
     from newtoncarry.sim.export_mjcf import export_team_mjcf
 
     model_cfg = env.cfg.model
-    with tempfile.TemporaryDirectory() as tmp:
-        path = export_team_mjcf(os.path.join(tmp, "team.xml"), model_cfg.robot, model_cfg.team, model_cfg.sim,
-                                device=str(env.sim.device))
-        spec = mujoco.MjSpec.from_file(path)
+    # Newton logs the temporary file it wrote the MJCF to, deleted right after
+    quiet = logging.getLogger("newton._src.solvers.mujoco.solver_mujoco")
+    level = quiet.level
+    quiet.setLevel(logging.WARNING)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = export_team_mjcf(os.path.join(tmp, "team.xml"), model_cfg.robot, model_cfg.team, model_cfg.sim,
+                                    device=str(env.sim.device))
+            spec = mujoco.MjSpec.from_file(path)
+    finally:
+        quiet.setLevel(level)
     spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
                      rgb1=[0.65, 0.78, 0.9], rgb2=[0.15, 0.2, 0.3], width=256, height=256)
     spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
@@ -182,12 +192,13 @@ def render_rollout(policy, env, steps: int, view: TeamRenderer, on_frame, stride
 class Mp4Writer:
     """H.264 mp4 through imageio-ffmpeg (its own ffmpeg binary): ``send(image)`` per frame."""
 
-    def __init__(self, path: str, width: int, height: int, fps: float):
+    def __init__(self, path: str, width: int, height: int, fps: float, comment: str = ARMS_NOTE):
         import imageio_ffmpeg
 
         # macro_block_size 2: any even size is kept as it is (yuv420p needs even sizes)
         self._frames = imageio_ffmpeg.write_frames(path, (width, height), fps=fps, codec="libx264",
-                                                   macro_block_size=2, quality=7)
+                                                   macro_block_size=2, quality=7,
+                                                   output_params=["-metadata", f"comment={comment}"])
         with warnings.catch_warnings():
             # JAX warns about any fork; ffmpeg is exec'd right after it, so JAX's threads don't matter
             warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
@@ -202,17 +213,16 @@ class Mp4Writer:
 
 def main(argv=None) -> str:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_rollout_arguments(p, seconds=10.0)
-    p.add_argument("--out", default="rollout.mp4", help="mp4 file to write")
+    add_rollout_arguments(p, seconds=10.0, out="rollout.mp4", out_help="mp4 file to write")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=float, default=25.0, help="video frame rate (rounded to divide the 50 Hz control)")
-    args = p.parse_args(argv)
+    args = parse(p, "eval.export.video", argv)
     if args.width < 2 or args.height < 2 or args.width % 2 or args.height % 2:
         raise SystemExit(f"eval.export.video: --width and --height must be even (H.264), got {args.width}x{args.height}")
     if args.fps <= 0:
         raise SystemExit(f"eval.export.video: --fps must be positive, got {args.fps}")
-    policy, env, steps = open_rollout(args, "eval.export.video")
+    policy, env, steps = open_rollout(args)
     stride = frame_stride(env, args.fps)
     try:
         view = TeamRenderer(env, args.width, args.height)
@@ -224,7 +234,8 @@ def main(argv=None) -> str:
     finally:
         writer.close()
         view.close()
-    print(f"wrote {args.out}: {frames} frames at {1.0 / (stride * env.dt):g} fps", file=sys.stderr)
+    print(ARMS_NOTE, file=sys.stderr)
+    wrote(f"{args.out} ({frames} frames at {1.0 / (stride * env.dt):g} fps)")
     return args.out
 
 
