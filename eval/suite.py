@@ -1,7 +1,10 @@
 """The evaluation suite: velocity tracking, disturbance rejection and a generalization grid.
 
-    python -m eval.suite --policy policies/n2_flat --out docs/results/suite_n2 [--worlds 64]
-        [--device cuda:0] [--quick] [--seed 0] [--experiments tracking disturbance generalization]
+    python -m eval.suite --policy policies/n2_flat --out docs/results/suite_n2 [--worlds W] [--seconds S]
+        [--robots N] [--set PATH=VALUE ...] [--device cuda:0] [--quick] [--seed 0]
+        [--experiments tracking disturbance generalization]
+
+``--seconds`` is the tracking run's length (40 s in full); every experiment's times scale alike.
 
 Writes ``tracking.json``, ``disturbance.json``, ``generalization.json`` (each with the
 conditions' overrides as applied, times scaled under ``--quick``, and the first counted
@@ -28,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
 import numpy as np
 
@@ -44,9 +46,12 @@ EXPERIMENTS = ("tracking", "disturbance", "generalization")
 class Suite:
     """Runs conditions of one policy: ``run`` gives a rollout's :class:`eval.trace.Trace` arrays."""
 
-    def __init__(self, policy, worlds: int, device, seed: int = 0, time_scale: float = 1.0, progress: bool = True):
+    def __init__(self, policy, worlds: int, device, seed: int = 0, time_scale: float = 1.0, progress: bool = True,
+                 robots=None, user_overrides=None):
         self.policy, self.worlds, self.device, self.seed = policy, worlds, device, seed
         self.time_scale, self.progress = time_scale, progress
+        self.team = {} if robots is None else {"robots": robots}
+        self.user_overrides = dict(user_overrides or {})  # --set, on top of every condition
 
     def overrides(self, condition_overrides: list[dict]) -> dict:
         """The condition's overrides on top of the evaluation settings, times scaled for ``--quick``."""
@@ -58,13 +63,13 @@ class Suite:
                 merged[key] = f"{float(merged[key]) * self.time_scale:g}"
         if self.time_scale < 1.0:  # a shortened run walks less far: the default tile does, and builds faster
             merged.pop(C.TILE_SIZE, None)
-        return eval_overrides(merged)
+        return eval_overrides(merged | self.user_overrides)
 
     def run(self, name: str, condition_overrides: list[dict], seconds: float, command, then=None, then_at=None):
         from eval.walking import schedule
         from eval.rollout import policy_env, rollout
 
-        env = policy_env(self.policy, self.worlds, self.device, self.overrides(condition_overrides))
+        env = policy_env(self.policy, self.worlds, self.device, self.overrides(condition_overrides), **self.team)
         steps = int(round(seconds * self.time_scale / env.dt))
         at = (then_at or 0.0) * self.time_scale
         trace = Trace(env)
@@ -179,29 +184,28 @@ def summary_markdown(results: dict) -> str:
 
 
 def main(argv=None) -> dict:
+    from eval.cli import Defaults, add_policy_flags, open_policy, parse, wrote
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--policy", required=True)
-    p.add_argument("--out", required=True, help="folder for the JSON files, summary.md and heat maps")
-    p.add_argument("--worlds", type=int, default=64)
-    p.add_argument("--device", default=None)
-    p.add_argument("--seed", type=int, default=0)
+    add_policy_flags(p, Defaults(worlds=(64, 8), seconds=(C.TRACKING["seconds"], 4.0), out="suite",
+                                 out_help="folder for the JSON files, summary.md and heat maps"), omit=("command",))
     p.add_argument("--quick", action="store_true", help="a smoke test: few worlds and seconds, a few cells")
     p.add_argument("--experiments", nargs="+", choices=EXPERIMENTS, default=list(EXPERIMENTS),
                    help="run only these; summary.md also reads the others' JSON files already in --out")
-    args = p.parse_args(argv)
+    args = parse(p, "eval.suite", argv)
 
-    from algos.policy_file import PolicyFileError, load_policy
+    from algos.policy_file import PolicyFileError
     from eval.provenance import command_line, device_name, versions, write_json
     from eval.figures import plot_heatmaps
+    from newtoncarry.scenario import parse_overrides
 
-    try:
-        policy = load_policy(args.policy)
-    except PolicyFileError as e:
-        raise SystemExit(f"eval.suite: {e}") from None
+    policy = open_policy(args)
     quick = C.QUICK if args.quick else None
     worlds = min(args.worlds, quick["worlds"]) if quick else args.worlds
-    # --quick runs every experiment for QUICK["seconds"]: all its times shrink alike
-    suite = Suite(policy, worlds, args.device, args.seed, C.QUICK["seconds"] / C.TRACKING["seconds"] if quick else 1.0)
+    # --seconds is the tracking run's length; every experiment's times shrink alike (--quick: QUICK["seconds"])
+    time_scale = (quick["seconds"] if quick else args.seconds) / C.TRACKING["seconds"]
+    suite = Suite(policy, worlds, args.device, args.seed, time_scale, robots=args.robots,
+                  user_overrides=parse_overrides(args.overrides))
     cells = C.grid_cells()
     pushes = C.DISTURBANCES[:quick["disturbances"]] if quick else C.DISTURBANCES
     if quick:
@@ -224,7 +228,7 @@ def main(argv=None) -> dict:
         f.write(summary_markdown({k: v for k, v in everything.items() if v is not None}))
     if "generalization" in results:
         plot_heatmaps(results["generalization"], args.out)
-    print(f"wrote {args.out}: {', '.join(results)}, summary.md", file=sys.stderr)
+    wrote(f"{args.out}/ ({', '.join(f'{n}.json' for n in results)}, summary.md)")
     return results
 
 

@@ -11,6 +11,8 @@ step rate, and runs the simulation in real time (or as fast as it goes, and says
 
 from __future__ import annotations
 
+import contextlib
+import io
 import threading
 import time
 
@@ -232,7 +234,7 @@ class Loop:
             # achieved steps per second of wall time over the last second: at most the control rate
             self.steps_per_s = (len(window) - 1) / (window[-1] - window[0]) if len(window) > 1 else 0.0
             self.error = 0.9 * self.error + 0.1 * tracking_error(info)  # about 0.2 s of smoothing
-            if self.steps % 10 == 0:
+            if self.steps % 10 == 1:  # five times a second, from the first step on
                 self.controls.show(self.error, self.steps_per_s)
             wait = started + self.steps * dt - time.perf_counter()
             if wait > 0:
@@ -245,7 +247,8 @@ def start(policy, env, host: str = "127.0.0.1", port: int = 8080, seed: int = 0,
     """The viser server, its scene, controls and simulation loop (not yet running)."""
     import viser
 
-    server = viser.ViserServer(host=host, port=port, verbose=verbose)
+    with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: the caller prints the URL
+        server = viser.ViserServer(host=host, port=port, verbose=verbose)
     live = LiveTeam(policy, env, seed)
     scene = TeamScene(server, env)
     controls = Controls(server, live)
@@ -259,3 +262,8 @@ def start(policy, env, host: str = "127.0.0.1", port: int = 8080, seed: int = 0,
 
 def url(server) -> str:
     return f"http://{server.get_host()}:{server.get_port()}"
+
+
+def stop(server) -> None:
+    with contextlib.redirect_stdout(io.StringIO()):
+        server.stop()

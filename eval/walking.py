@@ -1,8 +1,10 @@
 """Does a policy walk? Payload velocity tracking in physical units, against a motionless team.
 
-    python -m eval.walking --policy policies/n2_flat [--worlds 256] [--seconds 30]
+    python -m eval.walking --policy policies/n2_flat [--worlds W] [--seconds S] [--robots N]
         [--command VX VY WZ [--then-at S --then VX VY WZ]] [--set PATH=VALUE ...]
-        [--device cuda:0] [--json F]
+        [--device cuda:0] [--out F.json]
+
+It prints one line (RMSEs, distance ratio, survival); ``--out`` writes the full result as JSON.
 
 Every world starts an episode at t = 0 and runs the deterministic policy for ``--seconds``;
 a world's steps count until its episode first ends (a termination, or the time limit).
@@ -34,7 +36,6 @@ counted world-steps:
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
@@ -197,36 +198,39 @@ def eval_overrides(cfg_overrides: dict) -> dict:
             "commands.min_lin_speed": "0"} | dict(cfg_overrides)
 
 
+def summary_line(r: dict) -> str:
+    """``evaluate``'s result in one line of physical units."""
+    return (f"{r['robots']} robots, {r['worlds']} worlds x {r['seconds']:g} s: xy velocity RMSE {r['xy_vel_rmse']:.3f} m/s "
+            f"(motionless {r['xy_vel_rmse_motionless']:.3f}), yaw rate RMSE {r['yaw_rate_rmse']:.3f} rad/s, "
+            f"distance ratio {r['distance_ratio']:.2f}, survival {r['survival']:.2f}, "
+            f"mean episode {r['mean_episode_s']:.1f} s ({r['wall_s']:g} s wall)")
+
+
 def main(argv=None) -> dict:
+    from eval.cli import Defaults, add_policy_flags, open_policy_env, parse, wrote
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--policy", required=True)
-    p.add_argument("--worlds", type=int, default=256)
-    p.add_argument("--seconds", type=float, default=30.0)
-    p.add_argument("--command", type=float, nargs=3, default=None, metavar=("VX", "VY", "WZ"))
-    p.add_argument("--then", type=float, nargs=3, default=None, metavar=("VX", "VY", "WZ"))
-    p.add_argument("--then-at", type=float, default=20.0, help="[s] when --then replaces --command")
-    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default=None)
-    p.add_argument("--json", default=None)
-    args = p.parse_args(argv)
+    add_policy_flags(p, Defaults(worlds=(256, 16), seconds=(30.0, 10.0), out=None,
+                                 out_help="JSON file for the full result"))
+    p.add_argument("--then", type=float, nargs=3, default=None, metavar=("VX", "VY", "WZ"),
+                   help="the command after --then-at")
+    p.add_argument("--then-at", type=float, default=20.0, help="[s] when --then replaces --command (default: 20)")
+    args = parse(p, "eval.walking", argv)
 
-    from algos.policy_file import PolicyFileError, load_policy
-    from eval.rollout import policy_env
-    from newtoncarry.overrides import parse_overrides
+    from algos.policy_file import PolicyFileError
 
+    policy, env = open_policy_env(args, overrides=eval_overrides({}))
     try:
-        policy = load_policy(args.policy)
-        env = policy_env(policy, args.worlds, args.device, eval_overrides(parse_overrides(args.overrides)))
         result = evaluate(policy, env, args.seconds, schedule(args.command, args.then, args.then_at, env.dt),
                           args.seed, progress=True)
     except (PolicyFileError, ValueError) as e:
         raise SystemExit(f"eval.walking: {e}") from None
     out = {"command": command_line("eval.walking", argv),
            "policy": args.policy, "progress": policy.meta.get("progress", {}), **result}
-    print(json.dumps({k: v for k, v in out.items() if k != "progress"}, indent=1))
-    if args.json:
-        write_json(args.json, out | {"device": device_name(args.device), "versions": versions()})
+    print(summary_line(result))
+    if args.out:
+        write_json(args.out, out | {"device": device_name(args.device), "versions": versions()})
+        wrote(args.out)
     return out
 
 

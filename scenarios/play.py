@@ -93,7 +93,7 @@ def serve_viewer(args):
     except KeyboardInterrupt:
         pass
     finally:
-        server.stop()
+        viewer.stop(server)
     print(f"viewer: stopped, {loop.steps} steps at {loop.mean_steps_per_s():.0f} steps/s "
           f"({loop.mean_steps_per_s() * env.dt:.2f}x real time)", file=sys.stderr)
 

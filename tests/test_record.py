@@ -21,7 +21,9 @@ def test_mcap_holds_one_message_per_step_on_every_channel(tiny_policy, tiny_env,
         channels = {c.topic: c for c in summary.channels.values()}
         assert sorted(channels) == sorted(record.TOPICS)
         counts = summary.statistics.channel_message_counts
-        assert {topic: counts[c.id] for topic, c in channels.items()} == {topic: STEPS for topic in record.TOPICS}
+        # one message per step on every channel, but the scene's geometry, written once
+        assert {topic: counts[c.id] for topic, c in channels.items()} == {
+            topic: 1 if topic == "/scene" else STEPS for topic in record.TOPICS}
         schemas = {topic: summary.schemas[c.schema_id] for topic, c in channels.items()}
         assert schemas["/tf"].name == "foxglove.FrameTransforms"
         assert all(s.encoding == "jsonschema" and c.message_encoding == "json"
@@ -57,3 +59,37 @@ def test_bad_set_is_one_line(tiny_policy_dir):
         record.main(["--policy", tiny_policy_dir, "--set", "rewards.tracking_sigma"])
     with pytest.raises(SystemExit, match=r"^eval.export.record: RewardConfig has no field 'nope'"):
         record.main(["--policy", tiny_policy_dir, "--set", "rewards.nope=1"])
+
+
+def test_scene_update_lists_every_robots_primitives_on_their_frames(tiny_policy, tiny_env, tmp_path):
+    from eval.export.scene import primitives
+
+    path = record.record(tiny_policy, tiny_env, str(tmp_path / "scene.mcap"), 2, command=[0.3, 0.0, 0.0],
+                         progress=False)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        scene = [(s.name, json.loads(m.data)) for s, _, m in reader.iter_messages(topics=["/scene"])]
+    with open(path, "rb") as f:
+        frames = {t["child_frame_id"] for _, _, m in make_reader(f).iter_messages(topics=["/tf"])
+                  for t in json.loads(m.data)["transforms"]}
+    assert len(scene) == 1 and scene[0][0] == "foxglove.SceneUpdate"
+    entities = {e["id"]: e for e in scene[0][1]["entities"]}
+    terrain = entities.pop("terrain")
+    assert terrain["frame_id"] == "world" and len(terrain["triangles"][0]["indices"]) % 3 == 0
+    assert all(e["frame_id"] == name and e["frame_locked"] for name, e in entities.items())
+    assert set(entities) <= frames  # every entity rides on a /tf frame
+    labels = tiny_env.sim.body_labels()
+    expected: dict[str, dict[str, int]] = {}
+    for p in primitives(tiny_env):  # a capsule is drawn as a cylinder and two spheres
+        counts = expected.setdefault(labels[p.body], {"cubes": 0, "spheres": 0, "cylinders": 0})
+        for kind, n in {"box": {"cubes": 1}, "sphere": {"spheres": 1}, "cylinder": {"cylinders": 1},
+                        "capsule": {"cylinders": 1, "spheres": 2}}[p.kind].items():
+            counts[kind] += n
+    got = {name: {k: len(e[k]) for k in ("cubes", "spheres", "cylinders")} for name, e in entities.items()}
+    assert got == expected
+    for i in range(tiny_env.num_robots):  # every robot's base, legs, feet and arm are there
+        mine = [name for name in got if name.startswith(f"robot{i}/")]
+        assert {f"robot{i}/base", f"robot{i}/LF_SHANK", f"robot{i}/arm_fore"} <= set(mine)
+        assert sum(got[n]["spheres"] for n in mine) >= 4  # four feet at least
+    box = entities["payload"]["cubes"][0]["size"]
+    assert sorted(round(v, 4) for v in box.values()) == sorted(round(v, 4) for v in tiny_env.sim.team.payload_extents)

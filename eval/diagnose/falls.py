@@ -2,8 +2,8 @@
 (time, cause) and what led to it, to tell tripping on cell edges from a robot dragging its
 team down.
 
-    python -m eval.diagnose.falls --policy policies/training/n4_rough [--worlds 16] [--seconds 30]
-        [--device cpu] [--set PATH=VALUE ...] [--json PATH]
+    python -m eval.diagnose.falls --policy policies/training/n4_rough [--worlds W] [--seconds S]
+        [--robots N] [--command VX VY WZ] [--device cpu] [--set PATH=VALUE ...] [--out PATH.json]
 
 Reported (``eval.walking``'s settings and metrics, ``--set`` on top): counts and shares of
 each termination, time to the first one, for base-contact ends the robot(s) whose base touched
@@ -162,46 +162,44 @@ class FallRecorder:
         }
 
 
-def measure(policy, worlds: int, device, seconds: float, overrides: dict, seed: int = 0) -> dict:
-    from eval.walking import eval_overrides, evaluate
+def measure(policy, worlds: int, device, seconds: float, overrides: dict, seed: int = 0, command=None,
+            robots=None) -> dict:
+    """One rollout's falls (``command``: a fixed one, else sampled; ``robots``: another team size)."""
+    from eval.walking import eval_overrides, evaluate, schedule
     from eval.rollout import policy_env
 
-    env = policy_env(policy, worlds, device, eval_overrides(overrides))
+    env = policy_env(policy, worlds, device, eval_overrides(overrides), **({} if robots is None else {"robots": robots}))
     recorder = FallRecorder(env)
-    walking = evaluate(policy, env, seconds, None, seed, progress=True, on_step=recorder.on_step)  # minutes on a CPU
+    walking = evaluate(policy, env, seconds, schedule(command, dt=env.dt), seed, progress=True,
+                       on_step=recorder.on_step)  # minutes on a CPU
     return {"walking": walking, **recorder.summary()}
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--policy", required=True)
-    p.add_argument("--worlds", type=int, default=16)
-    p.add_argument("--seconds", type=float, default=30.0)
-    p.add_argument("--device", default=None)
-    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
-                   help="override any EnvConfig field")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", default=None)
-    args = p.parse_args(argv)
+    from eval.cli import Defaults, add_policy_flags, open_policy, parse, wrote
 
-    from algos.policy_file import PolicyFileError, load_policy
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_policy_flags(p, Defaults(worlds=(16, 4), seconds=(30.0, 10.0), out=None, out_help="JSON file for the result"))
+    args = parse(p, "eval.diagnose.falls", argv)
+
+    from algos.policy_file import PolicyFileError
     from eval.provenance import command_line, device_name, versions, write_json
     from newtoncarry.overrides import parse_overrides
 
-    if args.seconds <= 0:
-        raise SystemExit(f"eval.diagnose.falls: --seconds must be positive, got {args.seconds}")
     overrides = parse_overrides(args.overrides)
+    policy = open_policy(args)
     try:
-        policy = load_policy(args.policy)
-        result = measure(policy, args.worlds, args.device, args.seconds, overrides, args.seed)
+        result = measure(policy, args.worlds, args.device, args.seconds, overrides, args.seed, args.command,
+                         args.robots)
     except (PolicyFileError, ValueError) as e:
         raise SystemExit(f"eval.diagnose.falls: {e}") from None
     out = {"command": command_line("eval.diagnose.falls", argv),
            "device": device_name(args.device), "versions": versions(), "policy": args.policy,
            "worlds": args.worlds, "seconds": args.seconds, "overrides": overrides, **result}
     print(human_summary(out))
-    if args.json:
-        write_json(args.json, out)
+    if args.out:
+        write_json(args.out, out)
+        wrote(args.out)
     return out
 
 
