@@ -49,13 +49,10 @@ def add_policy_flags(parser: argparse.ArgumentParser, defaults: Defaults, omit=(
         parser.add_argument("--command", type=float, nargs=3, default=None, metavar=("VX", "VY", "WZ"),
                             help="fixed payload command [m/s, m/s, rad/s], payload frame (default: sampled)")
     if add["seconds"]:
-        gpu, cpu = defaults.seconds
-        parser.add_argument("--seconds", type=float, default=None,
-                            help=f"rollout length [s] (default: {gpu:g} on a GPU, {cpu:g} on the CPU)")
+        parser.add_argument("--seconds", type=float, default=None, help=f"rollout length [s] {_shown(defaults.seconds)}")
     if add["worlds"]:
-        gpu, cpu = defaults.worlds
-        parser.add_argument("--worlds", "--envs", type=int, default=None, dest="worlds",
-                            help=f"parallel worlds (default: {gpu} on a GPU, {cpu} on the CPU)")
+        parser.add_argument("--worlds", type=int, default=None, help=f"parallel worlds {_shown(defaults.worlds)}")
+        parser.add_argument("--envs", type=int, dest="worlds", help=argparse.SUPPRESS)
     parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
                         help="override any EnvConfig field, e.g. --set model.team.payload_mass=30")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
@@ -66,6 +63,11 @@ def add_policy_flags(parser: argparse.ArgumentParser, defaults: Defaults, omit=(
         for alias in ("--csv", "--json"):
             parser.add_argument(alias, dest="out", help=argparse.SUPPRESS)
     parser.set_defaults(_defaults=defaults)
+
+
+def _shown(gpu_cpu) -> str:
+    gpu, cpu = gpu_cpu
+    return f"(default: {gpu:g})" if gpu == cpu else f"(default: {gpu:g} on a GPU, {cpu:g} on the CPU)"
 
 
 def init_warp() -> None:

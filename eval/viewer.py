@@ -253,11 +253,15 @@ def start(policy, env, host: str = "127.0.0.1", port: int = 8080, seed: int = 0,
     scene = TeamScene(server, env)
     controls = Controls(server, live)
     scene.update(live.body_poses())
-    payload = live.body_poses()[scene.payload][:3]
-    server.initial_camera.look_at = tuple(payload)
-    server.initial_camera.position = tuple(payload + np.array([-2.5, -3.0 - env.num_robots * 0.5, 2.0]))
-    server.initial_camera.up = (0.0, 0.0, 1.0)
+    aim_camera(server, live.body_poses()[scene.payload][:3], env.num_robots)
     return server, Loop(live, scene, controls)
+
+
+def aim_camera(server, payload_xyz: np.ndarray, robots: int) -> None:
+    """New pages look at the payload from behind its left, far enough back for ``robots`` robots."""
+    server.initial_camera.look_at = tuple(payload_xyz)
+    server.initial_camera.position = tuple(payload_xyz + (0.8 + 0.15 * robots) * np.array([-1.0, -1.5, 1.3]))
+    server.initial_camera.up = (0.0, 0.0, 1.0)
 
 
 def url(server) -> str:

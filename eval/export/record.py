@@ -30,6 +30,7 @@ import numpy as np
 
 from eval.export.replay import add_rollout_arguments, body_labels, open_rollout, replay
 from eval.cli import parse, wrote
+from eval.export.scene import ARMS_NOTE
 from eval.provenance import command_line
 
 WORLD_FRAME = "world"
@@ -176,7 +177,7 @@ def record(policy, env, path: str, steps: int, command=None, seed: int = 0, prog
     labels = body_labels(env)
     with open(path, "wb") as f:
         writer = McapJsonWriter(f, {"policy": policy.directory, "robots": str(env.num_robots),
-                                    "dt": str(env.dt), **(metadata or {})})
+                                    "dt": str(env.dt), "note": ARMS_NOTE, **(metadata or {})})
 
         def on_step(t, info, poses):
             time_ns = int(round((t + 1) * env.dt * 1e9))

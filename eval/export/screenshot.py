@@ -1,7 +1,7 @@
 """A PNG of the live viewer's page (``eval.viewer``) taken by headless Chromium.
 
     python -m eval.export.screenshot --policy policies/set_mixed --robots 4 --out docs/viewer.png
-        [--command 0.5 0 0] [--seconds 3] [--width 1280 --height 800] [--chromium /usr/bin/chromium]
+        [--command 0.5 0 0] [--seconds 3] [--width 1024 --height 640] [--chromium /usr/bin/chromium]
 
 The team walks ``--seconds`` with ``--command`` (default 0.5 m/s forward), then stands still
 while Chromium (Debian's package: ``apt-get install -y chromium``) opens the page on
@@ -15,8 +15,6 @@ import os
 import shutil
 import subprocess
 import tempfile
-
-import numpy as np
 
 from eval.cli import Defaults, add_policy_flags, open_policy, parse, wrote
 
@@ -38,8 +36,8 @@ def main(argv=None) -> str:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_policy_flags(p, Defaults(seconds=(3.0, 3.0), out="viewer.png", out_help="PNG file to write"), omit=("worlds",))
-    p.add_argument("--width", type=int, default=1280)
-    p.add_argument("--height", type=int, default=800)
+    p.add_argument("--width", type=int, default=1024)
+    p.add_argument("--height", type=int, default=640)
     p.add_argument("--port", type=int, default=8095, help="port of the page while it is taken (default: 8095)")
     p.add_argument("--chromium", default=shutil.which("chromium") or "/usr/bin/chromium")
     args = parse(p, "eval.export.screenshot", argv)
@@ -57,9 +55,7 @@ def main(argv=None) -> str:
         for slider, value in zip(loop.controls.sliders, args.command or (0.5, 0.0, 0.0)):
             slider.value = value
         loop.run(max_steps=int(round(args.seconds / env.dt)))
-        payload = loop.live.body_poses()[loop.scene.payload][:3]
-        server.initial_camera.look_at = tuple(payload)
-        server.initial_camera.position = tuple(payload + np.array([-2.0, -2.6 - 0.4 * env.num_robots, 1.8]))
+        viewer.aim_camera(server, loop.live.body_poses()[loop.scene.payload][:3], env.num_robots)
         chromium_screenshot(viewer.url(server), args.out, args.width, args.height, args.chromium)
     finally:
         viewer.stop(server)
