@@ -118,7 +118,7 @@ def parse(parser: argparse.ArgumentParser, tool: str, argv=None) -> argparse.Nam
         args.worlds = d.worlds[0 if gpu else 1]
     if getattr(args, "seconds", "absent") is None:
         args.seconds = d.seconds[0 if gpu else 1]
-    for name in ("worlds", "seconds", "robots"):
+    for name in ("worlds", "robots"):  # a --seconds too short is control_steps' one line
         value = getattr(args, name, None)
         if value is not None and value <= 0:
             raise SystemExit(f"{tool}: --{name} must be positive, got {value:g}")

@@ -32,7 +32,7 @@ def test_every_command_has_the_shared_flags_with_their_defaults(name, capsys):
     with pytest.raises(SystemExit) as e:
         main(["--help"])
     assert e.value.code == 0
-    shown = capsys.readouterr().out
+    shown = " ".join(capsys.readouterr().out.split())  # argparse wraps the help lines
     for flag in FLAGS:
         assert (f"--{flag}" in shown) != (flag in omitted), flag
     assert "--envs" not in shown and "--json" not in shown and "--csv" not in shown  # hidden aliases
@@ -63,6 +63,8 @@ def test_defaults_are_sized_for_the_device_and_old_names_still_work():
     assert (args.worlds, args.seconds, args.out) == (3, 2.0, "y.json")
     with pytest.raises(SystemExit, match=r"^t: --worlds must be positive"):
         parse(p, "t", ["--policy", "p", "--device", "cpu", "--worlds", "0"])
+    with pytest.raises(SystemExit, match=r"^t: --robots must be positive"):
+        parse(p, "t", ["--policy", "p", "--device", "cpu", "--robots", "-2"])
 
 
 def test_a_command_is_quiet_on_a_cpu_machine(tmp_path):

@@ -186,6 +186,8 @@ def main(argv=None) -> dict:
     from eval.provenance import command_line, device_name, versions, write_json
     from newtoncarry.overrides import parse_overrides
 
+    if args.seconds <= 0:
+        raise SystemExit(f"eval.diagnose.falls: --seconds must be positive, got {args.seconds}")
     overrides = parse_overrides(args.overrides)
     policy = open_policy(args)
     try:

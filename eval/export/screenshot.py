@@ -19,14 +19,16 @@ import tempfile
 from eval.cli import Defaults, add_policy_flags, open_policy, parse, wrote
 
 
-def chromium_screenshot(url: str, out: str, width: int, height: int, chromium: str, wait_ms: int = 8000) -> None:
-    """Save ``url`` as rendered by headless ``chromium`` to the PNG ``out``."""
+def chromium_screenshot(url: str, out: str, width: int, height: int, chromium: str, wait_ms: int = 30000) -> None:
+    """Save ``url`` as rendered by headless ``chromium`` to the PNG ``out``, ``wait_ms`` of the page's
+    (virtual) time after it loads: the scene arrives over the page's websocket and SwiftShader
+    draws it slowly on a busy CPU."""
     with tempfile.TemporaryDirectory() as profile:
         cmd = [chromium, "--headless", "--no-sandbox", "--hide-scrollbars", "--use-angle=swiftshader",
                "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", f"--user-data-dir={profile}",
                f"--window-size={width},{height}", f"--virtual-time-budget={wait_ms}",
                f"--screenshot={os.path.abspath(out)}", url]
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     if done.returncode != 0 or not os.path.exists(out):
         raise SystemExit(f"eval.export.screenshot: chromium failed ({done.returncode}): {done.stderr.strip()[-300:]}")
 
@@ -40,6 +42,7 @@ def main(argv=None) -> str:
     p.add_argument("--height", type=int, default=640)
     p.add_argument("--port", type=int, default=8095, help="port of the page while it is taken (default: 8095)")
     p.add_argument("--chromium", default=shutil.which("chromium") or "/usr/bin/chromium")
+    p.add_argument("--wait-ms", type=int, default=30000, help="page time before the shot (default: 30000)")
     args = parse(p, "eval.export.screenshot", argv)
     if not os.path.exists(args.chromium):
         raise SystemExit("eval.export.screenshot: no chromium here; apt-get install -y chromium")
@@ -56,7 +59,7 @@ def main(argv=None) -> str:
             slider.value = value
         loop.run(max_steps=int(round(args.seconds / env.dt)))
         viewer.aim_camera(server, loop.live.body_poses()[loop.scene.payload][:3], env.num_robots)
-        chromium_screenshot(viewer.url(server), args.out, args.width, args.height, args.chromium)
+        chromium_screenshot(viewer.url(server), args.out, args.width, args.height, args.chromium, args.wait_ms)
     finally:
         viewer.stop(server)
     wrote(args.out)
