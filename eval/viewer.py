@@ -260,7 +260,7 @@ def start(policy, env, host: str = "127.0.0.1", port: int = 8080, seed: int = 0,
 def aim_camera(server, payload_xyz: np.ndarray, robots: int) -> None:
     """New pages look at the payload from behind its left, far enough back for ``robots`` robots."""
     server.initial_camera.look_at = tuple(payload_xyz)
-    server.initial_camera.position = tuple(payload_xyz + (0.8 + 0.15 * robots) * np.array([-1.0, -1.5, 1.3]))
+    server.initial_camera.position = tuple(payload_xyz + (1.0 + 0.2 * robots) * np.array([-1.0, -1.6, 0.6]))
     server.initial_camera.up = (0.0, 0.0, 1.0)
 
 

@@ -33,6 +33,15 @@ def chromium_screenshot(url: str, out: str, width: int, height: int, chromium: s
         raise SystemExit(f"eval.export.screenshot: chromium failed ({done.returncode}): {done.stderr.strip()[-300:]}")
 
 
+def shrink_png(path: str, colors: int) -> None:
+    """Rewrite the PNG with a palette of ``colors`` (Pillow, matplotlib's dependency): a third the size."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        small = im.convert("RGB").quantize(colors=colors, method=Image.Quantize.MEDIANCUT)
+    small.save(path, optimize=True)
+
+
 def main(argv=None) -> str:
     from eval import viewer
 
@@ -42,6 +51,7 @@ def main(argv=None) -> str:
     p.add_argument("--height", type=int, default=640)
     p.add_argument("--port", type=int, default=8095, help="port of the page while it is taken (default: 8095)")
     p.add_argument("--chromium", default=shutil.which("chromium") or "/usr/bin/chromium")
+    p.add_argument("--colors", type=int, default=128, help="palette size of the PNG, 0: full colour (default: 128)")
     p.add_argument("--wait-ms", type=int, default=30000, help="page time before the shot (default: 30000)")
     args = parse(p, "eval.export.screenshot", argv)
     if not os.path.exists(args.chromium):
@@ -62,6 +72,8 @@ def main(argv=None) -> str:
         chromium_screenshot(viewer.url(server), args.out, args.width, args.height, args.chromium, args.wait_ms)
     finally:
         viewer.stop(server)
+    if args.colors:
+        shrink_png(args.out, args.colors)
     wrote(args.out)
     return args.out
 
