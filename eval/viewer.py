@@ -212,11 +212,11 @@ class Loop:
     def __init__(self, live: LiveTeam, scene: TeamScene, controls: Controls):
         self.live, self.scene, self.controls = live, scene, controls
         self.stop = threading.Event()
-        self.steps, self.wall_s = 0, 0.0  # steps run and the wall time they took, waits left out
+        self.steps, self.wall_s = 0, 0.0  # steps run; the wall time of all but the first (compiles), waits left out
         self.steps_per_s, self.error = 0.0, 0.0
 
     def mean_steps_per_s(self) -> float:
-        return self.steps / self.wall_s if self.wall_s > 0 else 0.0
+        return (self.steps - 1) / self.wall_s if self.wall_s > 0 else 0.0
 
     def run(self, max_steps: int | None = None) -> None:
         """Step until ``stop`` is set (or ``max_steps``), paced to the control rate."""
@@ -229,7 +229,8 @@ class Loop:
             self.scene.update(self.live.body_poses(), info)
             self.steps += 1
             now = time.perf_counter()
-            self.wall_s += now - began
+            if self.steps > 1:
+                self.wall_s += now - began
             window = [t for t in window if now - t < 1.0] + [now]
             # achieved steps per second of wall time over the last second: at most the control rate
             self.steps_per_s = (len(window) - 1) / (window[-1] - window[0]) if len(window) > 1 else 0.0

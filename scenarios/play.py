@@ -94,8 +94,9 @@ def serve_viewer(args):
         pass
     finally:
         viewer.stop(server)
-    print(f"viewer: stopped, {loop.steps} steps at {loop.mean_steps_per_s():.0f} steps/s "
-          f"({loop.mean_steps_per_s() * env.dt:.2f}x real time)", file=sys.stderr)
+    rate = loop.mean_steps_per_s()
+    print(f"viewer: stopped after {loop.steps} steps; the simulation ran at {rate:.0f} steps/s, {rate * env.dt:.2f}x "
+          f"real time ({1 / env.dt:.0f} steps/s)", file=sys.stderr)
 
 
 if __name__ == "__main__":
