@@ -246,7 +246,10 @@ class Loop:
 
 def start(policy, env, host: str = "127.0.0.1", port: int = 8080, seed: int = 0, verbose: bool = False):
     """The viser server, its scene, controls and simulation loop (not yet running)."""
-    import viser
+    try:
+        import viser
+    except ImportError:
+        raise ImportError('the viewer needs viser: pip install -e ".[viewer]"') from None
 
     with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: the caller prints the URL
         server = viser.ViserServer(host=host, port=port, verbose=verbose)

@@ -81,7 +81,7 @@ def serve_viewer(args):
     try:
         env = viewer.live_env(policy, args.device, parse_overrides(args.overrides), robots=args.robots)
         server, loop = viewer.start(policy, env, args.viewer_host, args.viewer_port, args.seed)
-    except (PolicyFileError, ValueError, OSError) as e:
+    except (PolicyFileError, ValueError, OSError, ImportError) as e:  # OSError: the port is taken
         raise SystemExit(f"play: {e}") from None
     if args.command is not None:
         for slider, value in zip(loop.controls.sliders, args.command):
