@@ -197,7 +197,7 @@ def main(argv=None) -> dict:
     from algos.policy_file import PolicyFileError
     from eval.provenance import command_line, device_name, versions, write_json
     from eval.figures import plot_heatmaps
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
 
     policy = open_policy(args)
     quick = C.QUICK if args.quick else None

@@ -56,7 +56,7 @@ def main(argv=None) -> str:
     args = parse(p, "eval.export.screenshot", argv)
     if not os.path.exists(args.chromium):
         raise SystemExit("eval.export.screenshot: no chromium here; apt-get install -y chromium")
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
 
     policy = open_policy(args)
     try:
