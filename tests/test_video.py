@@ -59,3 +59,10 @@ def test_frames_show_the_moving_team_and_the_mp4_holds_them(tiny_policy, tiny_en
 def test_odd_size_is_one_line():
     with pytest.raises(SystemExit, match=r"^eval.export.video: --width and --height must be even"):
         video.main(["--policy", "unused", "--width", "161"])
+
+
+def test_the_team_export_names_no_deleted_temporary_file(tiny_env, capfd):
+    capfd.readouterr()
+    spec = video.team_spec(tiny_env)
+    printed = capfd.readouterr()
+    assert spec.bodies and "Saved mujoco model" not in printed.err + printed.out

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes.util
-import logging
 import os
 import sys
 import tempfile
@@ -49,17 +48,10 @@ def team_spec(env):
     from newtoncarry.sim.export_mjcf import export_team_mjcf
 
     model_cfg = env.cfg.model
-    # Newton logs the temporary file it wrote the MJCF to, deleted right after
-    quiet = logging.getLogger("newton._src.solvers.mujoco.solver_mujoco")
-    level = quiet.level
-    quiet.setLevel(logging.WARNING)
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            path = export_team_mjcf(os.path.join(tmp, "team.xml"), model_cfg.robot, model_cfg.team, model_cfg.sim,
-                                    device=str(env.sim.device))
-            spec = mujoco.MjSpec.from_file(path)
-    finally:
-        quiet.setLevel(level)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = export_team_mjcf(os.path.join(tmp, "team.xml"), model_cfg.robot, model_cfg.team, model_cfg.sim,
+                                device=str(env.sim.device))
+        spec = mujoco.MjSpec.from_file(path)
     spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
                      rgb1=[0.65, 0.78, 0.9], rgb2=[0.15, 0.2, 0.3], width=256, height=256)
     spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,

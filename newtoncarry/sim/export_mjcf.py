@@ -14,6 +14,7 @@ MuJoCo viewer.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import tempfile
 
@@ -59,11 +60,18 @@ def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConf
     model = builder.finalize(device=device)
     with tempfile.TemporaryDirectory() as tmp:
         raw = os.path.join(tmp, "team.xml")
-        # Newton's MuJoCo converter writes the MJCF of the model it builds (the simulator's own)
-        solver = newton.solvers.SolverMuJoCo(
-            model, use_mujoco_cpu=True, save_to_mjcf=raw, **sim.mujoco.solver_options(),
-            njmax=sim.contacts.njmax(team.num_robots), nconmax=sim.contacts.nconmax(team.num_robots),
-        )
+        # Newton's MuJoCo converter writes the MJCF of the model it builds (the simulator's own);
+        # its INFO line names this temporary file, deleted below: kept quiet
+        quiet = logging.getLogger("newton._src.solvers.mujoco.solver_mujoco")
+        level = quiet.level
+        quiet.setLevel(logging.WARNING)
+        try:
+            solver = newton.solvers.SolverMuJoCo(
+                model, use_mujoco_cpu=True, save_to_mjcf=raw, **sim.mujoco.solver_options(),
+                njmax=sim.contacts.njmax(team.num_robots), nconmax=sim.contacts.nconmax(team.num_robots),
+            )
+        finally:
+            quiet.setLevel(level)
         spec = mujoco.MjSpec.from_file(raw)
         # the hinge rows' solver parameters, as the simulator sets them (builder.set_hinge_solver_params)
         for i in np.flatnonzero(hinge_eq_rows(solver, handles.hinges, builder.joint_count)[0]):
