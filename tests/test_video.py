@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import imageio_ffmpeg
 import mujoco
 import newton
@@ -61,8 +63,7 @@ def test_odd_size_is_one_line():
         video.main(["--policy", "unused", "--width", "161"])
 
 
-def test_the_team_export_names_no_deleted_temporary_file(tiny_env, capfd):
-    capfd.readouterr()
+def test_the_team_export_names_no_deleted_temporary_file(tiny_env, caplog):
+    caplog.set_level(logging.INFO, logger="newton")
     spec = video.team_spec(tiny_env)
-    printed = capfd.readouterr()
-    assert spec.bodies and "Saved mujoco model" not in printed.err + printed.out
+    assert spec.bodies and not [r for r in caplog.records if "Saved mujoco model" in r.getMessage()]
