@@ -4,9 +4,10 @@
 a push of the payload (:meth:`LiveTeam.push`) and a reset on request; :class:`TeamScene` draws
 the team in a ``viser`` scene: a frame per body with one node per primitive of
 ``eval.export.scene.primitives`` under it, the terrain, and the payload's commanded (green)
-and actual (blue) velocity as arrows; :func:`serve` puts both behind a page with sliders for
-``vx``, ``vy``, ``wz``, buttons to push and reset, and a readout of the tracking error and the
-step rate, and runs the simulation in real time (or as fast as it goes, and says so).
+and actual (blue) velocity as arrows; :func:`start` puts both behind a page with sliders for
+``vx``, ``vy``, ``wz`` (:class:`Controls`), buttons to push and reset, and a readout of the
+tracking error and the step rate; :class:`Loop` runs the simulation in real time (or as fast as
+it goes, and says so). ``scenarios.play --viewer`` is its command line.
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ import numpy as np
 
 from eval.export.scene import ARMS_NOTE, primitives, terrain_mesh, world_poses
 
-#: the viewer's episodes last an hour and push nothing by themselves (the page's button does)
-LIVE_OVERRIDES = {"episode_length": "3600", "randomization.push_time": "7200"}
+#: the viewer's episodes last an hour; the env's own push comes in its last second (the page's button
+#: pushes at any time: it lends that step the push time, which must lie inside the episode)
+LIVE_OVERRIDES = {"episode_length": "3600", "randomization.push_time": "3599"}
 ARROW_HEIGHT = 0.35  # [m] the velocity arrows start this far above the payload's centre
 COMMAND_RGB, ACTUAL_RGB = (40, 180, 60), (40, 90, 220)
 
@@ -52,7 +54,7 @@ class LiveTeam:
         self.reset()
 
     def reset(self) -> None:
-        """Start a new episode (the next :meth:`step` when called from another thread)."""
+        """Start a new episode now (:meth:`request_reset` from another thread: at the next step)."""
         import jax
 
         self._key, key = jax.random.split(self._key)
@@ -61,6 +63,7 @@ class LiveTeam:
         self._want_reset = False
 
     def request_reset(self) -> None:
+        """Reset at the next :meth:`step` (the page's button, from viser's thread)."""
         self._want_reset = True
 
     def push(self, velocity=None) -> None:

@@ -98,7 +98,9 @@ def test_push_kicks_the_payload_and_reset_starts_over(page, tiny_env):
     t = int(np.asarray(live.state.t)[0])
     calm = live.step()["payload_lin_vel"]
     live.push([0.0, 1.5, 0.0])
-    kicked = live.step()["payload_lin_vel"]
+    info = live.step()
+    kicked = info["payload_lin_vel"]
+    assert not info["done"]
     assert np.linalg.norm(kicked - calm) > 0.5  # a 1.5 m/s kick, partly taken up by the arms in the step
     assert int(np.asarray(live.state.t)[0]) == t + 2  # the episode's clock is not moved by the kick
     live.request_reset()
@@ -124,3 +126,8 @@ def test_terrain_mesh_of_a_height_grid_keeps_its_heights():
     assert vertices.shape == (12, 3) and triangles.shape == (12, 3)
     np.testing.assert_allclose(vertices[5], [-0.9, -1.9, 5.0])
     assert triangles.max() == 11
+
+
+def test_the_viewer_episode_holds_the_push_time():
+    # a push lends its step the env's push time: past the episode's end it would end the episode instead
+    assert 0 < float(viewer.LIVE_OVERRIDES["randomization.push_time"]) < float(viewer.LIVE_OVERRIDES["episode_length"])
