@@ -90,7 +90,82 @@ SLOW_FILES_FIRST = ("test_model.py", "test_terrain_collider.py", "test_multidevi
                     "test_runner.py", "test_env.py", "test_mixed_training.py", "test_suite.py", "test_bench.py",
                     "test_graph_capture.py", "test_shipped_policies.py", "test_train_real_env.py")
 
+# The ``slow`` tier (``pytest -m "not slow"`` leaves it out; the full suite, which CI runs, has it):
+# file -> (why, its slow tests; None: every test of the file). Simulators cost a Warp build (minutes
+# from an empty cache, seconds from a warm one) and XLA programs that call Warp, which the
+# persistent compilation cache above cannot keep.
+_SIM = "builds a simulator (Warp / MuJoCo Warp kernels) and steps it"
+SLOW = {
+    "test_model.py": ("builds and steps N = 2..6 teams and terrain scenes: most of the suite's Warp compiles", None),
+    "test_terrain_collider.py": ("its module fixture builds a Warp collision scene; a team stands on cells", None),
+    "test_multidevice.py": ("trains and resumes a team on two host devices in a subprocess", None),
+    "test_set_policy.py": ("one PPO update per architecture: many XLA programs to compile", None),
+    "test_runner.py": ("trains the toy team for up to 16 PPO iterations", (
+        "test_training_improves_reward", "test_resume_matches_straight_run",
+        "test_resume_keeps_the_checkpoints_learning_rate_and_warns_only_of_real_changes",
+        "test_time_budget_stops_early_with_a_checkpoint",
+        "test_a_non_finite_update_stops_the_run_and_keeps_the_last_good_checkpoint",
+        "test_report_lines_stand_on_their_own_lines", "test_training_into_a_log_draws_its_bar_only_at_the_start_and_the_end",
+        "test_logged_metrics", "test_peak_device_memory_is_logged_where_the_backend_reports_it")),
+    "test_env.py": ("builds TeamCarryEnv teams of 1-6 robots and steps them", None),
+    "test_mixed_training.py": ("trains mixed-size teams (the toy team and the simulator through the CLI)", None),
+    "test_suite.py": ("runs the evaluation suite's --quick experiments on the simulator", (
+        "test_the_quick_suite_writes_every_experiment_with_finite_metrics",
+        "test_paper_figs_all_draws_every_figure_from_the_suite_files",
+        "test_one_experiment_reruns_alone_and_the_summary_keeps_the_others")),
+    "test_bench.py": ("builds a team and times its steps and its PPO iteration", (
+        "test_benchmark_json_has_every_field_positive", "test_solver_load_shows_moving_teams_need_more_solver_iterations")),
+    "test_graph_capture.py": (_SIM + " under every graph-capture variant", None),
+    "test_shipped_policies.py": ("rolls the shipped policies out on the simulator", (
+        "test_a_shipped_policy_tracks_a_fixed_command_on_the_cpu", "test_the_set_policy_walks_at_a_team_size_it_never_saw")),
+    "test_train_real_env.py": ("trains on the simulator twice (straight and resumed)", None),
+    "test_hinge_solref.py": (_SIM, (
+        "test_mujocos_values_leave_newtons_rows_bit_identical_and_the_default_is_2_dt",
+        "test_a_setting_lands_in_exactly_the_hinge_rows_of_every_world_and_stays_there",
+        "test_the_team_keeps_the_setting_through_resets_randomization_and_steps",
+        "test_a_stiffer_hinge_closes_the_gap_of_a_loaded_standing_team")),
+    "test_scratch.py": (_SIM, (
+        "test_the_team_step_asks_for_the_same_blocks_every_time_and_steps_the_same", "test_arena_on_cpu_is_refused",
+        "test_python_calls_count_every_uncaptured_run_of_the_callables")),
+    "test_sim_api.py": (_SIM + " (one in a fresh interpreter)", None),
+    "test_record.py": (_SIM + " (the tiny policy's one-world env)", ("test_mcap_holds_one_message_per_step_on_every_channel",)),
+    "test_video.py": (_SIM + " (the tiny policy's one-world env)", (
+        "test_newton_body_poses_place_the_mjcf_geoms_where_mujoco_kinematics_does",
+        "test_frames_show_the_moving_team_and_the_mp4_holds_them")),
+    "test_falls.py": (_SIM, ("test_a_pushed_team_falls_and_the_end_is_recorded",)),
+    "test_reward_signal.py": (_SIM, ("test_exploration_noise_costs_the_untrained_team_its_reward_signal",
+                                     "test_a_policy_is_measured_under_its_own_sampled_and_mean_actions")),
+    "test_scaling.py": (_SIM, ("test_a_one_team_size_policy_runs_at_its_n_and_declines_the_others",)),
+    "test_solver_load.py": (_SIM, ("test_policy_mode_reports_each_cap_within_its_limits",)),
+    "test_walking_eval.py": (_SIM, (
+        "test_an_untrained_team_does_not_walk_the_commanded_distance", "test_evaluation_refuses_staggered_episodes",
+        "test_play_writes_one_row_per_world_and_step_at_the_fixed_command",
+        "test_the_error_splits_by_commanded_speed_and_direction",
+        "test_each_end_is_counted_in_the_class_of_the_command_it_happened_under")),
+    "test_policy_file.py": ("trains the simulated team twice through the CLI",
+                            ("test_init_from_runs_start_at_the_policys_last_learning_rate",)),
+    "test_profile_iteration.py": ("profiles a simulated team's iterations, or the update in a subprocess", (
+        "test_profile_json_has_every_piece_positive_and_no_steady_state_compilation",
+        "test_the_profiles_shares_are_parts_of_their_wholes",
+        "test_update_only_times_the_update_without_the_simulator")),
+    "test_gradient_chunks.py": ("compiles and times whole updates (two devices in a subprocess, memory, profile)", (
+        "test_chunks_split_each_devices_share_in_the_data_parallel_update",
+        "test_the_memory_report_compiles_the_update_and_chunks_shrink_its_temp",
+        "test_the_update_profile_times_the_chunked_gradient_and_counts_the_whole_minibatch")),
+}
 
-def pytest_collection_modifyitems(items):
+
+def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
+    modules = {}
+    for item in items:
+        why, tests = SLOW.get(item.path.name, (None, ()))
+        modules.setdefault(item.path.name, getattr(item, "module", None))
+        if why is not None and (tests is None or getattr(item, "originalname", item.name) in tests):
+            item.add_marker(pytest.mark.slow(reason=why))
+    # a renamed test must not leave the slow tier silently
+    stale = [f"{name}::{test}" for name, module in modules.items() if module is not None
+             for test in (SLOW.get(name, (None, ()))[1] or ()) if not hasattr(module, test)]
+    if stale:
+        raise pytest.UsageError(f"tests/conftest.py SLOW names tests that do not exist: {', '.join(stale)}")

@@ -6,12 +6,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from algos import ppo, runner
+from algos.policy_file import load_policy
 from algos.ppo_config import PPOConfig, make_networks_from_config, resolve_ppo_config, validate_ppo_config
 from algos.rollout_group import MixedSizeGroup
 from tests.toy_env import FAST_COMPILE, TINY_PPO_SET, ToyCarryEnv, ToyMixedEnv, fast_jit, tiny_config
@@ -118,9 +121,10 @@ def test_the_training_cli_sets_and_checks_gradient_chunks(tmp_path):
     import scenarios.train as train
 
     assert resolve_ppo_config(8, "per_robot", {"gradient_chunks": "2"}).gradient_chunks == 2
-    # defaults: T*W = 24*8 in 4 minibatches of 48 samples
+    # a plain run of W = 8 (--iterations makes it one: with no run flag the quickstart recipe runs):
+    # T*W = 24*8 in the default 4 minibatches of 48 samples
     with pytest.raises(SystemExit, match=r"^scenarios.train: .*48 samples .* gradient_chunks=5 equal chunks$"):
-        train.main(["--ppo-set", "gradient_chunks=5", "--out", str(tmp_path / "run")])
+        train.main(["--envs", "8", "--iterations", "1", "--ppo-set", "gradient_chunks=5", "--out", str(tmp_path / "run")])
     # a policy file written before the field loads with it off
     saved = PPOConfig().to_dict()
     del saved["gradient_chunks"]
@@ -134,17 +138,28 @@ def test_the_memory_report_compiles_the_update_and_chunks_shrink_its_temp(tmp_pa
         path = tmp_path / f"memory_{chunks}.json"
         argv = ["--memory-only", "--policy", "policies/n2_flat", "--worlds", "2", "--json", str(path),
                 "--ppo-set", f"gradient_chunks={chunks}"]
+        t0 = time.perf_counter()
         profile_iteration.main(argv + [a for s in TINY_PPO_SET for a in ("--ppo-set", s)],
                                compiler_options=FAST_COMPILE)
-        return json.loads(path.read_text())
+        return json.loads(path.read_text()), time.perf_counter() - t0
 
-    one, two = report(1), report(2)
+    (one, one_s), (two, _) = report(1), report(2)
     memory = one["update_memory"]
     assert one["memory_only"] and one["worlds"] == 2 and one["jax_device"] == "cpu" and "XLA:CPU" in one["note"]
     assert "update" not in one and "iteration" not in one  # nothing was run
     assert memory["temp_bytes"] > 0 and memory["argument_bytes"] > 0 and memory["output_bytes"] > 0
-    assert memory["total_bytes"] == (memory["argument_bytes"] + memory["output_bytes"] + memory["temp_bytes"]
-                                     + memory["generated_code_bytes"] - memory["alias_bytes"])
+    # the program holds its arguments, outputs and temporaries at once; only outputs written into
+    # donated arguments are counted once, and the compile happened within the call (timed here)
+    parts = ("argument_bytes", "output_bytes", "temp_bytes", "generated_code_bytes")
+    assert 0 <= memory["alias_bytes"] <= min(memory["argument_bytes"], memory["output_bytes"])
+    assert max(memory[k] for k in parts) <= memory["total_bytes"] <= sum(memory[k] for k in parts)
+    assert 0 < memory["compile_s"] < one_s
+    # the update's outputs hold the new train state: its parameters and Adam's two moments of them
+    env_info = load_policy("policies/n2_flat").meta["env"]
+    nets = make_networks_from_config(PPOConfig.from_dict(one["ppo"]), env_info["action_dim"])
+    obs = {k: jax.ShapeDtypeStruct((1, *env_info["obs_shapes"][k]), jnp.float32) for k in nets.obs_keys}
+    params = jax.eval_shape(nets.init, jax.random.PRNGKey(0), obs)
+    assert memory["output_bytes"] >= 3 * sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(params))
     assert two["ppo"]["gradient_chunks"] == 2
     assert two["update_memory"]["temp_bytes"] < memory["temp_bytes"]
     assert two["update_memory"]["argument_bytes"] == memory["argument_bytes"]  # the same batch

@@ -14,6 +14,15 @@ WIDTH, HEIGHT = 160, 120
 
 
 @pytest.fixture(scope="module")
+def poser(tiny_env):
+    """The renderer's model and pose writing without an OpenGL context: ``mujoco.Renderer`` (the
+    only part that needs one) is stubbed while it is built, so this runs wherever MuJoCo does."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(mujoco, "Renderer", lambda *args, **kwargs: None)
+        return video.TeamRenderer(tiny_env, WIDTH, HEIGHT)
+
+
+@pytest.fixture(scope="module")
 def view(tiny_env):
     try:
         renderer = video.TeamRenderer(tiny_env, WIDTH, HEIGHT)
@@ -23,17 +32,23 @@ def view(tiny_env):
     renderer.close()
 
 
-def test_newton_body_poses_place_the_mjcf_geoms_where_mujoco_kinematics_does(tiny_env, view):
+def test_newton_body_poses_place_the_mjcf_geoms_where_mujoco_kinematics_does(tiny_env, poser):
     # Newton's reference pose of world 0 against the MJCF's "stand" keyframe (the same pose)
     model = tiny_env.sim.model
     state = model.state()
     newton.eval_fk(model, model.joint_q, model.joint_qd, state)
-    view.set_poses(state.body_q.numpy()[: tiny_env.sim.layout.bodies_per_world])
-    check = mujoco.MjData(view.model)
-    mujoco.mj_resetDataKeyframe(view.model, check, view.model.key("stand").id)
-    mujoco.mj_kinematics(view.model, check)
-    np.testing.assert_allclose(view.data.geom_xpos, check.geom_xpos, atol=1e-5)
-    np.testing.assert_allclose(view.data.geom_xmat, check.geom_xmat, atol=1e-5)
+    # every geom of a moving body is placed from the poses (the rest, floor and terrain, stay
+    # where the renderer's keyframe put them): blank them first, so that only set_poses can match
+    moving = np.flatnonzero(poser.model.geom_bodyid != 0)
+    assert len(moving) > 0 and sorted(poser.geom_ids) == moving.tolist()
+    poser.data.geom_xpos[moving] = np.nan
+    poser.data.geom_xmat[moving] = np.nan
+    poser.set_poses(state.body_q.numpy()[: tiny_env.sim.layout.bodies_per_world])
+    check = mujoco.MjData(poser.model)
+    mujoco.mj_resetDataKeyframe(poser.model, check, poser.model.key("stand").id)
+    mujoco.mj_kinematics(poser.model, check)
+    np.testing.assert_allclose(poser.data.geom_xpos, check.geom_xpos, atol=1e-5)
+    np.testing.assert_allclose(poser.data.geom_xmat, check.geom_xmat, atol=1e-5)
 
 
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # ffmpeg is exec'd right after the fork

@@ -24,11 +24,14 @@ call that compiles and warms it up. A piece is timed for one iteration's worth o
                (``minibatch_grad_flops``, ``minibatch_grad_bytes``: what the compiler counts on
                this device, so the rate a gradient reaches can be set against the device's peak),
                and the part of that count in the height-scan CNNs (``scan_encoders_grad_*``;
-               ``scan_encoders_grad_s``: their gradient timed alone, so ``shares`` has the part of
-               the time in them as well as of the count);
+               ``scan_encoders_grad_s``: their gradient timed alone, which ``apart`` sets against the
+               whole gradient timed alone);
                ``optimizer_step``: clip + Adam, one of E x M steps run in a scan;
                ``normalizer_update``;
-``shares``     each piece over its whole (the ``iteration`` medians).
+``shares``     parts of wholes, each within [0, 1]: a piece timed apart over its pieces' sum (a
+               program of its own is no part of the fused whole), ``update_of_rollout_and_update``
+               and ``host_reads_of_iteration`` over the ``iteration`` medians; ``apart``: each sum of
+               pieces timed apart over its fused whole (``shares``' docstring).
 
 ``--update-only --policy DIR`` times the update alone, with no simulator (it runs where Warp is
 absent): the rollout is ``SyntheticObsEnv``'s random observations shaped like DIR's policy, so
@@ -414,34 +417,43 @@ def update_memory(env, config, networks, jit: Callable) -> dict:
     return {**out, "compile_s": time.perf_counter() - t0}
 
 
-def shares(it: dict, roll: dict | None, upd: dict) -> dict:
-    """Each piece over the whole it belongs to (E x M minibatch gradients and optimizer steps);
-    with no ``roll`` (``--update-only``), the update's pieces only."""
-    n, rollout_s, update_s = upd["minibatches"], it["rollout_s"], it["update_s"]
-    rollout = {} if roll is None else {
-        "update_of_rollout_and_update": update_s / (rollout_s + update_s),
-        **{f"{k}_of_rollout": roll[f"{k}_s"] / rollout_s
-           for k in ("physics", "env_step", "policy_forward", "action_sampling")},
-    }
-    return {
-        **rollout,
-        "host_reads_of_iteration": it["host_reads_s"] / it["iteration_s"],
-        "gae_of_update": upd["gae_s"] / update_s,
-        "minibatch_grads_of_update": n * upd["minibatch_grad_s"] / update_s,
-        "optimizer_steps_of_update": n * upd["optimizer_step_s"] / update_s,
-        "normalizer_update_of_update": upd["normalizer_update_s"] / update_s,
-        **({"scan_encoders_of_grad_bytes": upd["scan_encoders_grad_bytes"] / upd["minibatch_grad_bytes"],
-            "scan_encoders_of_grad_flops": upd["scan_encoders_grad_flops"] / upd["minibatch_grad_flops"]}
-           if "scan_encoders_grad_bytes" in upd else {}),
-        **({"scan_encoders_of_grad_time": upd["scan_encoders_grad_s"] / upd["minibatch_grad_s"]}
-           if "scan_encoders_grad_s" in upd else {}),
-        **({"scan_encoders_of_grad_ops": upd["minibatch_grad_kernels"]["scopes"][SCAN_SCOPES[0]]["share"]}
-           if "minibatch_grad_kernels" in upd else {}),
-    }
+UPDATE_PIECES = ("gae", "minibatch_grads", "optimizer_steps", "normalizer_update")
+ROLLOUT_PIECES = ("env_step", "policy_forward", "action_sampling")
+
+
+def shares(it: dict, roll: dict | None, upd: dict) -> tuple[dict, dict]:
+    """``(shares, apart)``. Each piece is timed as a program of its own (its own dispatch and
+    wait, no fusion with its neighbours), so it is no part of the fused rollout or update that
+    the runner times: a piece's share is of its pieces' sum (within [0, 1]), and ``apart`` holds
+    how each sum timed apart compares with the fused whole (above 1 where the lone programs lose
+    more than they save), as for the CNNs' gradient timed alone against the whole gradient and
+    their lone program's bytes against the whole's (a fused program need not read what the
+    lone one must). With no ``roll`` (``--update-only``), the update's pieces only."""
+    n = upd["minibatches"]
+    update = {"gae": upd["gae_s"], "minibatch_grads": n * upd["minibatch_grad_s"],
+              "optimizer_steps": n * upd["optimizer_step_s"], "normalizer_update": upd["normalizer_update_s"]}
+    out = {"host_reads_of_iteration": it["host_reads_s"] / it["iteration_s"],
+           **{f"{k}_of_update_pieces": v / sum(update.values()) for k, v in update.items()}}
+    apart = {"update_pieces_over_update": sum(update.values()) / it["update_s"]}
+    if roll is not None:
+        rollout = {k: roll[f"{k}_s"] for k in ROLLOUT_PIECES}
+        out |= {"update_of_rollout_and_update": it["update_s"] / (it["rollout_s"] + it["update_s"]),
+                **{f"{k}_of_rollout_pieces": v / sum(rollout.values()) for k, v in rollout.items()},
+                # both T-step scans of the same actions from the same state, the physics one step's part
+                "physics_of_env_step": roll["physics_s"] / roll["env_step_s"]}
+        apart["rollout_pieces_over_rollout"] = sum(rollout.values()) / it["rollout_s"]
+    if "scan_encoders_grad_flops" in upd:  # XLA's count of the CNNs' work, part of its count of the gradient's
+        out["scan_encoders_of_grad_flops"] = upd["scan_encoders_grad_flops"] / upd["minibatch_grad_flops"]
+        apart["scan_encoders_alone_over_grad_bytes"] = upd["scan_encoders_grad_bytes"] / upd["minibatch_grad_bytes"]
+    if "scan_encoders_grad_s" in upd:
+        apart["scan_encoders_alone_over_grad_time"] = upd["scan_encoders_grad_s"] / upd["minibatch_grad_s"]
+    if "minibatch_grad_kernels" in upd:  # the encoders' ops within the traced whole gradient
+        out["scan_encoders_of_grad_ops"] = upd["minibatch_grad_kernels"]["scopes"][SCAN_SCOPES[0]]["share"]
+    return out, apart
 
 
 def table(out: dict) -> str:
-    it, roll, upd, sh = out["iteration"], out.get("rollout"), out["update"], out["shares"]
+    it, roll, upd, sh, apart = out["iteration"], out.get("rollout"), out["update"], out["shares"], out["apart"]
     n, hs = upd["minibatches"], out["host_syncs"]
     rows = [
         ("iteration (runner loop)", it["iteration_s"], ""),
@@ -449,28 +461,31 @@ def table(out: dict) -> str:
     ]
     T = None if roll is None else roll["steps"]
     rows += [] if roll is None else [
-        (f"    physics (fns.step x {T})", roll["physics_s"], f"{sh['physics_of_rollout']:.1%} of rollout"),
-        (f"    env step (x {T}, physics in it)", roll["env_step_s"], f"{sh['env_step_of_rollout']:.1%} of rollout"),
-        (f"    policy forward (x {T})", roll["policy_forward_s"], f"{sh['policy_forward_of_rollout']:.1%} of rollout"),
-        (f"    action sampling (x {T})", roll["action_sampling_s"],
-         f"{sh['action_sampling_of_rollout']:.1%} of rollout"),
+        (f"    physics (fns.step x {T})", roll["physics_s"], f"{sh['physics_of_env_step']:.1%} of env step"),
+        *[(f"    {k.replace('_', ' ')} (x {T}{', physics in it' if k == 'env_step' else ''})", roll[f"{k}_s"],
+           f"{sh[f'{k}_of_rollout_pieces']:.1%} of the pieces") for k in ROLLOUT_PIECES],
+        ("    the pieces timed apart", sum(roll[f"{k}_s"] for k in ROLLOUT_PIECES),
+         f"{apart['rollout_pieces_over_rollout']:.2f} x rollout"),
     ]
+    encoders = [] if "scan_encoders_of_grad_flops" not in sh else [(
+        "      of it: the height-scan CNNs", n * upd["scan_encoders_grad_s"] if "scan_encoders_grad_s" in upd else None,
+        ("" if "scan_encoders_alone_over_grad_time" not in apart
+         else f"alone {apart['scan_encoders_alone_over_grad_time']:.2f} x its time, ")
+        + f"{apart['scan_encoders_alone_over_grad_bytes']:.2f} x its bytes, "
+        f"{sh['scan_encoders_of_grad_flops']:.0%} of its flops (XLA's count)")]
     rows += [
         ("  update (make_update)", it["update_s"],
          "" if roll is None else f"{sh['update_of_rollout_and_update']:.1%} of rollout + update"),
-        ("    GAE", upd["gae_s"], f"{sh['gae_of_update']:.1%} of update"),
+        ("    GAE", upd["gae_s"], f"{sh['gae_of_update_pieces']:.1%} of the pieces"),
         (f"    minibatch grad (x {n})", n * upd["minibatch_grad_s"],
-         f"{sh['minibatch_grads_of_update']:.1%} of update, "
+         f"{sh['minibatch_grads_of_update_pieces']:.1%} of the pieces, "
          f"{upd['minibatch_grad_flops'] / upd['minibatch_grad_s'] / 1e12:.2f} TFLOP/s"),
-        *([] if "scan_encoders_of_grad_bytes" not in sh else [(
-            "      of it: the height-scan CNNs",
-            n * upd["scan_encoders_grad_s"] if "scan_encoders_grad_s" in upd else None,
-            ("" if "scan_encoders_of_grad_time" not in sh else f"{sh['scan_encoders_of_grad_time']:.0%} of its time "
-             "(timed alone), ") + f"{sh['scan_encoders_of_grad_bytes']:.0%} of its bytes, "
-            f"{sh['scan_encoders_of_grad_flops']:.0%} of its flops (XLA's count)")]),
+        *encoders,
         (f"    optimizer step (x {n})", n * upd["optimizer_step_s"],
-         f"{sh['optimizer_steps_of_update']:.1%} of update"),
-        ("    normalizer update", upd["normalizer_update_s"], f"{sh['normalizer_update_of_update']:.1%} of update"),
+         f"{sh['optimizer_steps_of_update_pieces']:.1%} of the pieces"),
+        ("    normalizer update", upd["normalizer_update_s"], f"{sh['normalizer_update_of_update_pieces']:.1%} of the pieces"),
+        ("    the pieces timed apart", it["update_s"] * apart["update_pieces_over_update"],
+         f"{apart['update_pieces_over_update']:.2f} x update"),
         (f"  host reads ({hs['transfers_per_iteration']} transfers, {hs['arrays_per_iteration']} arrays)",
          it["host_reads_s"], f"{sh['host_reads_of_iteration']:.1%} of iteration"),
     ]
@@ -595,7 +610,7 @@ def main(argv=None, compiler_options: dict | None = None) -> dict:
             out["rollout"] = profile_rollout(env, config, networks, state, args.repeats, jit)
         out["update"] = profile_update(config, networks, state, args.repeats, jit, args.kernels,
                                        args.keep_trace)
-        out["shares"] = shares(out["iteration"], out.get("rollout"), out["update"])
+        out["shares"], out["apart"] = shares(out["iteration"], out.get("rollout"), out["update"])
         out["memory"] = peak_memory()
         summary = table(out)
     print(summary, flush=True)
