@@ -95,6 +95,7 @@ SLOW_FILES_FIRST = ("test_model.py", "test_terrain_collider.py", "test_multidevi
 # from an empty cache, seconds from a warm one) and XLA programs that call Warp, which the
 # persistent compilation cache above cannot keep.
 _SIM = "builds a simulator (Warp / MuJoCo Warp kernels) and steps it"
+_XLA = "compiles gradients of several architectures (XLA programs)"
 SLOW = {
     "test_model.py": ("builds and steps N = 2..6 teams and terrain scenes: most of the suite's Warp compiles", None),
     "test_terrain_collider.py": ("its module fixture builds a Warp collision scene; a team stands on cells", None),
@@ -142,8 +143,9 @@ SLOW = {
         "test_play_writes_one_row_per_world_and_step_at_the_fixed_command",
         "test_the_error_splits_by_commanded_speed_and_direction",
         "test_each_end_is_counted_in_the_class_of_the_command_it_happened_under")),
-    "test_policy_file.py": ("trains the simulated team twice through the CLI",
-                            ("test_init_from_runs_start_at_the_policys_last_learning_rate",)),
+    "test_policy_file.py": ("trains the simulated team twice through the CLI, or compiles policies of two sizes", (
+        "test_init_from_runs_start_at_the_policys_last_learning_rate", "test_round_trip_reproduces_the_actor_within_fp16",
+        "test_a_policy_for_another_team_size_is_refused")),
     "test_profile_iteration.py": ("profiles a simulated team's iterations, or the update in a subprocess", (
         "test_profile_json_has_every_piece_positive_and_no_steady_state_compilation",
         "test_the_profiles_shares_are_parts_of_their_wholes",
@@ -151,7 +153,22 @@ SLOW = {
     "test_gradient_chunks.py": ("compiles and times whole updates (two devices in a subprocess, memory, profile)", (
         "test_chunks_split_each_devices_share_in_the_data_parallel_update",
         "test_the_memory_report_compiles_the_update_and_chunks_shrink_its_temp",
-        "test_the_update_profile_times_the_chunked_gradient_and_counts_the_whole_minibatch")),
+        "test_the_update_profile_times_the_chunked_gradient_and_counts_the_whole_minibatch",
+        "test_chunked_gradients_give_the_same_update_over_several_team_sizes",
+        "test_chunked_gradients_give_the_same_update_for_the_paper_network")),
+    # no simulator, but many XLA programs (an update or a gradient per architecture, size or dtype)
+    "test_recipes.py": ("trains a recipe's stages on the toy team and resumes across a boundary",
+                        ("test_a_recipe_runs_its_stages_and_resumes_exactly_across_a_stage_boundary",)),
+    "test_bf16.py": (_XLA, ("test_set_archs_take_bf16_in_the_cnn_and_token_mlp_on_the_float32_parameters",)),
+    "test_ppo.py": (_XLA, ("test_ratio_per_robot_clips_each_robots_joints",)),
+    "test_networks.py": (_XLA, (
+        "test_a_critic_on_the_actors_scan_latents_has_no_cnn_and_leaves_the_actor_as_it_is",
+        "test_a_shared_scan_encoder_is_trained_by_the_value_loss_and_nothing_else_of_the_actor_is",
+        "test_actor_and_critic_in_one_pass_is_the_two_calls_with_their_gradient")),
+    "test_cnn_dtype.py": (_XLA, ("test_every_arch_and_critic_scan_runs_its_cnns_in_bf16",)),
+    "test_compare_runs.py": ("draws the comparison figure of several runs", ("test_figure_and_table",)),
+    "test_paper_figs.py": ("draws every figure of the committed results",
+                           ("test_all_draws_every_figure_it_picked_and_names_what_it_read",)),
 }
 
 

@@ -153,6 +153,7 @@ def test_a_policy_from_a_mixed_run_acts_for_a_team_size_it_was_not_trained_on(mi
     import scenarios.play as play
     import scenarios.train as train
     from algos.run import check_init_policy
+    from eval.rollout import policy_env  # what scenarios.play builds its team with
 
     policy = load_policy(os.path.join(mixed_run["out"], "policy"))
     assert policy.team_sizes == [2, 3]
@@ -164,7 +165,7 @@ def test_a_policy_from_a_mixed_run_acts_for_a_team_size_it_was_not_trained_on(mi
     # scenarios.play --robots 4 builds the policy's scenario (its 5-45 kg payloads) for 4 robots
     # (the simulator itself is stubbed here: building and compiling it costs ~20 s on this CPU)
     monkeypatch.setattr("newtoncarry.env.TeamCarryEnv", lambda cfg: cfg)
-    cfg = play.policy_env(policy, 1, "cpu", robots=4)
+    cfg = policy_env(policy, 1, "cpu", robots=4)
     assert cfg.model.team.num_robots == 4 and cfg.randomization.payload_mass_range == (5.0, 45.0)
     check_init_policy(policy, {4: 1, 6: 1})  # --init-from at other sizes: accepted
     # a per_robot policy (N = 2) refuses another N with one line, before any simulator is built

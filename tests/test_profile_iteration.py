@@ -85,7 +85,7 @@ def test_the_profiles_shares_are_parts_of_their_wholes(cpu_profile):
     # state: within two medians' noise on a shared CPU of it
     assert 0.0 < shares.pop("physics_of_env_step") < 1.25
     assert all(0.0 < v <= 1.0 for v in shares.values()), shares
-    assert set(apart) == {"update_pieces_over_update", "rollout_pieces_over_rollout"}
+    assert {"update_pieces_over_update", "rollout_pieces_over_rollout"} <= set(apart)
     assert all(0.0 < v < math.inf for v in apart.values()), apart
 
 

@@ -422,13 +422,10 @@ ROLLOUT_PIECES = ("env_step", "policy_forward", "action_sampling")
 
 
 def shares(it: dict, roll: dict | None, upd: dict) -> tuple[dict, dict]:
-    """``(shares, apart)``. Each piece is timed as a program of its own (its own dispatch and
-    wait, no fusion with its neighbours), so it is no part of the fused rollout or update that
-    the runner times: a piece's share is of its pieces' sum (within [0, 1]), and ``apart`` holds
-    how each sum timed apart compares with the fused whole (above 1 where the lone programs lose
-    more than they save), as for the CNNs' gradient timed alone against the whole gradient and
-    their lone program's bytes against the whole's (a fused program need not read what the
-    lone one must). With no ``roll`` (``--update-only``), the update's pieces only."""
+    """``(shares, apart)``. A piece timed as a program of its own (own dispatch and wait, no fusion)
+    is no part of the fused whole the runner times, so its share is of its pieces' sum, and
+    ``apart`` sets each lone sum (and the CNNs' lone gradient) against its whole: above 1 where
+    lone programs lose more than they save. ``--update-only``: the update's pieces only."""
     n = upd["minibatches"]
     update = {"gae": upd["gae_s"], "minibatch_grads": n * upd["minibatch_grad_s"],
               "optimizer_steps": n * upd["optimizer_step_s"], "normalizer_update": upd["normalizer_update_s"]}
