@@ -154,6 +154,7 @@ def test_a_policy_from_a_mixed_run_acts_for_a_team_size_it_was_not_trained_on(mi
     from eval.rollout import policy_env
     import scenarios.train as train
     from algos.run import check_init_policy
+    from eval.rollout import policy_env  # what scenarios.play builds its team with
 
     policy = load_policy(os.path.join(mixed_run["out"], "policy"))
     assert policy.team_sizes == [2, 3]
