@@ -32,6 +32,8 @@ if "MUJOCO_GL" not in os.environ:
 
 import numpy as np  # noqa: E402
 
+from eval.cli import parse, wrote  # noqa: E402
+from eval.export.scene import ARMS_NOTE  # noqa: E402
 from eval.export.replay import add_rollout_arguments, body_labels, open_rollout, replay  # noqa: E402
 
 
@@ -182,12 +184,13 @@ def render_rollout(policy, env, steps: int, view: TeamRenderer, on_frame, stride
 class Mp4Writer:
     """H.264 mp4 through imageio-ffmpeg (its own ffmpeg binary): ``send(image)`` per frame."""
 
-    def __init__(self, path: str, width: int, height: int, fps: float):
+    def __init__(self, path: str, width: int, height: int, fps: float, comment: str = ARMS_NOTE):
         import imageio_ffmpeg
 
         # macro_block_size 2: any even size is kept as it is (yuv420p needs even sizes)
         self._frames = imageio_ffmpeg.write_frames(path, (width, height), fps=fps, codec="libx264",
-                                                   macro_block_size=2, quality=7)
+                                                   macro_block_size=2, quality=7,
+                                                   output_params=["-metadata", f"comment={comment}"])
         with warnings.catch_warnings():
             # JAX warns about any fork; ffmpeg is exec'd right after it, so JAX's threads don't matter
             warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
@@ -202,17 +205,16 @@ class Mp4Writer:
 
 def main(argv=None) -> str:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_rollout_arguments(p, seconds=10.0)
-    p.add_argument("--out", default="rollout.mp4", help="mp4 file to write")
+    add_rollout_arguments(p, seconds=10.0, out="rollout.mp4", out_help="mp4 file to write")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=float, default=25.0, help="video frame rate (rounded to divide the 50 Hz control)")
-    args = p.parse_args(argv)
+    args = parse(p, "eval.export.video", argv)
     if args.width < 2 or args.height < 2 or args.width % 2 or args.height % 2:
         raise SystemExit(f"eval.export.video: --width and --height must be even (H.264), got {args.width}x{args.height}")
     if args.fps <= 0:
         raise SystemExit(f"eval.export.video: --fps must be positive, got {args.fps}")
-    policy, env, steps = open_rollout(args, "eval.export.video")
+    policy, env, steps = open_rollout(args)
     stride = frame_stride(env, args.fps)
     try:
         view = TeamRenderer(env, args.width, args.height)
@@ -224,7 +226,8 @@ def main(argv=None) -> str:
     finally:
         writer.close()
         view.close()
-    print(f"wrote {args.out}: {frames} frames at {1.0 / (stride * env.dt):g} fps", file=sys.stderr)
+    print(ARMS_NOTE, file=sys.stderr)
+    wrote(f"{args.out} ({frames} frames at {1.0 / (stride * env.dt):g} fps)")
     return args.out
 
 
