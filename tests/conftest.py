@@ -88,7 +88,8 @@ def tiny_env(tiny_policy):
 # idles (pyproject's --no-loadscope-reorder keeps this order; xdist would order by test count).
 SLOW_FILES_FIRST = ("test_model.py", "test_terrain_collider.py", "test_multidevice.py", "test_set_policy.py",
                     "test_runner.py", "test_env.py", "test_mixed_training.py", "test_suite.py", "test_bench.py",
-                    "test_graph_capture.py", "test_shipped_policies.py", "test_train_real_env.py")
+                    "test_graph_capture.py", "test_shipped_policies.py", "test_train_real_env.py",
+                    "test_distributed.py")
 
 # The ``slow`` tier (``pytest -m "not slow"`` leaves it out; the full suite, which CI runs, has it):
 # file -> (why, its slow tests; None: every test of the file). Simulators cost a Warp build (minutes
@@ -120,6 +121,11 @@ SLOW = {
     "test_shipped_policies.py": ("rolls the shipped policies out on the simulator", (
         "test_a_shipped_policy_tracks_a_fixed_command_on_the_cpu", "test_the_set_policy_walks_at_a_team_size_it_never_saw")),
     "test_train_real_env.py": ("trains on the simulator twice (straight and resumed)", None),
+    "test_distributed.py": ("starts real training processes on localhost (jax.distributed over gloo)", (
+        "test_two_process_update_equals_one_process_update", "test_a_killed_process_ends_the_others_with_one_line",
+        "test_two_process_run_resumes_exactly_from_its_last_checkpoint", "test_resume_over_another_layout_is_one_line",
+        "test_killed_writes_leave_the_previous_files_loadable", "test_local_minibatches_skip_the_all_gather",
+        "test_the_training_cli_runs_on_two_processes_and_process_0_writes_the_run")),
     "test_hinge_solref.py": (_SIM, (
         "test_mujocos_values_leave_newtons_rows_bit_identical_and_the_default_is_2_dt",
         "test_a_setting_lands_in_exactly_the_hinge_rows_of_every_world_and_stays_there",

@@ -64,7 +64,6 @@ def last_line(text: str) -> str:
     return lines[-1] if lines else ""
 
 
-@pytest.mark.slow
 def test_two_process_update_equals_one_process_update(tmp_path):
     """Four devices over two processes (two forced host devices each) update as one device does
     on the same batch: gradients averaged, normalizer statistics summed over every process."""
@@ -98,7 +97,6 @@ def killed_run(tmp_path_factory):
     return out, (rc, stderr, seconds)
 
 
-@pytest.mark.slow
 def test_a_killed_process_ends_the_others_with_one_line(killed_run):
     _, (rc, stderr, seconds) = killed_run
     assert rc == PEER_LOST_EXIT, stderr[-3000:]
@@ -107,7 +105,6 @@ def test_a_killed_process_ends_the_others_with_one_line(killed_run):
     assert seconds < 60  # the workers' peer timeout is 5 s
 
 
-@pytest.mark.slow
 def test_two_process_run_resumes_exactly_from_its_last_checkpoint(killed_run, tmp_path):
     """After the kill, --resume on two processes continues from the last checkpoint: redoing the
     last iteration from the one before gives the same checkpoint, every process's carries included."""
@@ -132,7 +129,6 @@ def test_two_process_run_resumes_exactly_from_its_last_checkpoint(killed_run, tm
     assert ckpt.tree_equal(mine[0], theirs[0])
 
 
-@pytest.mark.slow
 def test_resume_over_another_layout_is_one_line(killed_run, tmp_path):
     from algos import runner
     from tests.toy_env import FAST_COMPILE, ToyCarryEnv, tiny_config
@@ -167,7 +163,6 @@ def test_worlds_that_do_not_split_over_the_processes_are_one_line(tmp_path):
         assert "Traceback" not in stderr
 
 
-@pytest.mark.slow
 def test_killed_writes_leave_the_previous_files_loadable(tmp_path):
     """A process rewriting a checkpoint, a policy and progress.json (the writers training uses),
     SIGKILLed at random points: each time the newest files load."""
@@ -226,7 +221,6 @@ print("RESULT" + json.dumps(out))
 """
 
 
-@pytest.mark.slow
 def test_local_minibatches_skip_the_all_gather():
     """``local_minibatches``: every device draws its minibatch share from its own samples, so the
     update has no all-gather of the batch, and takes a step of the same size on the same data."""
@@ -237,3 +231,27 @@ def test_local_minibatches_skip_the_all_gather():
     assert gathered["all_gathers"] > 0 and local["all_gathers"] == 0
     assert local["finite"] and 0.5 < local["change"] / gathered["change"] < 2.0
     assert abs(local["value_loss"] - gathered["value_loss"]) < 0.2 * abs(gathered["value_loss"])
+
+
+TINY = ["--ppo-set", "network.hidden_sizes=32,32", "--ppo-set", "network.latent_dim=8", "--ppo-set",
+        "network.conv_channels=4,4", "--ppo-set", "num_steps=6", "--ppo-set", "num_minibatches=2",
+        "--ppo-set", "update_epochs=2"]
+
+
+def test_the_training_cli_runs_on_two_processes_and_process_0_writes_the_run(tmp_path):
+    """``scenarios.train`` on the simulator over two processes of one host device each: W = 4
+    worlds, two per process; one run folder, written by process 0, whose policy loads."""
+    from algos.policy_file import load_policy
+
+    port = str(free_port())
+    procs = [start(["-m", "scenarios.train", "--robots", "2", "--envs", "4", "--iterations", "1", "--out",
+                    str(tmp_path), *TINY, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                    "--process-id", str(i)]) for i in range(2)]
+    (rc0, out0, err0), (rc1, out1, err1) = finish(procs, 500)
+    assert rc0 == 0 and rc1 == 0, (err0 + err1)[-4000:]
+    assert "wrote " in out0 and "wrote " not in out1  # the summary: process 0's alone
+    with open(tmp_path / "config.json") as f:
+        env = json.load(f)["env"]
+    assert (env["num_processes"], env["num_devices"], env["num_envs"]) == (2, 2, 4)
+    assert load_policy(str(tmp_path / "policy")).num_robots == 2
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["ckpt_000000001.msgpack"]
