@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from algos import losses, ppo
+from algos.rollout import make_rollout
 from algos.ppo_config import PPOConfig, make_networks_from_config
 from tests.toy_env import ToyCarryEnv, fast_jit, tiny_config
 
@@ -24,13 +25,15 @@ def toy_rollout(config, networks):
     env = ToyCarryEnv(num_envs=config.num_envs, num_robots=2, episode_length=5, arena=0.6)
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, networks, o))(jax.random.PRNGKey(1), obs)
-    ts, _, _, batch, _ = fast_jit(ppo.make_rollout(env, config, networks))(ts, env_state, obs)
+    ts, _, _, batch, _ = fast_jit(make_rollout(env, config, networks))(ts, env_state, obs)
     return ts, batch
 
 
 @pytest.fixture(scope="module")
 def setup():
-    configs = {d: tiny_config(num_envs=W, num_steps=T, matmul_dtype=d) for d in ("float32", "bfloat16")}
+    # float32 CNN activations and im2col convs: every matmul of the network is one matmul_dtype decides
+    configs = {d: tiny_config(num_envs=W, num_steps=T, matmul_dtype=d, cnn_dtype="float32", conv_impl="im2col")
+               for d in ("float32", "bfloat16")}
     nets = {d: make_networks_from_config(c, 16 * 2) for d, c in configs.items()}
     ts, batch = toy_rollout(configs["float32"], nets["float32"])
     return dict(configs=configs, nets=nets, ts=ts, batch=batch)

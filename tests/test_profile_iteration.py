@@ -198,8 +198,9 @@ def test_the_scan_cnns_share_of_the_gradient_is_their_forward_and_backward_pass(
 
     from algos.ppo_config import resolve_ppo_config as ppo_config
 
-    paper = {"conv_impl": "im2col", "critic_scan": "own", "cnn_dtype": "float32"}
-    config = ppo_config(64, "per_robot", paper)
+    from algos.networks import SAVED_BEFORE_FAST_DEFAULTS
+
+    config = ppo_config(64, "per_robot", SAVED_BEFORE_FAST_DEFAULTS)  # two float32 im2col CNNs
     B, N = 64, 4
     out = profile_iteration.scan_encoders_cost(config, jnp.ones((B, N, 24, 12)), jax.jit)
     conv1, conv2, dense = 24 * 12 * 16 * 9, 12 * 6 * 32 * 16 * 9, 12 * 6 * 32 * 64  # multiply-adds
@@ -209,7 +210,7 @@ def test_the_scan_cnns_share_of_the_gradient_is_their_forward_and_backward_pass(
     assert out["scan_encoders_sets"] == 2
     assert out["scan_encoders_grad_flops"] == pytest.approx(expected, rel=0.15)
     assert out["scan_encoders_grad_bytes"] > 2 * B * N * 4 * (24 * 12 * 16 + 12 * 6 * 32 * 9)  # the activations
-    banded = profile_iteration.scan_encoders_cost(ppo_config(64, "per_robot", paper | {"conv_impl": "banded"}),
+    banded = profile_iteration.scan_encoders_cost(ppo_config(64, "per_robot", {**SAVED_BEFORE_FAST_DEFAULTS, "conv_impl": "banded"}),
                                                   jnp.ones((B, N, 24, 12)), jax.jit)
     assert banded["scan_encoders_sets"] == 2 and banded["scan_encoders_grad_flops"] > out["scan_encoders_grad_flops"]
     set_config = ppo_config(64, "per_robot", {"policy_arch": "set"})

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from algos import ppo
+from algos.rollout import make_rollout
 from algos.ppo_config import make_networks_from_config
 from algos.policy_file import PolicyFileError, load_policy, save_policy
 from algos.set_networks import MASK_KEY, OBS_KEYS, ROBOT_INPUTS
@@ -106,7 +107,7 @@ def trained(request):
     nets = make_networks_from_config(config, env.action_dim)
     env_state, obs = fast_jit(env.reset)(jax.random.PRNGKey(0))
     ts = fast_jit(lambda k, o: ppo.init_train_state(k, config, nets, o))(jax.random.PRNGKey(1), obs)
-    ts, env_state, obs, batch, _ = fast_jit(ppo.make_rollout(env, config, nets))(ts, env_state, obs)
+    ts, env_state, obs, batch, _ = fast_jit(make_rollout(env, config, nets))(ts, env_state, obs)
     new_ts, metrics = fast_jit(ppo.make_update(config, nets))(ts, batch)
     return dict(config=config, env=env, nets=nets, ts=ts, new_ts=new_ts, batch=batch, metrics=metrics)
 
@@ -182,7 +183,9 @@ def test_a_set_actor_and_critic_in_one_pass_is_the_two_calls_and_keeps_the_paddi
     """``actor_and_critic`` of a set policy with a shared encoder: the two calls' outputs and
     gradient, also on teams padded with NaN scans (no NaN reaches a gradient). ``"actor"`` is the
     same code with the critic's latents under ``stop_gradient`` (``tests/test_networks.py``)."""
-    nets = make_networks_from_config(tiny_config(policy_arch="set", critic_scan="shared"), 32)
+    # float32: bf16 roundings of the two paths' sums differ
+    nets = make_networks_from_config(tiny_config(policy_arch="set", critic_scan="shared", matmul_dtype="float32",
+                                                 cnn_dtype="float32"), 32)
     params = fast_jit(nets.init)(jax.random.PRNGKey(0), team_obs(2))
     for obs in (team_obs(3, seed=7), _padded({2: team_obs(2, seed=8), 3: team_obs(3, seed=9)}, 4, np.nan)):
         def objective(heads):
