@@ -121,7 +121,9 @@ def test_init_from_actor_only_takes_the_actor_and_normalizer_and_keeps_the_fresh
 def test_init_from_with_another_critic_scan_keeps_the_actor_and_starts_the_critic_fresh(tmp_path):
     """A run that moves the critic onto the actor's scan latents continues the policy's actor
     (a policy trained with its own critic CNNs, as every committed one is) and says so."""
-    path, _, _ = _save(tmp_path)
+    own = tiny_config(num_envs=4, critic_scan="own")
+    env, _, ts, shapes = _train_state(config=own)
+    path = save_policy(str(tmp_path / "own"), ts, own, {"num_robots": 2, "action_dim": env.action_dim}, shapes)
     policy = load_policy(path)
     on_actor = tiny_config(num_envs=4, critic_scan="actor")
     _, _, fresh, _ = _train_state(seed=7, config=on_actor)
