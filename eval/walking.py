@@ -68,55 +68,16 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
              on_step=None) -> dict:
     """The walking metrics of ``policy`` on ``env`` (see the module docstring). ``on_step``, if
     given, sees every step as ``eval.rollout.rollout``'s hook does, after the metrics'."""
-    import jax
-    import jax.numpy as jnp
-
-    from newtoncarry.env import TERMINATIONS, along_command_sq_err, speed_and_along, walking_increments
     from eval.rollout import control_steps, rollout
 
-    W, steps = env.num_envs, control_steps(seconds, env.dt)
+    steps = control_steps(seconds, env.dt)
     if env.cfg.random_initial_time:
         raise ValueError("evaluate needs random_initial_time off, so that every episode starts at t = 0")
-
-    @jax.jit
-    def accumulate(sums, alive, info, terminated, truncated):
-        # the info's velocities and command are the step's, before any reset of the done worlds
-        inc = walking_increments(info["command"], info["payload_lin_vel"], info["payload_ang_vel"], env.dt)
-        live = alive.astype(jnp.float32)
-        failed = alive & (info["sim_failure"] > 0)
-        counted = live * (1.0 - failed)  # a diverged read-out is not a state of the team
-        along_sq = along_command_sq_err(info["command"], info["payload_lin_vel"])
-        speed, along = speed_and_along(info["command"], info["payload_lin_vel"])
-        per_step = jnp.stack([jnp.ones_like(speed), inc["xy_sq_err"], along_sq, speed,
-                              jnp.where(speed > 0, along, 0.0)], axis=1) * counted[:, None]
-        ends = (terminated & alive).astype(jnp.float32)  # a sim failure's end counts too, as in survival
-        per_step = jnp.concatenate([per_step, ends[:, None]], axis=1)  # [W, len(CLASS_SUMS)]
-        by_class = {"by_" + name: sums["by_" + name] + jnp.einsum("wk,ws->wks", classes, per_step)
-                    for name, classes in zip(("speed", "direction"), command_classes(info["command"]))}
-        sums = by_class | {k: sums[k] + inc[k] * counted for k in WALK_SUMS} | {
-            "steps": sums["steps"] + counted,
-            "xy_sq_err_along": sums["xy_sq_err_along"] + along_sq * counted,
-            "command_distance_m": sums["command_distance_m"] + jnp.linalg.norm(info["command"][:, :2], axis=1)
-            * env.dt * live,
-            "terminated": sums["terminated"] + (terminated & alive).astype(jnp.float32),
-            "sim_failures": sums["sim_failures"] + failed.astype(jnp.float32),
-            "left_terrain": sums["left_terrain"] + live * info[LEFT_TERRAIN],
-            SWINGS: sums[SWINGS] + counted * info[SWINGS],
-            SWING_PEAK_SUM: sums[SWING_PEAK_SUM] + counted * info[SWING_PEAK_SUM]} | {
-            ENDED_BY + name: sums[ENDED_BY + name] + (alive & (info[TERMINATION + name] > 0)).astype(jnp.float32)
-            for name in TERMINATIONS}
-        return sums, alive & ~(terminated | truncated)
-
-    counters = ("steps", "xy_sq_err_along", "command_distance_m", "terminated", "sim_failures", "left_terrain",
-                SWINGS, SWING_PEAK_SUM, *(ENDED_BY + n for n in TERMINATIONS))
-    sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, *counters)} | {
-        "by_speed": jnp.zeros((W, len(SPEED_EDGES) + 1, len(CLASS_SUMS))),
-        "by_direction": jnp.zeros((W, len(DIRECTIONS), len(CLASS_SUMS)))}
-    carry = {"sums": sums, "alive": jnp.ones(W, dtype=bool)}
+    tally = WalkingTally(env.num_envs, env.dt)
     bar = progress_bar(total=steps, desc="eval", unit="step", enabled=progress, leave=False)
 
     def count(t, info, terminated, truncated):
-        carry["sums"], carry["alive"] = accumulate(carry["sums"], carry["alive"], info, terminated, truncated)
+        tally.add(info, terminated, truncated)
         bar.update(1)
         if on_step is not None:
             on_step(t, info, terminated, truncated)
@@ -124,35 +85,103 @@ def evaluate(policy, env, seconds: float, command_at=None, seed: int = 0, progre
     started = time.perf_counter()
     rollout(policy, env, steps, command_at, seed, count)
     bar.close()
-    s = {k: np.asarray(v, dtype=np.float64) for k, v in jax.device_get(carry["sums"]).items()}
-    n = max(s["steps"].sum(), 1.0)
-    distance = s["command_distance_m"].sum()
-    return {
-        "worlds": W, "seconds": seconds, "robots": env.num_robots,
-        "xy_vel_rmse": float(np.sqrt(s["xy_sq_err"].sum() / n)),
-        "xy_vel_rmse_motionless": float(np.sqrt(s["xy_sq_motionless"].sum() / n)),
-        "xy_vel_rmse_along": float(np.sqrt(s["xy_sq_err_along"].sum() / n)),
-        "xy_vel_rmse_across": float(np.sqrt(max(s["xy_sq_err"].sum() - s["xy_sq_err_along"].sum(), 0.0) / n)),
-        "yaw_rate_rmse": float(np.sqrt(s["yaw_sq_err"].sum() / n)),
-        "yaw_rate_rmse_motionless": float(np.sqrt(s["yaw_sq_motionless"].sum() / n)),
-        "distance_ratio": float(s["progress_m"].sum() / distance) if distance > 0 else float("nan"),
-        "travelled_along_command_m": float(s["progress_m"].mean()),
-        "commanded_distance_m": float(s["command_distance_m"].mean()),
-        "survival": float(1.0 - s["terminated"].mean()),
-        "sim_failures": float(s["sim_failures"].mean()),
-        # share of the worlds each termination ended (several can end the same step)
-        "ended_by": {name: float(s[ENDED_BY + name].mean()) for name in TERMINATIONS},
-        "left_terrain": float(s["left_terrain"].mean()),
-        # mean peak clearance of the swings (at least metrics.MIN_SWING_S) of the episodes' steps
-        "swing_height_m": float(s[SWING_PEAK_SUM].sum() / s[SWINGS].sum()) if s[SWINGS].sum() > 0 else None,
-        "mean_episode_s": float(s["steps"].mean() * env.dt),
-        "by_command": {
-            "speed": [{"speed_m_s": [lo, hi], **class_metrics(c, n, env.dt)} for (lo, hi), c in
-                      zip(zip((0.0, *SPEED_EDGES), (*SPEED_EDGES, None)), s["by_speed"].sum(axis=0))],
-            "direction": [{"direction": d, **class_metrics(c, n, env.dt)} for d, c in
-                          zip(DIRECTIONS, s["by_direction"].sum(axis=0))]},
-        "wall_s": round(time.perf_counter() - started, 1),
-    }
+    return tally.result(seconds, env.num_robots) | {"wall_s": round(time.perf_counter() - started, 1)}
+
+
+class WalkingTally:
+    """The module docstring's sums over ``W`` worlds, fed one step at a time (``add``: the step's
+    ``info`` as ``env.step`` returns it, its ``terminated`` and ``truncated``; a world counts until
+    its episode first ends), and the metrics (``result``). ``evaluate`` feeds it the env's steps,
+    ``eval.sim2sim`` those of plain MuJoCo, so both report the same keys computed the same way."""
+
+    def __init__(self, num_worlds: int, dt: float):
+        import jax
+        import jax.numpy as jnp
+
+        from newtoncarry.env import TERMINATIONS
+
+        W = self.num_worlds = num_worlds
+        self.dt = dt
+        counters = ("steps", "xy_sq_err_along", "command_distance_m", "terminated", "sim_failures", "left_terrain",
+                    SWINGS, SWING_PEAK_SUM, *(ENDED_BY + n for n in TERMINATIONS))
+        self.sums = {k: jnp.zeros(W) for k in (*WALK_SUMS, *counters)} | {
+            "by_speed": jnp.zeros((W, len(SPEED_EDGES) + 1, len(CLASS_SUMS))),
+            "by_direction": jnp.zeros((W, len(DIRECTIONS), len(CLASS_SUMS)))}
+        self.alive = jnp.ones(W, dtype=bool)
+        self._accumulate = jax.jit(lambda sums, alive, info, terminated, truncated: _accumulate(
+            sums, alive, info, terminated, truncated, dt))
+
+    def add(self, info: dict, terminated, truncated) -> None:
+        self.sums, self.alive = self._accumulate(self.sums, self.alive, info, terminated, truncated)
+
+    def result(self, seconds: float, robots: int) -> dict:
+        import jax
+
+        from newtoncarry.env import TERMINATIONS
+
+        dt = self.dt
+        s = {k: np.asarray(v, dtype=np.float64) for k, v in jax.device_get(self.sums).items()}
+        n = max(s["steps"].sum(), 1.0)
+        distance = s["command_distance_m"].sum()
+        return {
+            "worlds": self.num_worlds, "seconds": seconds, "robots": robots,
+            "xy_vel_rmse": float(np.sqrt(s["xy_sq_err"].sum() / n)),
+            "xy_vel_rmse_motionless": float(np.sqrt(s["xy_sq_motionless"].sum() / n)),
+            "xy_vel_rmse_along": float(np.sqrt(s["xy_sq_err_along"].sum() / n)),
+            "xy_vel_rmse_across": float(np.sqrt(max(s["xy_sq_err"].sum() - s["xy_sq_err_along"].sum(), 0.0) / n)),
+            "yaw_rate_rmse": float(np.sqrt(s["yaw_sq_err"].sum() / n)),
+            "yaw_rate_rmse_motionless": float(np.sqrt(s["yaw_sq_motionless"].sum() / n)),
+            "distance_ratio": float(s["progress_m"].sum() / distance) if distance > 0 else float("nan"),
+            "travelled_along_command_m": float(s["progress_m"].mean()),
+            "commanded_distance_m": float(s["command_distance_m"].mean()),
+            "survival": float(1.0 - s["terminated"].mean()),
+            "sim_failures": float(s["sim_failures"].mean()),
+            # share of the worlds each termination ended (several can end the same step)
+            "ended_by": {name: float(s[ENDED_BY + name].mean()) for name in TERMINATIONS},
+            "left_terrain": float(s["left_terrain"].mean()),
+            # mean peak clearance of the swings (at least metrics.MIN_SWING_S) of the episodes' steps
+            "swing_height_m": float(s[SWING_PEAK_SUM].sum() / s[SWINGS].sum()) if s[SWINGS].sum() > 0 else None,
+            "mean_episode_s": float(s["steps"].mean() * dt),
+            "by_command": {
+                "speed": [{"speed_m_s": [lo, hi], **class_metrics(c, n, dt)} for (lo, hi), c in
+                          zip(zip((0.0, *SPEED_EDGES), (*SPEED_EDGES, None)), s["by_speed"].sum(axis=0))],
+                "direction": [{"direction": d, **class_metrics(c, n, dt)} for d, c in
+                              zip(DIRECTIONS, s["by_direction"].sum(axis=0))]},
+        }
+
+
+def _accumulate(sums, alive, info, terminated, truncated, dt: float):
+    """``WalkingTally.add``'s jitted body: this step's increments of every sum, for the worlds still alive."""
+    import jax.numpy as jnp
+
+    from newtoncarry.env import TERMINATIONS, along_command_sq_err, speed_and_along, walking_increments
+
+    # the info's velocities and command are the step's, before any reset of the done worlds
+    inc = walking_increments(info["command"], info["payload_lin_vel"], info["payload_ang_vel"], dt)
+    live = alive.astype(jnp.float32)
+    failed = alive & (info["sim_failure"] > 0)
+    counted = live * (1.0 - failed)  # a diverged read-out is not a state of the team
+    along_sq = along_command_sq_err(info["command"], info["payload_lin_vel"])
+    speed, along = speed_and_along(info["command"], info["payload_lin_vel"])
+    per_step = jnp.stack([jnp.ones_like(speed), inc["xy_sq_err"], along_sq, speed,
+                          jnp.where(speed > 0, along, 0.0)], axis=1) * counted[:, None]
+    ends = (terminated & alive).astype(jnp.float32)  # a sim failure's end counts too, as in survival
+    per_step = jnp.concatenate([per_step, ends[:, None]], axis=1)  # [W, len(CLASS_SUMS)]
+    by_class = {"by_" + name: sums["by_" + name] + jnp.einsum("wk,ws->wks", classes, per_step)
+                for name, classes in zip(("speed", "direction"), command_classes(info["command"]))}
+    sums = by_class | {k: sums[k] + inc[k] * counted for k in WALK_SUMS} | {
+        "steps": sums["steps"] + counted,
+        "xy_sq_err_along": sums["xy_sq_err_along"] + along_sq * counted,
+        "command_distance_m": sums["command_distance_m"] + jnp.linalg.norm(info["command"][:, :2], axis=1)
+        * dt * live,
+        "terminated": sums["terminated"] + (terminated & alive).astype(jnp.float32),
+        "sim_failures": sums["sim_failures"] + failed.astype(jnp.float32),
+        "left_terrain": sums["left_terrain"] + live * info[LEFT_TERRAIN],
+        SWINGS: sums[SWINGS] + counted * info[SWINGS],
+        SWING_PEAK_SUM: sums[SWING_PEAK_SUM] + counted * info[SWING_PEAK_SUM]} | {
+        ENDED_BY + name: sums[ENDED_BY + name] + (alive & (info[TERMINATION + name] > 0)).astype(jnp.float32)
+        for name in TERMINATIONS}
+    return sums, alive & ~(terminated | truncated)
 
 
 #: the per-class sums of ``by_command``, in the order of ``evaluate``'s stack

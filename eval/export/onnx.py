@@ -1,8 +1,8 @@
 """Export a policy's deterministic actor to ONNX: raw observations in, action mean out.
 
-    python -m eval.export.onnx --policy policies/n2_flat --out policy.onnx [--opset 17]
+    python -m eval.export.onnx --policy policies/n2_flat --out policy.onnx [--opset 17] [--robots N]
 
-The model takes the observations as the environment gives them, ``proprio`` ``[B, 6 + 58 N]``
+Every architecture exports. The paper's network (``per_robot``) takes the observations as the environment gives them, ``proprio`` ``[B, 6 + 58 N]``
 and ``height_scan`` ``[B, N, 24, 12]`` (float32, any batch size B), and returns ``action``
 ``[B, 16 N]``: the Gaussian mean, what ``Policy.actor(deterministic=True)`` returns (the
 environment clips it). The observation normalizer is part of the graph.
@@ -14,17 +14,57 @@ as one grouped ``Conv`` each (group r holds robot r's kernels; a shared encoder 
 per robot), the latent ``Dense`` as one batched ``MatMul`` over the robots, the ELU MLP and
 the mean head (``algos/networks.py``). A policy trained with bf16 matmuls or CNNs
 (``network.matmul_dtype`` / ``cnn_dtype``) exports as this float32 graph of its float32 parameters.
+
+The team-size-agnostic networks (``algos/set_networks.py``) are converted by jax2onnx from the
+JAX function itself (normalizer included), one file per team size (jax2onnx 0.17's ``jnp.tile``
+rule fails on a symbolic N): inputs ``payload`` ``[B, 6]``, ``robots`` ``[B, N, 58]``,
+``robot_anchor`` ``[B, N, 3]``, ``height_scan`` ``[B, N, 24, 12]``, every robot present (the
+mask is all true, as in a team of one size). The set policy exports for ``--robots N`` (2..6,
+default its first team size); the decentralized one as one robot's actor (N = 1: its own 58
+values, anchor and scan, and the 6 shared ones), which :class:`OnnxActor` runs for every robot
+of a team (the team wrapper). Each file records its policy's parameter digest, so that
+:class:`OnnxActor` refuses a file of another policy in one line.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import inspect
+import os
 import sys
 
 import numpy as np
 
 OUTPUT = "action"
+SET_INPUTS = ("payload", "robots", "robot_anchor", "height_scan")
+#: the decentralized actor's export: one robot (the team wrapper runs it for each)
+ONE_ROBOT = 1
+
+
+def policy_digest(policy) -> str:
+    """The first 16 hex digits of the SHA-256 of the policy's parameter file."""
+    from algos.policy_file import PARAMS_FILE
+
+    with open(os.path.join(policy.directory, PARAMS_FILE), "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()[:16]
+
+
+def export_robots(policy, num_robots: int | None = None) -> int:
+    """The team size an export of ``policy`` is for (``ValueError`` for one it cannot act for)."""
+    from newtoncarry.config import MAX_ROBOTS, MIN_ROBOTS
+
+    arch = policy.config.network.policy_arch
+    if arch == "decentralized":
+        return ONE_ROBOT
+    if arch == "per_robot":
+        if num_robots not in (None, policy.num_robots):
+            raise ValueError(f"{policy.directory} is a policy for N = {policy.num_robots} robots, not {num_robots}")
+        return policy.num_robots
+    n = policy.team_sizes[0] if num_robots is None else num_robots
+    if not MIN_ROBOTS <= n <= MAX_ROBOTS:
+        raise ValueError(f"a set policy acts for N = {MIN_ROBOTS}..{MAX_ROBOTS} robots, not {n}")
+    return n
 
 
 class _Graph:
@@ -94,16 +134,49 @@ def _robot_encoders(g: _Graph, scans: str, encoders: dict, num_robots: int) -> s
     return g.op("Reshape", x, g.const([0, N * latent], np.int64))
 
 
-def actor_model(policy, opset: int = 17):
+def actor_model(policy, opset: int = 17, num_robots: int | None = None):
     """The ONNX ``ModelProto`` of ``policy``'s deterministic actor (see the module docstring)."""
+    from onnx import helper
+
+    N = export_robots(policy, num_robots)
+    model = _per_robot_model(policy, opset) if policy.config.network.policy_arch == "per_robot" \
+        else _team_model(policy, N, opset)
+    helper.set_model_props(model, {"num_robots": str(N), "policy": policy.directory,
+                                   "policy_arch": policy.config.network.policy_arch,
+                                   "policy_digest": policy_digest(policy),
+                                   "output": "deterministic action mean (the env clips it)"})
+    return model
+
+
+def _team_model(policy, num_robots: int, opset: int):
+    """The set or decentralized actor at ``num_robots``, converted by jax2onnx."""
+    import jax2onnx
+    import onnx
+
+    from algos import ppo
+
+    act = ppo.make_policy(policy.config, policy.networks, True)
+
+    def actor(payload, robots, robot_anchor, height_scan):
+        obs = {"payload": payload, "robots": robots, "robot_anchor": robot_anchor, "height_scan": height_scan}
+        return act(policy.params, policy.normalizer, obs, None)
+
+    from newtoncarry.mdp.observations import observation_shapes
+
+    shapes = observation_shapes(num_robots)
+    model = jax2onnx.to_onnx(actor, [("B", *shapes[k]) for k in SET_INPUTS], opset=max(opset, 17),
+                             input_names=list(SET_INPUTS), output_names=[OUTPUT], model_name="newtoncarry_actor")
+    onnx.checker.check_model(model)
+    return model
+
+
+def _per_robot_model(policy, opset: int):
+    """The paper's network as the hand-built graph of the module docstring."""
     import jax
     import onnx
     from onnx import TensorProto, helper
 
     config, N = policy.config, policy.num_robots
-    if config.network.policy_arch != "per_robot":
-        raise ValueError(f"ONNX export is built for the per_robot network; this policy is "
-                         f"{config.network.policy_arch!r}")
     shapes = policy.meta["env"]["obs_shapes"]
     actor = jax.tree.map(np.asarray, jax.device_get(policy.params["actor"]))
     g = _Graph()
@@ -123,17 +196,61 @@ def actor_model(policy, opset: int = 17):
     opsets = [helper.make_opsetid("", opset)]
     model = helper.make_model(graph, opset_imports=opsets, producer_name="newtoncarry",
                               ir_version=helper.find_min_ir_version_for(opsets))
-    helper.set_model_props(model, {"num_robots": str(N), "policy": policy.directory,
-                                   "output": "deterministic action mean (the env clips it)"})
     onnx.checker.check_model(model, full_check=True)
     return model
+
+
+class OnnxActor:
+    """An exported actor in onnxruntime for a team of ``num_robots``: ``actor(obs) -> [B, 16 N]``
+    from the environment's observations (numpy). A decentralized policy's one-robot file runs
+    once per robot, on that robot's inputs and the shared ones (the team wrapper). A file that is
+    not ONNX, is another policy's or for another team size is a ``ValueError`` of one line."""
+
+    def __init__(self, path: str, policy, num_robots: int):
+        import onnx
+        import onnxruntime as ort
+
+        try:
+            model = onnx.load(path)
+        except Exception as e:  # a missing or corrupt file means the same to a user
+            raise ValueError(f"{path} is not a readable ONNX file ({type(e).__name__})") from None
+        props = {p.key: p.value for p in model.metadata_props}
+        if props.get("policy_digest") != policy_digest(policy):
+            raise ValueError(f"{path} was not exported from {policy.directory} (its parameters differ); "
+                             f"export it with python -m eval.export.onnx --policy {policy.directory}")
+        self.one_robot = props.get("policy_arch") == "decentralized"
+        n = int(props.get("num_robots", -1))
+        if not self.one_robot and n != num_robots:
+            raise ValueError(f"{path} is the actor for N = {n} robots; this team has {num_robots}")
+        self.num_robots = num_robots
+        self.session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+        self.inputs = [i.name for i in self.session.get_inputs()]
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        feed = {k: np.asarray(obs[k], np.float32) for k in self.inputs}
+        if not self.one_robot:
+            return self.session.run([OUTPUT], feed)[0]
+        B, N = feed["robots"].shape[:2]
+        per_robot = {k: v.reshape(B * N, 1, *v.shape[2:]) for k, v in feed.items() if k != "payload"}
+        action = self.session.run([OUTPUT], per_robot | {"payload": np.repeat(feed["payload"], N, axis=0)})[0]
+        return action.reshape(B, N * action.shape[-1])
+
+
+def max_abs_diff(policy, actor: OnnxActor, obs: dict) -> float:
+    """Largest difference between the ONNX actor's and JAX's actions on ``obs`` (batched numpy)."""
+    import jax
+
+    jax_action = np.asarray(jax.device_get(policy.actor(deterministic=True)(obs)))
+    return float(np.max(np.abs(actor(obs) - jax_action)))
 
 
 def main(argv=None) -> str:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--policy", required=True, help="policy folder (policies/<name>, or a run's policy/)")
     p.add_argument("--out", default="policy.onnx", help="ONNX file to write")
-    p.add_argument("--opset", type=int, default=17, help="ONNX opset (13 or newer)")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset (13 or newer; 17 or newer for set policies)")
+    p.add_argument("--robots", type=int, default=None,
+                   help="team size of a set policy's file (default: its first training size)")
     args = p.parse_args(argv)
 
     import onnx
@@ -143,7 +260,7 @@ def main(argv=None) -> str:
     if args.opset < 13:
         raise SystemExit(f"eval.export.onnx: --opset must be 13 or newer, got {args.opset}")
     try:
-        model = actor_model(load_policy(args.policy), args.opset)
+        model = actor_model(load_policy(args.policy), args.opset, args.robots)
     except (PolicyFileError, ValueError) as e:
         raise SystemExit(f"eval.export.onnx: {e}") from None
     onnx.save(model, args.out)

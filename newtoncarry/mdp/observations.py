@@ -15,6 +15,10 @@ and the networks (which size their inputs from it). Every term is a small pure f
   +-``height_scan_clip`` [m], x ``height_scan_scale`` (legged_gym's measured heights);
 - ``robot_anchor`` ``[W, N, 3]``: each robot's hinge anchor in the payload frame [m] (constant),
   for the team-size-agnostic policies.
+
+The terms are written against an array module ``ObsInputs.xp`` (``jax.numpy`` in the env,
+``numpy`` in ``eval.sim2sim``, which fills the same read-out from plain MuJoCo), so both
+simulators observe through this one spec.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from typing import Callable, NamedTuple
 import jax.numpy as jnp
 
 from newtoncarry.config import EnvConfig
-from newtoncarry.frames import GRAVITY, quat_rotate_inverse
+from newtoncarry.frames import GRAVITY_XYZ, quat_rotate_inverse
 from newtoncarry.sim.heightscan import SCAN_X, SCAN_Y
 from newtoncarry.joints import NUM_JOINTS
 
@@ -38,33 +42,39 @@ class ObsInputs(NamedTuple):
     default_q: jnp.ndarray  # [16] default joint positions
     anchors: jnp.ndarray  # [N, 3] each robot's hinge anchor in the payload frame [m]
     cfg: EnvConfig
+    xp: object = jnp  # the array module the terms compute with (numpy has the same API)
 
 
 def command(o: ObsInputs):
     c = o.cfg
-    return o.command * jnp.array([c.lin_vel_scale, c.lin_vel_scale, c.ang_vel_scale])
+    return o.command * o.xp.asarray([c.lin_vel_scale, c.lin_vel_scale, c.ang_vel_scale], dtype=o.xp.float32)
+
+
+def _gravity(o: ObsInputs, q):
+    g = o.xp.asarray(GRAVITY_XYZ, dtype=q.dtype)
+    return quat_rotate_inverse(q, o.xp.broadcast_to(g, q.shape[:-1] + (3,)), o.xp)
 
 
 def payload_gravity(o: ObsInputs):
-    q = o.readout["payload_pose"][:, 3:]
-    return quat_rotate_inverse(q, jnp.broadcast_to(GRAVITY, q.shape[:-1] + (3,)))
+    return _gravity(o, o.readout["payload_pose"][:, 3:])
 
 
 def base_gravity(o: ObsInputs):
-    q = o.readout["base_pose"][..., 3:]
-    return quat_rotate_inverse(q, jnp.broadcast_to(GRAVITY, q.shape[:-1] + (3,)))
+    return _gravity(o, o.readout["base_pose"][..., 3:])
 
 
 def base_lin_vel(o: ObsInputs):
-    return quat_rotate_inverse(o.readout["base_pose"][..., 3:], o.readout["base_vel"][..., :3]) * o.cfg.lin_vel_scale
+    return quat_rotate_inverse(o.readout["base_pose"][..., 3:], o.readout["base_vel"][..., :3], o.xp) \
+        * o.cfg.lin_vel_scale
 
 
 def base_ang_vel(o: ObsInputs):
-    return quat_rotate_inverse(o.readout["base_pose"][..., 3:], o.readout["base_vel"][..., 3:]) * o.cfg.ang_vel_scale
+    return quat_rotate_inverse(o.readout["base_pose"][..., 3:], o.readout["base_vel"][..., 3:], o.xp) \
+        * o.cfg.ang_vel_scale
 
 
 def base_height(o: ObsInputs):
-    return height_above_terrain(o.readout["height_scan"])[..., None]
+    return height_above_terrain(o.readout["height_scan"], o.xp)[..., None]
 
 
 def joint_pos(o: ObsInputs):
@@ -103,27 +113,28 @@ def observation_shapes(num_robots: int) -> dict[str, tuple[int, ...]]:
             "payload": (PAYLOAD_OBS,), "robots": (num_robots, ROBOT_OBS), "robot_anchor": (num_robots, 3)}
 
 
-def height_above_terrain(scan):
+def height_above_terrain(scan, xp=jnp):
     """Base height above the terrain [m] from a raw scan (terrain - base): its four central
     points sit around the base origin."""
-    return -jnp.mean(scan[..., SCAN_X // 2 - 1:SCAN_X // 2 + 1, SCAN_Y // 2 - 1:SCAN_Y // 2 + 1], axis=(-2, -1))
+    return -xp.mean(scan[..., SCAN_X // 2 - 1:SCAN_X // 2 + 1, SCAN_Y // 2 - 1:SCAN_Y // 2 + 1], axis=(-2, -1))
 
 
 def height_scan(o: ObsInputs):
     c = o.cfg
-    return jnp.clip(o.readout["height_scan"] + c.height_scan_offset, -c.height_scan_clip, c.height_scan_clip) \
+    return o.xp.clip(o.readout["height_scan"] + c.height_scan_offset, -c.height_scan_clip, c.height_scan_clip) \
         * c.height_scan_scale
 
 
 def observe(o: ObsInputs) -> dict:
     """Every observation (module docstring) from ``o``."""
-    payload = jnp.concatenate([f(o) for _, _, f in PAYLOAD_TERMS], axis=-1)
-    robots = jnp.concatenate([f(o) for _, _, f in ROBOT_TERMS], axis=-1)
+    xp = o.xp
+    payload = xp.concatenate([f(o) for _, _, f in PAYLOAD_TERMS], axis=-1)
+    robots = xp.concatenate([f(o) for _, _, f in ROBOT_TERMS], axis=-1)
     W, N = robots.shape[:2]
     return {
-        "proprio": jnp.concatenate([payload, robots.reshape(W, N * ROBOT_OBS)], axis=1),
+        "proprio": xp.concatenate([payload, robots.reshape(W, N * ROBOT_OBS)], axis=1),
         "height_scan": height_scan(o),
         "payload": payload,
         "robots": robots,
-        "robot_anchor": jnp.broadcast_to(o.anchors, (W, N, 3)),  # where each robot holds the payload
+        "robot_anchor": xp.broadcast_to(o.anchors, (W, N, 3)),  # where each robot holds the payload
     }

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 import tempfile
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -40,8 +41,25 @@ def reference_qpos(model, compiled) -> np.ndarray:
     return qpos
 
 
-def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConfig | None = None,
-                     sim: SimConfig | None = None, device=None) -> str:
+@dataclass(frozen=True)
+class TeamSpec:
+    """The exported team (``spec``, with the ``stand`` keyframe) and what a plain-MuJoCo loop
+    needs to read it like the simulator (``sim2sim``): per MuJoCo geom its ``robot.CAT_*``
+    category, robot and foot index (as ``builder`` classifies contacts), the hinge anchors in the
+    payload frame, the arm tip in the forearm frame and the default joint positions."""
+
+    spec: object  # mujoco.MjSpec
+    geom_category: np.ndarray  # [ngeom]
+    geom_robot: np.ndarray  # [ngeom], -1 for the payload and the ground
+    geom_foot: np.ndarray  # [ngeom], foot index 0..3, -1 otherwise
+    anchors: np.ndarray  # [N, 3]
+    tip_local: tuple[float, float, float]
+    default_q: np.ndarray  # [16]
+
+
+def team_spec(robot: RobotConfig | None = None, team: TeamConfig | None = None, sim: SimConfig | None = None,
+              device=None) -> TeamSpec:
+    """The team as an ``MjSpec`` (see the module docstring) with its geoms' categories."""
     import mujoco
     import warp as wp
 
@@ -49,6 +67,7 @@ def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConf
 
     import newtoncarry.sim.warp_setup as warp_setup
     from newtoncarry.sim.builder import hinge_eq_rows
+    from newtoncarry.sim.robot import CAT_TERRAIN, default_joint_positions
     from newtoncarry.sim.team import build_team
 
     warp_setup.init()
@@ -70,6 +89,12 @@ def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConf
             spec.equalities[i].solref, spec.equalities[i].solimp = sim.hinge_solref, sim.hinge_solimp
         # The keyframe is Newton's reference state (stance legs, holding arms), not qpos0 (all zero).
         qpos = reference_qpos(model, spec.compile())
+        geom_shape = np.asarray(solver.mjc_geom_to_newton_shape.numpy()).reshape(-1, len(spec.geoms))[0]
+    known = (geom_shape >= 0) & (geom_shape < len(handles.shape_category))
+    shape = np.where(known, geom_shape, 0)
+    category = np.where(known, handles.shape_category[shape], CAT_TERRAIN).astype(np.int32)
+    geom_robot = np.where(known, handles.shape_robot[shape], -1).astype(np.int32)
+    geom_foot = np.where(known, handles.shape_foot[shape], -1).astype(np.int32)
     spec.modelname = f"newtoncarry_team_{team.num_robots}"
     spec.option.timestep = sim.dt
     if not sim.warmstart:
@@ -82,10 +107,16 @@ def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConf
     key.name = "stand"
     key.qpos = qpos.tolist()
     key.ctrl = ctrl.tolist()
-    xml = spec.to_xml()
+    wp.synchronize()
+    return TeamSpec(spec, category, geom_robot, geom_foot, np.asarray(handles.anchors, np.float64),
+                    tuple(handles.robots[0].tip_local), np.asarray(default_joint_positions(robot), np.float64))
+
+
+def export_team_mjcf(path: str, robot: RobotConfig | None = None, team: TeamConfig | None = None,
+                     sim: SimConfig | None = None, device=None) -> str:
+    xml = team_spec(robot, team, sim, device).spec.to_xml()
     with open(path, "w") as f:
         f.write(xml)
-    wp.synchronize()
     return path
 
 
