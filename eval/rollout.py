@@ -6,23 +6,31 @@ from __future__ import annotations
 from typing import Callable, Optional, Sequence
 
 
-def policy_env(policy, envs: int, device: Optional[str] = None, overrides: Optional[dict] = None,
-               **scenario_changes):
-    """The policy's training environment with ``envs`` worlds (``overrides``: dotted EnvConfig
-    paths, applied after the policy's own)."""
+def policy_config(policy, envs: int, device: Optional[str] = None, overrides: Optional[dict] = None,
+                  **scenario_changes):
+    """The ``EnvConfig`` of the policy's training environment with ``envs`` worlds (``overrides``:
+    dotted EnvConfig paths, applied after the policy's own); a policy for another team size is
+    a ``PolicyFileError``."""
     import numpy as np
 
-    from newtoncarry.env import TeamCarryEnv
     from newtoncarry.mdp.observations import observation_shapes
     from newtoncarry.scenario import scenario
 
     kwargs = policy.scenario | scenario_changes | {"envs": envs, "device": device}
     kwargs["overrides"] = dict(kwargs.get("overrides") or {}) | dict(overrides or {})
     cfg = scenario(**kwargs)
-    # a policy for another team size is refused before the simulator is built
     shapes = observation_shapes(cfg.model.team.num_robots)
     policy.check_observations({k: np.zeros((1, *shape)) for k, shape in shapes.items()})
-    return TeamCarryEnv(cfg)
+    return cfg
+
+
+def policy_env(policy, envs: int, device: Optional[str] = None, overrides: Optional[dict] = None,
+               **scenario_changes):
+    """The policy's training environment with ``envs`` worlds (``policy_config``; a policy for
+    another team size is refused before the simulator is built)."""
+    from newtoncarry.env import TeamCarryEnv
+
+    return TeamCarryEnv(policy_config(policy, envs, device, overrides, **scenario_changes))
 
 
 def control_steps(seconds: float, dt: float) -> int:
