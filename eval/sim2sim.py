@@ -94,11 +94,8 @@ def run(policy, cfg, actor, seconds: float, worlds: int, command_at=None, seed: 
     """The walking metrics of ``actor`` (``eval.export.onnx.OnnxActor``) driving ``worlds`` plain-MuJoCo
     copies of ``cfg``'s team for ``seconds``, and the kept observations (``"_checked_obs"``).
     ``on_step(t, team)`` sees every control step; ``team``: a ``MujocoTeam`` to reuse."""
-    import newtoncarry.env as env_terms
-    import newtoncarry.mdp.metrics as metrics
     from eval.rollout import control_steps
     from eval.walking import WalkingTally
-    from newtoncarry.frames import quat_rotate_inverse
     from newtoncarry.mdp import observations
     from newtoncarry.sim.mujoco_cpu import MujocoTeam
 
@@ -112,10 +109,11 @@ def run(policy, cfg, actor, seconds: float, worlds: int, command_at=None, seed: 
     push = ep.pushes()
     actions = np.zeros((K, N, 16), np.float32)
     ro = team.readout()
-    air, peak, last = np.zeros((K, N, 4)), np.zeros((K, N, 4)), np.zeros((K, N, 4), bool)
+    air, peak, last = np.zeros((K, N, 4), np.float32), np.zeros((K, N, 4), np.float32), np.zeros((K, N, 4), bool)
     alive = np.ones(K, bool)
     kept, worst_hinge = [], 0.0
     default_q = team.default_q.astype(np.float32)
+    terms = step_terms(cfg, ep)
     bar = progress_bar(total=steps, desc="sim2sim", unit="step", enabled=progress, leave=False)
     started = time.perf_counter()
     for t in range(steps):
@@ -129,25 +127,8 @@ def run(policy, cfg, actor, seconds: float, worlds: int, command_at=None, seed: 
         targets = default_q + ep.action_scales * actions
         for w in np.flatnonzero(alive):
             team.step(w, targets[w], push[w] if t == ep.push_step else None)
-        ro, finite = env_terms.guard_non_finite(team.readout())
-        ro, finite = {k: np.asarray(v) for k, v in ro.items()}, np.asarray(finite)
-        ended = {name: np.asarray(f(ro, finite, cfg)) for name, f in env_terms.TERMINATIONS.items()}
-        terminated = np.any(np.stack(list(ended.values())), axis=0)
-        off_grid = np.asarray(env_terms.left_terrain(ro, ep.bounds))
-        truncated = ((t + 1 >= ep.max_steps) | off_grid) & ~terminated
-        contact, first, air = (np.asarray(x) for x in env_terms.feet_air_time(
-            air, last, ro["foot_force"], cfg.contact_threshold, dt))
-        landed, landed_peak, peak = (np.asarray(x) for x in env_terms.swing_peaks(
-            peak, ro["foot_clearance"], first, air, contact | last))
-        air, last = air * ~(contact | last), contact
-        qp = ro["payload_pose"][:, 3:]
-        info = {"command": command, "sim_failure": np.asarray(env_terms.sim_failure(ended), np.float32),
-                "payload_lin_vel": quat_rotate_inverse(qp, ro["payload_vel"][:, :3], np),
-                "payload_ang_vel": quat_rotate_inverse(qp, ro["payload_vel"][:, 3:], np),
-                metrics.LEFT_TERRAIN: (off_grid & ~terminated).astype(np.float32),
-                metrics.SWINGS: landed.sum(axis=(1, 2)).astype(np.float32),
-                metrics.SWING_PEAK_SUM: landed_peak.sum(axis=(1, 2)).astype(np.float32)} | {
-            metrics.TERMINATION + k: v.astype(np.float32) for k, v in ended.items()}
+        ro, terminated, truncated, air, peak, last, info = (
+            _numpy(x) for x in terms(team.readout(), t, command, air, peak, last))
         tally.add(info, terminated, truncated)
         worst_hinge = max(worst_hinge, float(np.max(np.where(alive[:, None], ro["hinge_error"], 0.0))))
         alive &= ~(terminated | truncated)
@@ -163,6 +144,48 @@ def run(policy, cfg, actor, seconds: float, worlds: int, command_at=None, seed: 
                                          "wall_s": round(time.perf_counter() - started, 1)}
     result["_checked_obs"] = {k: np.concatenate([o[k] for o in kept]) for k in kept[0]}
     return result
+
+
+def step_terms(cfg, ep: Episodes):
+    """The env's stages after the physics, jitted once, on a MuJoCo read-out: ``(ro, terminated,
+    truncated, air_time, swing_peak, last_contact, info)`` with ``info`` as ``eval.walking``
+    reads it (the non-finite guard, ``env.TERMINATIONS``, the time limit and the terrain's edge,
+    feet air time and swing peaks)."""
+    import jax
+    import jax.numpy as jnp
+
+    import newtoncarry.env as env_terms
+    import newtoncarry.mdp.metrics as metrics
+    from newtoncarry.frames import quat_rotate_inverse
+
+    bounds = None if ep.bounds is None else jnp.asarray(ep.bounds)
+
+    def terms(ro, t, command, air, peak, last):
+        ro, finite = env_terms.guard_non_finite(ro)
+        ended = {name: f(ro, finite, cfg) for name, f in env_terms.TERMINATIONS.items()}
+        terminated = jnp.any(jnp.stack(list(ended.values())), axis=0)
+        off_grid = env_terms.left_terrain(ro, bounds)
+        truncated = ((t + 1 >= ep.max_steps) | off_grid) & ~terminated
+        contact, first, air = env_terms.feet_air_time(air, last, ro["foot_force"], cfg.contact_threshold, ep.dt)
+        landed, landed_peak, peak = env_terms.swing_peaks(peak, ro["foot_clearance"], first, air, contact | last)
+        air = air * ~(contact | last)
+        qp = ro["payload_pose"][:, 3:]
+        info = {"command": command, "sim_failure": env_terms.sim_failure(ended).astype(jnp.float32),
+                "payload_lin_vel": quat_rotate_inverse(qp, ro["payload_vel"][:, :3]),
+                "payload_ang_vel": quat_rotate_inverse(qp, ro["payload_vel"][:, 3:]),
+                metrics.LEFT_TERRAIN: (off_grid & ~terminated).astype(jnp.float32),
+                metrics.SWINGS: jnp.sum(landed, axis=(1, 2)).astype(jnp.float32),
+                metrics.SWING_PEAK_SUM: jnp.sum(landed_peak, axis=(1, 2))} | {
+            metrics.TERMINATION + k: v.astype(jnp.float32) for k, v in ended.items()}
+        return ro, terminated, truncated, air, peak, contact, info
+
+    return jax.jit(terms)
+
+
+def _numpy(tree):
+    import jax
+
+    return jax.tree.map(np.asarray, jax.device_get(tree))
 
 
 def _renderer(team, path: str, fps: float = 25.0):
