@@ -78,7 +78,10 @@ class MujocoTeam:
         self.default_q = exported.default_q
         self.anchors = exported.anchors
         self.tip_local = np.asarray(exported.tip_local)
-        self._category, self._robot, self._foot = exported.geom_category, exported.geom_robot, exported.geom_foot
+        extra = self.model.ngeom - len(exported.geom_category)  # the heightfield, added after the team's
+        self._category = np.concatenate([exported.geom_category, np.full(extra, CAT_TERRAIN, np.int32)])
+        self._robot = np.concatenate([exported.geom_robot, np.full(extra, -1, np.int32)])
+        self._foot = np.concatenate([exported.geom_foot, np.full(extra, -1, np.int32)])
         M = self.model
         body = lambda name: mujoco.mj_name2id(M, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
         joint = lambda name: mujoco.mj_name2id(M, mujoco.mjtObj.mjOBJ_JOINT, name)  # noqa: E731
