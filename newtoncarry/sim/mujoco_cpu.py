@@ -55,7 +55,9 @@ def add_terrain(spec, grid, friction: float) -> None:
                                    pos=[grid.origin[0] + ex / 2, grid.origin[1] + ey / 2, lo])
     geom.contype, geom.conaffinity, geom.gap = plane.contype, plane.conaffinity, plane.gap
     geom.friction, geom.condim = plane.friction, plane.condim
-    plane.contype = plane.conaffinity = 0  # the plane stays (it names the floor) but collides with nothing
+    # the plane stays (removing it would renumber the team's geoms) under the field, colliding with nothing
+    plane.contype = plane.conaffinity = 0
+    plane.pos = [0.0, 0.0, lo - HFIELD_BASE - 1.0]
 
 
 class MujocoTeam:
