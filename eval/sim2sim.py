@@ -261,6 +261,8 @@ def main(argv=None) -> dict:
         p.error(f"--worlds must be at least 1, got {args.worlds}")
     if args.then is not None and args.command is None:
         p.error("--then needs --command")
+    if args.video:
+        import eval.export.video  # noqa: F401  (picks MuJoCo's headless GL backend before MuJoCo loads)
 
     import mujoco
 
