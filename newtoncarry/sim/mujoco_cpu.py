@@ -71,6 +71,9 @@ class MujocoTeam:
         m = cfg.model
         exported = team_spec(m.robot, m.team, m.sim, device="cpu")
         self.grid = build_terrain(m.terrain)
+        names = [g.name for g in exported.spec.geoms]
+        if len(set(names)) != len(names) or not all(names):
+            raise ValueError("the exported team's geoms need unique names")
         add_terrain(exported.spec, self.grid, cfg.randomization.friction_range[0])
         self.model = exported.spec.compile()
         self.cfg, self.num_worlds = cfg, worlds
@@ -80,10 +83,11 @@ class MujocoTeam:
         self.default_q = exported.default_q
         self.anchors = exported.anchors
         self.tip_local = np.asarray(exported.tip_local)
-        extra = self.model.ngeom - len(exported.geom_category)  # the heightfield, added after the team's
-        self._category = np.concatenate([exported.geom_category, np.full(extra, CAT_TERRAIN, np.int32)])
-        self._robot = np.concatenate([exported.geom_robot, np.full(extra, -1, np.int32)])
-        self._foot = np.concatenate([exported.geom_foot, np.full(extra, -1, np.int32)])
+        # by name: the heightfield is a world geom, so it comes before the team's in the compiled model
+        labels = dict(zip(names, zip(exported.geom_category, exported.geom_robot, exported.geom_foot)))
+        rows = np.array([labels.get(self.model.geom(g).name, (CAT_TERRAIN, -1, -1)) for g in range(self.model.ngeom)],
+                        np.int32)
+        self._category, self._robot, self._foot = rows[:, 0], rows[:, 1], rows[:, 2]
         M = self.model
         body = lambda name: mujoco.mj_name2id(M, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
         joint = lambda name: mujoco.mj_name2id(M, mujoco.mjtObj.mjOBJ_JOINT, name)  # noqa: E731
