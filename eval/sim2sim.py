@@ -5,7 +5,8 @@
         [--onnx F] [--json F] [--video out.mp4] [--viewer]
 
 The team is the one ``SolverMuJoCo`` compiles (``newtoncarry.sim.export_mjcf``), on the
-terrain of the policy's config as a MuJoCo heightfield, in K = ``--worlds`` independent copies of
+terrain of the policy's config (its cells as boxes within reach of the spawn tiles, or
+``--terrain-geoms hfield``: one heightfield), in K = ``--worlds`` independent copies of
 MuJoCo's C engine (``newtoncarry.sim.mujoco_cpu``). Everything else is the environment's: the
 observations are ``newtoncarry.mdp.observations`` computed with numpy from ``MjData``; control
 rate, PD targets (default pose + scale x clipped action), action scales, command sampling and
@@ -52,6 +53,9 @@ class Episodes:
                                         + [cfg.arm_action_scale] * (NUM_JOINTS - NUM_LEG_JOINTS))
         grid = team.grid
         self.bounds = None if grid.is_flat else np.asarray(terrain_bounds(grid, cfg.terrain_edge_margin))
+        if self.bounds is not None and team.region is not None:  # the exported part of the terrain
+            inner = team.region + np.array([[1.0], [-1.0]]) * cfg.terrain_edge_margin
+            self.bounds = np.stack([np.maximum(self.bounds[0], inner[0]), np.minimum(self.bounds[1], inner[1])])
         self.columns = world_columns(K, grid.tile_centers.shape[1], cfg.model.terrain.column_weights)
 
     def commands(self) -> np.ndarray:
@@ -99,7 +103,7 @@ def run(policy, cfg, actor, seconds: float, worlds: int, command_at=None, seed: 
     from newtoncarry.mdp import observations
     from newtoncarry.sim.mujoco_cpu import MujocoTeam
 
-    team = team if team is not None else MujocoTeam(cfg, worlds)
+    team = team if team is not None else MujocoTeam(cfg, worlds, reach=reach(cfg, seconds))
     K, N = team.num_worlds, team.num_robots
     ep = Episodes(cfg, team, np.random.default_rng(seed))
     ep.reset_all()
@@ -144,6 +148,13 @@ def run(policy, cfg, actor, seconds: float, worlds: int, command_at=None, seed: 
                                          "wall_s": round(time.perf_counter() - started, 1)}
     result["_checked_obs"] = {k: np.concatenate([o[k] for o in kept]) for k in kept[0]}
     return result
+
+
+def reach(cfg, seconds: float, commands=None) -> float:
+    """[m] How far from its tile centre a team can get in ``seconds``: at the fastest of ``commands``
+    (default the command ranges' corner), plus a team's span and the spawn jitter."""
+    speeds = [np.hypot(*c[:2]) for c in commands] if commands else [np.hypot(*cfg.commands.maxima[:2])]
+    return seconds * float(max(speeds)) + 3.0 + cfg.randomization.spawn_jitter
 
 
 def step_terms(cfg, ep: Episodes):
@@ -252,6 +263,8 @@ def main(argv=None) -> dict:
     p.add_argument("--then-at", type=float, default=20.0, help="[s] when --then replaces --command")
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--terrain-geoms", choices=("boxes", "hfield"), default="boxes",
+                   help="terrain as the cells' boxes (the simulator's cells collider) or one heightfield")
     p.add_argument("--onnx", default=None, help="the policy's exported actor (default: export it now)")
     p.add_argument("--json", default=None)
     p.add_argument("--video", default=None, help="mp4 of world 0 (MuJoCo's renderer, headless)")
@@ -280,7 +293,8 @@ def main(argv=None) -> dict:
         N = cfg.model.team.num_robots
         with tempfile.TemporaryDirectory() as tmp:
             actor, onnx_path = actor_for(policy, N, args.onnx, tmp)
-            team = MujocoTeam(cfg, args.worlds)
+            fixed = None if args.command is None else [args.command, args.then or args.command]
+            team = MujocoTeam(cfg, args.worlds, args.terrain_geoms, reach(cfg, args.seconds, fixed))
             if args.video:
                 hook, close = _renderer(team, args.video)
                 hooks.append(hook)

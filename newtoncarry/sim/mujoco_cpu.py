@@ -2,8 +2,9 @@
 
 :class:`MujocoTeam` builds one model from ``export_mjcf.team_spec`` (the MJCF that
 ``SolverMuJoCo`` itself compiles) plus the terrain of the config: the ground plane on flat
-ground, else one MuJoCo heightfield of the terrain's own samples (``terrain.build_terrain``,
-the array the simulator's height scan reads). Each world is its own ``MjModel`` copy and
+ground, else the terrain's cells as boxes (as the simulator's ``"cells"`` collider) or one
+heightfield of its samples (:func:`add_terrain`). The height scan reads the samples the
+simulator's reads (``terrain.build_terrain``). Each world is its own ``MjModel`` copy and
 ``MjData`` (friction and payload mass are per world). :meth:`MujocoTeam.readout` fills the
 :class:`simulator.Readout` fields that the observation spec, the terminations and the walking
 metrics read, as numpy arrays in the simulator's conventions (quaternions x, y, z, w; world
@@ -35,15 +36,26 @@ def _yaw_quat(yaw: float) -> np.ndarray:
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
 
-def add_terrain(spec, grid, friction: float) -> None:
-    """Replace the spec's ground plane by ``grid`` as one heightfield (its samples, row = y), or
-    keep the plane for a flat grid; the terrain's friction is ``friction`` either way (the
-    simulator's ``friction_floor``)."""
+TERRAIN_GEOMS = ("boxes", "hfield")
+
+
+def add_terrain(spec, grid, friction: float, geoms: str = "boxes", region=None) -> None:
+    """Replace the spec's ground plane by ``grid``, or keep the plane for a flat grid; the
+    terrain's friction is ``friction`` either way (the simulator's ``friction_floor``).
+    ``geoms="boxes"``: one box per cell of ``grid.cells()`` inside ``region`` (``[[x0, y0], [x1,
+    y1]]``, default the whole grid; equal cells along x merged), exact steps as the simulator's
+    ``"cells"`` collider has them; ``"hfield"``: one heightfield of the samples (row = y), whose
+    prisms make every cell edge a ramp one sample wide."""
     import mujoco
 
+    if geoms not in TERRAIN_GEOMS:
+        raise ValueError(f"terrain geoms must be one of {TERRAIN_GEOMS}, got {geoms!r}")
     plane = next(g for g in spec.geoms if g.type == mujoco.mjtGeom.mjGEOM_PLANE)
     plane.friction = [friction, plane.friction[1], plane.friction[2]]
     if grid.is_flat:
+        return
+    if geoms == "boxes":
+        _add_cells(spec, grid, plane, region)
         return
     h = np.asarray(grid.heights, np.float64)
     lo, hi = float(h.min()), float(h.max())
@@ -60,10 +72,41 @@ def add_terrain(spec, grid, friction: float) -> None:
     plane.pos = [0.0, 0.0, lo - HFIELD_BASE - 1.0]
 
 
+def _add_cells(spec, grid, plane, region) -> None:
+    import mujoco
+
+    cells, corner, edge = grid.cells()
+    lo = float(cells.min()) - HFIELD_BASE
+    if region is not None:
+        (x0, y0), (x1, y1) = region
+        j0, j1 = max(int((x0 - corner[0]) // edge), 0), min(int(np.ceil((x1 - corner[0]) / edge)), cells.shape[1])
+        i0, i1 = max(int((y0 - corner[1]) // edge), 0), min(int(np.ceil((y1 - corner[1]) / edge)), cells.shape[0])
+    else:
+        i0, i1, j0, j1 = 0, cells.shape[0], 0, cells.shape[1]
+    for i in range(i0, i1):
+        row, j = cells[i], j0
+        while j < j1:
+            k = j + 1
+            while k < j1 and row[k] == row[j]:
+                k += 1
+            top = float(row[j])
+            geom = spec.worldbody.add_geom(
+                type=mujoco.mjtGeom.mjGEOM_BOX, size=[(k - j) * edge / 2, edge / 2, (top - lo) / 2],
+                pos=[corner[0] + (j + k) * edge / 2, corner[1] + (i + 0.5) * edge, (top + lo) / 2])
+            geom.contype, geom.conaffinity, geom.gap = plane.contype, plane.conaffinity, plane.gap
+            geom.friction, geom.condim = plane.friction, plane.condim
+            j = k
+    plane.contype = plane.conaffinity = 0
+    plane.pos = [0.0, 0.0, lo - 1.0]
+
+
 class MujocoTeam:
     """``worlds`` copies of the team of ``cfg`` in plain MuJoCo (see the module docstring)."""
 
-    def __init__(self, cfg: EnvConfig, worlds: int):
+    def __init__(self, cfg: EnvConfig, worlds: int, terrain_geoms: str = "boxes", reach: float | None = None):
+        """``terrain_geoms``: see :func:`add_terrain`; ``reach`` [m]: boxes only within this
+        distance of the tiles a world can spawn on (None: the whole grid), and ``bounds`` the
+        xy box a team must stay in (a truncation at its edge, as at the terrain's)."""
         import mujoco
 
         from newtoncarry.sim.export_mjcf import team_spec
@@ -74,7 +117,8 @@ class MujocoTeam:
         names = [g.name for g in exported.spec.geoms]
         if len(set(names)) != len(names) or not all(names):
             raise ValueError("the exported team's geoms need unique names")
-        add_terrain(exported.spec, self.grid, cfg.randomization.friction_range[0])
+        self.region = None if reach is None or self.grid.is_flat else spawn_region(cfg, self.grid, reach)
+        add_terrain(exported.spec, self.grid, cfg.randomization.friction_range[0], terrain_geoms, self.region)
         self.model = exported.spec.compile()
         self.cfg, self.num_worlds = cfg, worlds
         self.num_robots = N = m.team.num_robots
@@ -116,13 +160,15 @@ class MujocoTeam:
 
     # ------------------------------------------------------------------ reset
     def _settle(self, steps: int) -> np.ndarray:
-        """The spawn template: the stand pose settled under the default targets on the flat pad
+        """The spawn template: the stand pose settled under the default targets on a flat pad
         (as ``TeamSim._settle_spawn``), its free bodies relative to the payload's yaw frame."""
         import mujoco
 
         M, d = self.model, mujoco.MjData(self.model)
         mujoco.mj_resetDataKeyframe(M, d, M.key("stand").id)
-        pad = self.grid.tile_centers[0, 0]
+        # a spawn tile's flat pad (every pad is flat at z = 0, as the simulator's first tile's)
+        cc = self.cfg.curriculum
+        pad = self.grid.tile_centers[min(cc.initial_min_level, cc.initial_max_level, self.grid.num_levels - 1), 0]
         qpos = self._placed(self.stand, pad[0], pad[1], 0.0)
         d.qpos[:] = qpos
         d.ctrl[:] = self._ctrl(np.tile(self.default_q, (self.num_robots, 1)))
@@ -265,6 +311,14 @@ class MujocoTeam:
             elif cat == CAT_PAYLOAD:
                 out["payload_contact"] += fn
         return out
+
+
+def spawn_region(cfg: EnvConfig, grid, reach: float) -> np.ndarray:
+    """``[[x0, y0], [x1, y1]]``: the box ``reach`` m around the centres of the tiles worlds spawn on."""
+    cc = cfg.curriculum
+    top = min(cc.initial_max_level, grid.num_levels - 1)
+    centers = grid.tile_centers[min(cc.initial_min_level, top):top + 1].reshape(-1, 2)
+    return np.stack([centers.min(axis=0) - reach, centers.max(axis=0) + reach])
 
 
 def _rot2(yaw: float) -> np.ndarray:
