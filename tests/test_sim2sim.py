@@ -52,22 +52,26 @@ def test_mujoco_observations_equal_the_envs_on_the_same_state():
         np.testing.assert_allclose(mine[key], np.asarray(obs[key]), atol=2e-4, rtol=1e-4, err_msg=key)
 
 
-def test_heightfield_lies_where_the_terrain_samples_are():
-    """The exported rough terrain: MuJoCo's ray onto the heightfield hits the terrain's own
-    bilinear height (on cell interiors, where both are flat)."""
+@pytest.mark.parametrize("geoms", ["boxes", "hfield"])
+def test_exported_terrain_lies_where_the_terrain_samples_are(geoms):
+    """The exported rough terrain (cells as boxes, or one heightfield): MuJoCo's ray onto it hits
+    the terrain's own height at cell centres near the spawn tiles."""
     import mujoco
 
     from newtoncarry.scenario import scenario
     from newtoncarry.sim.mujoco_cpu import MujocoTeam
 
     cfg = scenario(robots=2, terrain="rough", envs=1, device="cpu", terrain_levels=2,
-                   overrides={"model.terrain.tile_size": "8"})
-    team = MujocoTeam(cfg, 1)
+                   overrides={"model.terrain.tile_size": "8", "curriculum.initial_min_level": "1",
+                              "curriculum.initial_max_level": "1"})  # row 1: full-height cells
+    team = MujocoTeam(cfg, 1, geoms, reach=4.0)  # past the 4.4 m flat spawn pad
+    team.reset(0, [500.0, 500.0, 0.0, 0.0], 0.8, 15.0)  # the team far off, out of the rays' way
     grid, d = team.grid, team.datas[0]
-    mujoco.mj_forward(team.models[0], d)
     cells, corner, edge = grid.cells()
     rng = np.random.default_rng(1)
-    i, j = rng.integers(0, cells.shape[0], 40), rng.integers(0, cells.shape[1], 40)
+    (x0, y0), (x1, y1) = team.region
+    j = rng.integers(int((x0 - corner[0]) / edge) + 1, int((x1 - corner[0]) / edge) - 1, 200)
+    i = rng.integers(int((y0 - corner[1]) / edge) + 1, int((y1 - corner[1]) / edge) - 1, 200)
     x, y = corner[0] + (j + 0.5) * edge, corner[1] + (i + 0.5) * edge  # cell centres
     assert np.ptp(cells[i, j]) > 0.05
     geomid = np.zeros(1, np.int32)
