@@ -83,7 +83,7 @@ class Episodes:
 
     def reset_all(self) -> None:
         """Every world at a fresh spawn on its tile, with sampled friction and payload mass."""
-        cfg, rc, cc, grid = self.cfg, self.cfg.randomization, self.cfg.curriculum, self.team.grid
+        rc, cc, grid = self.cfg.randomization, self.cfg.curriculum, self.team.grid
         top = min(cc.initial_max_level, grid.num_levels - 1)
         for w in range(self.team.num_worlds):
             level = self.rng.integers(min(cc.initial_min_level, top), top + 1)
