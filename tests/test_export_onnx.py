@@ -18,7 +18,11 @@ def random_observations(policy, batch: int, seed: int = 0) -> dict:
             for k, shape in policy.meta["env"]["obs_shapes"].items()}
 
 
-def assert_onnx_acts_as_jax(policy, path):
+FLOAT32 = {"matmul_dtype": "float32", "cnn_dtype": "float32"}
+"""The shipped policies' numerics (saved before the bf16 defaults); the ONNX graph is float32."""
+
+
+def assert_onnx_acts_as_jax(policy, path, atol=1e-4):
     session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["proprio", "height_scan"]
     assert [o.name for o in session.get_outputs()] == ["action"]
@@ -29,17 +33,25 @@ def assert_onnx_acts_as_jax(policy, path):
         expected = np.asarray(act(obs))
         assert action.shape == expected.shape == (batch, 16 * policy.num_robots)
         assert np.abs(expected).max() > 0.1  # a real test: the actions are not ~0
-        np.testing.assert_allclose(action, expected, atol=1e-4, rtol=0)
+        np.testing.assert_allclose(action, expected, atol=atol, rtol=0)
 
 
-def test_cli_export_matches_the_jax_actor(tiny_policy_dir, tmp_path):
+def test_cli_export_matches_the_jax_actor(tmp_path):
+    directory = write_tiny_policy(tmp_path / "f32", **FLOAT32)
+    path = export_onnx.main(["--policy", directory, "--out", str(tmp_path / "policy.onnx")])
+    assert_onnx_acts_as_jax(load_policy(directory), path)
+
+
+def test_a_bf16_policy_exports_to_float32_within_bf16_rounding(tiny_policy_dir, tmp_path):
+    """Today's defaults take bf16 matmul operands; the float32 graph is the exact product, so it
+    differs from JAX by bf16's rounding (8 bits of mantissa), not more."""
     path = export_onnx.main(["--policy", tiny_policy_dir, "--out", str(tmp_path / "policy.onnx")])
-    assert_onnx_acts_as_jax(load_policy(tiny_policy_dir), path)
+    assert_onnx_acts_as_jax(load_policy(tiny_policy_dir), path, atol=0.05)
 
 
 def test_shared_encoder_and_normalized_height_scan_match_the_jax_actor(tmp_path):
     directory = write_tiny_policy(tmp_path / "shared", robots=3, seed=1, encoder_mode="shared",
-                                  normalize_keys=("proprio", "height_scan"))
+                                  normalize_keys=("proprio", "height_scan"), **FLOAT32)
     policy = load_policy(directory)
     path = str(tmp_path / "policy.onnx")
     import onnx
