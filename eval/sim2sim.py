@@ -2,7 +2,7 @@
 
     python -m eval.sim2sim --policy policies/n2_flat [--worlds 8] [--seconds 30]
         [--command VX VY WZ [--then-at S --then VX VY WZ]] [--set PATH=VALUE ...] [--seed 0]
-        [--onnx F] [--json F] [--video out.mp4] [--viewer]
+        [--onnx F] [--out F.json] [--video out.mp4] [--viewer]
 
 The team is the one ``SolverMuJoCo`` compiles (``newtoncarry.sim.export_mjcf``), on the
 terrain of the policy's config (its cells as boxes within reach of the spawn tiles, or
@@ -22,7 +22,6 @@ team size of the config, ``--set model.team.num_robots=N``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import tempfile
 import time
@@ -255,24 +254,18 @@ def actor_for(policy, num_robots: int, onnx_path: str | None, tmp: str):
 
 
 def main(argv=None) -> dict:
+    from eval.cli import Defaults, add_policy_flags, parse, team_change, wrote
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--policy", required=True)
-    p.add_argument("--worlds", type=int, default=8, help="independent MuJoCo copies")
-    p.add_argument("--seconds", type=float, default=30.0)
-    p.add_argument("--command", type=float, nargs=3, default=None, metavar=("VX", "VY", "WZ"))
+    add_policy_flags(p, Defaults(worlds=(8, 8), seconds=(30.0, 30.0), out=None, out_help="JSON file to write"))
     p.add_argument("--then", type=float, nargs=3, default=None, metavar=("VX", "VY", "WZ"))
     p.add_argument("--then-at", type=float, default=20.0, help="[s] when --then replaces --command")
-    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--terrain-geoms", choices=("boxes", "hfield"), default="boxes",
                    help="terrain as the cells' boxes (the simulator's cells collider) or one heightfield")
     p.add_argument("--onnx", default=None, help="the policy's exported actor (default: export it now)")
-    p.add_argument("--json", default=None)
     p.add_argument("--video", default=None, help="mp4 of world 0 (MuJoCo's renderer, headless)")
     p.add_argument("--viewer", action="store_true", help="MuJoCo's passive viewer on world 0 (needs a display)")
-    args = p.parse_args(argv)
-    if args.worlds < 1:
-        p.error(f"--worlds must be at least 1, got {args.worlds}")
+    args = parse(p, "eval.sim2sim", argv)  # MuJoCo runs on the CPU whatever --device says
     if args.then is not None and args.command is None:
         p.error("--then needs --command")
     if args.video:
@@ -284,13 +277,14 @@ def main(argv=None) -> dict:
     from eval.export.onnx import max_abs_diff
     from eval.rollout import policy_config
     from eval.walking import eval_overrides, schedule
-    from newtoncarry.scenario import parse_overrides
+    from newtoncarry.overrides import parse_overrides
     from newtoncarry.sim.mujoco_cpu import MujocoTeam
 
     hooks, closers = [], []
     try:
         policy = load_policy(args.policy)
-        cfg = policy_config(policy, args.worlds, "cpu", eval_overrides(parse_overrides(args.overrides)))
+        cfg = policy_config(policy, args.worlds, "cpu", eval_overrides(parse_overrides(args.overrides)),
+                            **team_change(args))
         N = cfg.model.team.num_robots
         with tempfile.TemporaryDirectory() as tmp:
             actor, onnx_path = actor_for(policy, N, args.onnx, tmp)
@@ -315,11 +309,14 @@ def main(argv=None) -> dict:
             close()
     out = {"command": command_line("eval.sim2sim", argv), "policy": args.policy, "simulator": "mujoco (C, CPU)",
            "onnx": args.onnx or "exported by this run", "progress": policy.meta.get("progress", {}), **result}
-    print(json.dumps({k: v for k, v in out.items() if k != "progress"}, indent=1))
-    if args.json:
-        write_json(args.json, out | {"device": "cpu", "versions": versions() | {"mujoco": mujoco.__version__}})
-    if args.video:
-        print(f"wrote {args.video}")
+    from eval.walking import summary_line
+
+    print(summary_line(out) + f"; ONNX against JAX: max |diff| {out['onnx_max_abs_diff']:.1e}")
+    if args.out:
+        write_json(args.out, out | {"device": "cpu", "versions": versions() | {"mujoco": mujoco.__version__}})
+    written = [f for f in (args.out, args.video) if f]
+    if written:
+        wrote(*written)
     return out
 
 
