@@ -127,6 +127,7 @@ class PeerWatchdog(threading.Thread):
         self.me, self.count = jax.process_index(), jax.process_count()
         self.peer_timeout_s, self.period_s = peer_timeout_s, period_s
         self.seen = {p: time.monotonic() for p in range(self.count)}
+        self.changes = {p: 0 for p in range(self.count)}  # stamps seen change, per process
         self.stamps: dict[int, str] = {}
 
     def run(self) -> None:
@@ -144,15 +145,18 @@ class PeerWatchdog(threading.Thread):
             time.sleep(self.period_s)
 
     def wait_for_peers(self, since: float) -> None:
-        """Return once every other process has stamped after ``since`` (the watchdog exits
-        the process first when one has stopped)."""
-        while any(self.seen[p] <= since for p in range(self.count) if p != self.me):
+        """Return once every other process has stamped twice after ``since`` (the watchdog exits
+        the process first when one has stopped). Twice: a peer that died just before ``since``
+        may still have one stamp this process had not read yet."""
+        start = dict(self.changes)
+        while any(self.changes[p] < start[p] + 2 for p in range(self.count) if p != self.me):
             time.sleep(0.1)
 
     def _check(self, p: int, stamp: Optional[str]) -> None:
         now = time.monotonic()
         if stamp is not None and stamp != self.stamps.get(p):
             self.stamps[p], self.seen[p] = stamp, now
+            self.changes[p] += 1
         elif now - self.seen[p] > self.peer_timeout_s:
             self._end(f"process {p} stopped answering for {self.peer_timeout_s:.0f} s (killed or crashed)")
 

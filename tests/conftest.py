@@ -178,6 +178,15 @@ SLOW = {
 }
 
 
+# The ``long`` tier, inside the slow one: real multi-process runs and the recipe in miniature, left
+# out of the default run so that the suite CI runs stays under 10 minutes on 2 cores
+# (``pytest -m long tests`` runs them; ``-m "slow or long"`` is everything).
+LONG = {
+    "test_distributed.py": SLOW["test_distributed.py"][1],
+    "test_recipes.py": SLOW["test_recipes.py"][1],
+}
+
+
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
@@ -187,6 +196,8 @@ def pytest_collection_modifyitems(config, items):
         modules.setdefault(item.path.name, getattr(item, "module", None))
         if why is not None and (tests is None or getattr(item, "originalname", item.name) in tests):
             item.add_marker(pytest.mark.slow(reason=why))
+        if getattr(item, "originalname", item.name) in LONG.get(item.path.name, ()):
+            item.add_marker(pytest.mark.long)
     # a renamed test must not leave the slow tier silently
     stale = [f"{name}::{test}" for name, module in modules.items() if module is not None
              for test in (SLOW.get(name, (None, ()))[1] or ()) if not hasattr(module, test)]
