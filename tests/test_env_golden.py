@@ -35,7 +35,9 @@ def stack() -> dict:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             versions[name] = None
-    return {"packages": versions, "cpu": cpu, "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    # as a set: under xdist the workers inherit conftest's flags and conftest appends them again
+    flags = " ".join(sorted(set(os.environ.get("XLA_FLAGS", "").split())))
+    return {"packages": versions, "cpu": cpu, "xla_flags": flags}
 
 
 def digests(arrays: dict) -> dict[str, str]:
