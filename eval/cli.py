@@ -15,13 +15,10 @@ aliases: ``--envs`` (``--worlds``), ``--csv`` and ``--json`` (``--out``).
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 from dataclasses import dataclass
 from typing import Optional
 
-CUDA_DRIVER_WARNING = "Could not find or load the NVIDIA CUDA driver"
 
 
 @dataclass(frozen=True)
@@ -71,23 +68,11 @@ def _shown(gpu_cpu) -> str:
 
 
 def init_warp() -> None:
-    """Start Warp as the simulation does (``newtoncarry.sim.warp_setup.init``), without its
-    warning that a CPU machine has no CUDA driver; anything else it prints goes through."""
+    """Start Warp as the simulation does (``newtoncarry.sim.warp_setup.init``: quiet, without the
+    CUDA-driver warning on a CPU machine)."""
     from newtoncarry.sim import warp_setup
 
-    sys.stderr.flush()
-    saved = os.dup(2)
-    with tempfile.TemporaryFile(mode="w+b") as caught:
-        os.dup2(caught.fileno(), 2)
-        try:
-            warp_setup.init()
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-        caught.seek(0)
-        for line in caught.read().decode(errors="replace").splitlines():
-            if CUDA_DRIVER_WARNING not in line:
-                print(line, file=sys.stderr)
+    warp_setup.init()
 
 
 def on_gpu(device: Optional[str]) -> bool:

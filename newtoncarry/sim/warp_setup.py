@@ -34,7 +34,34 @@ def init() -> None:
     # Nothing here differentiates through Warp: without adjoint code every kernel module
     # compiles about a quarter faster (a fresh kernel cache: 127 s instead of 164 s on the CPU).
     wp.config.enable_backward = False
-    wp.init()
+    if os.environ.get("NEWTONCARRY_VERBOSE") == "1":
+        wp.init()
+    else:
+        _init_without_cuda_warning()
     if not wp.is_cpu_available():
         # SolverMuJoCo's collision colouring groups its colours with two tiny CPU kernels.
         wp.utils.graph_coloring_get_groups = group_colors_numpy
+
+
+CUDA_DRIVER_WARNING = "Could not find or load the NVIDIA CUDA driver"
+
+
+def _init_without_cuda_warning() -> None:
+    """``wp.init()`` without its warning that a CPU machine has no CUDA driver (printed on the C
+    side, so caught at file descriptor 2); anything else it prints goes through."""
+    import sys
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as caught:
+        os.dup2(caught.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        caught.seek(0)
+        for line in caught.read().decode(errors="replace").splitlines():
+            if CUDA_DRIVER_WARNING not in line:
+                print(line, file=sys.stderr)
