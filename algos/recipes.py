@@ -344,22 +344,21 @@ def continuation(recipe: Recipe, policy_dir: str) -> tuple[list[dict], int, int]
     if not info or info.get("name") != recipe.name:
         named = f"recipe {info['name']!r}" if info else "no recipe"
         raise ValueError(f"--init-from {policy_dir}: its policy.json names {named}, not {recipe.name!r}")
+    def next_stage(finished: list[dict]) -> int:
+        if len(finished) >= len(recipe.stages):
+            raise ValueError(f"--init-from {policy_dir}: every stage of recipe {recipe.name!r} is done there")
+        return len(finished)
+
     finished = [dict(r, from_policy=True) for r in info["stages"] if r.get("ended_by")]
-    _, start, _ = continuation_checked(recipe, policy_dir, finished)
+    start = next_stage(finished)
     mid_stage = info.get("stage_index") == start and not info.get("complete")
     samples = int(progress.get("samples", 0)) if mid_stage else 0
     if samples >= recipe.stages[start].samples:  # cut after its last iteration, before it was marked
         finished.append({"index": start, "name": recipe.stages[start].name, "folder": policy_dir,
                          "iterations": int(progress.get("iteration", 0)), "samples": samples,
                          "ended_by": "samples", "from_policy": True})
-        return continuation_checked(recipe, policy_dir, finished)
+        return finished, next_stage(finished), 0
     return finished, start, samples
-
-
-def continuation_checked(recipe: Recipe, policy_dir: str, finished: list[dict]) -> tuple[list[dict], int, int]:
-    if len(finished) >= len(recipe.stages):
-        raise ValueError(f"--init-from {policy_dir}: every stage of recipe {recipe.name!r} is done there")
-    return finished, len(finished), 0
 
 
 def _iteration(folder: str) -> int:

@@ -144,3 +144,23 @@ def test_a_recipe_runs_its_stages_and_resumes_exactly_across_a_stage_boundary(tm
     with pytest.raises(ValueError, match="names no recipe, not 'mini'"):
         recipes.train_recipe(MINI, str(tmp_path / "other"), device="cpu",
                              continue_from=os.path.join(POLICIES, "n2_flat"))
+
+
+def test_a_policy_cut_mid_stage_continues_that_stage_for_the_samples_it_lacks(tmp_path):
+    def policy(samples, stage_index=1):
+        done = {"index": 0, "name": "first", "samples": 2 * W * T, "ended_by": "samples"}
+        info = {"name": "mini", "stage": MINI.stages[stage_index].name, "stage_index": stage_index,
+                "stages": [done], "complete": False}
+        folder = tmp_path / f"p{samples}"
+        folder.mkdir()
+        (folder / "policy.json").write_text(json.dumps({"progress": {"samples": samples, "iteration": 1,
+                                                                     "recipe": info}}))
+        return str(folder)
+
+    finished, start, samples = recipes.continuation(MINI, policy(W * T))
+    assert [r["name"] for r in finished] == ["first"] and finished[0]["from_policy"]
+    assert (start, samples) == (1, W * T)  # half of the second stage done: the other half to go
+    with pytest.raises(ValueError, match="every stage of recipe 'mini' is done there"):
+        recipes.continuation(MINI, policy(2 * W * T))  # its samples cover the stage, unmarked
+    with pytest.raises(ValueError, match="no policy.json there"):
+        recipes.continuation(MINI, str(tmp_path / "none"))
