@@ -210,16 +210,18 @@ def stage_columns(metrics_csv: str, stop: StopWhen) -> dict[str, list[float]]:
     return read_columns(metrics_csv, stop.metrics())
 
 
-def _stage_record(k: int, stage: Stage, folder: str, before: dict, ended_by: Optional[str]) -> dict:
+def _stage_record(k: int, stage: Stage, folder: str, before: dict, ended_by: Optional[str],
+                  carried: tuple[int, int] = (0, 0)) -> dict:
     """What ``recipe.json`` and ``policy.json`` keep of a stage: its samples and seconds (this
-    stage's run alone, from its ``progress.json``), and what ended it (``None``: not yet)."""
+    stage's run, from its ``progress.json``, plus ``carried``: the (iterations, samples) a
+    continued stage had in the policy it went on from), and what ended it (``None``: not yet)."""
     from algos.run import PROGRESS_FILE
 
     with open(os.path.join(folder, PROGRESS_FILE)) as f:
         progress = json.load(f)
     loop = sum(c.get("train_loop_s", 0.0) for c in progress["calls"])
-    return {"index": k, "name": stage.name, "folder": folder, "iterations": int(progress["iteration"]),
-            "samples": int(progress["samples"]),
+    return {"index": k, "name": stage.name, "folder": folder, "iterations": int(progress["iteration"]) + carried[0],
+            "samples": int(progress["samples"]) + carried[1],
             "wall_s": round(progress["wall_s_total"] - before.get("wall_s_total", 0.0), 1),
             "train_loop_s": round(loop - before.get("train_loop_s", 0.0), 1), "ended_by": ended_by,
             "wall_s_total": progress["wall_s_total"], "train_loop_s_total": round(loop, 1)}
@@ -300,7 +302,8 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
             policy_out=(policy_dir, *extra_outs), **run_options)
         run = prepare_run(spec)
         per_iteration = run.config.num_steps * run.config.num_envs
-        target = math.ceil(stage.samples / per_iteration) - (done_in_start // per_iteration if continuing else 0)
+        carried = (done_in_start // per_iteration, done_in_start) if continuing else (0, 0)
+        target = math.ceil(stage.samples / per_iteration) - carried[0]
         done = _iteration(folder) if spec.resume else 0
         columns = stage_columns(os.path.join(folder, "metrics.csv"), stage.stop) if stage.stop and spec.resume else (
             {m: [] for m in stage.stop.metrics()} if stage.stop else {})
@@ -314,7 +317,7 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
             trained = True
         reached = _iteration(folder)
         ended_by = "stop" if (already or fired()) else "samples" if reached >= target else None
-        record = _stage_record(k, stage, folder, previous, ended_by)
+        record = _stage_record(k, stage, folder, previous, ended_by, carried)
         state["stages"] = state["stages"][:k] + [record]
         save_state(out, state)
         if ended_by is None:

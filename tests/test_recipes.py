@@ -120,6 +120,8 @@ def test_a_recipe_runs_its_stages_and_resumes_exactly_across_a_stage_boundary(tm
         state = recipes.train_recipe(MINI, split, device="cpu", progress_bar=False, checkpoint_every=1,
                                      resume=call > 0, time_budget_s=1e-9)
         seen.append([(s["name"], s["iterations"], s["ended_by"]) for s in state["stages"]])
+        if call == 0:  # a policy committed mid-stage (1 of the first stage's 2 iterations)
+            shutil.copytree(os.path.join(split, "policy"), tmp_path / "mid")
         if call == 1:  # a policy committed at the boundary, to go on from in another folder
             shutil.copytree(os.path.join(split, "policy"), tmp_path / "committed")
     assert seen[1] == [("first", 2, "samples")]  # stopped at the boundary
@@ -139,6 +141,12 @@ def test_a_recipe_runs_its_stages_and_resumes_exactly_across_a_stage_boundary(tm
     assert not os.path.exists(os.path.join(cont, "stages", "0_first"))  # the first stage did not run again
     for a, b in zip(_params(straight), _params(cont)):
         np.testing.assert_array_equal(a, b)
+    # from the mid-stage policy: the first stage runs the iteration it lacked and counts both
+    state = recipes.train_recipe(MINI, str(tmp_path / "from_mid"), device="cpu", progress_bar=False,
+                                 checkpoint_every=1, continue_from=str(tmp_path / "mid"))
+    assert state["complete"] and [(s["iterations"], s["samples"]) for s in state["stages"]] == [(2, 2 * W * T)] * 2
+    progress = json.load(open(os.path.join(tmp_path / "from_mid", recipes.STAGES_DIR, "0_first", "progress.json")))
+    assert progress["iteration"] == 1  # this run trained one iteration of the first stage
     with pytest.raises(ValueError, match="every stage of recipe 'mini' is done there"):
         recipes.train_recipe(MINI, str(tmp_path / "again"), device="cpu", continue_from=os.path.join(straight, "policy"))
     with pytest.raises(ValueError, match="names no recipe, not 'mini'"):
