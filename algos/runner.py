@@ -292,9 +292,10 @@ def train(
             rolls out its own).
         keep_checkpoints: keep only the newest k checkpoint files.
         compiler_options: XLA options for every ``jax.jit`` here (the tests cut CPU compile time).
-        time_budget_s: stop after the iteration that passes this many seconds of training
-            (checkpointed as at the end), so that a job with a wall-clock limit ends cleanly
-            and the next one resumes; ``None`` runs all ``iterations``.
+        time_budget_s: stop after the iteration that passes this many seconds since this call
+            began (set-up and compilation included; checkpointed as at the end), so that a job
+            with a wall-clock limit ends cleanly and the next one resumes; ``None`` runs all
+            ``iterations``.
         init_policy: start a fresh run from this policy's parameters and normalizer (fresh
             optimizer and episodes); ignored when resuming from a checkpoint.
         init_actor_only: take only ``init_policy``'s actor and normalizer; the critic starts fresh.
@@ -308,6 +309,7 @@ def train(
         The first iteration's timings include compilation. Raises ``guards.TrainingDiverged``
         and ``guards.OutOfDeviceMemory`` with one-line messages.
     """
+    t_start = time.perf_counter()  # the budget counts the set-up below too (initial state, checkpoint)
     sizes, envs = _team_envs(env), _env_list(env)
     total_envs = sum(e.num_envs for e in envs) * jax.process_count()  # every process holds as many
     if config.num_envs != total_envs:
@@ -338,7 +340,6 @@ def train(
     checkpoints = _Checkpoints(ckpt_dir, envs, run_info, keep_checkpoints, on_save, start if resumed else None)
     log = TrainLogger(out_dir, start, iterations, resumed, config.num_steps * total_envs, group.metric_prefixes,
                       log_every, report_every, progress, enabled=is_lead())
-    t_start = time.perf_counter()
     with peer_errors(), contextlib.closing(log):  # a collective with a dead peer ends in the watchdog's line
         for _ in log.iterations():
             step = run_iteration(group, update, ts, env_states, obs, guard)
