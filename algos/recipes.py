@@ -138,7 +138,7 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
             Stage("flat", samples=40_000_000, stop=StopWhen(at_least={DISTANCE_RATIO: 0.85}, rmse_share=0.3)),
             Stage("terrain_low", samples=35_000_000, terrain="mixed",
                   overrides={"curriculum.initial_max_level": "5", "model.terrain.column_weights": "1,3,1,1",
-                             "model.sim.warmstart": "false"}),
+                             "model.sim.mujoco.warmstart": "false"}),
             Stage("terrain_high", samples=60_000_000, overrides={"curriculum.initial_max_level": "9"}),
             # a sharper tracking reward and a fall penalty took the line past the bar
             Stage("sharpen", samples=15_000_000,

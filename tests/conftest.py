@@ -163,8 +163,10 @@ SLOW = {
         "test_chunked_gradients_give_the_same_update_over_several_team_sizes",
         "test_chunked_gradients_give_the_same_update_for_the_paper_network")),
     # no simulator, but many XLA programs (an update or a gradient per architecture, size or dtype)
-    "test_recipes.py": ("trains a recipe's stages on the toy team and resumes across a boundary",
-                        ("test_a_recipe_runs_its_stages_and_resumes_exactly_across_a_stage_boundary",)),
+    "test_recipes.py": ("trains a recipe's stages on the toy team and resumes across a boundary; every shipped "
+                        "recipe one iteration a stage on the real team",
+                        ("test_a_recipe_runs_its_stages_and_resumes_exactly_across_a_stage_boundary",
+                         "test_every_shipped_recipe_runs_its_stages_on_the_real_team")),
     "test_bf16.py": (_XLA, ("test_set_archs_take_bf16_in_the_cnn_and_token_mlp_on_the_float32_parameters",)),
     "test_ppo.py": (_XLA, ("test_ratio_per_robot_clips_each_robots_joints",)),
     "test_networks.py": (_XLA, (

@@ -4,6 +4,7 @@ stage boundary, and ``--init-from`` keeps what the policy was trained on (``algo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -152,6 +153,26 @@ def test_a_recipe_runs_its_stages_and_resumes_exactly_across_a_stage_boundary(tm
     with pytest.raises(ValueError, match="names no recipe, not 'mini'"):
         recipes.train_recipe(MINI, str(tmp_path / "other"), device="cpu",
                              continue_from=os.path.join(POLICIES, "n2_flat"))
+
+
+@pytest.mark.parametrize("name", ["n2_flat", "decentralized_n4", "set_mixed", "n4_rough"])
+def test_every_shipped_recipe_runs_its_stages_on_the_real_team(tmp_path, name):
+    """Each stage one iteration of 6 worlds on the CPU: the team, terrain and overrides of every
+    stage build and train, so a GPU run does not end at a stage boundary."""
+    recipe = recipes.get_recipe(name)
+    mini = dataclasses.replace(recipe, stages=tuple(dataclasses.replace(s, samples=1) for s in recipe.stages))
+    out = str(tmp_path / name)
+    state = recipes.train_recipe(mini, out, envs=6, device="cpu", progress_bar=False, checkpoint_every=1)
+    assert state["complete"] and [(s["iterations"], s["ended_by"]) for s in state["stages"]] == \
+        [(1, "samples")] * len(recipe.stages)
+    meta = json.load(open(os.path.join(out, "policy", "policy.json")))
+    assert meta["progress"]["recipe"]["stage"] == recipe.stages[-1].name
+    scenario = meta["scenario"]
+    assert scenario["terrain"] == ([s.terrain for s in recipe.stages if s.terrain] or [recipe.terrain])[-1]
+    expected = dict(recipe.overrides)
+    for stage in recipe.stages:  # each stage adds to the earlier ones' changes
+        expected.update(stage.overrides)
+    assert {k: scenario["overrides"].get(k) for k in expected} == expected
 
 
 def test_a_policy_cut_mid_stage_continues_that_stage_for_the_samples_it_lacks(tmp_path):
