@@ -19,13 +19,11 @@ import time
 
 import numpy as np
 
-from eval.export.scene import ARMS_NOTE, primitives, terrain_mesh, world_poses
+from eval.export.scene import ARMS_NOTE, ARROW_COLORS, primitives, terrain_mesh, velocity_arrows, world_poses
 
 #: the viewer's episodes last an hour; the env's own push comes in its last second (the page's button
 #: pushes at any time: it lends that step the push time, which must lie inside the episode)
 LIVE_OVERRIDES = {"episode_length": "3600", "randomization.push_time": "3599"}
-ARROW_HEIGHT = 0.35  # [m] the velocity arrows start this far above the payload's centre
-COMMAND_RGB, ACTUAL_RGB = (40, 180, 60), (40, 90, 220)
 
 
 def live_env(policy, device=None, overrides=None, robots=None):
@@ -123,7 +121,7 @@ class TeamScene:
         server.scene.add_grid("/grid", width=40.0, height=40.0, cell_size=0.5, section_size=2.0,
                               position=(0.0, 0.0, 0.002))
         self.arrows = server.scene.add_arrows("/velocity", np.zeros((2, 2, 3), np.float32),
-                                              np.array([COMMAND_RGB, ACTUAL_RGB], np.uint8),
+                                              (np.array(ARROW_COLORS) * 255).astype(np.uint8),
                                               shaft_radius=0.015, head_radius=0.04, head_length=0.08)
         self.payload = self.labels.index("payload")
 
@@ -159,18 +157,6 @@ class TeamScene:
 
     def primitive_world_poses(self, body_poses: np.ndarray) -> np.ndarray:
         return world_poses(self.prims, body_poses)
-
-
-def velocity_arrows(payload_pose: np.ndarray, info: dict) -> np.ndarray:
-    """``[2, 2, 3]`` start and end of the commanded and the actual xy velocity arrows [m/s as
-    m], in the world frame, above the payload."""
-    from eval.export.scene import quat_rotate
-
-    start = payload_pose[:3] + np.array([0.0, 0.0, ARROW_HEIGHT])
-    q = np.asarray(payload_pose[3:], np.float64)
-    ends = [start + quat_rotate(q, np.r_[np.asarray(v, np.float64)[:2], 0.0])
-            for v in (info["command"], info["payload_lin_vel"])]
-    return np.array([[start, end] for end in ends], np.float32)
 
 
 def capsule_mesh(radius: float, half_height: float):

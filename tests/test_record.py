@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -47,6 +48,25 @@ def test_mcap_holds_one_message_per_step_on_every_channel(tiny_policy, tiny_env,
     assert set(messages["/reward"][0][1]) == set(tiny_env.reward_names)
     assert set(messages["/payload/velocity"][0][1]) == {"linear", "angular"}
     assert messages["/payload/force"][0][1]["z"] > 0  # the arms hold the payload up
+    # the velocity arrows: from above the payload, as long as the command's and the payload's xy
+    # speed, the command's along the payload's x axis (the command is straight ahead)
+    from eval.export.scene import ARROW_HEIGHT, quat_rotate
+
+    def along(q):  # the unit x axis turned by q
+        return quat_rotate(np.array([q[k] for k in "xyzw"]), np.array([1.0, 0.0, 0.0]))
+
+    steps = zip(messages["/tf"], messages["/velocity"], messages["/payload/velocity"])
+    for (_, tf), (_, update), (_, velocity) in steps:
+        payload = next(t for t in tf["transforms"] if t["child_frame_id"] == "payload")
+        command, actual = update["entities"][0]["arrows"]
+        start = [payload["translation"][k] + (ARROW_HEIGHT if k == "z" else 0.0) for k in "xyz"]
+        for arrow in (command, actual):
+            assert [arrow["pose"]["position"][k] for k in "xyz"] == pytest.approx(start, abs=1e-5)
+        assert command["shaft_length"] + command["head_length"] == pytest.approx(0.3, abs=1e-5)
+        speed = (velocity["linear"]["x"] ** 2 + velocity["linear"]["y"] ** 2) ** 0.5
+        assert actual["shaft_length"] + actual["head_length"] == pytest.approx(speed, abs=1e-4)
+        assert along(command["pose"]["orientation"]) == pytest.approx(along(payload["rotation"]), abs=1e-4)
+    assert update["entities"][0]["frame_id"] == "world"
 
 
 def test_missing_policy_folder_is_one_line(tmp_path):

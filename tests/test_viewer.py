@@ -110,9 +110,9 @@ def test_push_kicks_the_payload_and_reset_starts_over(page, tiny_env):
 
 def test_velocity_arrows_are_the_command_and_the_payload_velocity():
     pose = np.r_[1.0, 2.0, 0.5, 0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)]  # yawed 90 degrees
-    arrows = viewer.velocity_arrows(pose, {"command": np.array([1.0, 0.0, 0.0]),
+    arrows = geometry.velocity_arrows(pose, {"command": np.array([1.0, 0.0, 0.0]),
                                            "payload_lin_vel": np.array([0.0, 0.5, 0.1])})
-    np.testing.assert_allclose(arrows[:, 0], [[1.0, 2.0, 0.5 + viewer.ARROW_HEIGHT]] * 2, atol=1e-6)
+    np.testing.assert_allclose(arrows[:, 0], [[1.0, 2.0, 0.5 + geometry.ARROW_HEIGHT]] * 2, atol=1e-6)
     np.testing.assert_allclose(arrows[0, 1] - arrows[0, 0], [0.0, 1.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(arrows[1, 1] - arrows[1, 0], [-0.5, 0.0, 0.0], atol=1e-6)
 

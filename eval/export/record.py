@@ -8,7 +8,9 @@ Open the file in Foxglove: the 3D panel shows the team walking: every body is a 
 frame the Newton body name such as ``robot0/base``) and ``/scene`` (``foxglove.SceneUpdate``,
 written once) holds the collision primitives of each body (``eval.export.scene.primitives``:
 boxes, spheres, cylinders; a capsule as a cylinder and two spheres), locked to its frame, and
-the terrain as triangles. The Plot panel plots the other channels, one message per control
+the terrain as triangles; ``/velocity`` (``foxglove.SceneUpdate``, every step) draws the
+commanded (green) and the actual (blue) payload xy velocity as arrows above the payload, as
+the live viewer does. The Plot panel plots the other channels, one message per control
 step (50 Hz) at the simulated time:
 
 - ``/command``: commanded ``vx``, ``vy`` [m/s], ``wz`` [rad/s] (payload frame);
@@ -34,9 +36,10 @@ from eval.export.scene import ARMS_NOTE
 from eval.provenance import command_line
 
 WORLD_FRAME = "world"
-TOPICS = ("/tf", "/scene", "/command", "/payload/velocity", "/payload/force", "/reward", "/tracking")
+TOPICS = ("/tf", "/scene", "/velocity", "/command", "/payload/velocity", "/payload/force", "/reward", "/tracking")
 #: the Foxglove primitive lists an entity holds (all present, most empty)
 ENTITY_LISTS = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")
+ARROW_HEAD_M, ARROW_SHAFT_DIAMETER_M, ARROW_HEAD_DIAMETER_M = 0.08, 0.03, 0.08
 
 
 def json_schema(title: str, example) -> dict:
@@ -130,11 +133,29 @@ def scene_update(time_ns: int, env, max_cells: int = 100) -> dict:
                                           sorted(by_body.items())] + [entity(time_ns, WORLD_FRAME, "terrain", terrain)]}
 
 
+def velocity_update(time_ns: int, payload_pose: np.ndarray, info: dict) -> dict:
+    """A ``foxglove.SceneUpdate`` replacing the ``velocity`` entity: the two arrows of
+    ``eval.export.scene.velocity_arrows`` (a Foxglove arrow points along its pose's x axis; its
+    length is the shaft's plus the head's)."""
+    from eval.export.scene import ARROW_COLORS, turn_onto, velocity_arrows
+
+    arrows = []
+    for (start, end), rgb in zip(velocity_arrows(payload_pose, info).astype(np.float64), ARROW_COLORS):
+        length = float(np.linalg.norm(end - start))
+        q = turn_onto(np.array([1.0, 0.0, 0.0]), (end - start) / length) if length > 1e-9 else np.r_[0.0, 0, 0, 1]
+        head = min(ARROW_HEAD_M, length)
+        arrows.append({"pose": _pose(np.r_[start, q]), "shaft_length": _num(length - head),
+                       "shaft_diameter": ARROW_SHAFT_DIAMETER_M, "head_length": _num(head),
+                       "head_diameter": ARROW_HEAD_DIAMETER_M, "color": _color(rgb)})
+    return {"deletions": [], "entities": [entity(time_ns, WORLD_FRAME, "velocity", {"arrows": arrows})]}
+
+
 def step_messages(time_ns: int, info: dict, labels: list[str], poses: np.ndarray) -> dict:
     """``{topic: (schema name, message)}`` of one control step (world 0's ``info``)."""
     cmd = info["command"]
     return {
         "/tf": ("foxglove.FrameTransforms", frame_transforms(time_ns, labels, poses)),
+        "/velocity": ("foxglove.SceneUpdate", velocity_update(time_ns, poses[labels.index("payload")], info)),
         "/command": ("newtoncarry.Command", {"vx": _num(cmd[0]), "vy": _num(cmd[1]), "wz": _num(cmd[2])}),
         "/payload/velocity": ("newtoncarry.PayloadVelocity",
                               {"linear": _xyz(info["payload_lin_vel"]), "angular": _xyz(info["payload_ang_vel"])}),

@@ -1,5 +1,5 @@
 """The team's geometry as the simulator has it, for the tools that draw it (``eval.viewer``,
-``eval.export.record``).
+``eval.export.record``), and the payload's velocity arrows (:func:`velocity_arrows`).
 
 :func:`primitives` lists world 0's collision shapes of the Newton model (type, size, body,
 local transform), each with a colour, plus one marker per payload hinge at its anchor, along
@@ -22,6 +22,9 @@ COLORS = {"base": (0.85, 0.55, 0.25), "leg": (0.55, 0.55, 0.6), "foot": (0.2, 0.
 ROLES = {1: "base", 2: "leg", 3: "foot", 4: "arm", 5: "payload"}
 KINDS = {"BOX": "box", "SPHERE": "sphere", "CAPSULE": "capsule", "CYLINDER": "cylinder"}
 HINGE_RADIUS, HINGE_HALF_LENGTH = 0.025, 0.05
+ARROW_HEIGHT = 0.35  # [m] the velocity arrows start this far above the payload's centre
+#: RGB [0, 1] of the commanded and the actual payload velocity arrows (:func:`velocity_arrows`)
+ARROW_COLORS = ((0.16, 0.71, 0.24), (0.16, 0.35, 0.86))
 #: the caption every picture of the team carries
 ARMS_NOTE = "The arms pass through the plate by design: arm-payload collisions are off, the hinges carry the load."
 
@@ -80,12 +83,28 @@ def hinge_primitives(env) -> list[Primitive]:
 
 def z_to(axis) -> np.ndarray:
     """The quaternion (xyzw) turning the z axis onto the unit vector ``axis``."""
-    z = np.array([0.0, 0.0, 1.0])
-    cross, dot = np.cross(z, axis), float(np.dot(z, axis))
-    if dot < -1 + 1e-9:
-        return np.array([1.0, 0.0, 0.0, 0.0])
+    return turn_onto(np.array([0.0, 0.0, 1.0]), axis)
+
+
+def turn_onto(start, axis) -> np.ndarray:
+    """The quaternion (xyzw) turning the unit vector ``start`` onto the unit vector ``axis``."""
+    cross, dot = np.cross(start, axis), float(np.dot(start, axis))
+    if dot < -1 + 1e-9:  # half a turn about an axis normal to start
+        normal = np.cross(start, [1.0, 0.0, 0.0] if abs(start[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return np.r_[normal / np.linalg.norm(normal), 0.0]
     q = np.r_[cross, 1.0 + dot]
     return q / np.linalg.norm(q)
+
+
+def velocity_arrows(payload_pose: np.ndarray, info: dict) -> np.ndarray:
+    """``[2, 2, 3]`` start and end of the commanded and the actual payload xy velocity arrows
+    (:data:`ARROW_COLORS`; m/s drawn as m), in the world frame, :data:`ARROW_HEIGHT` above the
+    payload: ``info``'s ``command`` and ``payload_lin_vel``, both in the payload frame."""
+    start = payload_pose[:3] + np.array([0.0, 0.0, ARROW_HEIGHT])
+    q = np.asarray(payload_pose[3:], np.float64)
+    ends = [start + quat_rotate(q, np.r_[np.asarray(v, np.float64)[:2], 0.0])
+            for v in (info["command"], info["payload_lin_vel"])]
+    return np.array([[start, end] for end in ends], np.float32)
 
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
