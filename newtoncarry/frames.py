@@ -15,3 +15,17 @@ def quat_rotate_inverse(q, v, xp=jnp):
     xyz, w = q[..., :3], q[..., 3:4]
     t = 2.0 * xp.cross(xyz, v)
     return v - w * t + xp.cross(xyz, t)
+
+
+def quat_rotate(q, v, xp=jnp):
+    """Rotate vectors ``v`` [..., 3] out of the frame of unit quaternions ``q`` [..., 4] (x, y, z, w)
+    into the world."""
+    xyz, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * xp.cross(xyz, v)
+    return v + w * t + xp.cross(xyz, t)
+
+
+def quat_multiply(a, b, xp=jnp):
+    """Hamilton products ``a b`` of quaternions [..., 4] (x, y, z, w)."""
+    av, aw, bv, bw = a[..., :3], a[..., 3:], b[..., :3], b[..., 3:]
+    return xp.concatenate([aw * bv + bw * av + xp.cross(av, bv), aw * bw - xp.sum(av * bv, -1, keepdims=True)], -1)

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from newtoncarry import frames
+
 #: RGB colours [0, 1] by role: the robots' base, legs, feet, arms; the payload; the hinges; the terrain
 COLORS = {"base": (0.85, 0.55, 0.25), "leg": (0.55, 0.55, 0.6), "foot": (0.2, 0.2, 0.22),
           "arm": (0.95, 0.8, 0.35), "payload": (0.3, 0.45, 0.7), "hinge": (0.85, 0.15, 0.15),
@@ -108,16 +110,13 @@ def velocity_arrows(payload_pose: np.ndarray, info: dict) -> np.ndarray:
 
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors ``v [..., 3]`` by quaternions ``q [..., 4]`` (xyzw)."""
-    u, w = q[..., :3], q[..., 3:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    """``newtoncarry.frames.quat_rotate`` on numpy arrays (xyzw)."""
+    return frames.quat_rotate(q, v, np)
 
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products ``a b`` of quaternions ``[..., 4]`` (xyzw)."""
-    av, aw, bv, bw = a[..., :3], a[..., 3:], b[..., :3], b[..., 3:]
-    return np.concatenate([aw * bv + bw * av + np.cross(av, bv), aw * bw - np.sum(av * bv, -1, keepdims=True)], -1)
+    """``newtoncarry.frames.quat_multiply`` on numpy arrays (xyzw)."""
+    return frames.quat_multiply(a, b, np)
 
 
 def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:

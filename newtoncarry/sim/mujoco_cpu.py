@@ -19,6 +19,7 @@ import copy
 import numpy as np
 
 from newtoncarry.config import EnvConfig
+from newtoncarry.frames import quat_multiply, quat_rotate
 from newtoncarry.joints import JOINT_NAMES, LEG_NAMES
 from newtoncarry.sim.heightscan import scan_points_local
 from newtoncarry.sim.robot import CAT_BASE, CAT_FOOT, CAT_LEG, CAT_PAYLOAD, CAT_TERRAIN, FOOT_RADIUS
@@ -32,8 +33,13 @@ def _wxyz_to_xyzw(q):
     return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
 
 
+def _xyzw_to_wxyz(q):
+    return np.concatenate([q[..., 3:], q[..., :3]], axis=-1)
+
+
 def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    """x, y, z, w."""
+    return np.array([0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
 
 
 TERRAIN_GEOMS = ("boxes", "hfield")
@@ -176,7 +182,7 @@ class MujocoTeam:
             mujoco.mj_step(M, d)
         q = np.array(d.qpos)
         p = q[self.free[-1]:self.free[-1] + 7]
-        fwd = _rotate(p[3:], np.array([1.0, 0.0, 0.0]))
+        fwd = quat_rotate(_wxyz_to_xyzw(p[3:]), np.array([1.0, 0.0, 0.0]), np)
         yaw = np.arctan2(fwd[1], fwd[0])
         return self._placed(q, *(-_rot2(-yaw) @ p[:2]), -yaw)
 
@@ -186,7 +192,7 @@ class MujocoTeam:
         rot, turn = _rot2(yaw), _yaw_quat(yaw)
         for a in self.free:
             q[a:a + 2] = rot @ q[a:a + 2] + (x, y)
-            q[a + 3:a + 7] = _quat_mul(turn, q[a + 3:a + 7])
+            q[a + 3:a + 7] = _xyzw_to_wxyz(quat_multiply(turn, _wxyz_to_xyzw(q[a + 3:a + 7]), np))
         return q
 
     def _ctrl(self, targets) -> np.ndarray:
@@ -278,7 +284,7 @@ class MujocoTeam:
         """``[N, 24, 12]`` terrain minus base height under the yaw-aligned scan points
         (``heightscan.height_scan_kernel``), read from the same terrain samples."""
         local = scan_points_local()  # [24, 12, 2]
-        fwd = _rotate_xyzw(base_pose[:, 3:], np.array([1.0, 0.0, 0.0]))
+        fwd = quat_rotate(base_pose[:, 3:], np.array([1.0, 0.0, 0.0]), np)
         yaw = np.arctan2(fwd[:, 1], fwd[:, 0])
         c, s = np.cos(yaw)[:, None, None], np.sin(yaw)[:, None, None]
         x = base_pose[:, 0, None, None] + c * local[..., 0] - s * local[..., 1]
@@ -324,22 +330,3 @@ def spawn_region(cfg: EnvConfig, grid, reach: float) -> np.ndarray:
 def _rot2(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s], [s, c]])
-
-
-def _quat_mul(a, b) -> np.ndarray:
-    """Hamilton product of (w, x, y, z) quaternions."""
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
-
-
-def _rotate(q_wxyz, v) -> np.ndarray:
-    return _rotate_xyzw(_wxyz_to_xyzw(np.asarray(q_wxyz))[None], v)[0]
-
-
-def _rotate_xyzw(q, v) -> np.ndarray:
-    """Rotate ``v`` [3] by quaternions ``q`` [..., 4] (x, y, z, w)."""
-    xyz, w = q[..., :3], q[..., 3:4]
-    t = 2.0 * np.cross(xyz, v)
-    return v + w * t + np.cross(xyz, t)
