@@ -219,7 +219,7 @@ def _stage_record(k: int, stage: Stage, folder: str, before: dict, ended_by: Opt
 
     with open(os.path.join(folder, PROGRESS_FILE)) as f:
         progress = json.load(f)
-    loop = sum(c.get("train_loop_s", 0.0) for c in progress["calls"])
+    loop = _loop_seconds(folder)
     return {"index": k, "name": stage.name, "folder": folder, "iterations": int(progress["iteration"]) + carried[0],
             "samples": int(progress["samples"]) + carried[1],
             "wall_s": round(progress["wall_s_total"] - before.get("wall_s_total", 0.0), 1),
@@ -278,14 +278,21 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
     cli_env, cli_ppo = dict(overrides or {}), dict(ppo_overrides or {})
     policy_dir = os.path.join(out, "policy")
     extra_outs = tuple(run_options.pop("policy_out", ()) or ())
-    trained = False
+    trained, set_ups = False, []
     for k, stage in enumerate(recipe.stages):
         if k < len(state["stages"]) and state["stages"][k]["ended_by"]:
             continue
-        # a call always trains (as the runner runs at least one iteration); a spent budget
-        # stops it at the next stage boundary instead of building the next stage's simulator
-        if trained and time_budget_s is not None and time.perf_counter() - started >= time_budget_s:
-            break
+        # a call always trains (as the runner runs at least one iteration); at a stage boundary a
+        # budget with less left than this call's longest stage set-up (simulator build, kernel and
+        # XLA compiles) stops instead of building a stage it could not train
+        if trained and time_budget_s is not None:
+            left = time_budget_s - (time.perf_counter() - started)
+            if left < max(set_ups, default=0.0):
+                if left > 0:
+                    print(f"recipe {recipe.name}: {left:.0f} s of the time budget left, less than a stage's set-up "
+                          f"here ({max(set_ups):.0f} s); stopping before stage {stage.name} (--resume goes on)",
+                          flush=True)
+                break
         folder = stage_dir(out, k, stage)
         previous = state["stages"][k - 1] if k else {}
         continuing = continue_from is not None and k == start
@@ -300,6 +307,7 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
             ppo_overrides={**(recipe.ppo_overrides if first else {}), **stage.ppo_overrides, **cli_ppo},
             init_from=None if first else continue_from if continuing else os.path.join(previous["folder"], "policy"),
             policy_out=(policy_dir, *extra_outs), **run_options)
+        stage_started, loop_before = time.perf_counter(), _loop_seconds(folder)
         run = prepare_run(spec)
         per_iteration = run.config.num_steps * run.config.num_envs
         carried = (done_in_start // per_iteration, done_in_start) if continuing else (0, 0)
@@ -318,6 +326,8 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
         reached = _iteration(folder)
         ended_by = "stop" if (already or fired()) else "samples" if reached >= target else None
         record = _stage_record(k, stage, folder, previous, ended_by, carried)
+        if trained:  # this call's seconds in the stage outside its iterations
+            set_ups.append(time.perf_counter() - stage_started - (_loop_seconds(folder) - loop_before))
         state["stages"] = state["stages"][:k] + [record]
         save_state(out, state)
         if ended_by is None:
@@ -362,6 +372,17 @@ def continuation(recipe: Recipe, policy_dir: str) -> tuple[list[dict], int, int]
                          "ended_by": "samples", "from_policy": True})
         return finished, next_stage(finished), 0
     return finished, start, samples
+
+
+def _loop_seconds(folder: str) -> float:
+    """The seconds of training iterations a stage's run has had over all its calls."""
+    from algos.run import PROGRESS_FILE
+
+    path = os.path.join(folder, PROGRESS_FILE)
+    if not os.path.exists(path):
+        return 0.0
+    with open(path) as f:
+        return sum(c.get("train_loop_s", 0.0) for c in json.load(f)["calls"])
 
 
 def _iteration(folder: str) -> int:
