@@ -139,9 +139,10 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
             Stage("terrain_low", samples=35_000_000, terrain="mixed",
                   overrides={"curriculum.initial_max_level": "5", "model.terrain.column_weights": "1,3,1,1",
                              "model.sim.mujoco.warmstart": "false"}),
-            Stage("terrain_high", samples=60_000_000, overrides={"curriculum.initial_max_level": "9"}),
-            # a sharper tracking reward and a fall penalty took the line past the bar
-            Stage("sharpen", samples=15_000_000,
+            # on rows 0-9 the bar moved in the first 12 M samples and stood still for 41 M more (runs 5-7)
+            Stage("terrain_high", samples=20_000_000, overrides={"curriculum.initial_max_level": "9"}),
+            # a sharper tracking reward and a fall penalty took the line past the bar (12.9 + 13.4 M, runs 9-10)
+            Stage("sharpen", samples=25_000_000,
                   overrides={"rewards.tracking_sigma": "0.1", "rewards.termination": "-100",
                              "curriculum.initial_min_level": "5"}),
         ),
