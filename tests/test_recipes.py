@@ -29,6 +29,23 @@ def test_every_shipped_recipe_names_only_known_fields_and_every_shipped_policy_h
     assert shipped <= set(recipes.RECIPES)
 
 
+
+def test_a_committed_recipe_policy_cut_mid_stage_goes_on_at_that_stage():
+    """``policies/training/<recipe>`` holds a recipe's newest policy between sittings: one cut
+    inside a stage continues that stage for the samples it lacks."""
+    training = os.path.join(POLICIES, "training")
+    cut = 0
+    for name in sorted(os.listdir(training)):
+        meta = json.load(open(os.path.join(training, name, "policy.json")))
+        info = meta["progress"].get("recipe")
+        if info is None or info["complete"]:
+            continue
+        finished, start, samples = recipes.continuation(recipes.get_recipe(info["name"]), os.path.join(training, name))
+        assert start == info["stage_index"] and [r["name"] for r in finished] == [s["name"] for s in info["stages"][:start]]
+        assert 0 < samples == meta["progress"]["samples"] < recipes.get_recipe(info["name"]).stages[start].samples
+        cut += 1
+    if not cut:
+        pytest.skip("no committed recipe policy is cut mid-stage")
 def test_a_stage_that_names_an_unknown_field_or_a_missing_recipe_is_one_line():
     bad = Recipe("bad", "", robots=(2,), terrain="flat", envs=8,
                  stages=(Stage("a", 10), Stage("b", 10, overrides={"rewards.no_such_term": "1"})))

@@ -2,7 +2,7 @@
 (time, cause) and what led to it, to tell tripping on cell edges from a robot dragging its
 team down.
 
-    python -m eval.diagnose.falls --policy policies/training/n4_rough [--worlds W] [--seconds S]
+    python -m eval.diagnose.falls --policy policies/n4_rough [--worlds W] [--seconds S]
         [--robots N] [--command VX VY WZ] [--device cpu] [--set PATH=VALUE ...] [--out PATH.json]
 
 Reported (``eval.walking``'s settings and metrics, ``--set`` on top): counts and shares of

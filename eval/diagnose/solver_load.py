@@ -14,7 +14,7 @@ environment, deterministic actions, ``eval.walking``'s settings and ``--set`` on
 rollout per solver setting, with that rollout's walking result, so that a lower cap's effect
 on what the policy does shows next to its solver load:
 
-    python -m eval.diagnose.solver_load --policy policies/training/n4_rough --worlds 16 --seconds 10
+    python -m eval.diagnose.solver_load --policy policies/n4_rough --worlds 16 --seconds 10
         --caps 20 10 6 4 [--ls-caps 10 4] [--command VX VY WZ] [--set PATH=VALUE ...] --json PATH
 """
 
