@@ -152,8 +152,9 @@ def summary(policy_dir: str) -> str:
                       f"{last[XY_RMSE_MOTIONLESS]:.3f}), distance ratio {last[DISTANCE_RATIO]:.2f}")
         else:
             walked = "; no episode has ended yet, so the log has no walking metrics"
-    return (f"wrote {policy_dir} ({progress['samples_total'] / 1e6:.2f} M samples, "
-            f"{progress['wall_s_total'] / 60:.1f} min){walked}\n"
+    loop_s = sum(c.get("train_loop_s") or 0.0 for c in progress.get("calls", []))
+    return (f"wrote {policy_dir} ({progress['samples_total'] / 1e6:.2f} M samples; {loop_s / 60:.1f} min of "
+            f"training iterations, {progress['wall_s_total'] / 60:.1f} in all){walked}\n"
             f"next: python -m scenarios.play --policy {policy_dir} --command 0.5 0 0 --seconds 10\n"
             f"      python -m eval.walking --policy {policy_dir} --worlds 16")
 
