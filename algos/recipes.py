@@ -31,21 +31,26 @@ class StopWhen:
     """A stage ends early once the median of each named training-log metric over the last
     ``window`` iterations passes its bound (NaNs left out; iterations before any episode ended
     have none). ``at_least`` / ``at_most``: ``{metric: bound}``; ``rmse_share``: the xy RMSE at
-    most this fraction of the motionless team's on the same commands."""
+    most this fraction of the motionless team's on the same commands; ``min_samples``: not before
+    the stage has this many (the log cannot see the falls of an evaluation's first steps)."""
 
     at_least: Mapping[str, float] = dataclasses.field(default_factory=dict)
     at_most: Mapping[str, float] = dataclasses.field(default_factory=dict)
     rmse_share: Optional[float] = None
     window: int = 15
+    min_samples: int = 0
 
     def metrics(self) -> list[str]:
         extra = [XY_RMSE, XY_RMSE_MOTIONLESS] if self.rmse_share is not None else []
         return list(dict.fromkeys([*self.at_least, *self.at_most, *extra]))
 
-    def met(self, columns: Mapping[str, list[float]]) -> bool:
+    def met(self, columns: Mapping[str, list[float]], samples: int = 0) -> bool:
         """Whether the last ``window`` rows of ``columns`` (``{metric: per-iteration values}``,
-        oldest first) meet every bound."""
+        oldest first) meet every bound, after ``samples`` of the stage."""
         import numpy as np
+
+        if samples < self.min_samples:
+            return False
 
         def median(name):
             values = np.asarray(columns.get(name, [])[-self.window:], dtype=float)
@@ -97,6 +102,15 @@ WALKS = StopWhen(at_least={DISTANCE_RATIO: 0.9}, rmse_share=0.2)
 """Walks as a shipped flat policy does: 90 % of the commanded distance, xy RMSE a fifth of a
 motionless team's (0.13 of 0.65 m/s)."""
 
+WALKS_AND_STAYS_UP = dataclasses.replace(WALKS, min_samples=32_000_000)
+"""WALKS, not before 32 M samples: stopped at 24.6 M, the n2_flat recipe's policy kept fewer teams
+up than the shipped one (docs/results/recipes_from_scratch); 32 M is the goal's 4 minutes alone on
+a card at its 135-150 k samples/s."""
+
+WALKS_AS_THE_BAR = dataclasses.replace(WALKS, rmse_share=0.15)
+"""WALKS with the xy RMSE at most 0.15 of a motionless team's (0.10 of 0.65 m/s, the bar's): at
+0.2 the decentralized_n4 recipe's policy tracked 0.106 m/s in evaluation."""
+
 WIDE_PAYLOAD = {"randomization.payload_mass_range": "5,45"}
 
 RECIPES: dict[str, Recipe] = {r.name: r for r in (
@@ -112,14 +126,14 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
         name="n2_flat",
         summary="N = 2 on flat ground, full randomization (policies/n2_flat)",
         robots=(2,), terrain="flat", envs=2048,
-        stages=(Stage("flat", samples=60_000_000, stop=WALKS),),
+        stages=(Stage("flat", samples=60_000_000, stop=WALKS_AND_STAYS_UP),),
         bar="eval.walking on 256 worlds: xy RMSE <= 0.105 m/s, distance ratio >= 0.91, survival >= 0.99",
     ),
     Recipe(
         name="decentralized_n4",
         summary="N = 4 on flat ground, each robot's actor on its own observations, payload 5-45 kg",
         robots=(4,), terrain="flat", envs=2048, policy_arch="decentralized", overrides=WIDE_PAYLOAD,
-        stages=(Stage("flat", samples=40_000_000, stop=WALKS),),
+        stages=(Stage("flat", samples=40_000_000, stop=WALKS_AS_THE_BAR),),
         bar="eval.walking on 256 worlds: xy RMSE <= 0.10 m/s, distance ratio >= 0.95, survival >= 0.99",
     ),
     Recipe(
@@ -228,7 +242,9 @@ def _stage_record(k: int, stage: Stage, folder: str, before: dict, ended_by: Opt
             "wall_s_total": progress["wall_s_total"], "train_loop_s_total": round(loop, 1)}
 
 
-def _stop_callback(stop: Optional[StopWhen], columns: dict):
+def _stop_callback(stop: Optional[StopWhen], columns: dict, carried_iterations: int, per_iteration: int):
+    """``stop_when`` for the runner, appending each iteration's metrics to ``columns`` (the
+    stage's log so far); the stage's samples are its rows and ``carried_iterations``."""
     if stop is None:
         return None, lambda: False
     fired = []
@@ -236,7 +252,8 @@ def _stop_callback(stop: Optional[StopWhen], columns: dict):
     def stop_when(metrics: dict) -> bool:
         for k in columns:
             columns[k].append(metrics.get(k, math.nan))
-        if stop.met(columns):
+        rows = len(next(iter(columns.values()), []))
+        if stop.met(columns, (carried_iterations + rows) * per_iteration):
             fired.append(True)
         return bool(fired)
 
@@ -316,10 +333,10 @@ def train_recipe(recipe: Recipe, out: str, *, envs: Optional[int] = None, seed: 
         done = _iteration(folder) if spec.resume else 0
         columns = stage_columns(os.path.join(folder, "metrics.csv"), stage.stop) if stage.stop and spec.resume else (
             {m: [] for m in stage.stop.metrics()} if stage.stop else {})
-        stop_when, fired = _stop_callback(stage.stop, columns)
+        stop_when, fired = _stop_callback(stage.stop, columns, carried[0], per_iteration)
         recipe_info = {"recipe": {"name": recipe.name, "stage": stage.name, "stage_index": k,
                                   "stages": [s for s in state["stages"][:k]], "complete": False}}
-        already = stage.stop is not None and stage.stop.met(columns)
+        already = stage.stop is not None and stage.stop.met(columns, (carried[0] + done) * per_iteration)
         if done < target and not already:
             train_run(dataclasses.replace(run, spec=dataclasses.replace(spec, iterations=target - done)),
                       started=started, stop_when=stop_when, extra_progress=recipe_info)

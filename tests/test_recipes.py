@@ -72,6 +72,9 @@ def test_a_stop_condition_fires_on_a_log_that_meets_it_and_not_on_one_that_does_
     assert not stop.met(_log(5, ratio=0.95, rmse=0.14))  # 0.14 > 0.2 x 0.65
     assert not stop.met(_log(4, ratio=0.95, rmse=0.10))  # fewer rows than the window
     assert not stop.met(_log(0, ratio=0.95, rmse=0.10, gaps=5))  # no episode ended: no data
+    late = dataclasses.replace(stop, min_samples=1000)  # a minimum length holds a stage that walks
+    assert not late.met(_log(5, ratio=0.95, rmse=0.10), samples=999)
+    assert late.met(_log(5, ratio=0.95, rmse=0.10), samples=1000)
     # the median over the window: one bad iteration among five does not hold the stage back
     one_bad = _log(5, ratio=0.95, rmse=0.10)
     one_bad[XY_RMSE][2] = 5.0
@@ -210,3 +213,21 @@ def test_a_policy_cut_mid_stage_continues_that_stage_for_the_samples_it_lacks(tm
         recipes.continuation(MINI, policy(2 * W * T))  # its samples cover the stage, unmarked
     with pytest.raises(ValueError, match="no policy.json there"):
         recipes.continuation(MINI, str(tmp_path / "none"))
+
+
+@pytest.mark.slow
+def test_a_minimum_length_holds_a_stop_that_is_met_from_the_first_iteration(tmp_path):
+    """The stop's bound holds at every iteration (a learning rate >= 0); ``min_samples`` of three
+    iterations ends the stage at its third, counting what a continued policy already had."""
+    always = StopWhen(at_least={"train/learning_rate": 0.0}, window=1, min_samples=3 * W * T)
+    recipe = dataclasses.replace(MINI, stages=(Stage("only", samples=5 * W * T, stop=always),))
+    state = recipes.train_recipe(recipe, str(tmp_path / "a"), device="cpu", progress_bar=False, checkpoint_every=1)
+    assert [(s["iterations"], s["ended_by"]) for s in state["stages"]] == [(3, "stop")]
+    # cut after its first iteration (a spent budget), then continued from that policy elsewhere
+    recipes.train_recipe(recipe, str(tmp_path / "b"), device="cpu", progress_bar=False, checkpoint_every=1,
+                         time_budget_s=1e-9)
+    state = recipes.train_recipe(recipe, str(tmp_path / "c"), device="cpu", progress_bar=False, checkpoint_every=1,
+                                 continue_from=str(tmp_path / "b" / "policy"))
+    assert [(s["iterations"], s["ended_by"]) for s in state["stages"]] == [(3, "stop")]
+    progress = json.load(open(tmp_path / "c" / recipes.STAGES_DIR / "0_only" / "progress.json"))
+    assert progress["iteration"] == 2  # this run trained the two iterations the minimum still asked
