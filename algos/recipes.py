@@ -400,7 +400,7 @@ def _loop_seconds(folder: str) -> float:
     if not os.path.exists(path):
         return 0.0
     with open(path) as f:
-        return sum(c.get("train_loop_s", 0.0) for c in json.load(f)["calls"])
+        return sum(c.get("train_loop_s") or 0.0 for c in json.load(f)["calls"])
 
 
 def _iteration(folder: str) -> int:
