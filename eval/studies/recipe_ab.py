@@ -60,6 +60,8 @@ ARMS: dict[str, tuple[dict, dict]] = {
     # against an entropy that rises while the walking bar stands still (eval.diagnose.reward_signal
     # shows how often sampled actions clip the tracking reward to zero)
     "ent_coef0.0025": ({}, {"ent_coef": 0.0025}),
+    # the bonus sums over 16 N action dimensions: at N = 4 half the coefficient is N = 2's bonus per team
+    "ent_coef0.005": ({}, {"ent_coef": 0.005}),
     # a narrower tracking kernel pays more for closing the along-command error (a team too slow);
     # a fall then costs little against it, hence the arm with a larger termination penalty
     "sigma0.1": ({"rewards.tracking_sigma": 0.1}, {}),
