@@ -102,7 +102,7 @@ WALKS = StopWhen(at_least={DISTANCE_RATIO: 0.9}, rmse_share=0.2)
 """Walks as a shipped flat policy does: 90 % of the commanded distance, xy RMSE a fifth of a
 motionless team's (0.13 of 0.65 m/s)."""
 
-WALKS_AND_STAYS_UP = dataclasses.replace(WALKS, min_samples=32_000_000)
+WALKS_NOT_BEFORE_32M = dataclasses.replace(WALKS, min_samples=32_000_000)
 """WALKS, not before 32 M samples: stopped at 24.6 M, the n2_flat recipe's policy kept fewer teams
 up than the shipped one (docs/results/recipes_from_scratch); 32 M is the goal's 4 minutes alone on
 a card at its 135-150 k samples/s."""
@@ -126,7 +126,7 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
         name="n2_flat",
         summary="N = 2 on flat ground, full randomization (policies/n2_flat)",
         robots=(2,), terrain="flat", envs=2048,
-        stages=(Stage("flat", samples=60_000_000, stop=WALKS_AND_STAYS_UP),),
+        stages=(Stage("flat", samples=60_000_000, stop=WALKS_NOT_BEFORE_32M),),
         bar="eval.walking on 256 worlds: xy RMSE <= 0.105 m/s, distance ratio >= 0.91, survival >= 0.99",
     ),
     Recipe(
