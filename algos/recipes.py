@@ -394,13 +394,13 @@ def continuation(recipe: Recipe, policy_dir: str) -> tuple[list[dict], int, int]
 
 def _loop_seconds(folder: str) -> float:
     """The seconds of training iterations a stage's run has had over all its calls."""
-    from algos.run import PROGRESS_FILE
+    from algos.run import PROGRESS_FILE, calls_loop_seconds
 
     path = os.path.join(folder, PROGRESS_FILE)
     if not os.path.exists(path):
         return 0.0
     with open(path) as f:
-        return sum(c.get("train_loop_s") or 0.0 for c in json.load(f)["calls"])
+        return calls_loop_seconds(json.load(f))
 
 
 def _iteration(folder: str) -> int:

@@ -191,6 +191,11 @@ def loop_seconds(metrics_csv: str, first_iteration: int) -> float:
     return float(np.nansum(cols["perf/rollout_time_s"][mine]) + np.nansum(cols["perf/update_time_s"][mine]))
 
 
+def calls_loop_seconds(progress: dict) -> float:
+    """The seconds of training iterations over every call a ``progress`` record lists."""
+    return sum(c.get("train_loop_s") or 0.0 for c in progress.get("calls", []))
+
+
 def warp_device_of(jax_device) -> str:
     """The Warp device that shares memory with a JAX device (same CUDA ordinal)."""
     return "cpu" if jax_device.platform == "cpu" else f"cuda:{jax_device.id}"

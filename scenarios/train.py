@@ -137,6 +137,7 @@ def summary(policy_dir: str) -> str:
     import json
     import math
 
+    from algos.run import calls_loop_seconds
     from newtoncarry.logging import policy_metrics, read_columns
     from newtoncarry.mdp.metrics import DISTANCE_RATIO, XY_RMSE, XY_RMSE_MOTIONLESS
 
@@ -152,7 +153,7 @@ def summary(policy_dir: str) -> str:
                       f"{last[XY_RMSE_MOTIONLESS]:.3f}), distance ratio {last[DISTANCE_RATIO]:.2f}")
         else:
             walked = "; no episode has ended yet, so the log has no walking metrics"
-    loop_s = sum(c.get("train_loop_s") or 0.0 for c in progress.get("calls", []))
+    loop_s = calls_loop_seconds(progress)
     return (f"wrote {policy_dir} ({progress['samples_total'] / 1e6:.2f} M samples; {loop_s / 60:.1f} min of "
             f"training iterations, {progress['wall_s_total'] / 60:.1f} in all){walked}\n"
             f"next: python -m scenarios.play --policy {policy_dir} --command 0.5 0 0 --seconds 10\n"

@@ -231,3 +231,14 @@ def test_a_minimum_length_holds_a_stop_that_is_met_from_the_first_iteration(tmp_
     assert [(s["iterations"], s["ended_by"]) for s in state["stages"]] == [(3, "stop")]
     progress = json.load(open(tmp_path / "c" / recipes.STAGES_DIR / "0_only" / "progress.json"))
     assert progress["iteration"] == 2  # this run trained the two iterations the minimum still asked
+
+
+def test_a_run_ends_by_naming_its_minutes_of_iterations_beside_its_minutes_in_all(tmp_path):
+    from scenarios.train import summary
+
+    calls = [{"train_loop_s": 120.0}, {"train_loop_s": None}, {"train_loop_s": 60.0}]  # a call of an old file has none
+    (tmp_path / "policy.json").write_text(json.dumps({"progress": {"samples_total": 3e6, "wall_s_total": 600.0,
+                                                                  "calls": calls}}))
+    first, play, _ = summary(str(tmp_path)).splitlines()
+    assert first == f"wrote {tmp_path} (3.00 M samples; 3.0 min of training iterations, 10.0 in all)"
+    assert play.startswith(f"next: python -m scenarios.play --policy {tmp_path}")

@@ -50,10 +50,11 @@ def test_mcap_holds_one_message_per_step_on_every_channel(tiny_policy, tiny_env,
     assert messages["/payload/force"][0][1]["z"] > 0  # the arms hold the payload up
     # the velocity arrows: from above the payload, as long as the command's and the payload's xy
     # speed, the command's along the payload's x axis (the command is straight ahead)
-    from eval.export.scene import ARROW_HEIGHT, quat_rotate
+    from eval.export.scene import ARROW_HEIGHT
+    from newtoncarry.frames import quat_rotate
 
     def along(q):  # the unit x axis turned by q
-        return quat_rotate(np.array([q[k] for k in "xyzw"]), np.array([1.0, 0.0, 0.0]))
+        return quat_rotate(np.array([q[k] for k in "xyzw"]), np.array([1.0, 0.0, 0.0]), np)
 
     steps = zip(messages["/tf"], messages["/velocity"], messages["/payload/velocity"])
     for (_, tf), (_, update), (_, velocity) in steps:

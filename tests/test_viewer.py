@@ -13,6 +13,7 @@ viser = pytest.importorskip("viser")
 
 from eval import viewer  # noqa: E402
 from eval.export import scene as geometry  # noqa: E402
+from newtoncarry import frames  # noqa: E402
 
 HANDLE_OF_KIND = {"BOX": "BoxHandle", "SPHERE": "IcosphereHandle", "CYLINDER": "CylinderHandle", "CAPSULE": "MeshHandle"}
 
@@ -86,7 +87,7 @@ def test_sliders_reach_the_command_the_policy_sees(page, tiny_env):
     # the arrows start above the payload and the commanded one points the command's way (payload frame)
     arrows = np.asarray(page.scene.arrows.points)
     payload = tiny_env.sim.body_poses(0)[page.scene.payload]
-    along = geometry.quat_rotate(payload[3:].astype(np.float64), np.array([0.4, -0.15, 0.0]))
+    along = frames.quat_rotate(payload[3:].astype(np.float64), np.array([0.4, -0.15, 0.0]), np)
     np.testing.assert_allclose(arrows[0, 1] - arrows[0, 0], along, atol=1e-5)
     assert "m/s" in page.controls.readout.content
 

@@ -104,24 +104,14 @@ def velocity_arrows(payload_pose: np.ndarray, info: dict) -> np.ndarray:
     payload: ``info``'s ``command`` and ``payload_lin_vel``, both in the payload frame."""
     start = payload_pose[:3] + np.array([0.0, 0.0, ARROW_HEIGHT])
     q = np.asarray(payload_pose[3:], np.float64)
-    ends = [start + quat_rotate(q, np.r_[np.asarray(v, np.float64)[:2], 0.0])
+    ends = [start + frames.quat_rotate(q, np.r_[np.asarray(v, np.float64)[:2], 0.0], np)
             for v in (info["command"], info["payload_lin_vel"])]
     return np.array([[start, end] for end in ends], np.float32)
 
 
-def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``newtoncarry.frames.quat_rotate`` on numpy arrays (xyzw)."""
-    return frames.quat_rotate(q, v, np)
-
-
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``newtoncarry.frames.quat_multiply`` on numpy arrays (xyzw)."""
-    return frames.quat_multiply(a, b, np)
-
-
 def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The pose ``a`` then ``b`` (``b`` given in ``a``'s frame), ``[..., 7]``."""
-    return np.concatenate([a[..., :3] + quat_rotate(a[..., 3:], b[..., :3]), quat_multiply(a[..., 3:], b[..., 3:])], -1)
+    return np.concatenate([a[..., :3] + frames.quat_rotate(a[..., 3:], b[..., :3], np), frames.quat_multiply(a[..., 3:], b[..., 3:], np)], -1)
 
 
 def world_poses(prims: list[Primitive], body_poses: np.ndarray) -> np.ndarray:
