@@ -166,7 +166,8 @@ SLOW = {
     "test_recipes.py": ("trains a recipe's stages on the toy team and resumes across a boundary; every shipped "
                         "recipe one iteration a stage on the real team",
                         ("test_a_recipe_runs_its_stages_and_resumes_exactly_across_a_stage_boundary",
-                         "test_every_shipped_recipe_runs_its_stages_on_the_real_team")),
+                         "test_every_shipped_recipe_runs_its_stages_on_the_real_team",
+                         "test_a_minimum_length_holds_a_stop_that_is_met_from_the_first_iteration")),
     "test_bf16.py": (_XLA, ("test_set_archs_take_bf16_in_the_cnn_and_token_mlp_on_the_float32_parameters",)),
     "test_ppo.py": (_XLA, ("test_ratio_per_robot_clips_each_robots_joints",)),
     "test_networks.py": (_XLA, (

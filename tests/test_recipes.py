@@ -215,7 +215,6 @@ def test_a_policy_cut_mid_stage_continues_that_stage_for_the_samples_it_lacks(tm
         recipes.continuation(MINI, str(tmp_path / "none"))
 
 
-@pytest.mark.slow
 def test_a_minimum_length_holds_a_stop_that_is_met_from_the_first_iteration(tmp_path):
     """The stop's bound holds at every iteration (a learning rate >= 0); ``min_samples`` of three
     iterations ends the stage at its third, counting what a continued policy already had."""
